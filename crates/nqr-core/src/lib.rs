@@ -1,0 +1,15 @@
+//! N-QR core: what every robot of the farm shares.
+//!
+//! Modules follow the data: the raft grid's geometry, the farm dataset format the
+//! simulator (and a real farm's export) writes, configuration loading, and the ONNX
+//! Runtime set-up. The alignment, embedding, ensembling, policy and growth stages
+//! build on these.
+
+pub mod config;
+pub mod dataset;
+pub mod error;
+pub mod grid;
+pub mod runtime;
+
+pub use error::{Error, Result};
+pub use grid::RaftGrid;

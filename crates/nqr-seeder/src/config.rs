@@ -1,0 +1,126 @@
+//! The seeder's configuration: `/etc/nqr/seeder.toml`, then environment and flags.
+
+use std::path::{Path, PathBuf};
+
+use nqr_core::config::{NetworkConfig, check_robot_name, load_toml};
+use nqr_core::{Error, Result};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SeederConfig {
+    /// This seeder's name on the farm, e.g. "S00".
+    pub seeder: String,
+    /// Directory the seeding camera writes raft captures into.
+    pub camera_dir: PathBuf,
+    pub calibration: PathBuf,
+    pub models: PathBuf,
+    /// SQLite database of seeding rafts, candidates, distances and decisions.
+    pub database: PathBuf,
+    #[serde(default)]
+    pub onnxruntime: Option<PathBuf>,
+    #[serde(default)]
+    pub policy: PolicyConfig,
+    #[serde(default)]
+    pub network: NetworkConfig,
+}
+
+/// The transmission policy (paper eq. 15) and the time window of plausible matches.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Stop once the best candidate beats the second by this margin (distance units).
+    pub alpha: f64,
+    /// Passes of 16-d codes, then of 128-d codes (the paper: 10 and 10).
+    pub passes_16: u32,
+    pub passes_128: u32,
+    /// A grow raft matches only seeding rafts seeded this many days before its first capture.
+    pub germination_days: [f64; 2],
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self {
+            alpha: 0.2,
+            passes_16: 10,
+            passes_128: 10,
+            germination_days: [7.0, 14.0],
+        }
+    }
+}
+
+impl SeederConfig {
+    pub fn load(path: &Path) -> Result<Self> {
+        let cfg: SeederConfig = load_toml(path)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        check_robot_name("seeder", &self.seeder)?;
+        let p = &self.policy;
+        let bad = |key: &str, message: String| {
+            Err(Error::ConfigValue {
+                key: key.into(),
+                message,
+            })
+        };
+        if p.alpha.is_nan() {
+            return bad(
+                "policy.alpha",
+                "must be a number (inf and -inf are allowed)".into(),
+            );
+        }
+        if p.passes_16 + p.passes_128 == 0 {
+            return bad("policy.passes_16", "at least one pass is needed".into());
+        }
+        let [lo, hi] = p.germination_days;
+        if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi) {
+            return bad(
+                "policy.germination_days",
+                format!("[{lo}, {hi}] is not a window 0 <= min < max"),
+            );
+        }
+        self.network.validate("network")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const EXAMPLE: &str = include_str!("../../../deploy/seeder.toml");
+
+    fn example() -> SeederConfig {
+        nqr_core::config::parse_toml(EXAMPLE).unwrap()
+    }
+
+    #[test]
+    fn shipped_default_config_parses_and_validates() {
+        example().validate().unwrap();
+    }
+
+    #[test]
+    fn infinite_alpha_means_always_send_every_pass() {
+        let cfg: SeederConfig =
+            nqr_core::config::parse_toml(&EXAMPLE.replace("alpha = 0.2", "alpha = inf")).unwrap();
+        cfg.validate().unwrap();
+        assert!(cfg.policy.alpha.is_infinite());
+    }
+
+    #[test]
+    fn inverted_germination_window_is_rejected_naming_the_key() {
+        let mut cfg = example();
+        cfg.policy.germination_days = [14.0, 7.0];
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("policy.germination_days"), "{e}");
+    }
+
+    #[test]
+    fn no_passes_is_rejected() {
+        let mut cfg = example();
+        cfg.policy.passes_16 = 0;
+        cfg.policy.passes_128 = 0;
+        assert!(cfg.validate().is_err());
+    }
+}

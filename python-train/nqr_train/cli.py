@@ -1,0 +1,93 @@
+"""`nqr-train`: the command line of python-train (simulate, baselines; training comes later)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+from .dataset import DatasetError
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from .sim import config, farm, preview
+
+    if args.action == "preview":
+        data = args.data
+        if data is None:
+            data = Path(tempfile.mkdtemp(prefix="nqr-preview-"))
+            cfg = config.preset(args.preset, growers=2, seed=args.seed, seeders=1)
+            farm.generate(cfg, data, workers=args.workers, progress=False)
+        out = preview.main(Path(data), Path(args.out or "preview.png"), args.pair)
+        print(f"wrote {out}")
+        return 0
+    if args.out is None:
+        print("nqr-train sim: --out DIR is required", file=sys.stderr)
+        return 2
+    overrides = {"growers": args.growers, "seed": args.seed, "seeders": args.seeders}
+    if args.captures is not None:
+        overrides["captures"] = args.captures
+    cfg = config.preset(args.preset, **overrides)
+    summary = farm.generate(cfg, Path(args.out), workers=args.workers, progress=not args.quiet)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _baseline(args: argparse.Namespace) -> int:
+    from . import baseline
+
+    methods = [m for m in args.methods.split(",") if m]
+    unknown = sorted(set(methods) - {"ncc", "orb", "sift"})
+    if unknown or not methods:
+        print(f"nqr-train baseline: unknown method(s) {unknown}; choose from ncc, orb, sift", file=sys.stderr)
+        return 2
+    baseline.main(args.data, args.json, methods, args.workers, args.max_feature_queries)
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nqr-train", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sim", help="generate a simulated farm, or `sim preview` a contact sheet of one")
+    s.add_argument("action", nargs="?", choices=["generate", "preview"], default="generate")
+    s.add_argument("--preset", default="paper", choices=["easy", "paper", "hard"])
+    s.add_argument("--growers", type=int, default=100)
+    s.add_argument("--seeders", type=int, default=1)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--captures", type=int, default=None, help="bench captures per grower (preset default 6)")
+    s.add_argument("--out", type=Path, default=None, help="dataset directory (generate) or PNG file (preview)")
+    s.add_argument("--data", type=Path, default=None, help="preview: an existing farm (default: a small new one)")
+    s.add_argument("--pair", type=int, default=0, help="preview: which matched pair to show")
+    s.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_sim)
+
+    b = sub.add_parser("baseline", help="classical ORB / SIFT / NCC matching on a farm")
+    b.add_argument("--data", type=Path, required=True)
+    b.add_argument("--json", type=Path, default=None)
+    b.add_argument("--methods", default="ncc,orb,sift")
+    b.add_argument("--workers", type=int, default=2)
+    b.add_argument("--max-feature-queries", type=int, default=100, help="queries scored by ORB/SIFT (slow)")
+    b.set_defaults(func=_baseline)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    for name in ("growers", "seeders", "workers", "captures"):
+        v = getattr(args, name, None)
+        if v is not None and v < 1:
+            print(f"nqr-train: --{name} must be at least 1 (got {v})", file=sys.stderr)
+            return 2
+    try:
+        return args.func(args)
+    except DatasetError as e:
+        print(f"nqr-train: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
