@@ -3,6 +3,7 @@ published calibration undistorts exactly, and cameras differ as the paper says."
 
 import cv2
 import numpy as np
+import pytest
 from nqr_train.sim import config, farm
 from nqr_train.sim.camera import make_camera
 
@@ -100,3 +101,18 @@ def test_seeding_camera_has_more_pixels_per_cell_than_growers(small_farm):
     g = np.array(f.growing_labels()[0]["rafts"][0]["vertices"])
     step = lambda v: np.median(np.linalg.norm(np.diff(v.reshape(f.rows + 1, f.cols + 1, 2), axis=1), axis=2))  # noqa: E731
     assert step(s) > 2 * step(g)
+
+
+@pytest.mark.parametrize("name", ["easy", "paper", "hard"])
+def test_every_raft_lies_inside_its_camera_image(name):
+    cfg = config.preset(name, growers=150, seed=1)
+    p = farm.plan(cfg)
+    outline = farm.raft_outline(cfg)
+    for g in range(cfg.growers):
+        cam = farm.grower_camera(cfg, g)
+        for pose in farm.bench_poses(cfg, p, g):
+            c = cam.project(farm._apply(pose, outline))
+            assert c.min() > 2 and (c[:, 0] < cam.width - 3).all() and (c[:, 1] < cam.height - 3).all(), (g, c)
+    for shot in p.shots[:50]:
+        cam = farm.seeder_camera(cfg, shot.seeder)
+        assert cam.width == cfg.seed_image[0]

@@ -120,7 +120,7 @@ class FarmConfig:
 
     # Grower camera: one image of the whole bench, lower resolution, grow-light tint.
     grow_image: tuple[int, int] = (1280, 720)
-    grow_ppc: float = 26.0
+    grow_ppc: float = 24.0
     grow_k1: tuple[float, float] = (-0.15, -0.06)
     grow_tilt_deg: float = 5.0
     grow_tint: tuple[float, float, float] = (1.25, 0.78, 1.18)  # magenta LED white balance
@@ -160,7 +160,7 @@ PRESETS: dict[str, dict] = {
         seed_k1=(0.0, 0.0),
         grow_k1=(0.0, 0.0),
         grow_tilt_deg=1.0,
-        grow_ppc=32.0,
+        grow_ppc=24.0,
         lost_raft_share=0.0,
         unseen_raft_share=0.0,
         effect_rate=0.2,
@@ -177,7 +177,7 @@ PRESETS: dict[str, dict] = {
         moisture_persistence=0.05,
         jostle_sigma=0.12,
         capture_jitter_sigma=0.03,
-        grow_ppc=22.0,
+        grow_ppc=21.0,
         grow_k1=(-0.20, -0.10),
         grow_tilt_deg=8.0,
         noise_sigma=0.03,

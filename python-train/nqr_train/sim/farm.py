@@ -29,7 +29,7 @@ EPOCH = dt.datetime(2026, 1, 5, tzinfo=dt.UTC)
 SLOT_PITCH = (9.0, 13.0)  # bench slot spacing in cells (rafts lie turned 90° on the bench)
 
 # Random streams (first key after the farm seed).
-_PLAN, _RAFT, _SEEDER, _GROWER, _SEED_SHOT, _GROW_SHOT = 0, 1, 2, 3, 4, 5
+_PLAN, _RAFT, _SEEDER, _GROWER, _SEED_SHOT, _GROW_SHOT, _PLACEMENT = 0, 1, 2, 3, 4, 5, 6
 
 
 @dataclass
@@ -290,6 +290,17 @@ def render_seeding(cfg: FarmConfig, p: Plan, shot: SeedingShot, out: Path | None
     return {"label": label, "bgr": bgr if out is None else None}
 
 
+def bench_poses(cfg: FarmConfig, p: Plan, g: int) -> list[np.ndarray]:
+    """Where each raft of grower g's bench lies: raft frame -> bench plane (2x3 affine)."""
+    rng = np.random.default_rng([cfg.seed, _PLACEMENT, g])
+    poses = []
+    for r in p.benches[g]:
+        centre = slot_centre(cfg, r.slot) + rng.normal(0, cfg.placement_jitter, 2)
+        angle = np.pi / 2 + np.deg2rad(rng.normal(0, cfg.placement_rotation_deg)) + (np.pi if r.rotated_180 else 0)
+        poses.append(_raft_pose(cfg, centre, angle))
+    return poses
+
+
 def render_grower(cfg: FarmConfig, p: Plan, g: int, out: Path | None) -> dict:
     """Render every capture of grower g's bench; return labels and the true plant coverage."""
     cam = grower_camera(cfg, g)
@@ -297,11 +308,7 @@ def render_grower(cfg: FarmConfig, p: Plan, g: int, out: Path | None) -> dict:
     bench = p.benches[g]
     rng = np.random.default_rng([cfg.seed, _GROW_SHOT, g])
     identities = [rafts.make_raft(cfg, r.raft, PLANT_TYPES[p.plant_of[r.raft]]) for r in bench]
-    poses = []
-    for r in bench:
-        centre = slot_centre(cfg, r.slot) + rng.normal(0, cfg.placement_jitter, 2)
-        angle = np.pi / 2 + np.deg2rad(rng.normal(0, cfg.placement_rotation_deg)) + (np.pi if r.rotated_180 else 0)
-        poses.append(_raft_pose(cfg, centre, angle))
+    poses = bench_poses(cfg, p, g)
     jostles = [rng.normal(0, cfg.jostle_sigma, (len(i.seeds_uv), 2)) for i in identities]
     fresh = [rng.normal(0, 1, i.moisture.shape).astype(np.float32) for i in identities]
     labels, coverage, images = [], [], []
