@@ -29,7 +29,12 @@ def _sim(args: argparse.Namespace) -> int:
     overrides = {"growers": args.growers, "seed": args.seed, "seeders": args.seeders}
     if args.captures is not None:
         overrides["captures"] = args.captures
-    cfg = config.preset(args.preset, **overrides)
+    try:
+        overrides.update(config.parse_overrides(args.set))
+        cfg = config.preset(args.preset, **overrides)
+    except ValueError as e:
+        print(f"nqr-train sim: {e}", file=sys.stderr)
+        return 2
     summary = farm.generate(cfg, Path(args.out), workers=args.workers, progress=not args.quiet)
     print(json.dumps(summary, indent=2))
     return 0
@@ -63,6 +68,10 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--pair", type=int, default=0, help="preview: which matched pair to show")
     s.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="override a FarmConfig field, e.g. --set moisture_persistence=0.5 (JSON values)",
+    )  # fmt: skip
     s.set_defaults(func=_sim)
 
     b = sub.add_parser("baseline", help="classical ORB / SIFT / NCC matching on a farm")

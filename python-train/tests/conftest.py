@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+
 from nqr_train.sim import config, farm
 
 

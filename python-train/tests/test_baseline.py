@@ -1,6 +1,7 @@
 """The classical baselines: scoring is right, and they run on a farm."""
 
 import numpy as np
+
 from nqr_train import baseline
 from nqr_train.sim import config, farm
 

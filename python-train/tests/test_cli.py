@@ -3,6 +3,7 @@
 import json
 
 import cv2
+
 from nqr_train.cli import main
 
 
@@ -27,3 +28,14 @@ def test_bad_arguments_and_missing_data_are_clear(tmp_path, capsys):
     assert main(["baseline", "--data", str(tmp_path / "none")]) == 1
     assert "farm.json: file not found" in capsys.readouterr().err
     assert main(["baseline", "--data", str(tmp_path), "--methods", "surf"]) == 2
+
+
+def test_set_overrides_a_farm_parameter_and_rejects_unknown_keys(tmp_path, capsys):
+    from nqr_train.sim import config
+
+    assert config.parse_overrides(["moisture_persistence=0.5", "grow_k1=[-0.1, -0.05]"]) == {
+        "moisture_persistence": 0.5,
+        "grow_k1": (-0.1, -0.05),
+    }
+    assert main(["sim", "--growers", "1", "--out", str(tmp_path), "--set", "no_such=1"]) == 2
+    assert "FarmConfig field" in capsys.readouterr().err

@@ -5,6 +5,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+
 from nqr_train.dataset import DatasetError, Farm, normalize_raft, rotate_180
 
 

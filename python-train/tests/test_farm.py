@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from nqr_train.dataset import Farm
 from nqr_train.sim import config, farm
 

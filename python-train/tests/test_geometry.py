@@ -4,6 +4,7 @@ published calibration undistorts exactly, and cameras differ as the paper says."
 import cv2
 import numpy as np
 import pytest
+
 from nqr_train.sim import config, farm
 from nqr_train.sim.camera import make_camera
 

@@ -187,6 +187,24 @@ PRESETS: dict[str, dict] = {
 }
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """`KEY=VALUE` strings (VALUE as JSON, lists become tuples) -> FarmConfig overrides."""
+    import json
+
+    fields = {f.name: f for f in dataclasses.fields(FarmConfig)}
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or key not in fields or key in ("preset", "extra"):
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE with KEY a FarmConfig field")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            raise ValueError(f"--set {item!r}: {raw!r} is not a JSON value") from None
+        out[key] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
 def preset(name: str, **overrides) -> FarmConfig:
     """The named preset with `overrides` applied (e.g. growers=10, seed=3)."""
     if name not in PRESETS:

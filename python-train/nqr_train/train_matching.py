@@ -1,0 +1,181 @@
+"""Training and evaluating the matching networks on ground-truth-aligned rafts.
+
+Losses (paper §III-D): a raft-level triplet loss L^E on the ensembled embeddings of
+both heads (F = 16 and 128) and a patch-level triplet loss L^P on the patch
+features. Negatives follow the paper's hard-negative mix: every batch is built of
+pairs whose grow rafts share a grower (the hardest: same bench, same light), the
+rest from anywhere; at patch level the negatives are other cells of the same raft
+and the same cell of other rafts.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as nnf
+from tqdm import tqdm
+
+from . import locations
+from .models.matching import Side, cells, standardize
+from .rafts import RaftSet
+
+
+@dataclass
+class TrainConf:
+    steps: int = 1500
+    batch: int = 32
+    lr: float = 2e-3
+    margin_raft: float = 0.3
+    margin_patch: float = 0.3
+    patch_weight: float = 0.5
+    same_grower_share: float = 0.5
+    shift_px: int = 2  # grow-side misalignment augmentation
+    seed: int = 0
+    threads: int = 2
+
+
+def _batch_all_triplet(d: torch.Tensor, margin: float) -> torch.Tensor:
+    """d [B x B] anchor-to-candidate distances, positives on the diagonal; mean over active triplets."""
+    pos = d.diagonal()[:, None]
+    off = ~torch.eye(len(d), dtype=torch.bool, device=d.device)
+    loss = nnf.relu(pos - d + margin)[off]
+    active = (loss > 0).float().sum().clamp(min=1)
+    return loss.sum() / active
+
+
+def _pairs(rs: RaftSet, n: int, share: float, rng: np.random.Generator) -> np.ndarray:
+    """n seeding-raft indices; about `share` of them in groups whose matches share a grower."""
+    by_grower: dict[int, list[int]] = {}
+    for s, g in enumerate(rs.match):
+        by_grower.setdefault(int(rs.grower_of[g]), []).append(s)
+    groups = [v for v in by_grower.values() if len(v) > 1]
+    out: list[int] = []
+    while len(out) < int(n * share) and groups:
+        g = groups[rng.integers(len(groups))]
+        k = min(len(g), 4)
+        out.extend(rng.choice(g, k, replace=False).tolist())
+    rest = rng.choice(len(rs.match), n, replace=False).tolist()
+    for s in rest:
+        if len(out) >= n:
+            break
+        if s not in out:
+            out.append(s)
+    return np.array(out[:n])
+
+
+def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Path | None = None):
+    torch.manual_seed(conf.seed)
+    torch.set_num_threads(conf.threads)
+    rng = np.random.default_rng(conf.seed)
+    seed_side, grow_side = Side(model_conf), Side(model_conf)
+    P, dims = seed_side.conf["patches"], seed_side.conf["dims"]
+    params = list(seed_side.parameters()) + list(grow_side.parameters())
+    opt = torch.optim.AdamW(params, lr=conf.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf.lr, total_steps=conf.steps, pct_start=0.1)
+    n_cells = rs.rows * rs.cols
+    t0 = time.time()
+    history = []
+    bar = tqdm(range(conf.steps), desc="train matching", mininterval=5)
+    for step in bar:
+        idx = _pairs(rs, conf.batch, conf.same_grower_share, rng)
+        s_img = torch.from_numpy(rs.seeding[idx])
+        t = rng.integers(rs.growing.shape[1], size=len(idx))
+        g_img = torch.from_numpy(rs.growing[rs.match[idx], t])
+        if rng.random() < 0.5:  # turn both rafts: another plausible raft, same correspondence
+            s_img, g_img = s_img.flip(1, 2), g_img.flip(1, 2)
+        if conf.shift_px:
+            dy, dx = rng.integers(-conf.shift_px, conf.shift_px + 1, 2)
+            g_img = g_img.roll((int(dy), int(dx)), (1, 2))
+        loc = torch.from_numpy(np.sort(rng.choice(n_cells, P, replace=False)))
+        s_cells = cells(standardize(s_img), rs.rows, rs.cols)[:, loc]
+        g_cells = cells(standardize(g_img), rs.rows, rs.cols)[:, loc]
+        B = len(idx)
+        fs = seed_side.patch_features(s_cells.flatten(0, 1)).view(B, P, -1)
+        fg = grow_side.patch_features(g_cells.flatten(0, 1)).view(B, P, -1)
+        loss_e = 0.0
+        for f in dims:
+            es, eg = seed_side.embed(fs, f), grow_side.embed(fg, f)
+            loss_e = loss_e + _batch_all_triplet(torch.cdist(es, eg), conf.margin_raft)
+        ps, pg = nnf.normalize(fs, dim=2), nnf.normalize(fg, dim=2)
+        # Same raft, other cells: [B x P x P]; same cell, other rafts: [P x B x B].
+        loss_p = _batch_all_triplet_batched(torch.cdist(ps, pg), conf.margin_patch)
+        loss_p = loss_p + _batch_all_triplet_batched(
+            torch.cdist(ps.transpose(0, 1), pg.transpose(0, 1)), conf.margin_patch
+        )
+        loss = loss_e + conf.patch_weight * loss_p
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        history.append((step, loss_e.item(), loss_p.item()))
+        if step % 50 == 0:
+            bar.set_postfix(raft=f"{loss_e.item():.3f}", patch=f"{loss_p.item():.3f}")
+    seconds = time.time() - t0
+    if log:
+        log.write_text(json.dumps({"seconds": seconds, "history": history}) + "\n")
+    return seed_side.eval(), grow_side.eval(), seconds
+
+
+def _batch_all_triplet_batched(d: torch.Tensor, margin: float) -> torch.Tensor:
+    """d [N x K x K]: N independent anchor sets, positives on each diagonal."""
+    pos = d.diagonal(dim1=1, dim2=2)[:, :, None]
+    off = ~torch.eye(d.shape[1], dtype=torch.bool)
+    loss = nnf.relu(pos - d + margin)[:, off]
+    return loss.sum() / (loss > 0).float().sum().clamp(min=1)
+
+
+@torch.no_grad()
+def all_features(side: Side, rafts: np.ndarray, rows: int, cols: int, chunk: int = 16) -> torch.Tensor:
+    """[N x H x W x 3] uint8 -> patch features of every cell [N x rows*cols x D]."""
+    out = []
+    for i in range(0, len(rafts), chunk):
+        c = cells(standardize(torch.from_numpy(rafts[i : i + chunk])), rows, cols)
+        n = len(c)
+        out.append(side.patch_features(c.flatten(0, 1)).view(n, rows * cols, -1))
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def evaluate(seed_side: Side, grow_side: Side, rs: RaftSet, passes: int = 10, capture: int = 0) -> dict:
+    """1-vs-1 and 1-vs-many retrieval, single and multi-pass, both heads, both grow orientations."""
+    rows, cols = rs.rows, rs.cols
+    P = seed_side.conf["patches"]
+    fs = all_features(seed_side, rs.seeding, rows, cols)
+    grow = rs.growing[:, capture]
+    fg = all_features(grow_side, grow, rows, cols)
+    fg_rot = all_features(grow_side, np.ascontiguousarray(grow[:, ::-1, ::-1]), rows, cols)
+    res = {"queries": len(rs.seeding), "candidates": len(grow)}
+    for f in seed_side.conf["dims"]:
+        dist = []  # per pass: [Q x C] min over orientation of that pass's distance
+        acc = [None, None]
+        for c in range(passes):
+            loc = torch.tensor(locations.pass_locations(c, rows * cols, P))
+            es = seed_side.embed(fs[:, loc], f)
+            for o, feats in enumerate((fg, fg_rot)):
+                d = torch.cdist(es, grow_side.embed(feats[:, loc], f))
+                acc[o] = d if acc[o] is None else acc[o] + d
+            dist.append(torch.minimum(acc[0], acc[1]) / (c + 1))
+        single, multi = _ranks(dist[0], rs.match), _ranks(dist[-1], rs.match)
+        n_c = len(grow)
+        res[f"F{f}"] = {
+            # 1-vs-1: the true match beats a random other candidate (single pass).
+            "one_vs_one": round(100 * float(1 - np.mean(single / (n_c - 1))), 1),
+            "single": _topk(single),
+            "multi": _topk(multi),
+            "mean_percentile": round(100 * float(np.mean(multi / (n_c - 1))), 2),
+        }
+    return res
+
+
+def _ranks(d: torch.Tensor, match: np.ndarray) -> np.ndarray:
+    true = d[torch.arange(len(match)), torch.from_numpy(match)]
+    return ((d <= true[:, None]).sum(1) - 1).numpy()
+
+
+def _topk(rank: np.ndarray) -> dict:
+    return {f"top{k}": round(100 * float(np.mean(rank < k)), 1) for k in (1, 3, 5)}
