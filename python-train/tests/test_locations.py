@@ -14,9 +14,11 @@ def test_pass_locations_are_deterministic_sorted_and_distinct():
 
 
 def test_pass_locations_pin_the_documented_rule():
-    # Golden values: the Rust implementation must produce exactly these.
+    # Golden values shared with crates/nqr-core/src/locations.rs.
     assert locations.splitmix64(0) == (0x9E3779B97F4A7C15, 0xE220A8397B1DCDAF)
-    assert locations.pass_locations(3, 10, 4, seed=7) == locations.pass_locations(3, 10, 4, seed=7)
+    assert locations.pass_locations(0, 96, 22) == [3, 5, 7, 8, 11, 14, 19, 24, 29, 32, 38, 41, 42, 43, 45, 52, 54, 61,
+                                                   63, 67, 68, 92]  # fmt: skip
+    assert locations.pass_locations(3, 10, 4, seed=7) == [0, 3, 7, 8]
 
 
 def test_every_cell_is_used_over_many_passes():

@@ -9,6 +9,7 @@ pub mod config;
 pub mod dataset;
 pub mod error;
 pub mod grid;
+pub mod locations;
 pub mod runtime;
 
 pub use error::{Error, Result};
