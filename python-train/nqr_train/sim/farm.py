@@ -391,7 +391,7 @@ def generate(cfg: FarmConfig, out: Path, workers: int | None = None, progress: b
     grow_results: dict[int, tuple] = {}
     bar = tqdm(total=len(tasks), desc="captures", unit="task", disable=not progress)
     ctx = mp.get_context("fork")
-    with ctx.Pool(workers) as pool:
+    with ctx.Pool(workers, initializer=_single_threaded) as pool:
         for kind, res in pool.imap_unordered(_run_task, list(enumerate(tasks)), chunksize=1):
             if kind == "seed":
                 seed_labels[res[0]] = res[1]
@@ -414,6 +414,10 @@ def generate(cfg: FarmConfig, out: Path, workers: int | None = None, progress: b
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _single_threaded() -> None:
+    cv2.setNumThreads(1)  # one process per core; OpenCV's own pool would oversubscribe
 
 
 def _run_task(item):
