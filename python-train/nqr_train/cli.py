@@ -52,6 +52,14 @@ def _baseline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_matching(args: argparse.Namespace) -> int:
+    from . import train_matching
+
+    res = train_matching.main(args.train, args.test, args.steps, args.out)
+    print(json.dumps({k: res[k] for k in ("queries", "candidates", "F16", "F128", "train_seconds")}, indent=2))
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nqr-train", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -81,12 +89,21 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, default=2)
     b.add_argument("--max-feature-queries", type=int, default=100, help="queries scored by ORB/SIFT (slow)")
     b.set_defaults(func=_baseline)
+
+    t = sub.add_parser(
+        "train-matching", help="train the matching networks on ground-truth-aligned rafts and evaluate them"
+    )
+    t.add_argument("--train", type=Path, nargs="+", required=True, help="training farm directories")
+    t.add_argument("--test", type=Path, required=True, help="evaluation farm (never seen in training)")
+    t.add_argument("--steps", type=int, default=1500)
+    t.add_argument("--out", type=Path, required=True, help="directory for matching.pt, eval.json, history.json")
+    t.set_defaults(func=_train_matching)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    for name in ("growers", "seeders", "workers", "captures"):
+    for name in ("growers", "seeders", "workers", "captures", "steps"):
         v = getattr(args, name, None)
         if v is not None and v < 1:
             print(f"nqr-train: --{name} must be at least 1 (got {v})", file=sys.stderr)

@@ -179,3 +179,40 @@ def _ranks(d: torch.Tensor, match: np.ndarray) -> np.ndarray:
 
 def _topk(rank: np.ndarray) -> dict:
     return {f"top{k}": round(100 * float(np.mean(rank < k)), 1) for k in (1, 3, 5)}
+
+
+def concat(sets: list[RaftSet]) -> RaftSet:
+    """Several farms as one training set (grow-raft and grower indices offset per farm)."""
+    off, growers = 0, 0
+    match, grower_of = [], []
+    for s in sets:
+        match.append(s.match + off)
+        grower_of.append(s.grower_of + growers)
+        off += len(s.growing)
+        growers += int(s.grower_of.max()) + 1
+    return RaftSet(
+        np.concatenate([s.seeding for s in sets]), sum((s.seeding_ids for s in sets), []),
+        np.concatenate([s.growing for s in sets]), sum((s.growing_ids for s in sets), []),
+        np.concatenate(grower_of), np.concatenate(match), sets[0].rows, sets[0].cols,
+    )  # fmt: skip
+
+
+def main(train_dirs: list[Path], test_dir: Path, steps: int, out: Path, captures: int = 2) -> dict:
+    """Train on `train_dirs`, evaluate on `test_dir` (first capture), write checkpoint and JSON to `out`."""
+    from . import rafts
+
+    out.mkdir(parents=True, exist_ok=True)
+    rs = concat([rafts.load(d, captures=captures) for d in train_dirs])
+    test = rafts.load(test_dir, captures=1)
+    conf = TrainConf(steps=steps)
+    seed_side, grow_side, seconds = train(rs, conf, log=out / "history.json")
+    res = evaluate(seed_side, grow_side, test)
+    res.update(
+        train=[str(d) for d in train_dirs], test=str(test_dir), train_pairs=int(len(rs.match)),
+        steps=steps, train_seconds=round(seconds, 1), alignment="ground truth grid",
+    )  # fmt: skip
+    torch.save(
+        {"seed": seed_side.state_dict(), "grow": grow_side.state_dict(), "conf": seed_side.conf}, out / "matching.pt"
+    )
+    (out / "eval.json").write_text(json.dumps(res, indent=2) + "\n")
+    return res

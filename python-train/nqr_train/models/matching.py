@@ -76,9 +76,11 @@ class Side(nn.Module):
         self.conf = {**default_conf, **(conf or {})}
         self.encoder = PatchEncoder(self.conf)
         self.ensemblers = nn.ModuleDict({str(f): Ensembler(self.conf, f) for f in self.conf["dims"]})
+        # NHWC convolutions: ~1.5x faster fwd+bwd on this CPU (0.33 s -> 0.22 s for 704 patches).
+        self.encoder.to(memory_format=torch.channels_last)
 
     def patch_features(self, cells):
-        return self.encoder(cells)
+        return self.encoder(cells.contiguous(memory_format=torch.channels_last))
 
     def embed(self, feats, dim: int):
         return self.ensemblers[str(dim)](feats)
