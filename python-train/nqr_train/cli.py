@@ -60,6 +60,16 @@ def _train_matching(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from . import export
+
+    m = export.export(args.checkpoint, args.out, provenance={"checkpoint": str(args.checkpoint)})
+    for e in m["models"]:
+        print(f"{e['file']}: {e['flops_per_call'] / 1e6:.1f} MFLOP per call, sha256 {e['sha256'][:12]}")
+    print(f"parity: {m['parity']}")
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nqr-train", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -98,6 +108,11 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, default=1500)
     t.add_argument("--out", type=Path, required=True, help="directory for matching.pt, eval.json, history.json")
     t.set_defaults(func=_train_matching)
+
+    e = sub.add_parser("export", help="export trained matching networks to ONNX with manifest and test vectors")
+    e.add_argument("--checkpoint", type=Path, required=True, help="matching.pt from train-matching")
+    e.add_argument("--out", type=Path, required=True, help="output directory (e.g. models/)")
+    e.set_defaults(func=_export)
     return p
 
 
