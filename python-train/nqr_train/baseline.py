@@ -16,7 +16,6 @@ Methods
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import time
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from . import parallel
 from .dataset import Farm, normalize_raft, rotate_180
 
 CELL_PX = 32  # normalized cell size for the baselines (also the patch size of the models)
@@ -124,14 +124,6 @@ def _pair_score(a, b) -> int:
 _FEATS: dict = {}
 
 
-def single_threaded() -> None:
-    """Worker processes run one thread each: OpenCV's and BLAS's pools would oversubscribe the cores."""
-    from threadpoolctl import threadpool_limits
-
-    cv2.setNumThreads(1)
-    threadpool_limits(1)
-
-
 def _feature_row(qi: int):
     q = _FEATS["q"][qi]
     return qi, [max(_pair_score(q, c[0]), _pair_score(q, c[1])) for c in _FEATS["c"]]
@@ -141,7 +133,7 @@ def feature_scores(kind: str, queries, cands, workers: int, progress: bool) -> n
     _FEATS["q"] = [_features(kind, q) for q in queries]
     _FEATS["c"] = [(_features(kind, c[0]), _features(kind, c[1])) for c in cands]
     out = np.zeros((len(queries), len(cands)), np.float32)
-    with mp.get_context("fork").Pool(workers, initializer=single_threaded) as pool:
+    with parallel.pool(workers) as pool:
         it = pool.imap_unordered(_feature_row, range(len(queries)))
         for qi, row in tqdm(it, total=len(queries), desc=kind, disable=not progress):
             out[qi] = row

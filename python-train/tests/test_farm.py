@@ -126,3 +126,19 @@ def test_robots_see_no_truth(small_farm):
     # Capture file names do not reveal which raft is which.
     names = [c["image"] for c in meta["captures"]]
     assert all(n.startswith(("seeding/", "growing/")) for n in names)
+
+
+def test_worker_pool_does_not_hang_after_the_parent_used_opencv_threads(tmp_path):
+    # Regression: cv2.setNumThreads(1) inside a forked child deadlocked once the parent
+    # had run a multi-threaded OpenCV call. Run in a subprocess so a hang fails the test.
+    import subprocess
+    import sys
+
+    code = (
+        "import cv2, numpy as np, pathlib; from nqr_train.sim import config, farm;"
+        "cv2.GaussianBlur(np.zeros((2000, 2000), np.float32), (0, 0), 3);"
+        "cfg = config.preset('easy', growers=1, seed=1, captures=1);"
+        f"print(farm.generate(cfg, pathlib.Path({str(tmp_path)!r}), workers=2, progress=False)['bench_images'])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "1"

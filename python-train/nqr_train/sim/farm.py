@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import multiprocessing as mp
 import os
 import time
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from .. import parallel
 from . import raft as rafts
 from .camera import Camera, make_camera, vignette
 from .config import DATASET_VERSION, PLANT_TYPES, FarmConfig
@@ -390,8 +390,7 @@ def generate(cfg: FarmConfig, out: Path, workers: int | None = None, progress: b
     seed_labels: dict[int, dict] = {}
     grow_results: dict[int, tuple] = {}
     bar = tqdm(total=len(tasks), desc="captures", unit="task", disable=not progress)
-    ctx = mp.get_context("fork")
-    with ctx.Pool(workers, initializer=_single_threaded) as pool:
+    with parallel.pool(workers) as pool:
         for kind, res in pool.imap_unordered(_run_task, list(enumerate(tasks)), chunksize=1):
             if kind == "seed":
                 seed_labels[res[0]] = res[1]
@@ -414,10 +413,6 @@ def generate(cfg: FarmConfig, out: Path, workers: int | None = None, progress: b
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def _single_threaded() -> None:
-    cv2.setNumThreads(1)  # one process per core; OpenCV's own pool would oversubscribe
 
 
 def _run_task(item):
