@@ -55,7 +55,12 @@ def _baseline(args: argparse.Namespace) -> int:
 def _train_matching(args: argparse.Namespace) -> int:
     from . import train_matching
 
-    res = train_matching.main(args.train, args.test, args.steps, args.out)
+    try:
+        model_conf = json.loads(args.model) if args.model else None
+    except json.JSONDecodeError as e:
+        print(f"nqr-train train-matching: --model is not JSON ({e})", file=sys.stderr)
+        return 2
+    res = train_matching.main(args.train, args.test, args.steps, args.out, model_conf=model_conf)
     print(json.dumps({k: res[k] for k in ("queries", "candidates", "F16", "F128", "train_seconds")}, indent=2))
     return 0
 
@@ -107,6 +112,7 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--test", type=Path, required=True, help="evaluation farm (never seen in training)")
     t.add_argument("--steps", type=int, default=1500)
     t.add_argument("--out", type=Path, required=True, help="directory for matching.pt, eval.json, history.json")
+    t.add_argument("--model", default=None, help="model overrides as JSON, e.g. '{\"stem_stride\": 2}'")
     t.set_defaults(func=_train_matching)
 
     e = sub.add_parser("export", help="export trained matching networks to ONNX with manifest and test vectors")

@@ -197,7 +197,9 @@ def concat(sets: list[RaftSet]) -> RaftSet:
     )  # fmt: skip
 
 
-def main(train_dirs: list[Path], test_dir: Path, steps: int, out: Path, captures: int = 2) -> dict:
+def main(
+    train_dirs: list[Path], test_dir: Path, steps: int, out: Path, captures: int = 2, model_conf: dict | None = None
+) -> dict:
     """Train on `train_dirs`, evaluate on `test_dir` (first capture), write checkpoint and JSON to `out`."""
     from . import rafts
 
@@ -205,11 +207,11 @@ def main(train_dirs: list[Path], test_dir: Path, steps: int, out: Path, captures
     rs = concat([rafts.load(d, captures=captures) for d in train_dirs])
     test = rafts.load(test_dir, captures=1)
     conf = TrainConf(steps=steps)
-    seed_side, grow_side, seconds = train(rs, conf, log=out / "history.json")
+    seed_side, grow_side, seconds = train(rs, conf, model_conf, log=out / "history.json")
     res = evaluate(seed_side, grow_side, test)
     res.update(
         train=[str(d) for d in train_dirs], test=str(test_dir), train_pairs=int(len(rs.match)),
-        steps=steps, train_seconds=round(seconds, 1), alignment="ground truth grid",
+        steps=steps, train_seconds=round(seconds, 1), alignment="ground truth grid", model=seed_side.conf,
     )  # fmt: skip
     torch.save(
         {"seed": seed_side.state_dict(), "grow": grow_side.state_dict(), "conf": seed_side.conf}, out / "matching.pt"

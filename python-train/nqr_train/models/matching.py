@@ -15,7 +15,8 @@ from torch.nn import functional as nnf
 
 default_conf = {
     "patch_px": 32,  # cell size of the normalized raft image
-    "widths": (16, 32, 64),  # ResNet stages; each halves the resolution
+    "widths": (16, 32, 64),  # stem width, then ResNet stages that each halve the resolution
+    "stem_stride": 1,  # 2 halves the encoder's FLOPs (the stem then does the first halving)
     "patch_dim": 64,  # patch feature size
     "patches": 22,  # P, the paper's best (Table II)
     "hidden": 256,  # ensembler hidden width
@@ -46,10 +47,12 @@ class PatchEncoder(nn.Module):
 
     def __init__(self, conf: dict):
         super().__init__()
-        w = conf["widths"]
-        self.stem = nn.Sequential(nn.Conv2d(3, w[0], 3, 1, 1, bias=False), nn.BatchNorm2d(w[0]), nn.ReLU())
-        self.blocks = nn.Sequential(*[Block(a, b, 2) for a, b in zip((w[0],) + tuple(w[:-1]), w, strict=True)])
-        side = conf["patch_px"] // 2 ** len(w)
+        w, stride = tuple(conf["widths"]), conf["stem_stride"]
+        self.stem = nn.Sequential(nn.Conv2d(3, w[0], 3, stride, 1, bias=False), nn.BatchNorm2d(w[0]), nn.ReLU())
+        # Stride-1 stem: one stage per width (16->16, 16->32, 32->64); stride-2 stem: one fewer.
+        pairs = list(zip((w[0],) + w[:-1], w, strict=True)) if stride == 1 else list(zip(w[:-1], w[1:], strict=True))
+        self.blocks = nn.Sequential(*[Block(a, b, 2) for a, b in pairs])
+        side = conf["patch_px"] // (stride * 2 ** len(pairs))
         self.head = nn.Linear(w[-1] * side * side, conf["patch_dim"])
 
     def forward(self, x):
