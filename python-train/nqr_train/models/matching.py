@@ -16,7 +16,7 @@ from torch.nn import functional as nnf
 default_conf = {
     "patch_px": 32,  # cell size of the normalized raft image
     "widths": (16, 32, 64),  # stem width, then ResNet stages that each halve the resolution
-    "stem_stride": 1,  # 2 halves the encoder's FLOPs (the stem then does the first halving)
+    "stem_stride": 2,  # stem does the first halving: 4.0 vs 7.2 MFLOP per cell, as accurate (docs/results.md)
     "patch_dim": 64,  # patch feature size
     "patches": 22,  # P, the paper's best (Table II)
     "hidden": 256,  # ensembler hidden width
