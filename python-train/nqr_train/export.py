@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from . import locations
-from .models.matching import Side, cells, standardize
+from .models.matching import Side
 
 MODEL_VERSION = "matching-0.1"
 OPSET = 18
@@ -37,9 +37,7 @@ class RaftPatches(nn.Module):
         self.side, self.rows, self.cols = side, rows, cols
 
     def forward(self, raft):
-        c = cells(standardize(raft), self.rows, self.cols)
-        b, n = c.shape[:2]
-        return self.side.patch_features(c.flatten(0, 1)).view(b, n, -1)
+        return self.side.raft_features(raft, self.rows, self.cols)
 
 
 class Ensemble(nn.Module):
@@ -123,7 +121,6 @@ def export(checkpoint: Path, out: Path, rows: int = 8, cols: int = 12, provenanc
         entries.append({"file": name, "flops_per_call": count_flops(patches, raft), **meta})
         vectors[f"{tag}_raft"], vectors[f"{tag}_features"] = raft.numpy(), feats.numpy()
         loc = locations.pass_locations(0, rows * cols, P)
-        vectors["pass0_locations"] = np.array(loc)
         for f in conf["dims"]:
             ens = Ensemble(side, f).eval()
             x = feats[:, loc]
@@ -134,6 +131,7 @@ def export(checkpoint: Path, out: Path, rows: int = 8, cols: int = 12, provenanc
             with torch.no_grad():
                 vectors[f"{tag}_ens{f}_embedding"] = ens(x).numpy()
             entries.append({"file": name, "flops_per_call": count_flops(ens, x), **meta})
+    vectors["pass0_locations"] = np.array(loc)
     parity = check_parity(out, vectors)
     np.savez(out / "testvectors" / "matching.npz", **vectors)
     for e in entries:

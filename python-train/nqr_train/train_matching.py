@@ -40,20 +40,26 @@ class TrainConf:
 
 
 def _batch_all_triplet(d: torch.Tensor, margin: float) -> torch.Tensor:
-    """d [B x B] anchor-to-candidate distances, positives on the diagonal; mean over active triplets."""
-    pos = d.diagonal()[:, None]
-    off = ~torch.eye(len(d), dtype=torch.bool, device=d.device)
-    loss = nnf.relu(pos - d + margin)[off]
-    active = (loss > 0).float().sum().clamp(min=1)
-    return loss.sum() / active
+    """d [... x K x K] anchor-to-candidate distances, positives on the (last two dims') diagonal.
+
+    Mean of the active (non-zero) triplet terms over every anchor set in the batch.
+    """
+    pos = d.diagonal(dim1=-2, dim2=-1)[..., None]
+    off = ~torch.eye(d.shape[-1], dtype=torch.bool, device=d.device)
+    loss = nnf.relu(pos - d + margin)[..., off]
+    return loss.sum() / (loss > 0).float().sum().clamp(min=1)
 
 
-def _pairs(rs: RaftSet, n: int, share: float, rng: np.random.Generator) -> np.ndarray:
-    """n seeding-raft indices; about `share` of them in groups whose matches share a grower."""
+def _grower_groups(rs: RaftSet) -> list[list[int]]:
+    """Seeding-raft indices grouped by the grower their match lies on (groups of two or more)."""
     by_grower: dict[int, list[int]] = {}
     for s, g in enumerate(rs.match):
         by_grower.setdefault(int(rs.grower_of[g]), []).append(s)
-    groups = [v for v in by_grower.values() if len(v) > 1]
+    return [v for v in by_grower.values() if len(v) > 1]
+
+
+def _pairs(rs: RaftSet, groups: list[list[int]], n: int, share: float, rng: np.random.Generator) -> np.ndarray:
+    """n seeding-raft indices; about `share` of them in groups whose matches share a grower."""
     out: list[int] = []
     while len(out) < int(n * share) and groups:
         g = groups[rng.integers(len(groups))]
@@ -78,11 +84,12 @@ def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Pat
     opt = torch.optim.AdamW(params, lr=conf.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf.lr, total_steps=conf.steps, pct_start=0.1)
     n_cells = rs.rows * rs.cols
+    groups = _grower_groups(rs)
     t0 = time.time()
     history = []
     bar = tqdm(range(conf.steps), desc="train matching", mininterval=5)
     for step in bar:
-        idx = _pairs(rs, conf.batch, conf.same_grower_share, rng)
+        idx = _pairs(rs, groups, conf.batch, conf.same_grower_share, rng)
         s_img = torch.from_numpy(rs.seeding[idx])
         t = rng.integers(rs.growing.shape[1], size=len(idx))
         g_img = torch.from_numpy(rs.growing[rs.match[idx], t])
@@ -103,10 +110,8 @@ def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Pat
             loss_e = loss_e + _batch_all_triplet(torch.cdist(es, eg), conf.margin_raft)
         ps, pg = nnf.normalize(fs, dim=2), nnf.normalize(fg, dim=2)
         # Same raft, other cells: [B x P x P]; same cell, other rafts: [P x B x B].
-        loss_p = _batch_all_triplet_batched(torch.cdist(ps, pg), conf.margin_patch)
-        loss_p = loss_p + _batch_all_triplet_batched(
-            torch.cdist(ps.transpose(0, 1), pg.transpose(0, 1)), conf.margin_patch
-        )
+        loss_p = _batch_all_triplet(torch.cdist(ps, pg), conf.margin_patch)
+        loss_p = loss_p + _batch_all_triplet(torch.cdist(ps.transpose(0, 1), pg.transpose(0, 1)), conf.margin_patch)
         loss = loss_e + conf.patch_weight * loss_p
         opt.zero_grad()
         loss.backward()
@@ -121,23 +126,11 @@ def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Pat
     return seed_side.eval(), grow_side.eval(), seconds
 
 
-def _batch_all_triplet_batched(d: torch.Tensor, margin: float) -> torch.Tensor:
-    """d [N x K x K]: N independent anchor sets, positives on each diagonal."""
-    pos = d.diagonal(dim1=1, dim2=2)[:, :, None]
-    off = ~torch.eye(d.shape[1], dtype=torch.bool)
-    loss = nnf.relu(pos - d + margin)[:, off]
-    return loss.sum() / (loss > 0).float().sum().clamp(min=1)
-
-
 @torch.no_grad()
 def all_features(side: Side, rafts: np.ndarray, rows: int, cols: int, chunk: int = 16) -> torch.Tensor:
-    """[N x H x W x 3] uint8 -> patch features of every cell [N x rows*cols x D]."""
-    out = []
-    for i in range(0, len(rafts), chunk):
-        c = cells(standardize(torch.from_numpy(rafts[i : i + chunk])), rows, cols)
-        n = len(c)
-        out.append(side.patch_features(c.flatten(0, 1)).view(n, rows * cols, -1))
-    return torch.cat(out)
+    """[N x H x W x 3] uint8 -> patch features of every cell [N x rows*cols x D], in chunks."""
+    return torch.cat([side.raft_features(torch.from_numpy(rafts[i : i + chunk]), rows, cols)
+                      for i in range(0, len(rafts), chunk)])  # fmt: skip
 
 
 @torch.no_grad()
@@ -151,16 +144,16 @@ def evaluate(seed_side: Side, grow_side: Side, rs: RaftSet, passes: int = 10, ca
     fg_rot = all_features(grow_side, np.ascontiguousarray(grow[:, ::-1, ::-1]), rows, cols)
     res = {"queries": len(rs.seeding), "candidates": len(grow)}
     for f in seed_side.conf["dims"]:
-        dist = []  # per pass: [Q x C] min over orientation of that pass's distance
-        acc = [None, None]
+        acc = [None, None]  # running sum of distances per grow orientation
         for c in range(passes):
             loc = torch.tensor(locations.pass_locations(c, rows * cols, P))
             es = seed_side.embed(fs[:, loc], f)
             for o, feats in enumerate((fg, fg_rot)):
                 d = torch.cdist(es, grow_side.embed(feats[:, loc], f))
                 acc[o] = d if acc[o] is None else acc[o] + d
-            dist.append(torch.minimum(acc[0], acc[1]) / (c + 1))
-        single, multi = _ranks(dist[0], rs.match), _ranks(dist[-1], rs.match)
+            if c == 0:
+                single = _ranks(torch.minimum(acc[0], acc[1]), rs.match)
+        multi = _ranks(torch.minimum(acc[0], acc[1]) / passes, rs.match)
         n_c = len(grow)
         res[f"F{f}"] = {
             # 1-vs-1: the true match beats a random other candidate (single pass).

@@ -27,6 +27,8 @@ pub enum Error {
         cols: usize,
         message: String,
     },
+    #[error("geometry: {0}")]
+    Geometry(String),
     #[error("ONNX Runtime library {path}: {message}")]
     Runtime { path: PathBuf, message: String },
 }

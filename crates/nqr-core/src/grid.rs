@@ -198,11 +198,7 @@ fn normalizing_transform(pts: &[Point2<f64>]) -> (Matrix3<f64>, Vec<Point2<f64>>
 }
 
 fn degenerate(message: &str) -> Error {
-    Error::Grid {
-        rows: 0,
-        cols: 0,
-        message: message.into(),
-    }
+    Error::Geometry(message.into())
 }
 
 /// Where a raft-frame point falls: its cell, its 5 x 5 sub-patch, and the l1 distance

@@ -85,6 +85,11 @@ class Side(nn.Module):
     def patch_features(self, cells):
         return self.encoder(cells.contiguous(memory_format=torch.channels_last))
 
+    def raft_features(self, rafts, rows: int, cols: int):
+        """Normalized rafts [B x H x W x 3] (uint8 or float 0..255) -> features of every cell [B x rows*cols x D]."""
+        c = cells(standardize(rafts), rows, cols)
+        return self.patch_features(c.flatten(0, 1)).view(c.shape[0], c.shape[1], -1)
+
     def embed(self, feats, dim: int):
         return self.ensemblers[str(dim)](feats)
 
