@@ -65,13 +65,39 @@ def _train_matching(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from . import train
+
+    only = [m for m in args.only.split(",") if m] if args.only else None
+    rep = train.main(args.config, args.out, args.farms, only=only, progress=not args.quiet)
+    print(json.dumps({"models": rep["models"], "total_seconds": rep["total_seconds"]}, indent=2))
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from . import export
 
-    m = export.export(args.checkpoint, args.out, provenance={"checkpoint": str(args.checkpoint)})
+    provenance = {"checkpoints": str(args.checkpoints)}
+    train_json = args.checkpoints / "train.json"
+    if train_json.exists():
+        provenance["training"] = json.loads(train_json.read_text())
+    m = export.export(args.checkpoints, args.out, provenance=provenance)
     for e in m["models"]:
         print(f"{e['file']}: {e['flops_per_call'] / 1e6:.1f} MFLOP per call, sha256 {e['sha256'][:12]}")
+    print(f"grower FLOPs per bench image: {m['grower_flops_per_bench'] / 1e9:.2f} G")
     print(f"parity: {m['parity']}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from . import evaluate
+
+    modes = tuple(m for m in args.alignment.split(",") if m)
+    if not modes or set(modes) - {"nn", "gt"}:
+        print(f"nqr-train eval: --alignment takes nn, gt or nn,gt (got {args.alignment!r})", file=sys.stderr)
+        return 2
+    evaluate.main(args.data, args.models, args.json, args.markdown, args.plot, modes, args.ablation,
+                  progress=not args.quiet)  # fmt: skip
     return 0
 
 
@@ -115,8 +141,30 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--model", default=None, help="model overrides as JSON, e.g. '{\"stem_stride\": 2}'")
     t.set_defaults(func=_train_matching)
 
-    e = sub.add_parser("export", help="export trained matching networks to ONNX with manifest and test vectors")
-    e.add_argument("--checkpoint", type=Path, required=True, help="matching.pt from train-matching")
+    tr = sub.add_parser("train", help="train every network from a YAML config (python-train/configs/)")
+    tr.add_argument("--config", type=Path, required=True)
+    tr.add_argument("--out", type=Path, required=True, help="directory for <model>.pt, logs and train.json")
+    tr.add_argument(
+        "--farms", type=Path, default=Path.home() / ".cache" / "nqr" / "farms",
+        help="where simulated training farms are kept (generated when missing)",
+    )  # fmt: skip
+    tr.add_argument("--only", default=None, help="comma-separated subset of the config's models")
+    tr.add_argument("--quiet", action="store_true", help="no progress bars")
+    tr.set_defaults(func=_train)
+
+    ev = sub.add_parser("eval", help="the paper's tables with the exported models on farms they never saw")
+    ev.add_argument("--data", type=Path, nargs="+", required=True, help="farm(s); several are scored and pooled")
+    ev.add_argument("--models", type=Path, default=Path("models"), help="exported models (manifest.json)")
+    ev.add_argument("--json", type=Path, default=None)
+    ev.add_argument("--markdown", type=Path, default=None)
+    ev.add_argument("--plot", type=Path, default=None, help="PNG: top-1 against bytes sent")
+    ev.add_argument("--alignment", default="nn,gt", help="nn (networks), gt (labelled grid) or both")
+    ev.add_argument("--ablation", type=Path, default=None, help="ablation.pt from train (Table II's P, F rows)")
+    ev.add_argument("--quiet", action="store_true")
+    ev.set_defaults(func=_eval)
+
+    e = sub.add_parser("export", help="export trained networks to ONNX with manifest and test vectors")
+    e.add_argument("--checkpoints", type=Path, required=True, help="directory of <model>.pt (from train)")
     e.add_argument("--out", type=Path, required=True, help="output directory (e.g. models/)")
     e.set_defaults(func=_export)
     return p

@@ -1,7 +1,10 @@
-"""Export the matching networks to ONNX for the robots, with metadata, a manifest and
+"""Export the trained networks to ONNX for the robots, with metadata, a manifest and
 parity test vectors (docs/models.md is the contract).
 
-Per side (S = seeding, G = growing):
+Keypoint networks (`box`, `vertex_S`, `vertex_G`, `seeds`): `<name>.onnx`, image
+[B, H, W, 3] float32 BGR 0..255 -> `heatmaps` [B, C, H/2, W/2] (H, W multiples of 8).
+
+Matching networks, per side (S = seeding, G = growing):
 - `matching_<side>_patches.onnx`: the raft's normalized image -> the feature of every
   cell (standardization and cell cutting are inside the graph, so a robot runs it
   once per raft);
@@ -21,10 +24,11 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from . import locations
+from . import align, locations
+from .models.keypoints import STRIDE, KeypointNet
 from .models.matching import Side
 
-MODEL_VERSION = "matching-0.1"
+MODEL_VERSION = "nqr-0.2"
 OPSET = 18
 SIDES = {"S": "seed", "G": "grow"}
 
@@ -75,10 +79,16 @@ def count_flops(module: nn.Module, *inputs) -> int:
     return total
 
 
-def _export(module: nn.Module, example: torch.Tensor, path: Path, in_name: str, out_name: str, meta: dict) -> None:
+def _export(
+    module: nn.Module, example: torch.Tensor, path: Path, in_name: str, out_name: str, meta: dict,
+    spatial: bool = False,
+) -> None:  # fmt: skip
+    axes = {in_name: {0: "batch"}, out_name: {0: "batch"}}
+    if spatial:  # fully convolutional: any H, W (multiples of 8)
+        axes = {in_name: {0: "batch", 1: "height", 2: "width"}, out_name: {0: "batch", 2: "out_height", 3: "out_width"}}
     torch.onnx.export(
         module, (example,), str(path), input_names=[in_name], output_names=[out_name],
-        dynamic_axes={in_name: {0: "batch"}, out_name: {0: "batch"}}, opset_version=OPSET, dynamo=False,
+        dynamic_axes=axes, opset_version=OPSET, dynamo=False,
     )  # fmt: skip
     model = onnx.load(str(path))
     for k, v in meta.items():
@@ -91,8 +101,8 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def export(checkpoint: Path, out: Path, rows: int = 8, cols: int = 12, provenance: dict | None = None) -> dict:
-    """Write the ONNX files, test vectors and manifest.json to `out`; return the manifest."""
+def export_matching(checkpoint: Path, out: Path, rows: int = 8, cols: int = 12) -> tuple[list[dict], dict]:
+    """The matching networks' ONNX files and test vectors; returns (manifest entries, parity)."""
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
     out.mkdir(parents=True, exist_ok=True)
     (out / "testvectors").mkdir(exist_ok=True)
@@ -134,17 +144,131 @@ def export(checkpoint: Path, out: Path, rows: int = 8, cols: int = 12, provenanc
     vectors["pass0_locations"] = np.array(loc)
     parity = check_parity(out, vectors)
     np.savez(out / "testvectors" / "matching.npz", **vectors)
+    return entries, parity
+
+
+class KeypointModel(nn.Module):
+    def __init__(self, net: KeypointNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, image):
+        return self.net(image)
+
+
+# What each keypoint model's channels mean, and the input it expects (docs/models.md).
+KEYPOINT_DOCS = {
+    "box": ("undistorted image downscaled by box_scale (box_scale 4: bench 320x176, seeding 240x176)",
+            "0-3 raft-corner heatmap logits by image position (TL, TR, BR, BL), 4-5 sub-pixel offset (x, y)"),
+    "vertex_S": ("seeding raft crop: raft frame [-1, cols+1] x [-1, rows+1] at crop_ppc px per cell",
+                 "0 grid-vertex logit, 1-2 sub-pixel offset (x, y)"),
+    "vertex_G": ("grow raft crop: raft frame [-1, cols+1] x [-1, rows+1] at crop_ppc px per cell",
+                 "0 grid-vertex logit, 1-2 sub-pixel offset (x, y)"),
+    "seeds": ("normalized seeding raft at cell_px px per cell (or any window of it)",
+              "0 seed logit, 1-2 sub-pixel offset (x, y)"),
+}  # fmt: skip
+
+
+def keypoint_input_size(kind: str, conf: dict, rows: int, cols: int) -> tuple[int, int]:
+    """(width, height) of the input the model sees on a grower bench image / a seeding raft."""
+    if kind == "box":
+        return align.box_input_size(1280, 720, int(conf.get("box_scale", 5)))
+    if kind.startswith("vertex"):
+        return align.CropGeometry(rows, cols, int(conf["crop_ppc"])).size
+    return cols * int(conf.get("cell_px", 64)), rows * int(conf.get("cell_px", 64))
+
+
+def export_keypoints(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
+    """One keypoint model's ONNX file; returns (manifest entry, test vectors, parity relative error)."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    kind, conf = ck["kind"], ck["conf"]
+    net = KeypointNet(tuple(conf["widths"]), conf["heatmaps"])
+    net.load_state_dict(ck["state"])
+    model = KeypointModel(net).eval()
+    w, h = keypoint_input_size(kind, conf, conf["rows"], conf["cols"])
+    rng = np.random.default_rng(1)
+    tw, th = (128, 128) if kind == "seeds" else (w, h)  # a window keeps the seed test vector small
+    image = torch.from_numpy(rng.integers(0, 256, (1, th, tw, 3)).astype(np.float32))
+    inp, outp = KEYPOINT_DOCS[kind]
+    meta = {
+        "model_version": MODEL_VERSION, "kind": kind, "stride": STRIDE, "opset": OPSET,
+        "grid_rows": conf["rows"], "grid_cols": conf["cols"], "border": conf["border"],
+        "heatmaps": conf["heatmaps"], "widths": list(conf["widths"]),
+        "input": f"image [B, H, W, 3] float32 BGR 0..255, H and W multiples of 8: {inp}",
+        "output": f"heatmaps [B, C, H/2, W/2] float32: {outp}",
+        "normalization": "inside the graph, per image and channel: (x - mean) / (std + 1)",
+        **{k: conf[k] for k in ("box_scale", "crop_ppc", "cell_px") if k in conf},
+    }  # fmt: skip
+    name = f"{kind}.onnx"
+    _export(model, image, out / name, "image", "heatmaps", meta, spatial=True)
+    with torch.no_grad():
+        ref = model(image).numpy()
+    s = ort.InferenceSession(str(out / name), _ort_options(), providers=["CPUExecutionProvider"])
+    got = s.run(["heatmaps"], {"image": image.numpy()})[0]
+    rel = float(np.abs(got - ref).max() / max(1.0, np.abs(ref).max()))
+    if rel > 1e-4:
+        raise AssertionError(f"{name}: ONNX Runtime differs from PyTorch by {rel:.2e} of the output scale")
+    flops = count_flops(model, torch.zeros(1, h, w, 3))
+    entry = {"file": name, "flops_per_call": flops, "input_size": [w, h], **meta}
+    return entry, {f"{kind}_image": image.numpy(), f"{kind}_heatmaps": ref}, rel
+
+
+def grower_flops(entries: list[dict], rafts: int = 10, passes: tuple[int, int] = (10, 10)) -> dict:
+    """FLOPs a grower spends on one bench image: box, and per raft vertices, every cell, 20 passes."""
+    f = {e["file"]: e["flops_per_call"] for e in entries}
+    parts = {
+        "box.onnx": f.get("box.onnx", 0),
+        "vertex_G.onnx": rafts * f.get("vertex_G.onnx", 0),
+        "matching_G_patches.onnx": rafts * f.get("matching_G_patches.onnx", 0),
+        "matching_G_ens16.onnx": rafts * passes[0] * f.get("matching_G_ens16.onnx", 0),
+        "matching_G_ens128.onnx": rafts * passes[1] * f.get("matching_G_ens128.onnx", 0),
+    }
+    return {"rafts": rafts, "passes": list(passes), "parts": parts, "total": sum(parts.values())}
+
+
+def export(checkpoints: Path, out: Path, provenance: dict | None = None) -> dict:
+    """Export every checkpoint in `checkpoints` (<model>.pt from `nqr-train train`) to `out`.
+
+    Writes the ONNX files, `testvectors/*.npz` and `manifest.json`; returns the manifest.
+    """
+    checkpoints, out = Path(checkpoints), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "testvectors").mkdir(exist_ok=True)
+    entries, parity, kp_vectors = [], {}, {}
+    for kind in ("box", "vertex_S", "vertex_G", "seeds"):
+        if (checkpoints / f"{kind}.pt").exists():
+            e, v, rel = export_keypoints(checkpoints / f"{kind}.pt", out)
+            entries.append(e)
+            kp_vectors.update(v)
+            parity[f"{kind}_relative"] = rel
+    if kp_vectors:
+        np.savez_compressed(out / "testvectors" / "keypoints.npz", **kp_vectors)
+    if (checkpoints / "matching.pt").exists():
+        e, p = export_matching(checkpoints / "matching.pt", out)
+        entries += e
+        parity.update(p)
+    if not entries:
+        raise FileNotFoundError(f"{checkpoints}: no box/vertex_S/vertex_G/seeds/matching .pt checkpoints")
     for e in entries:
         e["sha256"] = sha256(out / e["file"])
+    budget = grower_flops(entries)
     manifest = {
         "model_version": MODEL_VERSION,
         "models": entries,
-        "testvectors": "testvectors/matching.npz",
+        "grower_flops_per_bench": budget["total"],
+        "grower_flops_breakdown": budget,
+        "testvectors": sorted(str(p.relative_to(out)) for p in (out / "testvectors").glob("*.npz")),
         "parity": parity,
         **(provenance or {}),
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def _ort_options() -> ort.SessionOptions:
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    return opts
 
 
 def check_parity(out: Path, vectors: dict, tol: float = 1e-4) -> dict:

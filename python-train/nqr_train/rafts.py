@@ -1,9 +1,11 @@
 """Normalized raft images of a farm, cut out with the ground-truth grid, as arrays.
 
 This is the matching networks' data: every seeding raft with a known match, and
-every grow raft at its first captures, warped cell by cell to `cell_px` squares
-(`dataset.normalize_raft`). Grow rafts come in the raft's own orientation (labels
-follow the raft), so a 180° turn is undone here and re-applied as augmentation.
+every grow raft at its first captures, warped to `cell_px` pixels per cell exactly
+as the alignment pipeline does (`align.normalize`: one homography fitted to the
+labelled vertices in the undistorted image, sampled through the lens model). Grow
+rafts come in the raft's own orientation (labels follow the raft), so a 180° turn
+is undone here and re-applied as augmentation.
 Arrays are cached next to the farm (`DIR/cache/`) because cutting 1,000 rafts
 takes a minute.
 """
@@ -16,7 +18,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .dataset import Farm, normalize_raft
+from . import align
+from .dataset import Farm
 
 CELL_PX = 32
 
@@ -35,7 +38,7 @@ class RaftSet:
 
 def load(data: Path, captures: int = 1, cell_px: int = CELL_PX, progress: bool = True) -> RaftSet:
     data = Path(data)
-    cache = data / "cache" / f"rafts-c{captures}-px{cell_px}.npz"
+    cache = data / "cache" / f"rafts-v2-c{captures}-px{cell_px}.npz"
     if cache.exists():
         z = np.load(cache)
         return RaftSet(
@@ -44,6 +47,12 @@ def load(data: Path, captures: int = 1, cell_px: int = CELL_PX, progress: bool =
         )  # fmt: skip
     farm = Farm.open(data)
     rows, cols = farm.rows, farm.cols
+    lenses = {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
+
+    def cut(img, robot, vertices):
+        H = align.raft_from_label_vertices(lenses[robot], np.array(vertices), rows, cols)
+        return align.normalize(img, lenses[robot], H, rows, cols, cell_px)
+
     corr = farm.correspondence()
     truth = {p["seeding"]: f"{p['grower']}/{p['slot']}" for p in corr["pairs"]}
     by_raft: dict[str, list] = {}
@@ -54,7 +63,7 @@ def load(data: Path, captures: int = 1, cell_px: int = CELL_PX, progress: bool =
         img = farm.image(lab["image"])
         for r in lab["rafts"]:
             gid = f"{lab['robot']}/{r['slot']}"
-            by_raft.setdefault(gid, []).append(normalize_raft(img, np.array(r["vertices"]), rows, cols, cell_px))
+            by_raft.setdefault(gid, []).append(cut(img, lab["robot"], r["vertices"]))
             grower_names.setdefault(lab["robot"], len(grower_names))
     growing_ids = sorted(by_raft)
     growing = np.stack([np.stack(by_raft[g]) for g in growing_ids])
@@ -65,7 +74,7 @@ def load(data: Path, captures: int = 1, cell_px: int = CELL_PX, progress: bool =
         if lab["raft"] not in truth:
             continue
         img = farm.image(lab["image"])
-        seeding.append(normalize_raft(img, np.array(lab["vertices"]), rows, cols, cell_px))
+        seeding.append(cut(img, lab["robot"], lab["vertices"]))
         seeding_ids.append(lab["raft"])
     match = np.array([index[truth[s]] for s in seeding_ids])
     rs = RaftSet(np.stack(seeding), seeding_ids, growing, growing_ids, grower_of, match, rows, cols)

@@ -21,7 +21,7 @@ from torch.nn import functional as nnf
 from tqdm import tqdm
 
 from . import locations
-from .models.matching import Side, cells, standardize
+from .models.matching import Ensembler, Side, cells, standardize
 from .rafts import RaftSet
 
 
@@ -37,6 +37,13 @@ class TrainConf:
     shift_px: int = 2  # grow-side misalignment augmentation
     seed: int = 0
     threads: int = 2
+
+
+def one_cycle(opt: torch.optim.Optimizer, lr: float, steps: int):
+    """One-cycle learning rate (10% warm-up); constant for smoke runs too short for a cycle."""
+    if steps < 20:
+        return torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    return torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps, pct_start=0.1)
 
 
 def _batch_all_triplet(d: torch.Tensor, margin: float) -> torch.Tensor:
@@ -82,7 +89,7 @@ def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Pat
     P, dims = seed_side.conf["patches"], seed_side.conf["dims"]
     params = list(seed_side.parameters()) + list(grow_side.parameters())
     opt = torch.optim.AdamW(params, lr=conf.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, conf.lr, total_steps=conf.steps, pct_start=0.1)
+    sched = one_cycle(opt, conf.lr, conf.steps)
     n_cells = rs.rows * rs.cols
     groups = _grower_groups(rs)
     t0 = time.time()
@@ -124,6 +131,42 @@ def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Pat
     if log:
         log.write_text(json.dumps({"seconds": seconds, "history": history}) + "\n")
     return seed_side.eval(), grow_side.eval(), seconds
+
+
+def train_heads(
+    seed_side: Side, grow_side: Side, rs: RaftSet, patches: int, dim: int, steps: int, seed: int = 0,
+    batch: int = 64, lr: float = 2e-3, margin: float = 0.3, features=None,
+) -> tuple[Ensembler, Ensembler]:  # fmt: skip
+    """Ensembler pair for another P or F on the frozen patch encoders (Table II's ablations)."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    fs, fg = features if features is not None else raft_set_features(seed_side, grow_side, rs)
+    conf = {**seed_side.conf, "patches": patches}
+    hs, hg = Ensembler(conf, dim), Ensembler(conf, dim)
+    opt = torch.optim.AdamW(list(hs.parameters()) + list(hg.parameters()), lr=lr, weight_decay=1e-4)
+    groups = _grower_groups(rs)
+    n_cells = rs.rows * rs.cols
+    for _ in range(steps):
+        idx = _pairs(rs, groups, min(batch, len(rs.match)), 0.5, rng)
+        t = torch.from_numpy(rng.integers(fg.shape[1], size=len(idx)))
+        loc = torch.from_numpy(np.sort(rng.choice(n_cells, patches, replace=False)))
+        es = hs(fs[idx][:, loc])
+        eg = hg(fg[torch.from_numpy(rs.match[idx]), t][:, loc])
+        loss = _batch_all_triplet(torch.cdist(es, eg), margin)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return hs.eval(), hg.eval()
+
+
+@torch.no_grad()
+def raft_set_features(seed_side: Side, grow_side: Side, rs: RaftSet) -> tuple[torch.Tensor, torch.Tensor]:
+    """Patch features of every seeding raft [S x cells x D] and grow raft capture [G x T x cells x D]."""
+    fs = all_features(seed_side, rs.seeding, rs.rows, rs.cols)
+    fg = torch.stack(
+        [all_features(grow_side, rs.growing[:, t], rs.rows, rs.cols) for t in range(rs.growing.shape[1])], 1
+    )
+    return fs, fg
 
 
 @torch.no_grad()

@@ -60,15 +60,21 @@ class PatchEncoder(nn.Module):
 
 
 class Ensembler(nn.Module):
-    """patch features [B x P x patch_dim] in location order -> embedding [B x F], unit norm."""
+    """patch features [B x P x patch_dim] in location order -> embedding [B x F], unit norm.
+
+    Only F >= 4 is normalized: a unit vector of 1 or 2 floats keeps only a sign or
+    an angle (those sizes exist only for the paper's ablation).
+    """
 
     def __init__(self, conf: dict, dim: int):
         super().__init__()
         p, d = conf["patches"], conf["patch_dim"]
+        self.normalized = dim >= 4
         self.net = nn.Sequential(nn.Linear(p * d, conf["hidden"]), nn.ReLU(), nn.Linear(conf["hidden"], dim))
 
     def forward(self, feats):
-        return nnf.normalize(self.net(feats.flatten(1)), dim=1)
+        y = self.net(feats.flatten(1))
+        return nnf.normalize(y, dim=1) if self.normalized else y
 
 
 class Side(nn.Module):

@@ -1,0 +1,51 @@
+# The committed models: `nqr-train train --config python-train/configs/full.yaml --out runs/full`
+# (docs/models.md). Two 100-grower `paper` farms, seeds 11 and 12; every evaluation
+# farm uses other seeds (1000-1005).
+seed: 0
+data:
+  border: 0.375  # foam border around the grid, in cells (the farm's raft design)
+  train:
+    - {preset: paper, growers: 100, seed: 11, captures: 2}
+    - {preset: paper, growers: 100, seed: 12, captures: 2}
+models:
+  box:  # bench and seeding images, undistorted and downscaled by box_scale (bench: 320 x 180)
+    widths: [12, 24, 48]
+    box_scale: 4
+    steps: 3000
+    batch: 8
+    lr: 0.003
+  vertex_S:  # seeding rafts: crop at 24 px per cell
+    widths: [10, 20, 40]
+    crop_ppc: 24
+    corner_jitter_px: 6.0  # simulated BBox error (seeding images have 64 px per cell)
+    copies: 1
+    steps: 1200
+    batch: 8
+    lr: 0.003
+  vertex_G:  # grow rafts: crop at 12 px per cell (the grower's budget)
+    widths: [10, 20, 40]
+    crop_ppc: 12
+    corner_jitter_px: 3.0  # grower images have 24 px per cell
+    copies: 2
+    steps: 1500
+    batch: 16
+    lr: 0.003
+  seeds:  # seed detector on normalized seeding rafts at 64 px per cell
+    widths: [16, 32, 64]
+    cell_px: 64
+    window: 128
+    per_raft: 4
+    max_rafts: 300
+    steps: 1500
+    batch: 16
+    lr: 0.003
+  matching:  # Φ_S and Φ_G on ground-truth-aligned rafts (docs/models.md)
+    captures: 2
+    steps: 1500
+    batch: 32
+    model: {}
+  ablation:  # Table II's P and F rows: ensembler heads on the frozen encoders of matching.pt
+    captures: 2
+    patches: [1, 2, 4]
+    dims: [1, 2, 4]
+    steps: 600

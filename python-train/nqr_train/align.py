@@ -1,0 +1,411 @@
+"""Alignment (paper §III-B): from a raw camera image to normalized raft images.
+
+This is the reference implementation that `nqr_core` (Rust) reproduces.
+
+1. **BBox NN** on the undistorted image, downscaled by `box_scale`: heatmaps of the
+   four raft corners by image position (top-left, top-right, bottom-right,
+   bottom-left), grouped into rafts geometrically (`group_corners`; a centre
+   heatmap was tried first and failed: the raft centre is too far from anything
+   the network can see). A raft's corners are then put in raft order (landscape:
+   the top-left is the origin; portrait: the top-right, so the raft frame keeps its
+   handedness); which of the two 180° readings a grower sees is unknown, and the
+   matcher compares both.
+2. **Crop**: the raft frame [-1, cols+1] x [-1, rows+1] is warped to `crop_ppc`
+   pixels per cell through the corners' homography.
+3. **Vertex NN** on the crop: one heatmap of grid vertices with sub-pixel offsets.
+   Each peak is assigned to the nearest grid vertex of the crop's raft frame, and a
+   homography is fitted with RANSAC (missing and spurious peaks are normal), then
+   refitted by least squares on the inliers. A raft whose fit has too few inliers is
+   rejected with a reason.
+4. **Normalize**: every output pixel is mapped through the fitted homography and
+   the lens model straight into the *raw* image (one interpolation, no separate
+   undistortion pass), `cell_px` pixels per cell.
+
+All homographies live in undistorted pixel coordinates (the pinhole image), where
+a flat raft is exactly one homography.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .models.keypoints import STRIDE
+
+CRIT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)
+
+
+# ---- camera -----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Lens:
+    K: np.ndarray
+    dist: np.ndarray
+    width: int
+    height: int
+    _maps: tuple | None = field(default=None, repr=False)
+
+    @classmethod
+    def from_calibration(cls, cal: dict) -> Lens:
+        return cls(
+            np.array(cal["K"], np.float64), np.array(cal["dist"], np.float64), int(cal["width"]), int(cal["height"])
+        )
+
+    def undistort_points(self, pts: np.ndarray) -> np.ndarray:
+        """Raw image pixels [N x 2] -> undistorted (pinhole) pixels with the same K."""
+        p = np.asarray(pts, np.float64).reshape(-1, 1, 2)
+        return cv2.undistortPoints(p, self.K, self.dist, None, None, self.K, CRIT).reshape(-1, 2)
+
+    def distort_points(self, pts: np.ndarray) -> np.ndarray:
+        """Undistorted pixels [N x 2] -> raw image pixels (OpenCV's forward lens model)."""
+        p = np.asarray(pts, np.float64).reshape(-1, 2)
+        n = (p - self.K[:2, 2]) / np.diag(self.K)[:2]
+        obj = np.concatenate([n, np.ones((len(n), 1))], 1)
+        out, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), self.K, self.dist)
+        return out.reshape(-1, 2)
+
+    def undistort(self, img: np.ndarray) -> np.ndarray:
+        if self._maps is None:
+            self._maps = cv2.initUndistortRectifyMap(
+                self.K, self.dist, None, self.K, (self.width, self.height), cv2.CV_32FC1
+            )
+        return cv2.remap(img, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def warp_from_raw(img: np.ndarray, lens: Lens, H_dst_to_undist: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Sample the raw image at lens(H @ p) for every pixel p of a (width, height) output."""
+    w, h = size
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    p = np.stack([xs.ravel(), ys.ravel(), np.ones(w * h)], 0)
+    q = H_dst_to_undist @ p
+    und = (q[:2] / q[2]).T
+    raw = lens.distort_points(und).astype(np.float32).reshape(h, w, 2)
+    return cv2.remap(img, raw[..., 0], raw[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+# ---- raft geometry ----------------------------------------------------------------------------------------
+
+
+def outline(rows: int, cols: int, border: float) -> np.ndarray:
+    """The raft's physical corners in the raft frame, in raft order (docs/dataset.md)."""
+    b = border
+    return np.array([[-b, -b], [cols + b, -b], [cols + b, rows + b], [-b, rows + b]], np.float64)
+
+
+def grid_points(rows: int, cols: int) -> np.ndarray:
+    r, c = np.mgrid[0 : rows + 1, 0 : cols + 1]
+    return np.stack([c.ravel(), r.ravel()], 1).astype(np.float64)
+
+
+def image_order(corners: np.ndarray) -> np.ndarray:
+    """Four corners in any order -> top-left, top-right, bottom-right, bottom-left by image position."""
+    c = np.asarray(corners, np.float64)
+    s, d = c.sum(1), c[:, 0] - c[:, 1]
+    return c[[np.argmin(s), np.argmax(d), np.argmax(s), np.argmin(d)]]
+
+
+def raft_order(img_corners: np.ndarray) -> np.ndarray:
+    """Image-ordered corners -> raft order: the long side is the raft's u axis (cols >= rows)."""
+    tl, tr, br, bl = img_corners
+    if np.linalg.norm(tr - tl) >= np.linalg.norm(bl - tl):
+        return np.array([tl, tr, br, bl])
+    return np.array([tr, br, bl, tl])
+
+
+def apply_h(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    p = np.asarray(pts, np.float64).reshape(-1, 2)
+    q = np.concatenate([p, np.ones((len(p), 1))], 1) @ H.T
+    return q[:, :2] / q[:, 2:]
+
+
+@dataclass(frozen=True)
+class CropGeometry:
+    """The vertex crop: raft frame [-margin, cols+margin] x [-margin, rows+margin] at `ppc` pixels per cell."""
+
+    rows: int
+    cols: int
+    ppc: int
+    margin: float = 1.0
+
+    @property
+    def size(self) -> tuple[int, int]:
+        w = int(np.ceil((self.cols + 2 * self.margin) * self.ppc / 8) * 8)
+        h = int(np.ceil((self.rows + 2 * self.margin) * self.ppc / 8) * 8)
+        return w, h
+
+    def crop_to_raft(self) -> np.ndarray:
+        """Crop pixel centres -> raft frame (3x3)."""
+        s = 1.0 / self.ppc
+        return np.array([[s, 0, -self.margin + 0.5 * s], [0, s, -self.margin + 0.5 * s], [0, 0, 1]])
+
+
+def normalized_to_raft(cell_px: int) -> np.ndarray:
+    """Normalized raft pixel centres -> raft frame: cell corners sit at -0.5 and cell_px - 0.5."""
+    s = 1.0 / cell_px
+    return np.array([[s, 0, 0.5 * s], [0, s, 0.5 * s], [0, 0, 1]])
+
+
+def fit_grid(points_uv: np.ndarray, points_img: np.ndarray) -> np.ndarray:
+    """Least-squares homography raft frame -> undistorted image."""
+    H, _ = cv2.findHomography(points_uv.astype(np.float64), points_img.astype(np.float64), 0)
+    if H is None:
+        raise ValueError("degenerate grid")
+    return H
+
+
+def normalize(img: np.ndarray, lens: Lens, H_raft: np.ndarray, rows: int, cols: int, cell_px: int) -> np.ndarray:
+    """Raw image + raft homography (raft frame -> undistorted px) -> normalized raft image."""
+    return warp_from_raw(img, lens, H_raft @ normalized_to_raft(cell_px), (cols * cell_px, rows * cell_px))
+
+
+def raft_from_label_vertices(lens: Lens, vertices_raw: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """Ground-truth homography of a labelled raft (vertices in raw pixels, raft order)."""
+    return fit_grid(grid_points(rows, cols), lens.undistort_points(vertices_raw))
+
+
+# ---- heatmap targets and decoding --------------------------------------------------------------------------
+
+
+def to_output(xy: np.ndarray) -> np.ndarray:
+    """Network input pixel coordinates -> output pixel coordinates (pixel centres at integers)."""
+    return (np.asarray(xy, np.float64) - 0.5 * (STRIDE - 1)) / STRIDE
+
+
+def to_input(o: np.ndarray) -> np.ndarray:
+    return np.asarray(o, np.float64) * STRIDE + 0.5 * (STRIDE - 1)
+
+
+def render_targets(shape: tuple[int, int], channels: list[np.ndarray], sigma: float):
+    """Keypoints per heatmap channel (output pixels) -> heat [C x h x w], offset [2 x h x w], mask [h x w].
+
+    Each keypoint's nearest pixel is 1 (a positive), with a Gaussian around it; the
+    offset target holds the keypoint's sub-pixel position at its positive pixel.
+    """
+    h, w = shape
+    heat = np.zeros((len(channels), h, w), np.float32)
+    off = np.zeros((2, h, w), np.float32)
+    mask = np.zeros((h, w), np.float32)
+    ys, xs = np.mgrid[0:h, 0:w]
+    r = int(np.ceil(3 * sigma))
+    for k, pts in enumerate(channels):
+        for x, y in np.asarray(pts, np.float64).reshape(-1, 2):
+            j, i = int(round(x)), int(round(y))
+            if not (0 <= i < h and 0 <= j < w):
+                continue
+            i0, i1, j0, j1 = max(i - r, 0), min(i + r + 1, h), max(j - r, 0), min(j + r + 1, w)
+            g = np.exp(-((xs[i0:i1, j0:j1] - x) ** 2 + (ys[i0:i1, j0:j1] - y) ** 2) / (2 * sigma**2))
+            heat[k, i0:i1, j0:j1] = np.maximum(heat[k, i0:i1, j0:j1], g)
+            heat[k, i, j] = 1.0
+            off[:, i, j] = (x - j, y - i)
+            mask[i, j] = 1.0
+    return heat, off, mask
+
+
+def peaks(score: np.ndarray, threshold: float) -> np.ndarray:
+    """Local maxima (3x3) of a score map above threshold -> [N x 3] (row, col, score), best first."""
+    dil = cv2.dilate(score.astype(np.float32), np.ones((3, 3), np.uint8))
+    i, j = np.nonzero((score >= dil) & (score > threshold))
+    s = score[i, j]
+    order = np.argsort(-s, kind="stable")
+    return np.stack([i[order], j[order], s[order]], 1)
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def decode(out: np.ndarray, channel: int, heatmaps: int, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """One heatmap channel of a network output [C x h x w] -> points [N x 3] (x, y, score) in input
+    pixels, best first, and their output pixels [N x 2] (row, col)."""
+    pk = peaks(sigmoid(out[channel]), threshold)
+    i, j = pk[:, 0].astype(int), pk[:, 1].astype(int)
+    o = np.stack([j + out[heatmaps, i, j], i + out[heatmaps + 1, i, j]], 1)
+    return np.concatenate([to_input(o), pk[:, 2:]], 1), np.stack([i, j], 1)
+
+
+# ---- the pipeline ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class AlignConf:
+    box_scale: int = 5
+    box_threshold: float = 0.3
+    vertex_threshold: float = 0.3
+    vertex_assign: float = 0.35  # cells: a peak farther from every grid vertex is spurious
+    ransac_px: float = 0.08  # cells (scaled by the raft's size in the image)
+    min_inliers: float = 0.5  # share of grid vertices
+    cell_px: int = 32
+
+
+@dataclass
+class RaftFit:
+    corners: np.ndarray  # 4 x 2 raw image pixels, raft order (one of the two 180° readings)
+    H: np.ndarray | None  # raft frame -> undistorted px; None when rejected
+    vertices: np.ndarray | None  # all grid vertices, raw pixels
+    inliers: int
+    detected: int
+    score: float
+    reason: str = ""  # why it was rejected (empty when accepted)
+    peaks: dict | None = None  # the Vertex NN's own vertices: (col, row) -> raw pixel, before the fit
+
+    @property
+    def ok(self) -> bool:
+        return self.H is not None
+
+
+# A network is any callable: float32 [1 x H x W x 3] BGR 0..255 -> [1 x C x H/2 x W/2] (torch or ONNX Runtime).
+BOX_HEATMAPS = 4  # corner heatmaps by image position: TL, TR, BR, BL
+
+
+def box_input_size(width: int, height: int, scale: int) -> tuple[int, int]:
+    return max(8, int(round(width / scale / 8)) * 8), max(8, int(round(height / scale / 8)) * 8)
+
+
+def box_input(und: np.ndarray, scale: int) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted image -> box-net input and the 3x3 map from its pixels to undistorted pixels."""
+    h, w = und.shape[:2]
+    iw, ih = box_input_size(w, h, scale)
+    sx, sy = w / iw, h / ih
+    A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    return cv2.resize(und, (iw, ih), interpolation=cv2.INTER_AREA), A
+
+
+def group_corners(corners: list[np.ndarray], aspect: float, aspect_tol: float = 1.35) -> list[tuple[np.ndarray, float]]:
+    """Corner peaks by type (TL, TR, BR, BL; each [N x 3] x, y, score) -> rafts [(4 x 2 image-ordered, score)].
+
+    A raft's corners are of four different types, so grouping is geometric: from a
+    top-left corner, its top-right is the nearest one to the right on about the same
+    row, its bottom-left the nearest one below, its bottom-right the one nearest to
+    the parallelogram's fourth corner. The same is done from bottom-right corners
+    whose top-left was missed. A group must have the raft's aspect ratio (either way
+    round) within `aspect_tol`; a missing fourth corner is completed as a
+    parallelogram.
+    """
+    used = [np.zeros(len(c), bool) for c in corners]
+
+    def nearest(k: int, origin: np.ndarray, along: np.ndarray) -> int | None:
+        """Unused peak of type k in direction `along` from origin, within 20° of it, nearest first."""
+        p = corners[k]
+        if not len(p):
+            return None
+        d = p[:, :2] - origin
+        t = d @ along
+        off = np.abs(d @ np.array([-along[1], along[0]]))
+        ok = (~used[k]) & (t > 4) & (off < 0.36 * t)
+        if not ok.any():
+            return None
+        return int(np.flatnonzero(ok)[np.argmin(t[ok])])
+
+    rafts = []
+    for start, (a, b, c_, sa, sb) in ((0, (1, 3, 2, (1, 0), (0, 1))), (2, (3, 1, 0, (-1, 0), (0, -1)))):
+        # From TL: TR to the right, BL below, BR opposite. From BR: BL to the left, TR above, TL opposite.
+        for n in np.argsort(-corners[start][:, 2]) if len(corners[start]) else []:
+            if used[start][n]:
+                continue
+            o = corners[start][n, :2]
+            i, j = nearest(a, o, np.array(sa, float)), nearest(b, o, np.array(sb, float))
+            if i is None or j is None:
+                continue
+            pa, pb = corners[a][i, :2], corners[b][j, :2]
+            guess = pa + pb - o
+            quad = {start: o, a: pa, b: pb, c_: guess}
+            scores = [corners[start][n, 2], corners[a][i, 2], corners[b][j, 2]]
+            pc = corners[c_]
+            m = None
+            if len(pc):
+                dist = np.linalg.norm(pc[:, :2] - guess, axis=1)
+                dist[used[c_]] = np.inf
+                m = int(np.argmin(dist))
+                if dist[m] <= 0.25 * min(np.linalg.norm(pa - o), np.linalg.norm(pb - o)):
+                    quad[c_] = pc[m, :2]
+                    scores.append(pc[m, 2])
+                else:
+                    m = None
+            q = np.array([quad[0], quad[1], quad[2], quad[3]])
+            w = (np.linalg.norm(q[1] - q[0]) + np.linalg.norm(q[2] - q[3])) / 2
+            h = (np.linalg.norm(q[3] - q[0]) + np.linalg.norm(q[2] - q[1])) / 2
+            r = max(w, h) / max(min(w, h), 1e-6)
+            if not (aspect / aspect_tol <= r <= aspect * aspect_tol):
+                continue
+            used[start][n], used[a][i], used[b][j] = True, True, True
+            if m is not None:
+                used[c_][m] = True
+            rafts.append((q, float(np.mean(scores)) * len(scores) / 4))
+    return sorted(rafts, key=lambda x: -x[1])
+
+
+def detect_rafts(
+    img: np.ndarray, lens: Lens, box_net, conf: AlignConf, aspect: float, heatmaps: int = BOX_HEATMAPS
+) -> list[tuple[np.ndarray, float]]:
+    """Raw image -> [(image-ordered corners [4 x 2] in undistorted pixels, score)], best first."""
+    small, A = box_input(lens.undistort(img), conf.box_scale)
+    out = np.asarray(box_net(small[None].astype(np.float32)))[0]
+    peaks_by_type = [decode(out, k, heatmaps, conf.box_threshold)[0] for k in range(4)]
+    return [(apply_h(A, q), s) for q, s in group_corners(peaks_by_type, aspect)]
+
+
+def crop_for(img: np.ndarray, lens: Lens, corners_raft_order: np.ndarray, geo: CropGeometry, border: float):
+    """The vertex net's input crop and its homography crop pixel -> undistorted pixel."""
+    src = outline(geo.rows, geo.cols, border).astype(np.float32)
+    H_box = cv2.getPerspectiveTransform(src, np.asarray(corners_raft_order, np.float32)).astype(np.float64)
+    M = H_box @ geo.crop_to_raft()
+    return warp_from_raw(img, lens, M, geo.size), H_box
+
+
+def fit_raft(
+    img: np.ndarray, lens: Lens, corners_img_order: np.ndarray, vertex_net, geo: CropGeometry, border: float,
+    conf: AlignConf,
+) -> RaftFit:  # fmt: skip
+    """Crop one detected raft, find its grid vertices and fit the grid; rejected fits say why."""
+    rows, cols = geo.rows, geo.cols
+    corners = raft_order(corners_img_order)
+    corners_raw = lens.distort_points(corners)
+    crop, H_box = crop_for(img, lens, corners, geo, border)
+    out = np.asarray(vertex_net(crop[None].astype(np.float32)))[0]
+    pts, _ = decode(out, 0, 1, conf.vertex_threshold)
+    uv = apply_h(geo.crop_to_raft(), pts[:, :2]) if len(pts) else np.zeros((0, 2))
+    grid = np.round(uv)
+    near = np.linalg.norm(uv - grid, axis=1) <= conf.vertex_assign
+    inside = (grid[:, 0] >= 0) & (grid[:, 0] <= cols) & (grid[:, 1] >= 0) & (grid[:, 1] <= rows)
+    best: dict[tuple[int, int], int] = {}
+    for n in np.nonzero(near & inside)[0]:  # pts are best first: keep the strongest peak per vertex
+        best.setdefault((int(grid[n, 0]), int(grid[n, 1])), int(n))
+    total = (rows + 1) * (cols + 1)
+    fail = RaftFit(corners_raw, None, None, 0, len(best), 0.0)
+    if len(best) < max(4, int(conf.min_inliers * total)):
+        fail.reason = f"only {len(best)} of {total} grid vertices found"
+        return fail
+    keys = np.array(list(best.keys()), np.float64)
+    seen = apply_h(H_box, uv[list(best.values())])
+    cell = np.linalg.norm(apply_h(H_box, np.array([[1.0, 0.0]])) - apply_h(H_box, np.zeros((1, 2))))
+    H, inl = cv2.findHomography(keys, seen, cv2.RANSAC, max(conf.ransac_px * cell, 0.5))
+    if H is None:
+        fail.reason = "grid fit failed (degenerate vertices)"
+        return fail
+    inl = inl.ravel().astype(bool)
+    if inl.sum() < conf.min_inliers * total:
+        fail.reason = f"only {int(inl.sum())} of {total} grid vertices agree on one grid"
+        fail.inliers = int(inl.sum())
+        return fail
+    H = fit_grid(keys[inl], seen[inl])
+    drift = np.linalg.norm(apply_h(H, outline(rows, cols, border)) - corners, axis=1).mean() / cell
+    if drift > 0.5:
+        fail.reason = f"fitted grid is {drift:.2f} cells away from the raft's corners"
+        return fail
+    vertices = lens.distort_points(apply_h(H, grid_points(rows, cols)))
+    score = float(inl.sum() / total)
+    raw_peaks = dict(zip(best.keys(), lens.distort_points(seen), strict=True))
+    return RaftFit(corners_raw, H, vertices, int(inl.sum()), len(best), score, peaks=raw_peaks)
+
+
+def align_image(
+    img: np.ndarray, lens: Lens, box_net, vertex_net, geo: CropGeometry, border: float, conf: AlignConf,
+    max_rafts: int,
+) -> list[RaftFit]:  # fmt: skip
+    """Every raft in a raw image, at most `max_rafts` (10 on a bench, 1 in a seeding image)."""
+    aspect = (geo.cols + 2 * border) / (geo.rows + 2 * border)
+    found = detect_rafts(img, lens, box_net, conf, aspect)[:max_rafts]
+    return [fit_raft(img, lens, c, vertex_net, geo, border, conf) for c, _ in found]

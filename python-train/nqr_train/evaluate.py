@@ -1,0 +1,569 @@
+"""`nqr-train eval`: the paper's tables, measured with the exported models on farms they never saw.
+
+Everything a robot runs goes through ONNX Runtime from `--models` (the files the
+Rust side loads), so these are the deployed models' figures. For each farm:
+
+- **Alignment** (paper §IV-B): each labelled raft is paired with the detection whose
+  corners lie closest. Box: corner error in raw pixels, and detection accuracy
+  (all four corners within `BOX_TOL` cells). Vertices: share of labelled grid
+  vertices within `VERTEX_TOL` cells of the Vertex NN's own peaks ("raw") and of the
+  fitted grid ("fitted"); missed or rejected rafts count as all vertices missed.
+- **Table II** on rafts aligned by the networks (`nn`) and by the labelled grid
+  (`gt`): 1-vs-1, 1-vs-many top-1/3/5 single pass and over 10 passes, the mean
+  percentile of the true match, for the exported F = 16 / 128 heads and for the
+  ablation heads (other P and F) when `--ablation` is given. A grow raft is compared
+  in both orientations and the smaller distance kept.
+- **Table IV**: the transmission policy of eq. 15 over 20 passes (10 at F = 16,
+  then 10 at F = 128), stopping a query once the running-average distance of its
+  second-best candidate exceeds the best by alpha.
+
+A query whose seeding raft was not aligned, or whose true grow raft was not, is a
+miss (ranked last). Several farms (the 10-grower split) are scored each on its own
+and pooled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+from scipy.optimize import linear_sum_assignment
+from tqdm import tqdm
+
+from . import align, locations
+from .dataset import DatasetError, Farm
+
+BOX_TOL = 0.25  # cells: a raft is detected when each corner lies this close
+VERTEX_TOL = 0.1  # cells: a vertex is found when it lies this close
+SEED_TOL = 0.05  # cells: a seed is found when a detection lies this close (3.2 px at 64 px per cell)
+PASSES = 10
+POLICY_DIMS = [16] * 10 + [128] * 10
+# The paper's alphas (2, 1, 0.5) are in its own distance units; ours are distances of unit vectors.
+# ALPHA_SCALE maps the paper's alpha = 2 to our triplet margin (0.3).
+ALPHA_SCALE = 0.15
+PAPER_ALPHAS = [float("inf"), 2.0, 1.0, 0.5, float("-inf")]
+
+
+class Models:
+    """The exported ONNX models of a `models/` directory, checked against manifest.json."""
+
+    def __init__(self, root: Path, threads: int = 2):
+        self.root = Path(root)
+        path = self.root / "manifest.json"
+        if not path.exists():
+            raise DatasetError(f"{path}: file not found (export models with `nqr-train export`)")
+        self.manifest = json.loads(path.read_text())
+        self.entries = {e["file"]: e for e in self.manifest["models"]}
+        self.opts = ort.SessionOptions()
+        self.opts.intra_op_num_threads = threads
+        self._sessions: dict[str, ort.InferenceSession] = {}
+
+    def session(self, file: str) -> ort.InferenceSession:
+        if file not in self._sessions:
+            if file not in self.entries:
+                raise DatasetError(f"{self.root / 'manifest.json'}: no model {file}")
+            p = self.root / file
+            if hashlib.sha256(p.read_bytes()).hexdigest() != self.entries[file]["sha256"]:
+                raise DatasetError(f"{p}: sha256 differs from manifest.json (a stale or damaged model)")
+            self._sessions[file] = ort.InferenceSession(str(p), self.opts, providers=["CPUExecutionProvider"])
+        return self._sessions[file]
+
+    def keypoint(self, kind: str):
+        s = self.session(f"{kind}.onnx")
+        return lambda x: s.run(["heatmaps"], {"image": np.ascontiguousarray(x, np.float32)})[0]
+
+    def conf(self, kind: str) -> dict:
+        return self.entries[f"{kind}.onnx"]
+
+    def features(self, side: str, rafts: np.ndarray, chunk: int = 8) -> np.ndarray:
+        s = self.session(f"matching_{side}_patches.onnx")
+        return np.concatenate(
+            [
+                s.run(["features"], {"raft": rafts[i : i + chunk].astype(np.float32)})[0]
+                for i in range(0, len(rafts), chunk)
+            ]
+        )
+
+    def embedder(self, side: str, dim: int):
+        s = self.session(f"matching_{side}_ens{dim}.onnx")
+        return lambda f: s.run(["embedding"], {"features": np.ascontiguousarray(f, np.float32)})[0]
+
+    @property
+    def patches(self) -> int:
+        return int(self.entries["matching_S_ens16.onnx"]["patches"])
+
+
+# ---- alignment ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Aligned:
+    """One farm's rafts as the networks aligned them, paired with the labels."""
+
+    seeding: dict[str, np.ndarray | None] = field(default_factory=dict)  # raft id -> normalized raft
+    growing: dict[str, np.ndarray | None] = field(default_factory=dict)  # "G042/3" -> normalized raft (capture 0)
+    extra: list[np.ndarray] = field(default_factory=list)  # detections that match no labelled raft
+    box: list[dict] = field(default_factory=list)  # per labelled raft: kind, corner errors, tol
+    vertices: list[dict] = field(default_factory=list)  # per labelled raft: kind, raw / fitted hits
+    rejected: dict[str, int] = field(default_factory=dict)  # reason -> count
+    seconds: float = 0.0
+
+
+def _cell_px(vertices: np.ndarray, rows: int, cols: int) -> float:
+    v = np.asarray(vertices).reshape(rows + 1, cols + 1, 2)
+    return float(np.linalg.norm(np.diff(v, axis=1), axis=2).mean())
+
+
+def _score_vertices(fit: align.RaftFit | None, label_vertices: np.ndarray, rows: int, cols: int, tol: float):
+    n = len(label_vertices)
+    if fit is None or not fit.ok:
+        return {"raw": 0, "fitted": 0, "total": n, "error_px": None}
+    direct = np.linalg.norm(fit.vertices - label_vertices, axis=1)
+    turned = np.linalg.norm(fit.vertices[::-1] - label_vertices, axis=1)
+    flip = turned.mean() < direct.mean()
+    err = turned if flip else direct
+    raw = 0
+    for k, lv in enumerate(label_vertices):
+        kk = n - 1 - k if flip else k
+        key = (kk % (cols + 1), kk // (cols + 1))
+        p = fit.peaks.get(key) if fit.peaks else None
+        raw += int(p is not None and np.linalg.norm(p - lv) <= tol)
+    return {"raw": raw, "fitted": int((err <= tol).sum()), "total": n, "error_px": float(err.mean())}
+
+
+def align_farm(farm: Farm, models: Models, conf: align.AlignConf, border: float, progress: bool = True) -> Aligned:
+    rows, cols = farm.rows, farm.cols
+    box = models.keypoint("box")
+    geo = {s: align.CropGeometry(rows, cols, int(models.conf(f"vertex_{s}")["crop_ppc"])) for s in "SG"}
+    vnet = {s: models.keypoint(f"vertex_{s}") for s in "SG"}
+    lenses = {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
+    res = Aligned()
+    t0 = time.time()
+    items = [("S", lab, [lab]) for lab in farm.seeding_labels()]
+    items += [("G", lab, lab["rafts"]) for lab in farm.growing_labels() if lab["capture"] == 0]
+    for side, lab, rafts in tqdm(items, desc=f"align {farm.root.name}", disable=not progress, mininterval=5):
+        img = farm.image(lab["image"])
+        lens = lenses[lab["robot"]]
+        fits = align.align_image(img, lens, box, vnet[side], geo[side], border, conf, 1 if side == "S" else 10)
+        used = set()
+        for r in rafts:
+            lc = align.image_order(np.array(r["corners"]))
+            best, err = None, None
+            for n, f in enumerate(fits):
+                e = np.linalg.norm(align.image_order(f.corners) - lc, axis=1)
+                if n not in used and (err is None or e.mean() < err.mean()):
+                    best, err = n, e
+            cell = _cell_px(r["vertices"], rows, cols)
+            ok_box = err is not None and bool((err <= BOX_TOL * cell).all())
+            res.box.append({"side": side, "corner_px": None if err is None else err.tolist(), "detected": ok_box})
+            fit = fits[best] if ok_box else None
+            if ok_box:
+                used.add(best)
+            lv = np.array(r["vertices"], np.float64)
+            res.vertices.append({"side": side, **_score_vertices(fit, lv, rows, cols, VERTEX_TOL * cell)})
+            if fit is not None and not fit.ok:
+                res.rejected[fit.reason.split(" ")[0] + "…"] = res.rejected.get(fit.reason.split(" ")[0] + "…", 0) + 1
+            norm = align.normalize(img, lens, fit.H, rows, cols, 32) if fit is not None and fit.ok else None
+            if side == "S":
+                res.seeding[lab["raft"]] = norm
+            else:
+                res.growing[f"{lab['robot']}/{r['slot']}"] = norm
+        if side == "G":
+            for n, f in enumerate(fits):
+                if n not in used and f.ok:
+                    res.extra.append(align.normalize(img, lens, f.H, rows, cols, 32))
+    res.seconds = time.time() - t0
+    return res
+
+
+def alignment_summary(aligned: list[Aligned]) -> dict:
+    box = [b for a in aligned for b in a.box]
+    corner = np.array([c for b in box if b["corner_px"] is not None and b["detected"] for c in b["corner_px"]])
+    out = {
+        "box": {
+            "rafts": len(box),
+            "detection_accuracy": round(100 * float(np.mean([b["detected"] for b in box])), 1),
+            "corner_rmse_px": round(float(np.sqrt(np.mean(corner**2))), 2) if len(corner) else None,
+            "corner_mean_px": round(float(corner.mean()), 2) if len(corner) else None,
+            "tolerance_cells": BOX_TOL,
+        },
+        "false_positive_rafts": sum(len(a.extra) for a in aligned),
+        "rejected": {k: sum(a.rejected.get(k, 0) for a in aligned) for k in {k for a in aligned for k in a.rejected}},
+    }
+    for side, name in (("S", "seeding_vertices"), ("G", "growing_vertices")):
+        v = [x for a in aligned for x in a.vertices if x["side"] == side]
+        total = sum(x["total"] for x in v)
+        errs = [x["error_px"] for x in v if x["error_px"] is not None]
+        out[name] = {
+            "rafts": len(v),
+            "raw_accuracy": round(100 * sum(x["raw"] for x in v) / max(total, 1), 1),
+            "fitted_accuracy": round(100 * sum(x["fitted"] for x in v) / max(total, 1), 1),
+            "fitted_mean_error_px": round(float(np.mean(errs)), 2) if errs else None,
+            "tolerance_cells": VERTEX_TOL,
+        }
+    return out
+
+
+# ---- matching -------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Problem:
+    """One farm's matching problem: normalized rafts (None = not aligned) and the truth."""
+
+    queries: list[np.ndarray | None]
+    candidates: list[np.ndarray | None]
+    match: np.ndarray  # [S] candidate index of each query's true match
+
+
+def problem_from(farm: Farm, aligned: Aligned | None) -> Problem:
+    """Queries: seeding rafts with a true match. Candidates: every labelled grow raft (+ false detections)."""
+    from . import rafts
+
+    corr = farm.correspondence()
+    truth = {p["seeding"]: f"{p['grower']}/{p['slot']}" for p in corr["pairs"]}
+    if aligned is None:  # ground-truth grid
+        rs = rafts.load(farm.root, captures=1, progress=False)
+        grow = dict(zip(rs.growing_ids, rs.growing[:, 0], strict=True))
+        seed = dict(zip(rs.seeding_ids, rs.seeding, strict=True))
+        extra: list = []
+    else:
+        grow, seed, extra = aligned.growing, aligned.seeding, aligned.extra
+    ids = sorted(grow)
+    index = {g: i for i, g in enumerate(ids)}
+    q = [s for s in sorted(seed) if s in truth and truth[s] in index]
+    return Problem([seed[s] for s in q], [grow[g] for g in ids] + list(extra), np.array([index[truth[s]] for s in q]))
+
+
+def _features(models: Models, side: str, rafts: list[np.ndarray | None], turned: bool = False) -> np.ndarray:
+    """Patch features [N x cells x D]; NaN for rafts that were not aligned."""
+    ok = [r for r in rafts if r is not None]
+    shape = (len(rafts), 96, 64)
+    if ok:
+        batch = np.stack([r[::-1, ::-1] if turned else r for r in ok])
+        f = models.features(side, batch)
+        shape = (len(rafts),) + f.shape[1:]
+    out = np.full(shape, np.nan, np.float32)
+    if ok:
+        out[[i for i, r in enumerate(rafts) if r is not None]] = f
+    return out
+
+
+@dataclass
+class Features:
+    seed: np.ndarray
+    grow: np.ndarray
+    grow_turned: np.ndarray
+    match: np.ndarray
+    rows: int
+    cols: int
+
+
+def features_for(models: Models, p: Problem, rows: int, cols: int) -> Features:
+    return Features(
+        _features(models, "S", p.queries), _features(models, "G", p.candidates),
+        _features(models, "G", p.candidates, turned=True), p.match, rows, cols,
+    )  # fmt: skip
+
+
+def _embed(fn, feats: np.ndarray) -> np.ndarray:
+    out = np.full((len(feats),) + fn(np.zeros((1,) + feats.shape[1:], np.float32)).shape[1:], np.nan, np.float32)
+    ok = ~np.isnan(feats).any(axis=(1, 2))
+    if ok.any():
+        out[ok] = fn(feats[ok])
+    return out
+
+
+def pass_distances(f: Features, embed_s, embed_g, patches: int, c: int) -> np.ndarray:
+    """Distances of one pass [2 x S x G] (grow raft as aligned / turned); inf where not aligned."""
+    loc = locations.pass_locations(c, f.rows * f.cols, patches)
+    es = _embed(embed_s, f.seed[:, loc])
+    d = []
+    for g in (f.grow, f.grow_turned):
+        eg = _embed(embed_g, g[:, loc])
+        dd = np.sqrt(np.maximum(((es[:, None] - eg[None]) ** 2).sum(-1), 0))
+        d.append(np.where(np.isnan(dd), np.inf, dd))
+    return np.stack(d)
+
+
+def ranks(d: np.ndarray, match: np.ndarray) -> np.ndarray:
+    """Rank of the true match (0 = best) per query; ties count against it."""
+    true = d[np.arange(len(match)), match]
+    return (d <= true[:, None]).sum(1) - 1
+
+
+def retrieval(f: Features, embed_s, embed_g, patches: int, passes: int = PASSES) -> dict:
+    acc = None
+    for c in range(passes):
+        d = pass_distances(f, embed_s, embed_g, patches, c)
+        acc = d if acc is None else acc + d
+        if c == 0:
+            single = ranks(d.min(0), f.match)
+    return {"single": single, "multi": ranks((acc / passes).min(0), f.match), "candidates": f.grow.shape[0]}
+
+
+def pool(parts: list[dict]) -> dict:
+    """Pooled figures over farms: top-k, 1-vs-1, mean percentile."""
+    single = np.concatenate([p["single"] for p in parts])
+    multi = np.concatenate([p["multi"] for p in parts])
+    n = np.concatenate([np.full(len(p["single"]), p["candidates"] - 1) for p in parts]).clip(min=1)
+    out = {"queries": int(len(single)), "candidates": [int(p["candidates"]) for p in parts]}
+    out["one_vs_one"] = round(100 * float(1 - np.mean(np.minimum(single, n) / n)), 1)
+    for name, r in (("single", single), ("multi", multi)):
+        out[name] = {f"top{k}": round(100 * float(np.mean(r < k)), 1) for k in (1, 3, 5)}
+    out["mean_percentile"] = round(100 * float(np.mean(np.minimum(multi, n) / n)), 2)
+    return out
+
+
+def policy(f: Features, models: Models, alphas: list[float]) -> list[dict]:
+    """Per query and alpha: passes used, total code dimension, decision correct (top-1 / top-3)."""
+    P = models.patches
+    embeds = {d: (models.embedder("S", d), models.embedder("G", d)) for d in set(POLICY_DIMS)}
+    per_pass = [pass_distances(f, *embeds[dim], P, c) for c, dim in enumerate(POLICY_DIMS)]
+    S = len(f.match)
+    out = []
+    for a in alphas:
+        acc = np.zeros_like(per_pass[0])
+        done = np.zeros(S, bool)
+        used = np.zeros(S, int)
+        dims = np.zeros(S, int)
+        final = np.zeros((S, per_pass[0].shape[2]))
+        for c, dim in enumerate(POLICY_DIMS):
+            acc += per_pass[c]
+            avg = (acc / (c + 1)).min(0)
+            live = ~done
+            used[live] += 1
+            dims[live] += dim
+            final[live] = avg[live]
+            srt = np.sort(avg, axis=1)
+            delta = srt[:, 1] - srt[:, 0] if avg.shape[1] > 1 else np.full(S, np.inf)
+            delta = np.where(np.isnan(delta), 0.0, delta)
+            done |= live & (delta >= a)
+        r = ranks(final, f.match)
+        out.append({"alpha": a, "passes": used, "dims": dims, "rank": r})
+    return out
+
+
+def pool_policy(parts: list[list[dict]], alphas: list[float]) -> list[dict]:
+    rows = []
+    for i, a in enumerate(alphas):
+        ps = np.concatenate([p[i]["passes"] for p in parts])
+        ds = np.concatenate([p[i]["dims"] for p in parts])
+        rk = np.concatenate([p[i]["rank"] for p in parts])
+        rows.append({
+            "alpha": a, "mean_packets": round(float(ps.mean()), 2), "mean_dims": round(float(ds.mean()), 1),
+            "bytes_float32": round(float(ds.mean() * 4), 1),
+            "top1": round(100 * float(np.mean(rk < 1)), 1), "top3": round(100 * float(np.mean(rk < 3)), 1),
+        })  # fmt: skip
+    return rows
+
+
+# ---- seeds ----------------------------------------------------------------------------------------------
+
+
+def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float = 0.3) -> dict:
+    """Seed detector precision / recall on ground-truth normalized seeding rafts (one-to-one matching)."""
+    net = models.keypoint("seeds")
+    px = int(models.conf("seeds").get("cell_px", 64))
+    tol = SEED_TOL * px
+    tp = fp = fn = 0
+    errs = []
+    lenses = {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
+    for lab in farm.seeding_labels()[:limit]:
+        lens = lenses[lab["robot"]]
+        H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)
+        raft = align.normalize(farm.image(lab["image"]), lens, H, farm.rows, farm.cols, px)
+        out = net(raft[None].astype(np.float32))[0]
+        det = align.decode(out, 0, 1, threshold)[0][:, :2]
+        true = np.array([s[2:] for s in lab["seeds"]], np.float64).reshape(-1, 2) * px - 0.5
+        if len(det) and len(true):
+            d = np.linalg.norm(det[:, None] - true[None], axis=2)
+            i, j = linear_sum_assignment(d)
+            hit = d[i, j] <= tol
+            tp += int(hit.sum())
+            errs += d[i, j][hit].tolist()
+        else:
+            hit = np.zeros(0, bool)
+        fp += len(det) - int(hit.sum())
+        fn += len(true) - int(hit.sum())
+    return {
+        "rafts": min(limit, len(farm.seeding_labels())), "seeds": tp + fn, "tolerance_px": tol,
+        "precision": round(100 * tp / max(tp + fp, 1), 1), "recall": round(100 * tp / max(tp + fn, 1), 1),
+        "mean_error_px": round(float(np.mean(errs)), 2) if errs else None,
+    }  # fmt: skip
+
+
+# ---- the command ----------------------------------------------------------------------------------------
+
+
+def _ablation_embedders(path: Path):
+    from .models.matching import Ensembler
+
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    out = {}
+    for key, h in ck["heads"].items():
+        conf = {**ck["conf"], "patches": h["patches"]}
+        pair = []
+        for side in ("seed", "grow"):
+            e = Ensembler(conf, h["dim"])
+            e.load_state_dict(h[side])
+            e.eval()
+            pair.append(lambda x, e=e: e(torch.from_numpy(np.ascontiguousarray(x))).detach().numpy())
+        out[key] = (h["patches"], h["dim"], pair[0], pair[1])
+    return out
+
+
+def evaluate(
+    data: list[Path], models_dir: Path, modes: tuple[str, ...] = ("nn", "gt"), ablation: Path | None = None,
+    border: float = 0.375, progress: bool = True,
+) -> dict:  # fmt: skip
+    models = Models(models_dir)
+    farms = [Farm.open(d) for d in data]
+    rows, cols = farms[0].rows, farms[0].cols
+    conf = align.AlignConf(box_scale=int(models.conf("box")["box_scale"]))
+    t0 = time.time()
+    res: dict = {"data": [str(d) for d in data], "models": str(models_dir),
+                 "model_version": models.manifest.get("model_version"), "passes": PASSES}  # fmt: skip
+    heads = {f"P{models.patches}_F{d}": (models.patches, d, models.embedder("S", d), models.embedder("G", d))
+             for d in (16, 128)}  # fmt: skip
+    if ablation:
+        heads.update(_ablation_embedders(ablation))
+    alphas = [a * ALPHA_SCALE if np.isfinite(a) else a for a in PAPER_ALPHAS]
+    sweep = [float("-inf"), 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, float("inf")]
+    for mode in modes:
+        aligned = [align_farm(f, models, conf, border, progress) for f in farms] if mode == "nn" else None
+        if aligned is not None:
+            res["alignment"] = alignment_summary(aligned)
+            res["alignment"]["seconds"] = round(sum(a.seconds for a in aligned), 1)
+        feats = [features_for(models, problem_from(f, a), rows, cols)
+                 for f, a in zip(farms, aligned or [None] * len(farms), strict=True)]  # fmt: skip
+        table = {}
+        for key, (P, _dim, es, eg) in heads.items():
+            table[key] = pool([retrieval(f, es, eg, P) for f in feats])
+        res[f"table2_{mode}"] = table
+        parts = [policy(f, models, alphas + sweep) for f in feats]
+        rows_ = pool_policy(parts, alphas + sweep)
+        res[f"table4_{mode}"] = rows_[: len(alphas)]
+        res[f"policy_sweep_{mode}"] = rows_[len(alphas) :]
+    if "seeds.onnx" in models.entries:
+        res["seeds"] = seed_metrics(farms[0], models)
+    res["seconds"] = round(time.time() - t0, 1)
+    res["alpha_scale"] = ALPHA_SCALE
+    return res
+
+
+def _fmt_alpha(a: float) -> str:
+    return "∞" if a == float("inf") else ("−∞" if a == float("-inf") else f"{a / ALPHA_SCALE:g} ({a:.3f})")
+
+
+def markdown(res: dict) -> str:
+    lines = [f"Farms: {', '.join(res['data'])}; models: {res['models']} ({res['model_version']})", ""]
+    if "alignment" in res:
+        a = res["alignment"]
+        lines += [
+            "| alignment | rafts | accuracy % | error |",
+            "|---|---|---|---|",
+            f"| BBox NN (corners within {a['box']['tolerance_cells']} cell) | {a['box']['rafts']} | "
+            f"{a['box']['detection_accuracy']} | RMSE {a['box']['corner_rmse_px']} px |",
+        ]
+        for k, name in (("seeding_vertices", "Seeding Vertex NN"), ("growing_vertices", "Growing Vertex NN")):
+            v = a[k]
+            lines.append(
+                f"| {name} (within {v['tolerance_cells']} cell): raw peaks / fitted grid | {v['rafts']} | "
+                f"{v['raw_accuracy']} / {v['fitted_accuracy']} | mean {v['fitted_mean_error_px']} px |"
+            )
+        lines += [
+            "",
+            f"False-positive rafts: {a['false_positive_rafts']}; rejected fits: {a['rejected'] or 'none'}",
+            "",
+        ]
+    for mode in ("nn", "gt"):
+        if f"table2_{mode}" not in res:
+            continue
+        t = res[f"table2_{mode}"]
+        first = next(iter(t.values()))
+        lines += [
+            f"Table II, {'network' if mode == 'nn' else 'ground-truth'} alignment "
+            f"({first['queries']} queries, {'/'.join(map(str, sorted(set(first['candidates']))))} candidates):",
+            "",
+            "| P | F | 1-vs-1 | single top1 | top3 | top5 | multi top1 | top3 | top5 | mean percentile |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for key, r in t.items():
+            p, f = key[1:].split("_F")
+            s, m = r["single"], r["multi"]
+            lines.append(
+                f"| {p} | {f} | {r['one_vs_one']} | {s['top1']} | {s['top3']} | {s['top5']} | "
+                f"{m['top1']} | {m['top3']} | {m['top5']} | {r['mean_percentile']} |"
+            )
+        lines += ["", "Table IV (alpha: paper units (ours)):", ""]
+        lines += [
+            "| alpha | total packet dim | mean packets | bytes (f32) | top1 | top3 |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in res[f"table4_{mode}"]:
+            lines.append(
+                f"| {_fmt_alpha(r['alpha'])} | {r['mean_dims']} | {r['mean_packets']} | {r['bytes_float32']} | "
+                f"{r['top1']} | {r['top3']} |"
+            )
+        lines.append("")
+    if "seeds" in res:
+        s = res["seeds"]
+        lines += [
+            f"Seed detector: precision {s['precision']}%, recall {s['recall']}% within {s['tolerance_px']} px "
+            f"({s['seeds']} seeds, {s['rafts']} rafts, ground-truth normalized at 64 px per cell)",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def plot(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for mode, style in (("nn", "o-"), ("gt", "s--")):
+        rows = res.get(f"policy_sweep_{mode}")
+        if rows:
+            ax.plot([r["bytes_float32"] for r in rows], [r["top1"] for r in rows], style,
+                    label=f"top-1, {'network' if mode == 'nn' else 'ground-truth'} alignment")  # fmt: skip
+    ax.set_xscale("log")
+    ax.set_xlabel("bytes per candidate raft (float32 codes)")
+    ax.set_ylabel("top-1 %")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def _jsonable(x):
+    if isinstance(x, float) and not np.isfinite(x):
+        return "inf" if x > 0 else "-inf"
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def main(data: list[Path], models_dir: Path, json_out: Path | None, md_out: Path | None, plot_out: Path | None,
+         modes: tuple[str, ...], ablation: Path | None, progress: bool = True) -> dict:  # fmt: skip
+    res = evaluate(data, models_dir, modes, ablation, progress=progress)
+    text = markdown(res)
+    print(text)
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(_jsonable(res), indent=2) + "\n")
+    if md_out:
+        md_out.write_text(text + "\n")
+    if plot_out:
+        plot(res, plot_out)
+    return res

@@ -1,0 +1,63 @@
+"""Keypoint networks (paper §III-B): raft boxes, grid vertices and seeds as heatmaps.
+
+One small encoder-decoder serves all three (CenterNet-style heads): three stride-2
+stages down to 1/8, then two upsampling steps with skip connections back to 1/2 of
+the input, where the heads sit. Output channels: `heatmaps` logits (a sigmoid
+gives the score), then 2 sub-pixel offsets of the keypoint from the pixel centre
+(x, y), read at a heatmap's peak. The input is standardized per image and channel inside the network,
+like the matching networks, so exposure and white balance drift do not matter.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as nnf
+
+from .matching import Block
+
+STRIDE = 2  # output pixel = STRIDE input pixels
+
+
+def conv_bn(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU())
+
+
+class KeypointNet(nn.Module):
+    """image [B x H x W x 3] float BGR 0..255 (H, W multiples of 8) -> [B x heatmaps+2 x H/2 x W/2]."""
+
+    def __init__(self, widths: tuple[int, int, int], heatmaps: int):
+        super().__init__()
+        a, b, c = widths
+        self.heatmaps = heatmaps
+        self.stem = conv_bn(3, a, 2)  # 1/2
+        self.down1 = Block(a, b, 2)  # 1/4
+        self.down2 = Block(b, c, 2)  # 1/8: context of a few cells
+        self.lat1 = nn.Conv2d(c, b, 1)
+        self.up1 = conv_bn(b, b)
+        self.lat0 = nn.Conv2d(b, a, 1)
+        self.up0 = conv_bn(a, a)
+        self.head = nn.Conv2d(a, heatmaps + 2, 1)
+        with torch.no_grad():  # start heatmaps near the background prior (focal-loss practice)
+            self.head.bias[:heatmaps] = -4.0
+
+    def forward(self, x):
+        x = x.permute(0, 3, 1, 2)
+        mean = x.mean((2, 3), keepdim=True)
+        std = x.std((2, 3), keepdim=True) + 1.0
+        x = ((x - mean) / std).contiguous()  # NCHW: oneDNN's channels-last path crashed on these widths
+        s2 = self.stem(x)
+        s4 = self.down1(s2)
+        s8 = self.down2(s4)
+        u4 = self.up1(s4 + nnf.interpolate(self.lat1(s8), scale_factor=2.0, mode="nearest"))
+        u2 = self.up0(s2 + nnf.interpolate(self.lat0(u4), scale_factor=2.0, mode="nearest"))
+        return self.head(u2)
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
+    """CenterNet's penalty-reduced focal loss; target is a Gaussian heatmap with 1 at each keypoint."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    pos = target >= 0.99
+    pos_loss = -((1 - p) ** alpha) * torch.log(p) * pos
+    neg_loss = -((1 - target) ** beta) * (p**alpha) * torch.log(1 - p) * ~pos
+    return (pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp(min=1)

@@ -1,0 +1,111 @@
+"""Alignment geometry: heatmap targets decode back, corners group into rafts, and with
+perfect networks the pipeline recovers the labelled grid exactly."""
+
+import numpy as np
+import pytest
+
+from nqr_train import align
+from nqr_train.dataset import Farm, normalize_raft
+
+
+def _logit(p):
+    p = np.clip(p, 1e-6, 1 - 1e-6)
+    return np.log(p / (1 - p))
+
+
+def _oracle_output(shape, channels, sigma=1.0):
+    """What a perfect keypoint net outputs for keypoints given in output pixels."""
+    heat, off, _ = align.render_targets(shape, channels, sigma)
+    return np.concatenate([_logit(heat), off])[None]
+
+
+def test_targets_decode_to_the_same_points():
+    pts = np.array([[10.3, 7.8], [30.0, 20.45], [3.6, 28.1]])
+    out = _oracle_output((32, 40), [align.to_output(pts)])[0]
+    got, _ = align.decode(out, 0, 1, 0.5)
+    order = np.argsort(got[:, 0])
+    np.testing.assert_allclose(got[order, :2], pts[np.argsort(pts[:, 0])], atol=1e-5)
+
+
+def test_corners_group_into_rafts_despite_a_missing_corner_and_noise():
+    rng = np.random.default_rng(0)
+    rafts = []
+    for row in range(2):
+        for col in range(5):
+            x0, y0 = 20 + 60 * col + rng.normal(0, 2), 10 + 80 * row + rng.normal(0, 2)
+            rafts.append(np.array([[x0, y0], [x0 + 42, y0 + 1], [x0 + 43, y0 + 61], [x0 + 1, y0 + 60]]))
+    by_type = [np.array([[*r[k], 0.9] for r in rafts]) for k in range(4)]
+    by_type[2] = by_type[2][1:]  # raft 0 lost its bottom-right corner
+    by_type[0] = np.concatenate([by_type[0], [[200.0, 150.0, 0.5]]])  # a spurious top-left
+    groups = align.group_corners(by_type, aspect=12.75 / 8.75)
+    assert len(groups) == 10
+    for r in rafts:
+        best = min(np.abs(g - r).max() for g, _ in groups)
+        assert best < 4.0  # the completed corner is a parallelogram guess; the others exact
+
+
+def test_raft_order_keeps_handedness():
+    landscape = np.array([[0, 0], [120, 0], [120, 80], [0, 80]], float)
+    portrait = np.array([[0, 0], [80, 0], [80, 120], [0, 120]], float)
+    np.testing.assert_array_equal(align.raft_order(landscape)[0], [0, 0])
+    # Portrait: the raft's u axis runs down the image from the top-right corner.
+    np.testing.assert_array_equal(align.raft_order(portrait)[:2], [[80, 0], [80, 120]])
+
+
+@pytest.fixture(scope="module")
+def farm(small_farm):
+    return Farm.open(small_farm)
+
+
+def test_lens_round_trip(farm):
+    lab = farm.growing_labels()[0]
+    lens = align.Lens.from_calibration(farm.camera(lab["robot"]))
+    raw = np.array(lab["rafts"][0]["vertices"], float)
+    np.testing.assert_allclose(lens.distort_points(lens.undistort_points(raw)), raw, atol=1e-3)
+
+
+def test_ground_truth_normalization_agrees_with_per_cell_warping(farm):
+    lab = farm.growing_labels()[0]
+    lens = align.Lens.from_calibration(farm.camera(lab["robot"]))
+    img = farm.image(lab["image"])
+    v = np.array(lab["rafts"][0]["vertices"])
+    H = align.raft_from_label_vertices(lens, v, farm.rows, farm.cols)
+    one = align.normalize(img, lens, H, farm.rows, farm.cols, 32).astype(float)
+    cells = normalize_raft(img, v, farm.rows, farm.cols, 32).astype(float)
+    # Same content; the per-cell version follows the lens only piecewise.
+    assert np.abs(one - cells).mean() < 6.0
+
+
+def test_perfect_networks_recover_the_labelled_grid(farm):
+    rows, cols, border = farm.rows, farm.cols, 0.375
+    lab = next(g for g in farm.growing_labels() if len(g["rafts"]) >= 2)
+    lens = align.Lens.from_calibration(farm.camera(lab["robot"]))
+    img = farm.image(lab["image"])
+    conf = align.AlignConf()
+    geo = align.CropGeometry(rows, cols, 12)
+
+    def box_net(x):
+        _, A = align.box_input(img, conf.box_scale)
+        pts = [align.image_order(lens.undistort_points(r["corners"])) for r in lab["rafts"]]
+        chans = [align.to_output(align.apply_h(np.linalg.inv(A), np.array([p[k] for p in pts]))) for k in range(4)]
+        return _oracle_output((x.shape[1] // 2, x.shape[2] // 2), chans)
+
+    found = align.detect_rafts(img, lens, box_net, conf, (cols + 2 * border) / (rows + 2 * border))
+    assert len(found) == len(lab["rafts"])
+    for r in lab["rafts"]:
+        corners = align.image_order(lens.undistort_points(r["corners"]))
+        c = min(found, key=lambda f: np.abs(f[0] - corners).max())[0]
+        H_true = align.raft_from_label_vertices(lens, np.array(r["vertices"]), rows, cols)
+
+        def vertex_net(x, c=c, H_true=H_true):
+            _, H_box = align.crop_for(img, lens, align.raft_order(c), geo, border)
+            pts = align.apply_h(
+                np.linalg.inv(H_box @ geo.crop_to_raft()), align.apply_h(H_true, align.grid_points(rows, cols))
+            )
+            return _oracle_output((x.shape[1] // 2, x.shape[2] // 2), [align.to_output(pts)])
+
+        fit = align.fit_raft(img, lens, c, vertex_net, geo, border, conf)
+        assert fit.ok, fit.reason
+        lv = np.array(r["vertices"])
+        err = min(np.abs(fit.vertices - lv).max(), np.abs(fit.vertices[::-1] - lv).max())
+        assert err < 0.05

@@ -1,0 +1,48 @@
+"""The whole training path at smoke scale: YAML config -> train -> export (with parity) -> eval."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from nqr_train.cli import main
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_smoke_config_trains_exports_and_evaluates(tmp_path, capsys):
+    farms, out, models = tmp_path / "farms", tmp_path / "run", tmp_path / "models"
+    assert (
+        main(["train", "--config", str(CONFIGS / "smoke.yaml"), "--out", str(out), "--farms", str(farms), "--quiet"])
+        == 0
+    )
+    rep = json.loads((out / "train.json").read_text())
+    assert set(rep["models"]) == {"box", "vertex_S", "vertex_G", "seeds", "matching", "ablation"}
+    assert main(["export", "--checkpoints", str(out), "--out", str(models)]) == 0
+    manifest = json.loads((models / "manifest.json").read_text())
+    assert len(manifest["models"]) == 10 and manifest["grower_flops_per_bench"] > 0
+    assert manifest["training"]["data_specs"][0]["seed"] == 7  # provenance travels with the models
+    farm = next(farms.iterdir())
+    res_path = tmp_path / "eval.json"
+    assert main(["eval", "--data", str(farm), "--models", str(models), "--json", str(res_path),
+                 "--ablation", str(out / "ablation.pt"), "--quiet"]) == 0  # fmt: skip
+    res = json.loads(res_path.read_text())
+    for key in ("alignment", "table2_nn", "table2_gt", "table4_nn", "table4_gt", "seeds"):
+        assert key in res
+    assert res["table4_gt"][0]["mean_packets"] == 20.0  # alpha = inf sends every pass
+    assert res["table4_gt"][-1]["mean_packets"] == 1.0  # alpha = -inf stops after the first
+
+
+def test_train_refuses_a_bad_config(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("data: {train: []}\nmodels: {boxx: {}}\n")
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "o")]) == 1
+    assert "unknown model(s) ['boxx']" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text", ["models: [", "- 1\n- 2\n"])
+def test_train_names_the_file_of_unreadable_yaml(tmp_path, capsys, text):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text)
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "o")]) == 1
+    assert str(bad) in capsys.readouterr().err
