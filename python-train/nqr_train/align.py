@@ -279,10 +279,11 @@ def group_corners(corners: list[np.ndarray], aspect: float, aspect_tol: float = 
     A raft's corners are of four different types, so grouping is geometric: from a
     top-left corner, its top-right is the nearest one to the right on about the same
     row, its bottom-left the nearest one below, its bottom-right the one nearest to
-    the parallelogram's fourth corner. The same is done from bottom-right corners
-    whose top-left was missed. A group must have the raft's aspect ratio (either way
-    round) within `aspect_tol`; a missing fourth corner is completed as a
-    parallelogram.
+    the parallelogram's fourth corner. Rafts may touch on a bench, and then two
+    corners share a spot and one is often missed, so every corner type takes a turn
+    as the start (with its two neighbours along the sides), and a missing fourth
+    corner is completed as a parallelogram. A group must have the raft's aspect
+    ratio (either way round) within `aspect_tol`.
     """
     used = [np.zeros(len(c), bool) for c in corners]
 
@@ -300,8 +301,13 @@ def group_corners(corners: list[np.ndarray], aspect: float, aspect_tol: float = 
         return int(np.flatnonzero(ok)[np.argmin(t[ok])])
 
     rafts = []
-    for start, (a, b, c_, sa, sb) in ((0, (1, 3, 2, (1, 0), (0, 1))), (2, (3, 1, 0, (-1, 0), (0, -1)))):
-        # From TL: TR to the right, BL below, BR opposite. From BR: BL to the left, TR above, TL opposite.
+    starts = (  # start type, its neighbour along the row and its direction, along the column, the opposite
+        (0, 1, (1, 0), 3, (0, 1), 2),  # TL: TR to the right, BL below, BR opposite
+        (1, 0, (-1, 0), 2, (0, 1), 3),  # TR: TL to the left, BR below
+        (2, 3, (-1, 0), 1, (0, -1), 0),  # BR: BL to the left, TR above
+        (3, 2, (1, 0), 0, (0, -1), 1),  # BL: BR to the right, TL above
+    )
+    for start, a, sa, b, sb, c_ in starts:
         for n in np.argsort(-corners[start][:, 2]) if len(corners[start]) else []:
             if used[start][n]:
                 continue

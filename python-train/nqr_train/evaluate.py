@@ -367,7 +367,7 @@ def pool_policy(parts: list[list[dict]], alphas: list[float]) -> list[dict]:
 # ---- seeds ----------------------------------------------------------------------------------------------
 
 
-def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float = 0.3) -> dict:
+def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float = 0.5) -> dict:
     """Seed detector precision / recall on ground-truth normalized seeding rafts (one-to-one matching)."""
     net = models.keypoint("seeds")
     px = int(models.conf("seeds").get("cell_px", 64))
@@ -384,7 +384,7 @@ def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float =
         true = np.array([s[2:] for s in lab["seeds"]], np.float64).reshape(-1, 2) * px - 0.5
         if len(det) and len(true):
             d = np.linalg.norm(det[:, None] - true[None], axis=2)
-            i, j = linear_sum_assignment(d)
+            i, j = linear_sum_assignment(np.where(d <= tol, d, 1e6))  # most pairs within tol, then closest
             hit = d[i, j] <= tol
             tp += int(hit.sum())
             errs += d[i, j][hit].tolist()

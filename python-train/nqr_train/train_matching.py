@@ -10,6 +10,7 @@ and the same cell of other rafts.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from dataclasses import dataclass
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pytorch_metric_learning import distances, losses, reducers
 from torch.nn import functional as nnf
 from tqdm import tqdm
 
@@ -46,15 +48,34 @@ def one_cycle(opt: torch.optim.Optimizer, lr: float, steps: int):
     return torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps, pct_start=0.1)
 
 
-def _batch_all_triplet(d: torch.Tensor, margin: float) -> torch.Tensor:
-    """d [... x K x K] anchor-to-candidate distances, positives on the (last two dims') diagonal.
+@functools.lru_cache(maxsize=4)
+def _triplet(margin: float) -> losses.TripletMarginLoss:
+    return losses.TripletMarginLoss(
+        margin=margin,
+        distance=distances.LpDistance(normalize_embeddings=False),  # heads normalize themselves (F >= 4)
+        reducer=reducers.AvgNonZeroReducer(),  # batch-all: mean over the triplets still violating the margin
+    )
 
-    Mean of the active (non-zero) triplet terms over every anchor set in the batch.
+
+@functools.lru_cache(maxsize=16)
+def _anchor_set_triplets(n: int, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every (anchor, positive, negative) within each of n anchor sets of k: (s, i) ~ (s, i), against (s, j != i)."""
+    s = torch.arange(n).repeat_interleave(k * (k - 1))
+    i = torch.arange(k).repeat_interleave(k - 1).repeat(n)
+    j = torch.tensor([b for a in range(k) for b in range(k) if b != a], dtype=torch.long).repeat(n)
+    return s * k + i, s * k + i, s * k + j
+
+
+def triplet_loss(anchors: torch.Tensor, refs: torch.Tensor, margin: float) -> torch.Tensor:
+    """Batch-all triplet loss over anchor sets [n x k x D] (pytorch-metric-learning).
+
+    Anchor i of a set is positive to ref i of the same set and negative to the
+    set's other refs: for the raft level one set (the batch); for the patch level
+    one set per raft (its other cells) and one per cell (the other rafts' same cell).
     """
-    pos = d.diagonal(dim1=-2, dim2=-1)[..., None]
-    off = ~torch.eye(d.shape[-1], dtype=torch.bool, device=d.device)
-    loss = nnf.relu(pos - d + margin)[..., off]
-    return loss.sum() / (loss > 0).float().sum().clamp(min=1)
+    n, k, d = anchors.shape
+    labels = torch.arange(n * k)
+    return _triplet(margin)(anchors.reshape(-1, d), labels, _anchor_set_triplets(n, k), refs.reshape(-1, d), labels)
 
 
 def _grower_groups(rs: RaftSet) -> list[list[int]]:
@@ -114,11 +135,11 @@ def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Pat
         loss_e = 0.0
         for f in dims:
             es, eg = seed_side.embed(fs, f), grow_side.embed(fg, f)
-            loss_e = loss_e + _batch_all_triplet(torch.cdist(es, eg), conf.margin_raft)
+            loss_e = loss_e + triplet_loss(es[None], eg[None], conf.margin_raft)
         ps, pg = nnf.normalize(fs, dim=2), nnf.normalize(fg, dim=2)
-        # Same raft, other cells: [B x P x P]; same cell, other rafts: [P x B x B].
-        loss_p = _batch_all_triplet(torch.cdist(ps, pg), conf.margin_patch)
-        loss_p = loss_p + _batch_all_triplet(torch.cdist(ps.transpose(0, 1), pg.transpose(0, 1)), conf.margin_patch)
+        # Same raft, other cells: B sets of P; same cell, other rafts: P sets of B.
+        loss_p = triplet_loss(ps, pg, conf.margin_patch)
+        loss_p = loss_p + triplet_loss(ps.transpose(0, 1), pg.transpose(0, 1), conf.margin_patch)
         loss = loss_e + conf.patch_weight * loss_p
         opt.zero_grad()
         loss.backward()
@@ -152,7 +173,7 @@ def train_heads(
         loc = torch.from_numpy(np.sort(rng.choice(n_cells, patches, replace=False)))
         es = hs(fs[idx][:, loc])
         eg = hg(fg[torch.from_numpy(rs.match[idx]), t][:, loc])
-        loss = _batch_all_triplet(torch.cdist(es, eg), margin)
+        loss = triplet_loss(es[None], eg[None], margin)
         opt.zero_grad()
         loss.backward()
         opt.step()

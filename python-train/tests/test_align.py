@@ -44,6 +44,19 @@ def test_corners_group_into_rafts_despite_a_missing_corner_and_noise():
         assert best < 4.0  # the completed corner is a parallelogram guess; the others exact
 
 
+def test_touching_rafts_group_when_each_lost_a_shared_corner():
+    # Two rafts side by side: the left one's top-right and the right one's top-left share a spot,
+    # and the network found only one of them there (the left raft's TR).
+    left = np.array([[0, 0], [42, 0], [42, 61], [0, 61]], float)
+    right = left + [42.5, 0]
+    by_type = [np.array([[*r[k], 0.9] for r in (left, right)]) for k in range(4)]
+    by_type[0] = by_type[0][:1]  # the right raft lost its top-left corner
+    groups = align.group_corners(by_type, aspect=12.75 / 8.75)
+    assert len(groups) == 2
+    for r in (left, right):
+        assert min(np.abs(g - r).max() for g, _ in groups) < 1.0
+
+
 def test_raft_order_keeps_handedness():
     landscape = np.array([[0, 0], [120, 0], [120, 80], [0, 80]], float)
     portrait = np.array([[0, 0], [80, 0], [80, 120], [0, 120]], float)

@@ -44,3 +44,19 @@ def test_training_runs_and_evaluation_reports_every_table(small_farm):
     for f in ("F16", "F128"):
         assert set(res[f]["multi"]) == {"top1", "top3", "top5"}
         assert 0 <= res[f]["one_vs_one"] <= 100
+
+
+def test_triplet_loss_is_batch_all_over_each_anchor_set():
+    from nqr_train.train_matching import triplet_loss
+
+    torch.manual_seed(0)
+    a, r = torch.randn(3, 4, 8), torch.randn(3, 4, 8)
+    terms = []
+    for s in range(3):
+        for i in range(4):
+            for j in range(4):
+                if i != j:
+                    t = (a[s, i] - r[s, i]).norm() - (a[s, i] - r[s, j]).norm() + 0.3
+                    terms.append(max(float(t), 0.0))
+    active = [t for t in terms if t > 0]
+    assert abs(triplet_loss(a, r, 0.3).item() - sum(active) / len(active)) < 1e-5
