@@ -342,7 +342,8 @@ def policy(f: Features, models: Models, alphas: list[float]) -> list[dict]:
             dims[live] += dim
             final[live] = avg[live]
             srt = np.sort(avg, axis=1)
-            delta = srt[:, 1] - srt[:, 0] if avg.shape[1] > 1 else np.full(S, np.inf)
+            with np.errstate(invalid="ignore"):  # inf - inf: a query with no aligned candidate
+                delta = srt[:, 1] - srt[:, 0] if avg.shape[1] > 1 else np.full(S, np.inf)
             delta = np.where(np.isnan(delta), 0.0, delta)
             done |= live & (delta >= a)
         r = ranks(final, f.match)
@@ -426,7 +427,7 @@ def evaluate(
     models = Models(models_dir)
     farms = [Farm.open(d) for d in data]
     rows, cols = farms[0].rows, farms[0].cols
-    conf = align.AlignConf(box_scale=int(models.conf("box")["box_scale"]))
+    conf = align.AlignConf(box_scale=int(models.conf("box")["box_scale"])) if "nn" in modes else None
     t0 = time.time()
     res: dict = {"data": [str(d) for d in data], "models": str(models_dir),
                  "model_version": models.manifest.get("model_version"), "passes": PASSES}  # fmt: skip

@@ -2,14 +2,16 @@
 //!
 //! Modules follow the data: the raft grid's geometry, the farm dataset format the
 //! simulator (and a real farm's export) writes, configuration loading, and the ONNX
-//! Runtime set-up. The alignment, embedding, ensembling, policy and growth stages
-//! build on these.
+//! Runtime set-up, multi-pass distance ensembling and the transmission policy.
+//! The alignment, embedding and growth stages build on these.
 
 pub mod config;
 pub mod dataset;
+pub mod ensemble;
 pub mod error;
 pub mod grid;
 pub mod locations;
+pub mod policy;
 pub mod runtime;
 
 pub use error::{Error, Result};

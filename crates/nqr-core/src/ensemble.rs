@@ -1,0 +1,111 @@
+//! Multi-pass distance ensembling (paper §III-D): the running average, per candidate,
+//! of the distances between a query's and the candidate's codes over the passes
+//! received so far, in both orientations of the grow raft.
+//!
+//! Codes of every pass are unit vectors, so 16-d and 128-d passes average together.
+
+/// L2 distance between two codes of the same length.
+pub fn l2(a: &[f32], b: &[f32]) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f32>()
+        .sqrt()
+}
+
+/// Running distances of one query (a seeding raft) to each of its candidates.
+#[derive(Debug, Clone)]
+pub struct RunningDistances {
+    // Per candidate: summed distance as aligned and turned 180°, and passes summed.
+    sums: Vec<[f64; 2]>,
+    passes: Vec<u32>,
+}
+
+impl RunningDistances {
+    pub fn new(candidates: usize) -> Self {
+        Self {
+            sums: vec![[0.0; 2]; candidates],
+            passes: vec![0; candidates],
+        }
+    }
+
+    pub fn candidates(&self) -> usize {
+        self.sums.len()
+    }
+
+    /// One pass's distances to `candidate`: [as aligned, turned 180°].
+    pub fn add(&mut self, candidate: usize, d: [f32; 2]) {
+        let s = &mut self.sums[candidate];
+        s[0] += f64::from(d[0]);
+        s[1] += f64::from(d[1]);
+        self.passes[candidate] += 1;
+    }
+
+    pub fn passes(&self, candidate: usize) -> u32 {
+        self.passes[candidate]
+    }
+
+    /// Mean distance over the passes received, in the better orientation; None before any.
+    /// Also which orientation (false: as aligned, true: turned 180°).
+    pub fn mean(&self, candidate: usize) -> Option<(f32, bool)> {
+        let n = self.passes[candidate];
+        if n == 0 {
+            return None;
+        }
+        let [a, t] = self.sums[candidate].map(|s| (s / f64::from(n)) as f32);
+        Some(if t < a { (t, true) } else { (a, false) })
+    }
+
+    /// Candidates with at least one pass, nearest first (ties by index, so the order is stable).
+    pub fn ranking(&self) -> Vec<(usize, f32)> {
+        let mut r: Vec<(usize, f32)> = (0..self.candidates())
+            .filter_map(|c| self.mean(c).map(|(d, _)| (c, d)))
+            .collect();
+        r.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        r
+    }
+
+    /// The margin δ = d1 − d0 between the second-best and the best candidate; infinite
+    /// with a single candidate, None with none.
+    pub fn margin(&self) -> Option<f32> {
+        let r = self.ranking();
+        match r.as_slice() {
+            [] => None,
+            [_] => Some(f32::INFINITY),
+            [a, b, ..] => Some(b.1 - a.1),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn averages_over_passes_in_the_better_orientation() {
+        let mut r = RunningDistances::new(3);
+        r.add(0, [0.4, 1.0]);
+        r.add(0, [0.6, 1.2]);
+        r.add(1, [1.5, 0.3]);
+        assert_eq!(r.mean(0), Some((0.5, false)));
+        assert_eq!(r.mean(1), Some((0.3, true)));
+        assert_eq!(r.mean(2), None);
+        assert_eq!(r.ranking(), vec![(1, 0.3), (0, 0.5)]);
+        assert!((r.margin().unwrap() - 0.2).abs() < 1e-6);
+    }
+
+    #[test]
+    fn margin_of_one_candidate_is_infinite_and_of_none_absent() {
+        let mut r = RunningDistances::new(2);
+        assert_eq!(r.margin(), None);
+        r.add(1, [0.2, 0.2]);
+        assert_eq!(r.margin(), Some(f32::INFINITY));
+    }
+
+    #[test]
+    fn l2_of_unit_vectors() {
+        assert!((l2(&[1.0, 0.0], &[0.0, 1.0]) - 2f32.sqrt()).abs() < 1e-6);
+        assert_eq!(l2(&[0.3, 0.4], &[0.3, 0.4]), 0.0);
+    }
+}
