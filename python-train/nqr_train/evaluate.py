@@ -48,6 +48,7 @@ POLICY_DIMS = [16] * 10 + [128] * 10
 # ALPHA_SCALE maps the paper's alpha = 2 to our triplet margin (0.3).
 ALPHA_SCALE = 0.15
 PAPER_ALPHAS = [float("inf"), 2.0, 1.0, 0.5, float("-inf")]
+CONTENTION = [0.3, 0.15]  # Table IV's extra rows: paper alpha = 2, passes asked only of candidates this close
 
 
 class Models:
@@ -321,45 +322,58 @@ def pool(parts: list[dict]) -> dict:
     return out
 
 
-def policy(f: Features, models: Models, alphas: list[float]) -> list[dict]:
-    """Per query and alpha: passes used, total code dimension, decision correct (top-1 / top-3)."""
+def policy(f: Features, models: Models, settings: list[tuple[float, float | None]]) -> list[dict]:
+    """Simulate the transmission policy per query for each (alpha, contention) setting.
+
+    Mirrors `nqr_core::policy`: a pass is asked of every candidate (contention None,
+    the paper) or only of those whose running distance is within `contention` of the
+    best; a candidate's running distance is the mean over the passes it answered.
+    """
     P = models.patches
     embeds = {d: (models.embedder("S", d), models.embedder("G", d)) for d in set(POLICY_DIMS)}
     per_pass = [pass_distances(f, *embeds[dim], P, c) for c, dim in enumerate(POLICY_DIMS)]
-    S = len(f.match)
+    S, G = per_pass[0].shape[1:]
     out = []
-    for a in alphas:
+    for alpha, contention in settings:
         acc = np.zeros_like(per_pass[0])
+        count = np.zeros((S, G))
+        asked = np.ones((S, G), bool)
         done = np.zeros(S, bool)
         used = np.zeros(S, int)
-        dims = np.zeros(S, int)
-        final = np.zeros((S, per_pass[0].shape[2]))
+        floats = np.zeros(S)  # code floats sent per query, summed over its candidates
+        final = np.full((S, G), np.inf)
         for c, dim in enumerate(POLICY_DIMS):
-            acc += per_pass[c]
-            avg = (acc / (c + 1)).min(0)
             live = ~done
+            ask = asked & live[:, None]
+            acc += np.where(ask[None], per_pass[c], 0.0)
+            count += ask
+            with np.errstate(invalid="ignore", divide="ignore"):
+                avg = np.where(count > 0, (acc / np.maximum(count, 1)).min(0), np.inf)
             used[live] += 1
-            dims[live] += dim
+            floats[live] += dim * ask[live].sum(1)
             final[live] = avg[live]
             srt = np.sort(avg, axis=1)
             with np.errstate(invalid="ignore"):  # inf - inf: a query with no aligned candidate
-                delta = srt[:, 1] - srt[:, 0] if avg.shape[1] > 1 else np.full(S, np.inf)
+                delta = srt[:, 1] - srt[:, 0] if G > 1 else np.full(S, np.inf)
             delta = np.where(np.isnan(delta), 0.0, delta)
-            done |= live & (delta >= a)
-        r = ranks(final, f.match)
-        out.append({"alpha": a, "passes": used, "dims": dims, "rank": r})
+            done |= live & (delta >= alpha)
+            if contention is not None:
+                asked = avg <= srt[:, :1] + contention
+        out.append({"alpha": alpha, "contention": contention, "passes": used, "floats": floats / max(G, 1),
+                    "rank": ranks(final, f.match)})  # fmt: skip
     return out
 
 
-def pool_policy(parts: list[list[dict]], alphas: list[float]) -> list[dict]:
+def pool_policy(parts: list[list[dict]]) -> list[dict]:
     rows = []
-    for i, a in enumerate(alphas):
+    for i, first in enumerate(parts[0]):
         ps = np.concatenate([p[i]["passes"] for p in parts])
-        ds = np.concatenate([p[i]["dims"] for p in parts])
+        fl = np.concatenate([p[i]["floats"] for p in parts])
         rk = np.concatenate([p[i]["rank"] for p in parts])
         rows.append({
-            "alpha": a, "mean_packets": round(float(ps.mean()), 2), "mean_dims": round(float(ds.mean()), 1),
-            "bytes_float32": round(float(ds.mean() * 4), 1),
+            "alpha": first["alpha"], "contention": first["contention"],
+            "mean_packets": round(float(ps.mean()), 2), "mean_dims": round(float(fl.mean()), 1),
+            "bytes_float32": round(float(fl.mean() * 4), 1),
             "top1": round(100 * float(np.mean(rk < 1)), 1), "top3": round(100 * float(np.mean(rk < 3)), 1),
         })  # fmt: skip
     return rows
@@ -435,8 +449,9 @@ def evaluate(
              for d in (16, 128)}  # fmt: skip
     if ablation:
         heads.update(_ablation_embedders(ablation))
-    alphas = [a * ALPHA_SCALE if np.isfinite(a) else a for a in PAPER_ALPHAS]
-    sweep = [float("-inf"), 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, float("inf")]
+    table4 = [(a * ALPHA_SCALE if np.isfinite(a) else a, None) for a in PAPER_ALPHAS]
+    table4 += [(2.0 * ALPHA_SCALE, c) for c in CONTENTION]  # past the paper: prune hopeless candidates
+    sweep = [(a, None) for a in (float("-inf"), 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, float("inf"))]
     for mode in modes:
         aligned = [align_farm(f, models, conf, border, progress) for f in farms] if mode == "nn" else None
         if aligned is not None:
@@ -448,10 +463,9 @@ def evaluate(
         for key, (P, _dim, es, eg) in heads.items():
             table[key] = pool([retrieval(f, es, eg, P) for f in feats])
         res[f"table2_{mode}"] = table
-        parts = [policy(f, models, alphas + sweep) for f in feats]
-        rows_ = pool_policy(parts, alphas + sweep)
-        res[f"table4_{mode}"] = rows_[: len(alphas)]
-        res[f"policy_sweep_{mode}"] = rows_[len(alphas) :]
+        rows_ = pool_policy([policy(f, models, table4 + sweep) for f in feats])
+        res[f"table4_{mode}"] = rows_[: len(table4)]
+        res[f"policy_sweep_{mode}"] = rows_[len(table4) :]
     if "seeds.onnx" in models.entries:
         res["seeds"] = seed_metrics(farms[0], models)
     res["seconds"] = round(time.time() - t0, 1)

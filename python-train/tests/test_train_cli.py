@@ -29,8 +29,12 @@ def test_smoke_config_trains_exports_and_evaluates(tmp_path, capsys):
     res = json.loads(res_path.read_text())
     for key in ("alignment", "table2_nn", "table2_gt", "table4_nn", "table4_gt", "seeds"):
         assert key in res
-    assert res["table4_gt"][0]["mean_packets"] == 20.0  # alpha = inf sends every pass
-    assert res["table4_gt"][-1]["mean_packets"] == 1.0  # alpha = -inf stops after the first
+    rows = {(r["alpha"], r["contention"]): r for r in res["table4_gt"]}
+    assert rows[("inf", None)]["mean_packets"] == 20.0  # alpha = inf sends every pass
+    assert rows[("inf", None)]["mean_dims"] == 10 * 16 + 10 * 128
+    assert rows[("-inf", None)]["mean_packets"] == 1.0  # alpha = -inf stops after the first
+    paper2 = rows[(0.3, None)]["mean_dims"]
+    assert all(r["mean_dims"] <= paper2 for (a, c), r in rows.items() if a == 0.3 and c is not None)
 
 
 def test_train_refuses_a_bad_config(tmp_path, capsys):
