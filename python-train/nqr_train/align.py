@@ -237,6 +237,7 @@ class AlignConf:
     vertex_assign: float = 0.35  # cells: a peak farther from every grid vertex is spurious
     ransac_px: float = 0.08  # cells (scaled by the raft's size in the image)
     min_inliers: float = 0.5  # share of grid vertices
+    fit_rounds: int = 3  # assign peaks, fit, reassign with the fit
     cell_px: int = 32
 
 
@@ -273,32 +274,51 @@ def box_input(und: np.ndarray, scale: int) -> tuple[np.ndarray, np.ndarray]:
     return cv2.resize(und, (iw, ih), interpolation=cv2.INTER_AREA), A
 
 
-def group_corners(corners: list[np.ndarray], aspect: float, aspect_tol: float = 1.35) -> list[tuple[np.ndarray, float]]:
+def group_corners(
+    corners: list[np.ndarray], aspect: float, aspect_tol: float = 1.35, max_side: float = np.inf,
+    size: tuple[float, float] | None = None,
+) -> list[tuple[np.ndarray, float]]:  # fmt: skip
     """Corner peaks by type (TL, TR, BR, BL; each [N x 3] x, y, score) -> rafts [(4 x 2 image-ordered, score)].
 
     A raft's corners are of four different types, so grouping is geometric: from a
     top-left corner, its top-right is the nearest one to the right on about the same
     row, its bottom-left the nearest one below, its bottom-right the one nearest to
-    the parallelogram's fourth corner. Rafts may touch on a bench, and then two
-    corners share a spot and one is often missed, so every corner type takes a turn
-    as the start (with its two neighbours along the sides), and a missing fourth
-    corner is completed as a parallelogram. A group must have the raft's aspect
-    ratio (either way round) within `aspect_tol`.
+    the parallelogram's fourth corner. A side must be clear: a corner inside it
+    belongs to a raft in between. Rafts may touch on a bench, and then two corners
+    share a spot and one is often missed, so every corner type takes a turn as the
+    start (with its two neighbours along the sides), groups with all four corners
+    seen claim their corners first, and then a missing fourth corner is completed
+    as a parallelogram. A group must have the raft's aspect ratio (either way
+    round) within `aspect_tol`, and no side longer than `max_side`. Given the typical
+    (long, short) side of the image's rafts, `size`, a raft of which only one side's
+    two corners were seen is completed with the other side's length.
     """
     used = [np.zeros(len(c), bool) for c in corners]
+    every = np.concatenate([c[:, :2] for c in corners if len(c)]) if any(len(c) for c in corners) else np.zeros((0, 2))
+
+    def clear(p: np.ndarray, q: np.ndarray) -> bool:
+        """No other corner lies inside the side p -> q (it would belong to a raft in between)."""
+        if not len(every):
+            return True
+        d = q - p
+        length = np.linalg.norm(d)
+        t = (every - p) @ d / length**2
+        off = np.abs((every - p) @ np.array([-d[1], d[0]])) / length
+        return not ((t > 0.15) & (t < 0.85) & (off < 0.15 * length)).any()
 
     def nearest(k: int, origin: np.ndarray, along: np.ndarray) -> int | None:
-        """Unused peak of type k in direction `along` from origin, within 20° of it, nearest first."""
+        """Unused peak of type k in direction `along` from origin (within 20°), nearest, on a clear side."""
         p = corners[k]
         if not len(p):
             return None
         d = p[:, :2] - origin
         t = d @ along
         off = np.abs(d @ np.array([-along[1], along[0]]))
-        ok = (~used[k]) & (t > 4) & (off < 0.36 * t)
+        ok = (~used[k]) & (t > 4) & (t <= max_side) & (off < 0.36 * t)
         if not ok.any():
             return None
-        return int(np.flatnonzero(ok)[np.argmin(t[ok])])
+        n = int(np.flatnonzero(ok)[np.argmin(t[ok])])
+        return n if clear(origin, p[n, :2]) else None
 
     rafts = []
     starts = (  # start type, its neighbour along the row and its direction, along the column, the opposite
@@ -307,39 +327,72 @@ def group_corners(corners: list[np.ndarray], aspect: float, aspect_tol: float = 
         (2, 3, (-1, 0), 1, (0, -1), 0),  # BR: BL to the left, TR above
         (3, 2, (1, 0), 0, (0, -1), 1),  # BL: BR to the right, TL above
     )
-    for start, a, sa, b, sb, c_ in starts:
-        for n in np.argsort(-corners[start][:, 2]) if len(corners[start]) else []:
-            if used[start][n]:
-                continue
-            o = corners[start][n, :2]
-            i, j = nearest(a, o, np.array(sa, float)), nearest(b, o, np.array(sb, float))
-            if i is None or j is None:
-                continue
-            pa, pb = corners[a][i, :2], corners[b][j, :2]
-            guess = pa + pb - o
-            quad = {start: o, a: pa, b: pb, c_: guess}
-            scores = [corners[start][n, 2], corners[a][i, 2], corners[b][j, 2]]
-            pc = corners[c_]
-            m = None
-            if len(pc):
-                dist = np.linalg.norm(pc[:, :2] - guess, axis=1)
-                dist[used[c_]] = np.inf
-                m = int(np.argmin(dist))
-                if dist[m] <= 0.25 * min(np.linalg.norm(pa - o), np.linalg.norm(pb - o)):
-                    quad[c_] = pc[m, :2]
-                    scores.append(pc[m, 2])
+    for need_fourth in (True, False):  # rafts with all four corners seen claim their corners first
+        for start, a, sa, b, sb, c_ in starts:
+            for n in np.argsort(-corners[start][:, 2]) if len(corners[start]) else []:
+                if used[start][n]:
+                    continue
+                o = corners[start][n, :2]
+                i, j = nearest(a, o, np.array(sa, float)), nearest(b, o, np.array(sb, float))
+                if i is None or j is None:
+                    continue
+                pa, pb = corners[a][i, :2], corners[b][j, :2]
+                guess = pa + pb - o
+                quad = {start: o, a: pa, b: pb, c_: guess}
+                scores = [corners[start][n, 2], corners[a][i, 2], corners[b][j, 2]]
+                pc = corners[c_]
+                m = None
+                if len(pc):
+                    dist = np.linalg.norm(pc[:, :2] - guess, axis=1)
+                    dist[used[c_]] = np.inf
+                    m = int(np.argmin(dist))
+                    if dist[m] <= 0.25 * min(np.linalg.norm(pa - o), np.linalg.norm(pb - o)):
+                        quad[c_] = pc[m, :2]
+                        scores.append(pc[m, 2])
+                    else:
+                        m = None
+                if need_fourth and m is None:
+                    continue
+                q = np.array([quad[0], quad[1], quad[2], quad[3]])
+                w = (np.linalg.norm(q[1] - q[0]) + np.linalg.norm(q[2] - q[3])) / 2
+                h = (np.linalg.norm(q[3] - q[0]) + np.linalg.norm(q[2] - q[1])) / 2
+                r = max(w, h) / max(min(w, h), 1e-6)
+                if not (aspect / aspect_tol <= r <= aspect * aspect_tol):
+                    continue
+                used[start][n], used[a][i], used[b][j] = True, True, True
+                if m is not None:
+                    used[c_][m] = True
+                rafts.append((q, float(np.mean(scores)) * len(scores) / 4))
+    if size is not None:
+        long, short = size
+        sides = (  # first corner, second, direction along the side, toward the raft, the other two (from 1st, 2nd)
+            (0, 1, (1, 0), (0, 1), 3, 2),  # top side: TL -> TR, raft below
+            (3, 2, (1, 0), (0, -1), 0, 1),  # bottom side: BL -> BR, raft above
+            (0, 3, (0, 1), (1, 0), 1, 2),  # left side: TL -> BL, raft to the right
+            (1, 2, (0, 1), (-1, 0), 0, 3),  # right side: TR -> BR, raft to the left
+        )
+        for a, b, along, inward, oa, ob in sides:
+            for n in np.argsort(-corners[a][:, 2]) if len(corners[a]) else []:
+                if used[a][n]:
+                    continue
+                o = corners[a][n, :2]
+                j = nearest(b, o, np.array(along, float))
+                if j is None:
+                    continue
+                d = corners[b][j, :2] - o
+                length = np.linalg.norm(d)
+                if abs(length / short - 1) <= 0.15:
+                    other = long
+                elif abs(length / long - 1) <= 0.15:
+                    other = short
                 else:
-                    m = None
-            q = np.array([quad[0], quad[1], quad[2], quad[3]])
-            w = (np.linalg.norm(q[1] - q[0]) + np.linalg.norm(q[2] - q[3])) / 2
-            h = (np.linalg.norm(q[3] - q[0]) + np.linalg.norm(q[2] - q[1])) / 2
-            r = max(w, h) / max(min(w, h), 1e-6)
-            if not (aspect / aspect_tol <= r <= aspect * aspect_tol):
-                continue
-            used[start][n], used[a][i], used[b][j] = True, True, True
-            if m is not None:
-                used[c_][m] = True
-            rafts.append((q, float(np.mean(scores)) * len(scores) / 4))
+                    continue
+                normal = np.array([-d[1], d[0]]) / length
+                normal = normal if normal @ np.array(inward, float) > 0 else -normal
+                quad = {a: o, b: corners[b][j, :2], oa: o + other * normal, ob: corners[b][j, :2] + other * normal}
+                used[a][n], used[b][j] = True, True
+                score = (corners[a][n, 2] + corners[b][j, 2]) / 4
+                rafts.append((np.array([quad[0], quad[1], quad[2], quad[3]]), float(score)))
     return sorted(rafts, key=lambda x: -x[1])
 
 
@@ -350,7 +403,14 @@ def detect_rafts(
     small, A = box_input(lens.undistort(img), conf.box_scale)
     out = np.asarray(box_net(small[None].astype(np.float32)))[0]
     peaks_by_type = [decode(out, k, heatmaps, conf.box_threshold)[0] for k in range(4)]
-    return [(apply_h(A, q), s) for q, s in group_corners(peaks_by_type, aspect)]
+    groups = group_corners(peaks_by_type, aspect)
+    if len(groups) >= 3:
+        # Rafts of one image are about the same size: a group spanning two rafts (whose shared
+        # corners were missed) is too long. Regroup with sides at most 1.2 x the median.
+        sides = np.array([sorted([np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[3] - q[0])]) for q, _ in groups])
+        short, long = np.median(sides, axis=0)
+        groups = group_corners(peaks_by_type, aspect, max_side=1.2 * long, size=(long, short))
+    return [(apply_h(A, q), s) for q, s in groups]
 
 
 def crop_for(img: np.ndarray, lens: Lens, corners_raft_order: np.ndarray, geo: CropGeometry, border: float):
@@ -372,35 +432,46 @@ def fit_raft(
     crop, H_box = crop_for(img, lens, corners, geo, border)
     out = np.asarray(vertex_net(crop[None].astype(np.float32)))[0]
     pts, _ = decode(out, 0, 1, conf.vertex_threshold)
-    uv = apply_h(geo.crop_to_raft(), pts[:, :2]) if len(pts) else np.zeros((0, 2))
-    grid = np.round(uv)
-    near = np.linalg.norm(uv - grid, axis=1) <= conf.vertex_assign
-    inside = (grid[:, 0] >= 0) & (grid[:, 0] <= cols) & (grid[:, 1] >= 0) & (grid[:, 1] <= rows)
-    best: dict[tuple[int, int], int] = {}
-    for n in np.nonzero(near & inside)[0]:  # pts are best first: keep the strongest peak per vertex
-        best.setdefault((int(grid[n, 0]), int(grid[n, 1])), int(n))
+    # Peaks in undistorted image pixels (through the crop's homography).
+    seen_all = apply_h(H_box @ geo.crop_to_raft(), pts[:, :2]) if len(pts) else np.zeros((0, 2))
     total = (rows + 1) * (cols + 1)
-    fail = RaftFit(corners_raw, None, None, 0, len(best), 0.0)
-    if len(best) < max(4, int(conf.min_inliers * total)):
+    cell = np.linalg.norm(apply_h(H_box, np.array([[1.0, 0.0]])) - apply_h(H_box, np.zeros((1, 2))))
+    fail = RaftFit(corners_raw, None, None, 0, 0, 0.0)
+    # Assign peaks to grid vertices in the current estimate of the raft frame, fit, and repeat:
+    # a box corner that was only guessed (a raft that touches another) can be a cell off, and
+    # the part of the grid near the corners that were seen pulls the rest into place.
+    H, best, inl = H_box, {}, np.zeros(0, bool)
+    for _ in range(conf.fit_rounds):
+        uv = apply_h(np.linalg.inv(H), seen_all)
+        grid = np.round(uv)
+        near = np.linalg.norm(uv - grid, axis=1) <= conf.vertex_assign
+        inside = (grid[:, 0] >= 0) & (grid[:, 0] <= cols) & (grid[:, 1] >= 0) & (grid[:, 1] <= rows)
+        best = {}
+        for n in np.nonzero(near & inside)[0]:  # pts are best first: keep the strongest peak per vertex
+            best.setdefault((int(grid[n, 0]), int(grid[n, 1])), int(n))
+        if len(best) < 8:
+            break
+        keys = np.array(list(best.keys()), np.float64)
+        seen = seen_all[list(best.values())]
+        H_new, mask = cv2.findHomography(keys, seen, cv2.RANSAC, max(conf.ransac_px * cell, 0.5))
+        if H_new is None:
+            break
+        inl = mask.ravel().astype(bool)
+        H = fit_grid(keys[inl], seen[inl])
+    fail.detected, fail.inliers = len(best), int(inl.sum())
+    if len(best) < conf.min_inliers * total:
         fail.reason = f"only {len(best)} of {total} grid vertices found"
         return fail
-    keys = np.array(list(best.keys()), np.float64)
-    seen = apply_h(H_box, uv[list(best.values())])
-    cell = np.linalg.norm(apply_h(H_box, np.array([[1.0, 0.0]])) - apply_h(H_box, np.zeros((1, 2))))
-    H, inl = cv2.findHomography(keys, seen, cv2.RANSAC, max(conf.ransac_px * cell, 0.5))
-    if H is None:
-        fail.reason = "grid fit failed (degenerate vertices)"
-        return fail
-    inl = inl.ravel().astype(bool)
     if inl.sum() < conf.min_inliers * total:
         fail.reason = f"only {int(inl.sum())} of {total} grid vertices agree on one grid"
-        fail.inliers = int(inl.sum())
         return fail
-    H = fit_grid(keys[inl], seen[inl])
-    drift = np.linalg.norm(apply_h(H, outline(rows, cols, border)) - corners, axis=1).mean() / cell
+    # A grid off by a whole cell would be off at every corner; a guessed corner is off at one or two.
+    drift = np.linalg.norm(apply_h(H, outline(rows, cols, border)) - corners, axis=1).min() / cell
     if drift > 0.5:
-        fail.reason = f"fitted grid is {drift:.2f} cells away from the raft's corners"
+        fail.reason = f"fitted grid is {drift:.2f} cells away from every detected raft corner"
         return fail
+    keys = np.array(list(best.keys()), np.float64)
+    seen = seen_all[list(best.values())]
     vertices = lens.distort_points(apply_h(H, grid_points(rows, cols)))
     score = float(inl.sum() / total)
     raw_peaks = dict(zip(best.keys(), lens.distort_points(seen), strict=True))
