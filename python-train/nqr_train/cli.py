@@ -69,7 +69,7 @@ def _train(args: argparse.Namespace) -> int:
     from . import train
 
     only = [m for m in args.only.split(",") if m] if args.only else None
-    rep = train.main(args.config, args.out, args.farms, only=only, progress=not args.quiet)
+    rep = train.main(args.config, args.out, args.farms, only=only, progress=not args.quiet, argv=args.argv)
     print(json.dumps({"models": rep["models"], "total_seconds": rep["total_seconds"]}, indent=2))
     return 0
 
@@ -172,6 +172,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     for name in ("growers", "seeders", "workers", "captures", "steps"):
         v = getattr(args, name, None)
         if v is not None and v < 1:

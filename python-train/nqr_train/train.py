@@ -146,7 +146,10 @@ def train_ablation_heads(m: dict, dirs: list[Path], seed: int, out: Path) -> dic
     return {"variants": sorted(heads), "train_seconds": round(time.time() - t0, 1)}
 
 
-def main(config_path: Path, out: Path, farms: Path, only: list[str] | None = None, progress: bool = True) -> dict:
+def main(
+    config_path: Path, out: Path, farms: Path, only: list[str] | None = None, progress: bool = True,
+    argv: list[str] | None = None,
+) -> dict:  # fmt: skip
     cfg = load_config(config_path)
     seed = int(cfg.get("seed", 0))
     out.mkdir(parents=True, exist_ok=True)
@@ -156,7 +159,7 @@ def main(config_path: Path, out: Path, farms: Path, only: list[str] | None = Non
     rows, cols = first.rows, first.cols
     border = float(cfg["data"].get("border", 0.375))
     report = {
-        "command": "nqr-train " + shlex.join(sys.argv[1:]) if sys.argv[0].endswith("nqr-train") else None,
+        "command": "nqr-train " + shlex.join(argv if argv is not None else sys.argv[1:]),
         "config": str(config_path), "config_text": Path(config_path).read_text(),
         "data": [str(d) for d in dirs], "data_specs": cfg["data"]["train"], "models": {},
     }  # fmt: skip

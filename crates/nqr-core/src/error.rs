@@ -31,6 +31,8 @@ pub enum Error {
     Geometry(String),
     #[error("ONNX Runtime library {path}: {message}")]
     Runtime { path: PathBuf, message: String },
+    #[error("model {path}: {message}")]
+    Model { path: PathBuf, message: String },
 }
 
 impl Error {
@@ -38,6 +40,13 @@ impl Error {
         Error::Io {
             path: path.into(),
             source,
+        }
+    }
+
+    pub(crate) fn model(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        Error::Model {
+            path: path.into(),
+            message: message.into(),
         }
     }
 

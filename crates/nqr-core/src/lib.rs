@@ -11,6 +11,7 @@ pub mod ensemble;
 pub mod error;
 pub mod grid;
 pub mod locations;
+pub mod models;
 pub mod policy;
 pub mod runtime;
 
