@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,22 +155,27 @@ def align_farm(farm: Farm, models: Models, conf: align.AlignConf, border: float,
         fits = align.align_image(img, lens, box, vnet[side], geo[side], border, conf, 1 if side == "S" else 10)
         used = set()
         for r in rafts:
+            # Pair by centre: a raft whose box had a corner guessed is still that raft.
             lc = align.image_order(np.array(r["corners"]))
-            best, err = None, None
-            for n, f in enumerate(fits):
-                e = np.linalg.norm(align.image_order(f.corners) - lc, axis=1)
-                if n not in used and (err is None or e.mean() < err.mean()):
-                    best, err = n, e
             cell = _cell_px(r["vertices"], rows, cols)
-            ok_box = err is not None and bool((err <= BOX_TOL * cell).all())
-            res.box.append({"side": side, "corner_px": None if err is None else err.tolist(), "detected": ok_box})
-            fit = fits[best] if ok_box else None
-            if ok_box:
+            best, err, gap = None, None, 3.0 * cell
+            for n, f in enumerate(fits):
+                d = np.linalg.norm(f.corners.mean(0) - lc.mean(0))
+                if n not in used and d < gap:
+                    best, gap = n, d
+                    err = np.linalg.norm(align.image_order(f.corners) - lc, axis=1)
+            res.box.append({
+                "side": side, "corner_px": None if err is None else err.tolist(), "detected": best is not None,
+                "corners_within_tol": err is not None and bool((err <= BOX_TOL * cell).all()),
+            })  # fmt: skip
+            fit = fits[best] if best is not None else None
+            if best is not None:
                 used.add(best)
             lv = np.array(r["vertices"], np.float64)
             res.vertices.append({"side": side, **_score_vertices(fit, lv, rows, cols, VERTEX_TOL * cell)})
             if fit is not None and not fit.ok:
-                res.rejected[fit.reason.split(" ")[0] + "…"] = res.rejected.get(fit.reason.split(" ")[0] + "…", 0) + 1
+                why = re.sub(r"\d+(\.\d+)?", "N", fit.reason)
+                res.rejected[why] = res.rejected.get(why, 0) + 1
             norm = align.normalize(img, lens, fit.H, rows, cols, 32) if fit is not None and fit.ok else None
             if side == "S":
                 res.seeding[lab["raft"]] = norm
@@ -190,6 +196,7 @@ def alignment_summary(aligned: list[Aligned]) -> dict:
         "box": {
             "rafts": len(box),
             "detection_accuracy": round(100 * float(np.mean([b["detected"] for b in box])), 1),
+            "corner_accuracy": round(100 * float(np.mean([b["corners_within_tol"] for b in box])), 1),
             "corner_rmse_px": round(float(np.sqrt(np.mean(corner**2))), 2) if len(corner) else None,
             "corner_mean_px": round(float(corner.mean()), 2) if len(corner) else None,
             "tolerance_cells": BOX_TOL,
@@ -481,11 +488,13 @@ def markdown(res: dict) -> str:
     lines = [f"Farms: {', '.join(res['data'])}; models: {res['models']} ({res['model_version']})", ""]
     if "alignment" in res:
         a = res["alignment"]
+        b = a["box"]
         lines += [
             "| alignment | rafts | accuracy % | error |",
             "|---|---|---|---|",
-            f"| BBox NN (corners within {a['box']['tolerance_cells']} cell) | {a['box']['rafts']} | "
-            f"{a['box']['detection_accuracy']} | RMSE {a['box']['corner_rmse_px']} px |",
+            f"| BBox NN: rafts found / all four corners within {b['tolerance_cells']} cell | {b['rafts']} | "
+            f"{b['detection_accuracy']} / {b['corner_accuracy']} | corner RMSE {b['corner_rmse_px']} px, "
+            f"mean {b['corner_mean_px']} px |",
         ]
         for k, name in (("seeding_vertices", "Seeding Vertex NN"), ("growing_vertices", "Growing Vertex NN")):
             v = a[k]
@@ -519,13 +528,14 @@ def markdown(res: dict) -> str:
             )
         lines += ["", "Table IV (alpha: paper units (ours)):", ""]
         lines += [
-            "| alpha | total packet dim | mean packets | bytes (f32) | top1 | top3 |",
-            "|---|---|---|---|---|---|",
+            "| alpha | asked | packet dim per candidate | mean packets | bytes (f32) | top1 | top3 |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r in res[f"table4_{mode}"]:
+            asked = "all" if r["contention"] is None else f"within {r['contention']}"
             lines.append(
-                f"| {_fmt_alpha(r['alpha'])} | {r['mean_dims']} | {r['mean_packets']} | {r['bytes_float32']} | "
-                f"{r['top1']} | {r['top3']} |"
+                f"| {_fmt_alpha(r['alpha'])} | {asked} | {r['mean_dims']} | {r['mean_packets']} | "
+                f"{r['bytes_float32']} | {r['top1']} | {r['top3']} |"
             )
         lines.append("")
     if "seeds" in res:
