@@ -5,6 +5,8 @@
 //! Runtime set-up, multi-pass distance ensembling and the transmission policy.
 //! The alignment, embedding and growth stages build on these.
 
+pub mod align;
+pub mod camera;
 pub mod config;
 pub mod dataset;
 pub mod ensemble;

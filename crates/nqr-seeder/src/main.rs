@@ -29,6 +29,19 @@ enum Command {
         #[arg(long)]
         data: PathBuf,
     },
+    /// Cut every labelled raft into a normalized raft image (PNG), as training does.
+    Normalize {
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Pixels per cell of the normalized raft.
+        #[arg(long, default_value_t = 32)]
+        cell_px: u32,
+        /// Bench captures per grower to cut (from the first).
+        #[arg(long, default_value_t = 1)]
+        captures: u32,
+    },
 }
 
 fn main() -> ExitCode {
@@ -48,6 +61,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::DatasetInfo { data } => {
             serde_json::to_string_pretty(&nqr_seeder::dataset_info(&data)?)?
+        }
+        Command::Normalize {
+            data,
+            out,
+            cell_px,
+            captures,
+        } => {
+            let n = nqr_seeder::normalize_labelled(&data, &out, cell_px, captures)?;
+            serde_json::to_string_pretty(&serde_json::json!({ "rafts": n, "out": out }))?
         }
     };
     println!("{json}");
