@@ -53,3 +53,371 @@ pub fn raft_from_label_vertices(
         .collect();
     grid::fit_homography(&frame, &und).map_err(|e| Error::Geometry(format!("labelled grid: {e}")))
 }
+
+/// The keypoint networks' output stride: output pixel = STRIDE input pixels.
+pub const STRIDE: f64 = 2.0;
+
+/// A heatmap peak in network-input pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Peak {
+    pub x: f64,
+    pub y: f64,
+    pub score: f64,
+}
+
+fn sigmoid(x: f32) -> f64 {
+    1.0 / (1.0 + (-f64::from(x)).exp())
+}
+
+/// One heatmap channel of a keypoint network's output `[C, h, w]` (logits, then the
+/// x and y sub-pixel offsets at channels `heatmaps` and `heatmaps + 1`) -> its 3x3
+/// local maxima above `threshold`, in input pixels, best first.
+pub fn decode(
+    out: &ndarray::ArrayView3<'_, f32>,
+    channel: usize,
+    heatmaps: usize,
+    threshold: f64,
+) -> Vec<Peak> {
+    let (_, h, w) = out.dim();
+    let heat = out.index_axis(ndarray::Axis(0), channel);
+    let mut peaks = Vec::new();
+    for i in 0..h {
+        for j in 0..w {
+            let s = heat[[i, j]];
+            if sigmoid(s) <= threshold {
+                continue;
+            }
+            let mut is_max = true;
+            for di in i.saturating_sub(1)..=(i + 1).min(h - 1) {
+                for dj in j.saturating_sub(1)..=(j + 1).min(w - 1) {
+                    is_max &= heat[[di, dj]] <= s;
+                }
+            }
+            if is_max {
+                let ox = f64::from(out[[heatmaps, i, j]]);
+                let oy = f64::from(out[[heatmaps + 1, i, j]]);
+                peaks.push(Peak {
+                    x: (j as f64 + ox) * STRIDE + 0.5 * (STRIDE - 1.0),
+                    y: (i as f64 + oy) * STRIDE + 0.5 * (STRIDE - 1.0),
+                    score: sigmoid(s),
+                });
+            }
+        }
+    }
+    // Stable: ties keep row-major order, like the Python reference.
+    peaks.sort_by(|a, b| b.score.total_cmp(&a.score));
+    peaks
+}
+
+/// Four corners in any order -> top-left, top-right, bottom-right, bottom-left by image position.
+pub fn image_order(c: &[Point2<f64>; 4]) -> [Point2<f64>; 4] {
+    let by = |f: &dyn Fn(&Point2<f64>) -> f64, max: bool| {
+        let mut best = 0;
+        for k in 1..4 {
+            let (a, b) = (f(&c[k]), f(&c[best]));
+            if (max && a > b) || (!max && a < b) {
+                best = k;
+            }
+        }
+        c[best]
+    };
+    let sum = |p: &Point2<f64>| p.x + p.y;
+    let diff = |p: &Point2<f64>| p.x - p.y;
+    [
+        by(&sum, false),
+        by(&diff, true),
+        by(&sum, true),
+        by(&diff, false),
+    ]
+}
+
+/// Image-ordered corners -> raft order: the long side is the raft's u axis, and a
+/// portrait raft starts at its top-right corner so the frame keeps its handedness.
+pub fn raft_order(c: &[Point2<f64>; 4]) -> [Point2<f64>; 4] {
+    let [tl, tr, br, bl] = *c;
+    if (tr - tl).norm() >= (bl - tl).norm() {
+        [tl, tr, br, bl]
+    } else {
+        [tr, br, bl, tl]
+    }
+}
+
+/// An image direction (x, y).
+type Dir = (f64, f64);
+/// Grouping from a corner: its type, the neighbour along the row and the direction to it,
+/// the neighbour along the column and its direction, the opposite corner's type.
+type Start = (usize, usize, Dir, usize, Dir, usize);
+/// Completing a raft from one side: its two corner types, the side's direction, the
+/// direction toward the raft, and the types of the two corners to add.
+type Side = (usize, usize, Dir, Dir, usize, usize);
+
+/// Corner peaks by type (TL, TR, BR, BL) -> rafts (image-ordered corners, score), best first.
+///
+/// The same rules as `nqr_train.align.group_corners` (docs/models.md, "Corners to
+/// rafts"): neighbours along clear sides within 20°, four-corner groups first, then
+/// parallelogram completion, then (with the image's typical `size` = (long, short))
+/// two-corner sides; aspect within `aspect_tol`, sides at most `max_side`.
+pub fn group_corners(
+    corners: &[Vec<Peak>; 4],
+    aspect: f64,
+    aspect_tol: f64,
+    max_side: f64,
+    size: Option<(f64, f64)>,
+) -> Vec<([Point2<f64>; 4], f64)> {
+    let pt = |p: &Peak| Point2::new(p.x, p.y);
+    let every: Vec<Point2<f64>> = corners.iter().flatten().map(pt).collect();
+    let mut used: Vec<Vec<bool>> = corners.iter().map(|c| vec![false; c.len()]).collect();
+    let clear = |p: Point2<f64>, q: Point2<f64>| {
+        let d = q - p;
+        let len2 = d.norm_squared();
+        let len = len2.sqrt();
+        !every.iter().any(|e| {
+            let r = e - p;
+            let t = r.dot(&d) / len2;
+            let off = (r.x * -d.y + r.y * d.x).abs() / len;
+            t > 0.15 && t < 0.85 && off < 0.15 * len
+        })
+    };
+    let nearest =
+        |used: &Vec<Vec<bool>>, k: usize, o: Point2<f64>, along: (f64, f64)| -> Option<usize> {
+            let mut best: Option<(usize, f64)> = None;
+            for (n, p) in corners[k].iter().enumerate() {
+                let d = pt(p) - o;
+                let t = d.x * along.0 + d.y * along.1;
+                let off = (d.x * -along.1 + d.y * along.0).abs();
+                if !used[k][n]
+                    && t > 4.0
+                    && t <= max_side
+                    && off < 0.36 * t
+                    && best.is_none_or(|(_, bt)| t < bt)
+                {
+                    best = Some((n, t));
+                }
+            }
+            best.and_then(|(n, _)| clear(o, pt(&corners[k][n])).then_some(n))
+        };
+    // Start type, neighbour along the row and its direction, along the column, opposite.
+    const STARTS: [Start; 4] = [
+        (0, 1, (1.0, 0.0), 3, (0.0, 1.0), 2),
+        (1, 0, (-1.0, 0.0), 2, (0.0, 1.0), 3),
+        (2, 3, (-1.0, 0.0), 1, (0.0, -1.0), 0),
+        (3, 2, (1.0, 0.0), 0, (0.0, -1.0), 1),
+    ];
+    let by_score = |k: usize| {
+        let mut idx: Vec<usize> = (0..corners[k].len()).collect();
+        idx.sort_by(|&a, &b| corners[k][b].score.total_cmp(&corners[k][a].score));
+        idx
+    };
+    let mut rafts = Vec::new();
+    for need_fourth in [true, false] {
+        for &(start, a, sa, b, sb, opp) in &STARTS {
+            for n in by_score(start) {
+                if used[start][n] {
+                    continue;
+                }
+                let o = pt(&corners[start][n]);
+                let (Some(i), Some(j)) = (nearest(&used, a, o, sa), nearest(&used, b, o, sb))
+                else {
+                    continue;
+                };
+                let (pa, pb) = (pt(&corners[a][i]), pt(&corners[b][j]));
+                let guess = pa + (pb - o);
+                let mut quad = [o; 4];
+                quad[start] = o;
+                quad[a] = pa;
+                quad[b] = pb;
+                quad[opp] = guess;
+                let mut scores = vec![
+                    corners[start][n].score,
+                    corners[a][i].score,
+                    corners[b][j].score,
+                ];
+                let reach = 0.25 * (pa - o).norm().min((pb - o).norm());
+                let fourth = corners[opp]
+                    .iter()
+                    .enumerate()
+                    .filter(|(m, _)| !used[opp][*m])
+                    .map(|(m, p)| (m, (pt(p) - guess).norm()))
+                    .min_by(|x, y| x.1.total_cmp(&y.1))
+                    .filter(|(_, d)| *d <= reach)
+                    .map(|(m, _)| m);
+                if let Some(m) = fourth {
+                    quad[opp] = pt(&corners[opp][m]);
+                    scores.push(corners[opp][m].score);
+                } else if need_fourth {
+                    continue;
+                }
+                let w = ((quad[1] - quad[0]).norm() + (quad[2] - quad[3]).norm()) / 2.0;
+                let h = ((quad[3] - quad[0]).norm() + (quad[2] - quad[1]).norm()) / 2.0;
+                let r = w.max(h) / w.min(h).max(1e-6);
+                if !(aspect / aspect_tol <= r && r <= aspect * aspect_tol) {
+                    continue;
+                }
+                used[start][n] = true;
+                used[a][i] = true;
+                used[b][j] = true;
+                if let Some(m) = fourth {
+                    used[opp][m] = true;
+                }
+                let mean = scores.iter().sum::<f64>() / scores.len() as f64;
+                rafts.push((quad, mean * scores.len() as f64 / 4.0));
+            }
+        }
+    }
+    if let Some((long, short)) = size {
+        // First corner, second, direction along the side, toward the raft, the other two.
+        const SIDES: [Side; 4] = [
+            (0, 1, (1.0, 0.0), (0.0, 1.0), 3, 2),
+            (3, 2, (1.0, 0.0), (0.0, -1.0), 0, 1),
+            (0, 3, (0.0, 1.0), (1.0, 0.0), 1, 2),
+            (1, 2, (0.0, 1.0), (-1.0, 0.0), 0, 3),
+        ];
+        for &(a, b, along, inward, oa, ob) in &SIDES {
+            for n in by_score(a) {
+                if used[a][n] {
+                    continue;
+                }
+                let o = pt(&corners[a][n]);
+                let Some(j) = nearest(&used, b, o, along) else {
+                    continue;
+                };
+                let pb = pt(&corners[b][j]);
+                let d = pb - o;
+                let len = d.norm();
+                let other = if (len / short - 1.0).abs() <= 0.15 {
+                    long
+                } else if (len / long - 1.0).abs() <= 0.15 {
+                    short
+                } else {
+                    continue;
+                };
+                let mut normal = nalgebra::Vector2::new(-d.y, d.x) / len;
+                if normal.x * inward.0 + normal.y * inward.1 < 0.0 {
+                    normal = -normal;
+                }
+                let mut quad = [o; 4];
+                quad[a] = o;
+                quad[b] = pb;
+                quad[oa] = o + other * normal;
+                quad[ob] = pb + other * normal;
+                used[a][n] = true;
+                used[b][j] = true;
+                rafts.push((quad, (corners[a][n].score + corners[b][j].score) / 4.0));
+            }
+        }
+    }
+    rafts.sort_by(|x, y| y.1.total_cmp(&x.1));
+    rafts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn peaks(pts: &[[f64; 2]]) -> Vec<Peak> {
+        pts.iter()
+            .map(|p| Peak {
+                x: p[0],
+                y: p[1],
+                score: 0.9,
+            })
+            .collect()
+    }
+
+    fn bench() -> Vec<[[f64; 2]; 4]> {
+        let mut rafts = vec![];
+        for row in 0..2 {
+            for col in 0..5 {
+                let (x0, y0) = (20.0 + 60.0 * f64::from(col), 10.0 + 80.0 * f64::from(row));
+                rafts.push([
+                    [x0, y0],
+                    [x0 + 42.0, y0 + 1.0],
+                    [x0 + 43.0, y0 + 61.0],
+                    [x0 + 1.0, y0 + 60.0],
+                ]);
+            }
+        }
+        rafts
+    }
+
+    fn by_type(rafts: &[[[f64; 2]; 4]]) -> [Vec<Peak>; 4] {
+        std::array::from_fn(|k| peaks(&rafts.iter().map(|r| r[k]).collect::<Vec<_>>()))
+    }
+
+    fn closest(groups: &[([Point2<f64>; 4], f64)], r: &[[f64; 2]; 4]) -> f64 {
+        groups
+            .iter()
+            .map(|(g, _)| {
+                (0..4)
+                    .map(|k| (g[k] - Point2::new(r[k][0], r[k][1])).norm())
+                    .fold(0.0, f64::max)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn a_bench_groups_despite_a_missing_corner_and_a_spurious_one() {
+        let rafts = bench();
+        let mut c = by_type(&rafts);
+        c[2].remove(0); // raft 0 lost its bottom-right corner
+        c[0].push(Peak {
+            x: 200.0,
+            y: 150.0,
+            score: 0.5,
+        });
+        let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, None);
+        assert_eq!(groups.len(), 10);
+        for r in &rafts {
+            assert!(closest(&groups, r) < 4.0);
+        }
+    }
+
+    #[test]
+    fn touching_rafts_group_when_one_lost_a_shared_corner() {
+        let left = [[0.0, 0.0], [42.0, 0.0], [42.0, 61.0], [0.0, 61.0]];
+        let right = left.map(|p| [p[0] + 42.5, p[1]]);
+        let mut c = by_type(&[left, right]);
+        c[0].truncate(1); // the right raft lost its top-left corner
+        let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, None);
+        assert_eq!(groups.len(), 2);
+        assert!(closest(&groups, &left) < 1.0 && closest(&groups, &right) < 1.0);
+    }
+
+    #[test]
+    fn two_corner_sides_complete_with_the_image_raft_size() {
+        let rafts = bench();
+        let mut c = by_type(&rafts[..1]);
+        c[0].clear();
+        c[1].clear(); // only the bottom side of one raft is seen
+        let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, Some((60.0, 42.0)));
+        assert_eq!(groups.len(), 1);
+        assert!(closest(&groups, &rafts[0]) < 2.5);
+    }
+
+    #[test]
+    fn orders_keep_handedness() {
+        let p = |x, y| Point2::new(x, y);
+        let portrait = [p(80.0, 120.0), p(0.0, 0.0), p(80.0, 0.0), p(0.0, 120.0)];
+        let img = image_order(&portrait);
+        assert_eq!(
+            img,
+            [p(0.0, 0.0), p(80.0, 0.0), p(80.0, 120.0), p(0.0, 120.0)]
+        );
+        assert_eq!(raft_order(&img)[..2], [p(80.0, 0.0), p(80.0, 120.0)]);
+    }
+
+    #[test]
+    fn decode_finds_peaks_with_their_offsets() {
+        let mut out = ndarray::Array3::<f32>::from_elem((3, 8, 10), -8.0);
+        out[[0, 2, 3]] = 3.0;
+        out[[1, 2, 3]] = 0.25;
+        out[[2, 2, 3]] = -0.5;
+        out[[0, 6, 8]] = 1.0;
+        let p = decode(&out.view(), 0, 1, 0.3);
+        assert_eq!(p.len(), 2);
+        assert!(
+            (p[0].x - (3.25 * 2.0 + 0.5)).abs() < 1e-9 && (p[0].y - (1.5 * 2.0 + 0.5)).abs() < 1e-9
+        );
+        assert!(p[0].score > p[1].score);
+    }
+}
