@@ -15,7 +15,9 @@ from nqr_train.sim import config, farm
 
 def test_normalized_rafts_agree_with_python(tmp_path):
     data, out = tmp_path / "farm", tmp_path / "rust"
-    farm.generate(config.preset("paper", growers=2, seed=9, captures=1), data, workers=2, progress=False)
+    farm.generate(
+        config.preset("paper", growers=2, seed=9, captures=1), data, workers=1, progress=False
+    )  # no fork: ONNX Runtime threads may live here
     res = subprocess.run(
         [_binary("nqr-seeder"), "normalize", "--data", data, "--out", out], capture_output=True, text=True, check=True
     )

@@ -4,7 +4,9 @@ OpenCV's and BLAS's own thread pools oversubscribe the cores when several worker
 processes each start them (measured: PyTorch training beside them ran 3-10x
 slower). OpenCV's count must be set in the parent *before* forking: calling
 `cv2.setNumThreads` in a forked child whose parent had already used OpenCV's pool
-hangs the child forever.
+hangs the child forever. Likewise, do not fork from a process that holds ONNX
+Runtime sessions: a child forked while one of their threads holds a lock hangs
+(seen in the test suite); generate farms with `workers=1` there.
 """
 
 from __future__ import annotations

@@ -4,14 +4,19 @@
 //! the last step, shared by every path: a raft homography (raft frame -> undistorted
 //! pixels) turned into the normalized raft image, sampled from the raw image through
 //! the lens in one interpolation; and that homography from labelled vertices (how
-//! training rafts are cut). The network-driven steps (BBox NN, Vertex NN, grid fit)
-//! are issue 4's next part.
+//! training rafts are cut); and the network-driven steps: the BBox NN's corners
+//! grouped into rafts, the crop, the Vertex NN's peaks and the iterative grid fit
+//! (docs/models.md, "The alignment networks").
 
 use nalgebra::{Matrix3, Point2};
-use opencv::core::Mat;
+use ndarray::{Array4, Ix3};
+use opencv::core::{self, Mat, Size, Vector};
+use opencv::prelude::*;
+use opencv::{calib3d, imgproc};
 
 use crate::camera::Lens;
 use crate::grid::{self, RaftGrid};
+use crate::models::Model;
 use crate::{Error, Result};
 
 /// Normalized raft pixel centres -> raft frame: cell corners at -0.5 and cell_px - 0.5.
@@ -308,6 +313,349 @@ pub fn group_corners(
     }
     rafts.sort_by(|x, y| y.1.total_cmp(&x.1));
     rafts
+}
+
+fn cv(e: opencv::Error) -> Error {
+    Error::Geometry(format!("OpenCV: {e}"))
+}
+
+/// Settings of the alignment (the Python reference's `AlignConf`).
+#[derive(Debug, Clone, Copy)]
+pub struct AlignConf {
+    pub box_scale: u32,
+    pub box_threshold: f64,
+    pub vertex_threshold: f64,
+    /// Cells: a peak farther from every grid vertex is spurious.
+    pub vertex_assign: f64,
+    /// RANSAC threshold in cells (scaled by the raft's size in the image).
+    pub ransac_cells: f64,
+    /// Share of grid vertices that must be found and agree.
+    pub min_inliers: f64,
+    pub fit_rounds: u32,
+}
+
+impl Default for AlignConf {
+    fn default() -> Self {
+        Self {
+            box_scale: 4,
+            box_threshold: 0.3,
+            vertex_threshold: 0.3,
+            vertex_assign: 0.35,
+            ransac_cells: 0.08,
+            min_inliers: 0.5,
+            fit_rounds: 3,
+        }
+    }
+}
+
+/// The vertex crop: raft frame [-margin, cols + margin] x [-margin, rows + margin] at `ppc`.
+#[derive(Debug, Clone, Copy)]
+pub struct CropGeometry {
+    pub rows: usize,
+    pub cols: usize,
+    pub ppc: u32,
+    pub margin: f64,
+}
+
+impl CropGeometry {
+    pub fn size(&self) -> (i32, i32) {
+        let up8 = |cells: f64| ((cells * f64::from(self.ppc) / 8.0).ceil() * 8.0) as i32;
+        (
+            up8(self.cols as f64 + 2.0 * self.margin),
+            up8(self.rows as f64 + 2.0 * self.margin),
+        )
+    }
+
+    /// Crop pixel centres -> raft frame.
+    pub fn crop_to_raft(&self) -> Matrix3<f64> {
+        let s = 1.0 / f64::from(self.ppc);
+        let o = -self.margin + 0.5 * s;
+        Matrix3::new(s, 0.0, o, 0.0, s, o, 0.0, 0.0, 1.0)
+    }
+}
+
+/// The raft's physical corners in the raft frame, raft order.
+pub fn outline(grid: &RaftGrid, border: f64) -> [Point2<f64>; 4] {
+    let (c, r) = (grid.cols as f64, grid.rows as f64);
+    [
+        Point2::new(-border, -border),
+        Point2::new(c + border, -border),
+        Point2::new(c + border, r + border),
+        Point2::new(-border, r + border),
+    ]
+}
+
+/// The box network's input size for an image (multiples of 8; halves round to even, as in Python).
+pub fn box_input_size(width: i32, height: i32, scale: u32) -> (i32, i32) {
+    let f = |v: i32| ((f64::from(v) / f64::from(scale) / 8.0).round_ties_even() as i32 * 8).max(8);
+    (f(width), f(height))
+}
+
+/// An 8-bit, 3-channel image -> the networks' input [1, H, W, 3] float32 (0..255).
+pub fn to_input(img: &Mat) -> Result<Array4<f32>> {
+    let img = img.try_clone().map_err(cv)?; // a continuous copy
+    if img.typ() != core::CV_8UC3 {
+        return Err(Error::Geometry("expected an 8-bit BGR image".into()));
+    }
+    let (h, w) = (img.rows() as usize, img.cols() as usize);
+    let data: Vec<f32> = img
+        .data_bytes()
+        .map_err(cv)?
+        .iter()
+        .map(|&b| f32::from(b))
+        .collect();
+    Array4::from_shape_vec((1, h, w, 3), data).map_err(|e| Error::Geometry(e.to_string()))
+}
+
+fn run3(model: &mut Model, input: &Array4<f32>) -> Result<ndarray::Array3<f32>> {
+    let out = model.run(input.view().into_dyn())?;
+    let shape = out.shape().to_vec();
+    if shape.len() != 4 || shape[0] != 1 {
+        return Err(Error::model(
+            &model.file,
+            format!("expected output [1, C, h, w], got {shape:?}"),
+        ));
+    }
+    out.index_axis_move(ndarray::Axis(0), 0)
+        .into_dimensionality::<Ix3>()
+        .map_err(|e| Error::Geometry(e.to_string()))
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
+/// Raw image -> rafts (image-ordered corners in undistorted pixels, score), best first.
+pub fn detect_rafts(
+    img: &Mat,
+    lens: &mut Lens,
+    box_model: &mut Model,
+    conf: &AlignConf,
+    aspect: f64,
+) -> Result<Vec<([Point2<f64>; 4], f64)>> {
+    let und = lens.undistort(img)?;
+    let (iw, ih) = box_input_size(und.cols(), und.rows(), conf.box_scale);
+    let mut small = Mat::default();
+    imgproc::resize(
+        &und,
+        &mut small,
+        Size::new(iw, ih),
+        0.0,
+        0.0,
+        imgproc::INTER_AREA,
+    )
+    .map_err(cv)?;
+    let (sx, sy) = (
+        f64::from(und.cols()) / f64::from(iw),
+        f64::from(und.rows()) / f64::from(ih),
+    );
+    let out = run3(box_model, &to_input(&small)?)?;
+    let peaks: [Vec<Peak>; 4] =
+        std::array::from_fn(|k| decode(&out.view(), k, 4, conf.box_threshold));
+    let mut groups = group_corners(&peaks, aspect, 1.35, f64::INFINITY, None);
+    if groups.len() >= 3 {
+        // Rafts of one image are about the same size (see the Python reference).
+        let (mut short, mut long): (Vec<f64>, Vec<f64>) = groups
+            .iter()
+            .map(|(q, _)| {
+                let (a, b) = ((q[1] - q[0]).norm(), (q[3] - q[0]).norm());
+                (a.min(b), a.max(b))
+            })
+            .unzip();
+        let (short, long) = (median(&mut short), median(&mut long));
+        groups = group_corners(&peaks, aspect, 1.35, 1.2 * long, Some((long, short)));
+    }
+    let to_und = |p: Point2<f64>| Point2::new(p.x * sx + 0.5 * sx - 0.5, p.y * sy + 0.5 * sy - 0.5);
+    Ok(groups
+        .into_iter()
+        .map(|(q, s)| (q.map(to_und), s))
+        .collect())
+}
+
+/// One raft's fitted grid, or why it was rejected.
+#[derive(Debug, Clone)]
+pub struct RaftFit {
+    /// Raw image pixels, raft order (one of the two 180° readings).
+    pub corners: [Point2<f64>; 4],
+    /// Raft frame -> undistorted pixels; None when rejected.
+    pub homography: Option<Matrix3<f64>>,
+    /// Every grid vertex in raw pixels (raft order); empty when rejected.
+    pub vertices: Vec<Point2<f64>>,
+    pub inliers: usize,
+    pub detected: usize,
+    /// Inlier share of the grid's vertices: the raft's confidence.
+    pub score: f64,
+    /// Why it was rejected (empty when accepted).
+    pub reason: String,
+}
+
+fn find_homography(
+    src: &[Point2<f64>],
+    dst: &[Point2<f64>],
+    ransac_px: Option<f64>,
+) -> Result<(Option<Matrix3<f64>>, Vec<bool>)> {
+    let a: Vector<core::Point2d> = src.iter().map(|p| core::Point2d::new(p.x, p.y)).collect();
+    let b: Vector<core::Point2d> = dst.iter().map(|p| core::Point2d::new(p.x, p.y)).collect();
+    let mut mask = Mat::default();
+    let (method, thr) = match ransac_px {
+        Some(t) => (calib3d::RANSAC, t),
+        None => (0, 3.0),
+    };
+    let h = calib3d::find_homography(&a, &b, &mut mask, method, thr).map_err(cv)?;
+    if h.empty() {
+        return Ok((None, vec![false; src.len()]));
+    }
+    let mut m = Matrix3::zeros();
+    for r in 0..3 {
+        for c in 0..3 {
+            m[(r, c)] = *h.at_2d::<f64>(r as i32, c as i32).map_err(cv)?;
+        }
+    }
+    let inl = if mask.empty() {
+        vec![true; src.len()]
+    } else {
+        mask.data_bytes()
+            .map_err(cv)?
+            .iter()
+            .map(|&v| v != 0)
+            .collect()
+    };
+    Ok((Some(m), inl))
+}
+
+/// Crop one detected raft, find its grid vertices and fit the grid; a rejected fit says why.
+pub fn fit_raft(
+    img: &Mat,
+    lens: &Lens,
+    corners_img_order: &[Point2<f64>; 4],
+    vertex_model: &mut Model,
+    geo: &CropGeometry,
+    border: f64,
+    conf: &AlignConf,
+) -> Result<RaftFit> {
+    let grid = RaftGrid::new(geo.rows, geo.cols)?;
+    let corners = raft_order(corners_img_order);
+    let raw = lens.distort_points(&corners)?;
+    let corners_raw = [raw[0], raw[1], raw[2], raw[3]];
+    let frame = outline(&grid, border);
+    let h_box = grid::homography_from_4(&frame, &corners)?;
+    let m = h_box * geo.crop_to_raft();
+    let (w, h) = geo.size();
+    let crop = lens.warp_from_raw(img, &m, w, h)?;
+    let out = run3(vertex_model, &to_input(&crop)?)?;
+    let seen_all: Vec<Point2<f64>> = decode(&out.view(), 0, 1, conf.vertex_threshold)
+        .iter()
+        .map(|p| grid::apply(&m, Point2::new(p.x, p.y)))
+        .collect();
+    let total = grid.vertex_count();
+    let cell = (grid::apply(&h_box, Point2::new(1.0, 0.0))
+        - grid::apply(&h_box, Point2::new(0.0, 0.0)))
+    .norm();
+    let mut fit = RaftFit {
+        corners: corners_raw,
+        homography: None,
+        vertices: vec![],
+        inliers: 0,
+        detected: 0,
+        score: 0.0,
+        reason: String::new(),
+    };
+    let mut hcur = h_box;
+    let mut best: Vec<((i64, i64), usize)> = vec![];
+    let mut inl: Vec<bool> = vec![];
+    for _ in 0..conf.fit_rounds {
+        let Some(inv) = hcur.try_inverse() else { break };
+        best.clear();
+        for (n, p) in seen_all.iter().enumerate() {
+            let uv = grid::apply(&inv, *p);
+            let (gu, gv) = (uv.x.round_ties_even(), uv.y.round_ties_even());
+            let near = ((uv.x - gu).powi(2) + (uv.y - gv).powi(2)).sqrt() <= conf.vertex_assign;
+            let inside = gu >= 0.0 && gu <= geo.cols as f64 && gv >= 0.0 && gv <= geo.rows as f64;
+            let key = (gu as i64, gv as i64);
+            if near && inside && !best.iter().any(|(k, _)| *k == key) {
+                best.push((key, n));
+            }
+        }
+        if best.len() < 8 {
+            break;
+        }
+        let keys: Vec<Point2<f64>> = best
+            .iter()
+            .map(|((u, v), _)| Point2::new(*u as f64, *v as f64))
+            .collect();
+        let seen: Vec<Point2<f64>> = best.iter().map(|(_, n)| seen_all[*n]).collect();
+        let (hr, mask) = find_homography(&keys, &seen, Some((conf.ransac_cells * cell).max(0.5)))?;
+        if hr.is_none() {
+            break;
+        }
+        inl = mask;
+        let (ki, si): (Vec<_>, Vec<_>) = keys
+            .iter()
+            .zip(&seen)
+            .zip(&inl)
+            .filter(|(_, k)| **k)
+            .map(|((a, b), _)| (*a, *b))
+            .unzip();
+        match find_homography(&ki, &si, None)? {
+            (Some(hl), _) => hcur = hl,
+            (None, _) => break,
+        }
+    }
+    let n_inl = inl.iter().filter(|x| **x).count();
+    fit.detected = best.len();
+    fit.inliers = n_inl;
+    let need = conf.min_inliers * total as f64;
+    if (best.len() as f64) < need {
+        fit.reason = format!("only {} of {total} grid vertices found", best.len());
+        return Ok(fit);
+    }
+    if (n_inl as f64) < need {
+        fit.reason = format!("only {n_inl} of {total} grid vertices agree on one grid");
+        return Ok(fit);
+    }
+    let drift = (0..4)
+        .map(|k| (grid::apply(&hcur, frame[k]) - corners[k]).norm())
+        .fold(f64::INFINITY, f64::min)
+        / cell;
+    if drift > 0.5 {
+        fit.reason =
+            format!("fitted grid is {drift:.2} cells away from every detected raft corner");
+        return Ok(fit);
+    }
+    let und: Vec<Point2<f64>> = (0..total)
+        .map(|i| grid::apply(&hcur, grid.vertex_position(i)))
+        .collect();
+    fit.vertices = lens.distort_points(&und)?;
+    fit.homography = Some(hcur);
+    fit.score = n_inl as f64 / total as f64;
+    Ok(fit)
+}
+
+/// Every raft in a raw image, at most `max_rafts` (10 on a bench, 1 in a seeding image).
+#[allow(clippy::too_many_arguments)]
+pub fn align_image(
+    img: &Mat,
+    lens: &mut Lens,
+    box_model: &mut Model,
+    vertex_model: &mut Model,
+    geo: &CropGeometry,
+    border: f64,
+    conf: &AlignConf,
+    max_rafts: usize,
+) -> Result<Vec<RaftFit>> {
+    let aspect = (geo.cols as f64 + 2.0 * border) / (geo.rows as f64 + 2.0 * border);
+    let found = detect_rafts(img, lens, box_model, conf, aspect)?;
+    found
+        .iter()
+        .take(max_rafts)
+        .map(|(c, _)| fit_raft(img, lens, c, vertex_model, geo, border, conf))
+        .collect()
 }
 
 #[cfg(test)]

@@ -42,6 +42,16 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         captures: u32,
     },
+    /// Align a farm's images with the exported networks and print every raft found as JSON.
+    Align {
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "models")]
+        models: PathBuf,
+        /// Only the first N images (seeding images first).
+        #[arg(long)]
+        limit: Option<usize>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -71,6 +81,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let n = nqr_seeder::normalize_labelled(&data, &out, cell_px, captures)?;
             serde_json::to_string_pretty(&serde_json::json!({ "rafts": n, "out": out }))?
         }
+        Command::Align {
+            data,
+            models,
+            limit,
+        } => serde_json::to_string(&nqr_seeder::align_farm(&data, &models, limit)?)?,
     };
     println!("{json}");
     Ok(())
