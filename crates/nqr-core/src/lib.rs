@@ -9,6 +9,7 @@ pub mod align;
 pub mod camera;
 pub mod config;
 pub mod dataset;
+pub mod encode;
 pub mod ensemble;
 pub mod error;
 pub mod grid;

@@ -4,6 +4,7 @@
 //! matcher, the transmission policy and the Zenoh side build on them.
 
 pub mod config;
+pub mod eval;
 
 pub use config::SeederConfig;
 

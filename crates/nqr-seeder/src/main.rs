@@ -42,6 +42,16 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         captures: u32,
     },
+    /// Run the whole Rust pipeline on a farm and score it like `nqr-train eval` (JSON).
+    Eval {
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "models")]
+        models: PathBuf,
+        /// Also write the JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Align a farm's images with the exported networks and print every raft found as JSON.
     Align {
         #[arg(long)]
@@ -80,6 +90,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let n = nqr_seeder::normalize_labelled(&data, &out, cell_px, captures)?;
             serde_json::to_string_pretty(&serde_json::json!({ "rafts": n, "out": out }))?
+        }
+        Command::Eval { data, models, json } => {
+            let res = serde_json::to_string_pretty(&nqr_seeder::eval::eval(&data, &models)?)?;
+            if let Some(p) = json {
+                std::fs::write(&p, format!("{res}\n"))?;
+            }
+            res
         }
         Command::Align {
             data,
