@@ -16,6 +16,7 @@ pub mod grid;
 pub mod locations;
 pub mod models;
 pub mod policy;
+pub mod quant;
 pub mod runtime;
 
 pub use error::{Error, Result};

@@ -20,6 +20,7 @@ use nqr_core::encode::Encoder;
 use nqr_core::ensemble::l2;
 use nqr_core::models::{Manifest, Model};
 use nqr_core::policy::{Action, Dim, PolicyConfig, QueryPolicy};
+use nqr_core::quant::Quant;
 use nqr_core::runtime;
 use opencv::core::Mat;
 use serde_json::{Value, json};
@@ -235,9 +236,11 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
         .map(|r| Ok([feat(&mut enc_g, r, false)?, feat(&mut enc_g, r, true)?]))
         .collect::<anyhow::Result<_>>()?;
 
-    // Distances per pass and code size: [pass][query][candidate] = [as aligned, turned].
+    // Codes of every pass at both sizes, computed once.
     let n_passes = 2 * PASSES;
-    let mut dist = std::collections::HashMap::new();
+    type Codes = (Vec<Option<Vec<f32>>>, Vec<[Vec<f32>; 2]>);
+    let mut codes: std::collections::HashMap<(usize, u32), Codes> =
+        std::collections::HashMap::new();
     for dim in [Dim::F16, Dim::F128] {
         for c in 0..n_passes {
             let mut code = |enc: &mut Encoder, f: &Array2<f32>| -> anyhow::Result<Vec<f32>> {
@@ -250,22 +253,79 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
                 .iter()
                 .map(|f| Ok([code(&mut enc_g, &f[0])?, code(&mut enc_g, &f[1])?]))
                 .collect::<anyhow::Result<_>>()?;
-            let mut d = vec![];
-            for f in &fs {
-                let row: Vec<[f32; 2]> = match f {
-                    Some(f) => {
-                        let s = code(&mut enc_s, f)?;
-                        gs.iter().map(|g| [l2(&s, &g[0]), l2(&s, &g[1])]).collect()
-                    }
-                    None => vec![[f32::INFINITY; 2]; gs.len()],
-                };
-                d.push(row);
-            }
-            dist.insert((dim.floats(), c), d);
+            let ss: Vec<Option<Vec<f32>>> = fs
+                .iter()
+                .map(|f| f.as_ref().map(|f| code(&mut enc_s, f)).transpose())
+                .collect::<anyhow::Result<_>>()?;
+            codes.insert((dim.floats(), c), (ss, gs));
         }
     }
+    let mut by_format = serde_json::Map::new();
+    for quant in Quant::ALL {
+        // Distances per pass and size, [query][candidate] = [as aligned, turned], with the
+        // grow codes as the seeder receives them in this format.
+        let mut dist = std::collections::HashMap::new();
+        for (key, (ss, gs)) in &codes {
+            let gq: Vec<[Vec<f32>; 2]> = gs
+                .iter()
+                .map(|g| [quant.round_trip(&g[0]), quant.round_trip(&g[1])])
+                .collect();
+            let d: Vec<Vec<[f32; 2]>> = ss
+                .iter()
+                .map(|s| match s {
+                    Some(s) => gq.iter().map(|g| [l2(s, &g[0]), l2(s, &g[1])]).collect(),
+                    None => vec![[f32::INFINITY; 2]; gq.len()],
+                })
+                .collect();
+            dist.insert(*key, d);
+        }
+        by_format.insert(
+            format!("{quant:?}").to_lowercase(),
+            score(&dist, &truth, quant, &mut t_policy),
+        );
+    }
+    let f32s = &by_format["f32"];
+    let table2 = f32s["table2"].clone();
+    let table4 = f32s["table4"].clone();
+    let default = &table4[5];
+    let f128 = &table2["F128"]["multi"];
     let n_q = queries.len();
     let n_c = growing.len();
+    Ok::<Value, anyhow::Error>(json!({
+        "data": data,
+        "models": models,
+        "model_version": manifest.model_version,
+        "queries": n_q,
+        "candidates": n_c,
+        "aligned_queries": fs.iter().filter(|f| f.is_some()).count(),
+        "top1": f128["top1"], "top3": f128["top3"], "top5": f128["top5"],
+        "one_vs_one": table2["F128"]["one_vs_one"],
+        "bytes_per_grow_raft": default["bytes_per_grow_raft"],
+        "packets_per_grow_raft": default["packets_per_grow_raft"],
+        "policy": "alpha 0.3, contention 0.3 (docs/results.md Table IV)",
+        "table2": table2,
+        "table4": table4,
+        "formats": by_format,
+        "stage_median_ms": {
+            "align_image": median(t_align),
+            "patch_features_per_raft": median(t_feat),
+            "code_per_pass": median(t_code),
+            "policy_per_query": median(t_policy),
+        },
+    }))
+    .context("eval")
+}
+
+type Dist = std::collections::HashMap<(usize, u32), Vec<Vec<[f32; 2]>>>;
+
+/// Table II (per code size) and Table IV (the policy replayed per setting) from one format's distances.
+fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<f64>) -> Value {
+    let n_q = truth.len();
+    let n_c = dist
+        .values()
+        .next()
+        .and_then(|d| d.first())
+        .map_or(0, |r| r.len());
     let retrieval = |dim: Dim| {
         let pass = |c: u32| -> Vec<Vec<f32>> {
             dist[&(dim.floats(), c)]
@@ -273,7 +333,7 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
                 .map(|r| r.iter().map(|d| d[0].min(d[1])).collect())
                 .collect()
         };
-        let single = ranks(&pass(0), &truth);
+        let single = ranks(&pass(0), truth);
         let mut acc = vec![vec![[0f32; 2]; n_c]; n_q];
         for c in 0..PASSES {
             for (q, row) in dist[&(dim.floats(), c)].iter().enumerate() {
@@ -287,7 +347,7 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
             .iter()
             .map(|r| r.iter().map(|d| d[0].min(d[1]) / PASSES as f32).collect())
             .collect();
-        let multi = ranks(&multi_d, &truth);
+        let multi = ranks(&multi_d, truth);
         let n = (n_c.max(2) - 1) as f64;
         let one_vs_one = 100.0
             * (1.0
@@ -355,34 +415,11 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
             "alpha": if alpha.is_finite() { json!(alpha) } else { json!(if *alpha > 0.0 { "inf" } else { "-inf" }) },
             "contention": contention,
             "floats_per_candidate": per(floats),
-            "bytes_per_grow_raft": per(floats * 4.0),
+            "bytes_per_grow_raft": per(floats * quant.bytes_per_float() as f64),
             "packets_per_grow_raft": per(packets),
             "top1": topk(&vec![0; top1].into_iter().chain(vec![9; n_q - top1]).collect::<Vec<_>>(), 1),
             "top3": topk(&vec![0; top3].into_iter().chain(vec![9; n_q - top3]).collect::<Vec<_>>(), 1),
         }));
     }
-    let default = &table4[5];
-    let f128 = &table2["F128"]["multi"];
-    Ok::<Value, anyhow::Error>(json!({
-        "data": data,
-        "models": models,
-        "model_version": manifest.model_version,
-        "queries": n_q,
-        "candidates": n_c,
-        "aligned_queries": fs.iter().filter(|f| f.is_some()).count(),
-        "top1": f128["top1"], "top3": f128["top3"], "top5": f128["top5"],
-        "one_vs_one": table2["F128"]["one_vs_one"],
-        "bytes_per_grow_raft": default["bytes_per_grow_raft"],
-        "packets_per_grow_raft": default["packets_per_grow_raft"],
-        "policy": "alpha 0.3, contention 0.3 (docs/results.md Table IV)",
-        "table2": table2,
-        "table4": table4,
-        "stage_median_ms": {
-            "align_image": median(t_align),
-            "patch_features_per_raft": median(t_feat),
-            "code_per_pass": median(t_code),
-            "policy_per_query": median(t_policy),
-        },
-    }))
-    .context("eval")
+    json!({"table2": table2, "table4": table4})
 }
