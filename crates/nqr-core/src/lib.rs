@@ -1,9 +1,10 @@
 //! N-QR core: what every robot of the farm shares.
 //!
-//! Modules follow the data: the raft grid's geometry, the farm dataset format the
-//! simulator (and a real farm's export) writes, configuration loading, and the ONNX
-//! Runtime set-up, multi-pass distance ensembling and the transmission policy.
-//! The alignment, embedding and growth stages build on these.
+//! Modules follow the data: the camera and the alignment of rafts (`camera`,
+//! `align`), the exported models (`models`) and encoding (`encode`), multi-pass
+//! distance ensembling (`ensemble`), the transmission policy (`policy`), codes on
+//! the wire (`quant`), the raft grid's geometry, the farm dataset format,
+//! configuration, and the ONNX Runtime set-up. Growth analysis builds on these.
 
 pub mod align;
 pub mod camera;

@@ -1,7 +1,7 @@
 //! nqr-seeder: the matcher daemon of the seeder desktops.
 //!
-//! For now this crate holds the daemon's configuration and the dataset tools; the
-//! matcher, the transmission policy and the Zenoh side build on them.
+//! For now this crate holds the daemon's configuration and the offline tools
+//! (`dataset-info`, `normalize`, `align`, `eval`); the Zenoh side builds on them.
 
 pub mod config;
 pub mod eval;
