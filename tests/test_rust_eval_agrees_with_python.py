@@ -25,11 +25,14 @@ def test_rust_eval_agrees_with_python(tmp_path):
     assert rust["queries"] == py["table2_nn"]["P22_F128"]["queries"] >= 10
     for f in ("F16", "F128"):
         r, p = rust["table2"][f], py["table2_nn"][f"P22_{f}"]
-        for mode in ("single", "multi"):
+        # A single pass ranks on distances the two pipelines' rafts move by ~1e-3 (0.2 gray
+        # levels apart): up to two queries may flip there; averaging 10 passes settles them.
+        for mode, tol in (("single", 2 * one), ("multi", one)):
             for k in ("top1", "top3", "top5"):
-                assert abs(r[mode][k] - p[mode][k]) <= one, (f, mode, k, r[mode][k], p[mode][k])
+                assert abs(r[mode][k] - p[mode][k]) <= tol, (f, mode, k, r[mode][k], p[mode][k])
     for r, p in zip(rust["table4"], py["table4_nn"], strict=True):
-        assert abs(r["top1"] - p["top1"]) <= one and abs(r["top3"] - p["top3"]) <= one, (r, p)
+        tol = 2 * one if r["alpha"] == "-inf" else one  # alpha = -inf decides on a single pass
+        assert abs(r["top1"] - p["top1"]) <= tol and abs(r["top3"] - p["top3"]) <= tol, (r, p)
         # Floats sent agree up to one query stopping at another pass: its margin sat at alpha,
         # and the two pipelines' rafts differ by ~0.2 gray levels, their distances by ~1e-3.
         assert abs(r["floats_per_candidate"] - p["mean_dims"]) <= 1440 / rust["queries"] + 1, (r, p)

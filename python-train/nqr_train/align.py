@@ -441,6 +441,7 @@ def fit_raft(
     # a box corner that was only guessed (a raft that touches another) can be a cell off, and
     # the part of the grid near the corners that were seen pulls the rest into place.
     H, best, inl = H_box, {}, np.zeros(0, bool)
+    cv2.setRNGSeed(0)  # RANSAC draws from OpenCV's global generator: same raft, same fit, whatever ran before
     for _ in range(conf.fit_rounds):
         uv = apply_h(np.linalg.inv(H), seen_all)
         grid = np.round(uv)

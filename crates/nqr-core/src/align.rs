@@ -568,6 +568,8 @@ pub fn fit_raft(
     };
     let mut hcur = h_box;
     let mut best: Vec<((i64, i64), usize)> = vec![];
+    // RANSAC draws from OpenCV's global generator: same raft, same fit, whatever ran before.
+    core::set_rng_seed(0).map_err(cv)?;
     let mut inl: Vec<bool> = vec![];
     for _ in 0..conf.fit_rounds {
         let Some(inv) = hcur.try_inverse() else { break };
