@@ -78,6 +78,40 @@ impl RunningDistances {
     }
 }
 
+/// One-to-one assignment of queries (rows) to candidates (columns) minimizing the summed
+/// distance (Kuhn-Munkres, the `pathfinding` crate). Each candidate takes at most one
+/// query; with more queries than candidates, the ones left over get None. Non-finite
+/// distances (a raft that was not aligned) are never chosen over a finite one.
+pub fn assign_one_to_one(d: &[Vec<f32>]) -> Vec<Option<usize>> {
+    let rows = d.len();
+    let cols = d.first().map_or(0, |r| r.len());
+    if rows == 0 || cols == 0 {
+        return vec![None; rows];
+    }
+    // Integer micro-distances; codes are unit vectors, so every finite distance is <= 2.
+    const NONE: i64 = 3_000_000;
+    const NOT_ALIGNED: i64 = 4_000_000;
+    let width = cols.max(rows);
+    let cost = |r: usize, c: usize| -> i64 {
+        if c >= cols {
+            return NONE;
+        }
+        let x = d[r][c];
+        if x.is_finite() {
+            (f64::from(x) * 1e6).round() as i64
+        } else {
+            NOT_ALIGNED
+        }
+    };
+    let m = pathfinding::matrix::Matrix::from_fn(rows, width, |(r, c)| cost(r, c));
+    let (_, assigned) = pathfinding::kuhn_munkres::kuhn_munkres_min(&m);
+    assigned
+        .into_iter()
+        .enumerate()
+        .map(|(r, c)| (c < cols && d[r][c].is_finite()).then_some(c))
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -101,6 +135,16 @@ mod tests {
         assert_eq!(r.margin(), None);
         r.add(1, [0.2, 0.2]);
         assert_eq!(r.margin(), Some(f32::INFINITY));
+    }
+
+    #[test]
+    fn one_to_one_resolves_a_shared_nearest_candidate() {
+        // Both queries are nearest to candidate 0; together the sum is least with 0 -> 1, 1 -> 0.
+        let d = vec![vec![0.2, 0.3, 1.5], vec![0.1, 0.9, 1.5]];
+        assert_eq!(assign_one_to_one(&d), vec![Some(1), Some(0)]);
+        // More queries than candidates: one is left without a match; unaligned never wins.
+        let d = vec![vec![0.2], vec![0.1], vec![f32::INFINITY]];
+        assert_eq!(assign_one_to_one(&d), vec![None, Some(0), None]);
     }
 
     #[test]

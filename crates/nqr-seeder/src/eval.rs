@@ -348,6 +348,14 @@ fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<
             .map(|r| r.iter().map(|d| d[0].min(d[1]) / PASSES as f32).collect())
             .collect();
         let multi = ranks(&multi_d, truth);
+        // One-to-one over all open queries against plain nearest neighbour (10-pass distances).
+        let assigned = nqr_core::ensemble::assign_one_to_one(&multi_d);
+        let right = assigned
+            .iter()
+            .zip(truth)
+            .filter(|(a, t)| a.is_some() && a == t)
+            .count();
+        let one_to_one_top1 = (1000.0 * right as f64 / n_q.max(1) as f64).round() / 10.0;
         let n = (n_c.max(2) - 1) as f64;
         let one_vs_one = 100.0
             * (1.0
@@ -359,6 +367,7 @@ fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<
             "single": {"top1": topk(&single, 1), "top3": topk(&single, 3), "top5": topk(&single, 5)},
             "multi": {"top1": topk(&multi, 1), "top3": topk(&multi, 3), "top5": topk(&multi, 5)},
             "mean_percentile": (pct * 100.0).round() / 100.0,
+            "one_to_one_top1": one_to_one_top1,
         })
     };
     let table2 = json!({"F16": retrieval(Dim::F16), "F128": retrieval(Dim::F128)});
