@@ -660,6 +660,97 @@ pub fn align_image(
         .collect()
 }
 
+/// The alignment networks of an exported model set, with the settings their manifest gives.
+pub struct Aligner {
+    box_model: Model,
+    vertex_seeding: Model,
+    vertex_growing: Model,
+    pub conf: AlignConf,
+    pub border: f64,
+    pub seeding_crop: CropGeometry,
+    pub growing_crop: CropGeometry,
+}
+
+impl Aligner {
+    /// Load `box.onnx`, `vertex_S.onnx` and `vertex_G.onnx`; their metadata must give
+    /// `box_scale`, `border` and `crop_ppc`.
+    pub fn open(
+        rt: &crate::runtime::Runtime,
+        manifest: &crate::models::Manifest,
+        grid: &RaftGrid,
+        threads: usize,
+    ) -> Result<Self> {
+        let open = |f: &str| Model::open(rt, manifest, f, "image", "heatmaps", threads);
+        let meta =
+            |f: &str, k: &str| -> Result<serde_json::Value> {
+                manifest.entry(f)?.meta.get(k).cloned().ok_or_else(|| {
+                    Error::model(manifest.dir.join(f), format!("manifest gives no {k}"))
+                })
+            };
+        let num = |f: &str, k: &str| -> Result<f64> {
+            meta(f, k)?.as_f64().ok_or_else(|| {
+                Error::model(
+                    manifest.dir.join(f),
+                    format!("manifest's {k} is not a number"),
+                )
+            })
+        };
+        let crop = |f: &str| -> Result<CropGeometry> {
+            Ok(CropGeometry {
+                rows: grid.rows,
+                cols: grid.cols,
+                ppc: num(f, "crop_ppc")? as u32,
+                margin: 1.0,
+            })
+        };
+        Ok(Self {
+            box_model: open("box.onnx")?,
+            vertex_seeding: open("vertex_S.onnx")?,
+            vertex_growing: open("vertex_G.onnx")?,
+            conf: AlignConf {
+                box_scale: num("box.onnx", "box_scale")? as u32,
+                ..Default::default()
+            },
+            border: num("box.onnx", "border")?,
+            seeding_crop: crop("vertex_S.onnx")?,
+            growing_crop: crop("vertex_G.onnx")?,
+        })
+    }
+
+    /// Every raft of a seeding image (at most one) or a bench image (at most ten).
+    pub fn align(&mut self, img: &Mat, lens: &mut Lens, seeding: bool) -> Result<Vec<RaftFit>> {
+        let (vertex, geo, most) = if seeding {
+            (&mut self.vertex_seeding, &self.seeding_crop, 1)
+        } else {
+            (&mut self.vertex_growing, &self.growing_crop, 10)
+        };
+        align_image(
+            img,
+            lens,
+            &mut self.box_model,
+            vertex,
+            geo,
+            self.border,
+            &self.conf,
+            most,
+        )
+    }
+}
+
+/// Each robot's lens, made once (its undistortion maps are cached inside).
+#[derive(Default)]
+pub struct Lenses(std::collections::HashMap<String, Lens>);
+
+impl Lenses {
+    pub fn get(&mut self, farm: &crate::dataset::Farm, robot: &str) -> Result<&mut Lens> {
+        if !self.0.contains_key(robot) {
+            let lens = Lens::new(&farm.camera(robot)?)?;
+            self.0.insert(robot.to_string(), lens);
+        }
+        Ok(self.0.get_mut(robot).expect("inserted above"))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

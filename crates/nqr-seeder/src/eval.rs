@@ -13,12 +13,12 @@ use std::time::Instant;
 use anyhow::Context;
 use nalgebra::Point2;
 use ndarray::Array2;
-use nqr_core::align::{self, AlignConf, CropGeometry, RaftFit};
+use nqr_core::align::{self, Aligner, Lenses, RaftFit};
 use nqr_core::camera::{self, Lens};
 use nqr_core::dataset::Farm;
 use nqr_core::encode::Encoder;
 use nqr_core::ensemble::l2;
-use nqr_core::models::{Manifest, Model};
+use nqr_core::models::Manifest;
 use nqr_core::policy::{Action, Dim, PolicyConfig, QueryPolicy};
 use nqr_core::quant::Quant;
 use nqr_core::runtime;
@@ -104,29 +104,8 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
     let grid = farm.grid();
     let rt = runtime::init(None)?;
     let manifest = Manifest::load(models)?;
-    let open = |f: &str| Model::open(rt, &manifest, f, "image", "heatmaps", 2);
-    let (mut boxes, mut vs, mut vg) = (
-        open("box.onnx")?,
-        open("vertex_S.onnx")?,
-        open("vertex_G.onnx")?,
-    );
-    let meta = |f: &str, k: &str| manifest.entry(f).ok().and_then(|e| e.meta.get(k).cloned());
-    let conf = AlignConf {
-        box_scale: meta("box.onnx", "box_scale")
-            .and_then(|v| v.as_u64())
-            .unwrap_or(4) as u32,
-        ..Default::default()
-    };
-    let border = meta("box.onnx", "border")
-        .and_then(|v| v.as_f64())
-        .unwrap_or(0.375);
-    let geo = |f: &str| CropGeometry {
-        rows: grid.rows,
-        cols: grid.cols,
-        ppc: meta(f, "crop_ppc").and_then(|v| v.as_u64()).unwrap_or(12) as u32,
-        margin: 1.0,
-    };
-    let (geo_s, geo_g) = (geo("vertex_S.onnx"), geo("vertex_G.onnx"));
+    let mut aligner = Aligner::open(rt, &manifest, &grid, 2)?;
+    let mut lenses = Lenses::default();
     let mut enc_s = Encoder::open(rt, &manifest, "S", 2)?;
     let mut enc_g = Encoder::open(rt, &manifest, "G", 2)?;
     let (mut t_align, mut t_feat, mut t_code, mut t_policy) = (vec![], vec![], vec![], vec![]);
@@ -140,19 +119,17 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
     // Seeding side: one raft per image.
     let mut seeding: Vec<(String, Option<Mat>)> = vec![];
     for lab in farm.seeding_labels()? {
-        let mut lens = Lens::new(&farm.camera(&lab.robot)?)?;
+        let lens = lenses.get(&farm, &lab.robot)?;
         let img = camera::read_image(&farm.root.join(&lab.image))?;
         let t = Instant::now();
-        let fits = align::align_image(
-            &img, &mut lens, &mut boxes, &mut vs, &geo_s, border, &conf, 1,
-        )?;
+        let fits = aligner.align(&img, lens, true)?;
         t_align.push(t.elapsed().as_secs_f64() * 1e3);
         let which = pair(
             &[(pts(&lab.corners), cell_px(&lab.vertices, grid.cols))],
             &fits,
         )[0];
         let raft = match which {
-            Some(n) => normalize(&img, &lens, &fits[n])?,
+            Some(n) => normalize(&img, lens, &fits[n])?,
             None => None,
         };
         seeding.push((lab.raft.clone(), raft));
@@ -165,12 +142,10 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
         .into_iter()
         .filter(|l| l.capture == 0)
     {
-        let mut lens = Lens::new(&farm.camera(&lab.robot)?)?;
+        let lens = lenses.get(&farm, &lab.robot)?;
         let img = camera::read_image(&farm.root.join(&lab.image))?;
         let t = Instant::now();
-        let fits = align::align_image(
-            &img, &mut lens, &mut boxes, &mut vg, &geo_g, border, &conf, 10,
-        )?;
+        let fits = aligner.align(&img, lens, false)?;
         t_align.push(t.elapsed().as_secs_f64() * 1e3);
         let labels: Vec<_> = lab
             .rafts
@@ -179,7 +154,7 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
             .collect();
         let paired = pair(&labels, &fits);
         for (n, f) in fits.iter().enumerate() {
-            if let Some(raft) = normalize(&img, &lens, f)? {
+            if let Some(raft) = normalize(&img, lens, f)? {
                 let id = paired
                     .iter()
                     .position(|p| *p == Some(n))

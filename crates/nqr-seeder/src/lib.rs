@@ -28,8 +28,7 @@ pub fn normalize_labelled(
 
     let farm = nqr_core::dataset::Farm::open(data)?;
     let grid = farm.grid();
-    let lens_of =
-        |robot: &str| -> nqr_core::Result<camera::Lens> { camera::Lens::new(&farm.camera(robot)?) };
+    let mut lenses = align::Lenses::default();
     let mut n = 0;
     for dir in ["seeding", "growing"] {
         std::fs::create_dir_all(out.join(dir)).map_err(|e| nqr_core::Error::Io {
@@ -38,10 +37,10 @@ pub fn normalize_labelled(
         })?;
     }
     for lab in farm.seeding_labels()? {
-        let lens = lens_of(&lab.robot)?;
+        let lens = lenses.get(&farm, &lab.robot)?;
         let img = camera::read_image(&farm.root.join(&lab.image))?;
-        let h = align::raft_from_label_vertices(&lens, &lab.vertices, &grid)?;
-        let raft = align::normalize(&img, &lens, &h, &grid, cell_px)?;
+        let h = align::raft_from_label_vertices(lens, &lab.vertices, &grid)?;
+        let raft = align::normalize(&img, lens, &h, &grid, cell_px)?;
         camera::write_image(
             &out.join("seeding")
                 .join(format!("{}.png", lab.raft.replace('/', "_"))),
@@ -53,11 +52,11 @@ pub fn normalize_labelled(
         if lab.capture >= captures {
             continue;
         }
-        let lens = lens_of(&lab.robot)?;
+        let lens = lenses.get(&farm, &lab.robot)?;
         let img = camera::read_image(&farm.root.join(&lab.image))?;
         for r in &lab.rafts {
-            let h = align::raft_from_label_vertices(&lens, &r.vertices, &grid)?;
-            let raft = align::normalize(&img, &lens, &h, &grid, cell_px)?;
+            let h = align::raft_from_label_vertices(lens, &r.vertices, &grid)?;
+            let raft = align::normalize(&img, lens, &h, &grid, cell_px)?;
             let name = format!("{}_{}_c{}.png", lab.robot, r.slot, lab.capture);
             camera::write_image(&out.join("growing").join(name), &raft)?;
             n += 1;
@@ -75,42 +74,14 @@ pub fn align_farm(
     models: &Path,
     limit: Option<usize>,
 ) -> anyhow::Result<serde_json::Value> {
-    use nqr_core::align::{self, AlignConf, CropGeometry};
-    use nqr_core::models::{Manifest, Model};
+    use nqr_core::align::{Aligner, Lenses};
+    use nqr_core::models::Manifest;
     use nqr_core::{camera, runtime};
 
     let farm = nqr_core::dataset::Farm::open(data)?;
-    let grid = farm.grid();
     let rt = runtime::init(None)?;
-    let manifest = Manifest::load(models)?;
-    let open = |f: &str| Model::open(rt, &manifest, f, "image", "heatmaps", 2);
-    let (mut boxes, mut vs, mut vg) = (
-        open("box.onnx")?,
-        open("vertex_S.onnx")?,
-        open("vertex_G.onnx")?,
-    );
-    let meta = |f: &str, k: &str| -> anyhow::Result<serde_json::Value> {
-        manifest
-            .entry(f)?
-            .meta
-            .get(k)
-            .cloned()
-            .ok_or_else(|| anyhow::anyhow!("{f}: manifest has no {k}"))
-    };
-    let conf = AlignConf {
-        box_scale: meta("box.onnx", "box_scale")?.as_u64().unwrap_or(4) as u32,
-        ..Default::default()
-    };
-    let border = meta("box.onnx", "border")?.as_f64().unwrap_or(0.375);
-    let geo = |f: &str| -> anyhow::Result<CropGeometry> {
-        Ok(CropGeometry {
-            rows: grid.rows,
-            cols: grid.cols,
-            ppc: meta(f, "crop_ppc")?.as_u64().unwrap_or(12) as u32,
-            margin: 1.0,
-        })
-    };
-    let (geo_s, geo_g) = (geo("vertex_S.onnx")?, geo("vertex_G.onnx")?);
+    let mut aligner = Aligner::open(rt, &Manifest::load(models)?, &farm.grid(), 2)?;
+    let mut lenses = Lenses::default();
     let mut images: Vec<(String, String, bool)> = farm
         .seeding_labels()?
         .into_iter()
@@ -127,14 +98,8 @@ pub fn align_farm(
     }
     let mut out = serde_json::Map::new();
     for (image, robot, seeding) in images {
-        let mut lens = camera::Lens::new(&farm.camera(&robot)?)?;
         let img = camera::read_image(&farm.root.join(&image))?;
-        let (vm, g, max) = if seeding {
-            (&mut vs, &geo_s, 1)
-        } else {
-            (&mut vg, &geo_g, 10)
-        };
-        let fits = align::align_image(&img, &mut lens, &mut boxes, vm, g, border, &conf, max)?;
+        let fits = aligner.align(&img, lenses.get(&farm, &robot)?, seeding)?;
         let list: Vec<serde_json::Value> = fits
             .iter()
             .map(|f| {
