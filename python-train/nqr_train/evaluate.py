@@ -11,8 +11,9 @@ Rust side loads), so these are the deployed models' figures. For each farm:
 - **Table II** on rafts aligned by the networks (`nn`) and by the labelled grid
   (`gt`): 1-vs-1, 1-vs-many top-1/3/5 single pass and over 10 passes, the mean
   percentile of the true match, for the exported F = 16 / 128 heads and for the
-  ablation heads (other P and F) when `--ablation` is given. A grow raft is compared
-  in both orientations and the smaller distance kept.
+  ablation heads (other P and F) when `--ablation` is given. A seeding raft is compared
+  in both orientations (as it lies and turned 180°) and the smaller distance kept; the
+  grower sends its raft's codes as it lies.
 - **Table IV**: the transmission policy of eq. 15 over 20 passes (10 at F = 16,
   then 10 at F = 128), stopping a query once the running-average distance of its
   second-best candidate exceeds the best by alpha.
@@ -265,9 +266,11 @@ def _features(models: Models, side: str, rafts: list[np.ndarray | None], turned:
 
 @dataclass
 class Features:
+    """Patch features; the seeding raft in both readings (the grower sends only its raft as it lies)."""
+
     seed: np.ndarray
+    seed_turned: np.ndarray
     grow: np.ndarray
-    grow_turned: np.ndarray
     match: np.ndarray
     rows: int
     cols: int
@@ -275,8 +278,8 @@ class Features:
 
 def features_for(models: Models, p: Problem, rows: int, cols: int) -> Features:
     return Features(
-        _features(models, "S", p.queries), _features(models, "G", p.candidates),
-        _features(models, "G", p.candidates, turned=True), p.match, rows, cols,
+        _features(models, "S", p.queries), _features(models, "S", p.queries, turned=True),
+        _features(models, "G", p.candidates), p.match, rows, cols,
     )  # fmt: skip
 
 
@@ -289,12 +292,12 @@ def _embed(fn, feats: np.ndarray) -> np.ndarray:
 
 
 def pass_distances(f: Features, embed_s, embed_g, patches: int, c: int) -> np.ndarray:
-    """Distances of one pass [2 x S x G] (grow raft as aligned / turned); inf where not aligned."""
+    """Distances of one pass [2 x S x G] (seeding raft as aligned / turned); inf where not aligned."""
     loc = locations.pass_locations(c, f.rows * f.cols, patches)
-    es = _embed(embed_s, f.seed[:, loc])
+    eg = _embed(embed_g, f.grow[:, loc])
     d = []
-    for g in (f.grow, f.grow_turned):
-        eg = _embed(embed_g, g[:, loc])
+    for s in (f.seed, f.seed_turned):
+        es = _embed(embed_s, s[:, loc])
         dd = np.sqrt(np.maximum(((es[:, None] - eg[None]) ** 2).sum(-1), 0))
         d.append(np.where(np.isnan(dd), np.inf, dd))
     return np.stack(d)

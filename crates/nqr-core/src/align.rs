@@ -440,10 +440,20 @@ pub fn detect_rafts(
     aspect: f64,
 ) -> Result<Vec<([Point2<f64>; 4], f64)>> {
     let und = lens.undistort(img)?;
+    detect_in_undistorted(&und, box_model, conf, aspect)
+}
+
+/// [`detect_rafts`] on an image already undistorted (the pipeline times the two apart).
+pub fn detect_in_undistorted(
+    und: &Mat,
+    box_model: &mut Model,
+    conf: &AlignConf,
+    aspect: f64,
+) -> Result<Vec<([Point2<f64>; 4], f64)>> {
     let (iw, ih) = box_input_size(und.cols(), und.rows(), conf.box_scale);
     let mut small = Mat::default();
     imgproc::resize(
-        &und,
+        und,
         &mut small,
         Size::new(iw, ih),
         0.0,
@@ -662,9 +672,9 @@ pub fn align_image(
 
 /// The alignment networks of an exported model set, with the settings their manifest gives.
 pub struct Aligner {
-    box_model: Model,
-    vertex_seeding: Model,
-    vertex_growing: Model,
+    pub(crate) box_model: Model,
+    pub(crate) vertex_seeding: Model,
+    pub(crate) vertex_growing: Model,
     pub conf: AlignConf,
     pub border: f64,
     pub seeding_crop: CropGeometry,

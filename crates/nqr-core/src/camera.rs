@@ -168,16 +168,21 @@ impl Lens {
 
 /// Read an 8-bit BGR image; a missing, truncated or non-image file is an error naming it.
 pub fn read_image(path: &std::path::Path) -> Result<Mat> {
-    let bad = |m: String| Error::Dataset {
+    let bad = |m: String| Error::Image {
         path: path.to_path_buf(),
         message: m,
     };
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    if bytes.is_empty() {
+        return Err(bad("empty file, not a readable image".into()));
+    }
     let buf = Vector::<u8>::from_slice(&bytes);
     let img = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_COLOR)
         .map_err(|e| bad(format!("cannot decode: {e}")))?;
     if img.empty() {
-        return Err(bad("not a readable image (corrupt or truncated?)".into()));
+        return Err(bad(
+            "not a readable image (empty, corrupt or truncated?)".into()
+        ));
     }
     Ok(img)
 }

@@ -58,21 +58,38 @@ impl Encoder {
 
     /// Features of every cell [cells x D] of a normalized raft (and of it turned 180° when `turned`).
     pub fn features(&mut self, raft: &Mat, turned: bool) -> Result<Array2<f32>> {
-        let img = if turned {
-            let mut t = Mat::default();
-            core::rotate(raft, &mut t, core::ROTATE_180)
-                .map_err(|e| Error::Geometry(e.to_string()))?;
-            t
-        } else {
-            raft.try_clone()
-                .map_err(|e| Error::Geometry(e.to_string()))?
-        };
-        let x: Array4<f32> = to_input(&img)?;
+        let mut f = self.features_batch(&[(raft, turned)])?;
+        Ok(f.remove(0))
+    }
+
+    /// [`Encoder::features`] of several readings in one run of the patch model.
+    pub fn features_batch(&mut self, readings: &[(&Mat, bool)]) -> Result<Vec<Array2<f32>>> {
+        if readings.is_empty() {
+            return Ok(vec![]);
+        }
+        let inputs = readings
+            .iter()
+            .map(|(raft, turned)| {
+                let img = if *turned {
+                    let mut t = Mat::default();
+                    core::rotate(raft, &mut t, core::ROTATE_180)
+                        .map_err(|e| Error::Geometry(e.to_string()))?;
+                    t
+                } else {
+                    raft.try_clone()
+                        .map_err(|e| Error::Geometry(e.to_string()))?
+                };
+                to_input(&img)
+            })
+            .collect::<Result<Vec<Array4<f32>>>>()?;
+        let views: Vec<_> = inputs.iter().map(|x| x.view()).collect();
+        let x =
+            ndarray::concatenate(Axis(0), &views).map_err(|e| Error::Geometry(e.to_string()))?;
         let f = self.patches.run(x.view().into_dyn())?;
         let f = f
             .into_dimensionality::<Ix3>()
             .map_err(|e| Error::Geometry(e.to_string()))?;
-        Ok(f.index_axis_move(Axis(0), 0))
+        Ok(f.outer_iter().map(|a| a.to_owned()).collect())
     }
 
     /// The code of pass `pass` at size `dim` from a raft's cell features.

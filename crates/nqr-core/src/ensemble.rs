@@ -1,6 +1,7 @@
 //! Multi-pass distance ensembling (paper §III-D): the running average, per candidate,
 //! of the distances between a query's and the candidate's codes over the passes
-//! received so far, in both orientations of the grow raft.
+//! received so far, in both readings of a raft (the seeding raft as it lies and turned
+//! 180°; see `pipeline`).
 //!
 //! Codes of every pass are unit vectors, so 16-d and 128-d passes average together.
 

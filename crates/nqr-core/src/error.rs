@@ -31,6 +31,8 @@ pub enum Error {
     Geometry(String),
     #[error("ONNX Runtime library {path}: {message}")]
     Runtime { path: PathBuf, message: String },
+    #[error("image {path}: {message}")]
+    Image { path: PathBuf, message: String },
     #[error("model {path}: {message}")]
     Model { path: PathBuf, message: String },
 }

@@ -16,6 +16,7 @@ pub mod error;
 pub mod grid;
 pub mod locations;
 pub mod models;
+pub mod pipeline;
 pub mod policy;
 pub mod quant;
 pub mod runtime;

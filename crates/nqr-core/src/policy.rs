@@ -75,7 +75,7 @@ impl PolicyConfig {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decision {
     pub candidate: usize,
-    /// The grow raft matched turned 180° from how its grower aligned it.
+    /// The seeding raft matched turned 180° from how it was aligned (the grow raft lies the other way).
     pub turned: bool,
     pub distance: f32,
     /// δ = d1 − d0 at the decision (infinite with one candidate).
@@ -146,7 +146,7 @@ impl QueryPolicy {
         self.pass
     }
 
-    /// Distances [as aligned, turned] of `candidate` for `pass` arrived. Late, repeated or
+    /// Distances [seeding raft as aligned, turned] of `candidate` for `pass` arrived. Late, repeated or
     /// unasked codes are ignored. Returns the next action once the pass is complete.
     pub fn on_codes(&mut self, candidate: usize, pass: u32, d: [f32; 2]) -> Option<Action> {
         if self.finished || pass != self.pass || !self.awaiting.remove(&candidate) {

@@ -12,21 +12,20 @@ use std::time::Instant;
 
 use anyhow::Context;
 use nalgebra::Point2;
-use ndarray::Array2;
-use nqr_core::align::{self, Aligner, Lenses, RaftFit};
-use nqr_core::camera::{self, Lens};
+use nqr_core::align::{self, Lenses, RaftFit};
+use nqr_core::camera;
 use nqr_core::dataset::Farm;
-use nqr_core::encode::Encoder;
 use nqr_core::ensemble::l2;
 use nqr_core::models::Manifest;
+use nqr_core::pipeline::{EncodedRaft, Pipeline, Side, StageTimes};
 use nqr_core::policy::{Action, Dim, PolicyConfig, QueryPolicy};
 use nqr_core::quant::Quant;
 use nqr_core::runtime;
-use opencv::core::Mat;
 use serde_json::{Value, json};
 
-const CELL_PX: u32 = 32;
 const PASSES: u32 = 10;
+const BOX_TOL: f64 = 0.25; // cells, as in python-train/nqr_train/evaluate.py
+const VERTEX_TOL: f64 = 0.1;
 
 fn centre(p: &[Point2<f64>]) -> Point2<f64> {
     let n = p.len() as f64;
@@ -76,6 +75,66 @@ fn cell_px(vertices: &[[f64; 2]], cols: usize) -> f64 {
     s / n
 }
 
+/// How well one labelled raft was aligned.
+#[derive(Default)]
+struct AlignScore {
+    rafts: usize,
+    detected: usize,
+    corners_ok: usize,
+    corner_sq: Vec<f64>,
+    vertices: usize,
+    vertices_ok: usize,
+}
+
+impl AlignScore {
+    /// `fit` is the detection paired with the label (None: missed).
+    fn add(
+        &mut self,
+        corners: &[[f64; 2]],
+        vertices: &[[f64; 2]],
+        cell: f64,
+        fit: Option<&RaftFit>,
+    ) {
+        self.rafts += 1;
+        self.vertices += vertices.len();
+        let Some(f) = fit else { return };
+        self.detected += 1;
+        let want =
+            align::image_order(&[0, 1, 2, 3].map(|k| Point2::new(corners[k][0], corners[k][1])));
+        let got = align::image_order(&f.corners);
+        let err: Vec<f64> = want.iter().zip(&got).map(|(a, b)| (a - b).norm()).collect();
+        self.corners_ok += usize::from(err.iter().all(|e| *e <= BOX_TOL * cell));
+        self.corner_sq.extend(err.iter().map(|e| e * e));
+        if f.vertices.len() == vertices.len() {
+            // The fit reads the raft one of two ways round: score the nearer reading.
+            let hits = |rev: bool| {
+                let n = vertices.len();
+                (0..n)
+                    .filter(|&i| {
+                        let v = vertices[if rev { n - 1 - i } else { i }];
+                        (f.vertices[i] - Point2::new(v[0], v[1])).norm() <= VERTEX_TOL * cell
+                    })
+                    .count()
+            };
+            self.vertices_ok += hits(false).max(hits(true));
+        }
+    }
+
+    fn json(&self) -> Value {
+        let pct = |a: usize, b: usize| (1000.0 * a as f64 / b.max(1) as f64).round() / 10.0;
+        let rmse = (self.corner_sq.iter().sum::<f64>() / self.corner_sq.len().max(1) as f64).sqrt();
+        json!({
+            "rafts": self.rafts,
+            "detection_accuracy": pct(self.detected, self.rafts),
+            "corner_accuracy": pct(self.corners_ok, self.rafts),
+            "corner_rmse_px": (rmse * 100.0).round() / 100.0,
+            "corner_tolerance_cells": BOX_TOL,
+            "fitted_vertex_accuracy": pct(self.vertices_ok, self.vertices),
+            "vertex_tolerance_cells": VERTEX_TOL,
+        })
+    }
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     if v.is_empty() {
         return f64::NAN;
@@ -104,39 +163,32 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
     let grid = farm.grid();
     let rt = runtime::init(None)?;
     let manifest = Manifest::load(models)?;
-    let mut aligner = Aligner::open(rt, &manifest, &grid, 2)?;
+    let mut seeder = Pipeline::open(rt, &manifest, &grid, Side::Seeding, 2)?;
+    let mut grower = Pipeline::open(rt, &manifest, &grid, Side::Growing, 2)?;
     let mut lenses = Lenses::default();
-    let mut enc_s = Encoder::open(rt, &manifest, "S", 2)?;
-    let mut enc_g = Encoder::open(rt, &manifest, "G", 2)?;
-    let (mut t_align, mut t_feat, mut t_code, mut t_policy) = (vec![], vec![], vec![], vec![]);
+    let (mut t_code, mut t_policy) = (vec![], vec![]);
+    let mut stages: [Vec<StageTimes>; 2] = [vec![], vec![]];
+    let mut scores: [AlignScore; 2] = Default::default();
 
-    let normalize = |img: &Mat, lens: &Lens, f: &RaftFit| -> anyhow::Result<Option<Mat>> {
-        match &f.homography {
-            Some(h) => Ok(Some(align::normalize(img, lens, h, &grid, CELL_PX)?)),
-            None => Ok(None),
-        }
-    };
-    // Seeding side: one raft per image.
-    let mut seeding: Vec<(String, Option<Mat>)> = vec![];
+    // Seeding side: one raft per image, encoded as it lies and turned.
+    let mut seeding: Vec<(String, Option<EncodedRaft>)> = vec![];
     for lab in farm.seeding_labels()? {
         let lens = lenses.get(&farm, &lab.robot)?;
         let img = camera::read_image(&farm.root.join(&lab.image))?;
-        let t = Instant::now();
-        let fits = aligner.align(&img, lens, true)?;
-        t_align.push(t.elapsed().as_secs_f64() * 1e3);
-        let which = pair(
-            &[(pts(&lab.corners), cell_px(&lab.vertices, grid.cols))],
-            &fits,
-        )[0];
-        let raft = match which {
-            Some(n) => normalize(&img, lens, &fits[n])?,
-            None => None,
-        };
+        let (rafts, times) = seeder.process(&img, lens)?;
+        stages[0].push(times);
+        let fits: Vec<RaftFit> = rafts.iter().map(|r| r.fit.clone()).collect();
+        let cell = cell_px(&lab.vertices, grid.cols);
+        let which = pair(&[(pts(&lab.corners), cell)], &fits)[0];
+        scores[0].add(&lab.corners, &lab.vertices, cell, which.map(|n| &fits[n]));
+        let raft = which
+            .and_then(|n| rafts.into_iter().nth(n))
+            .filter(EncodedRaft::accepted);
         seeding.push((lab.raft.clone(), raft));
     }
     // Growing side: the first capture of every bench.
     let mut grow_ids: Vec<Option<String>> = vec![];
-    let mut growing: Vec<Mat> = vec![];
+    let mut growing: Vec<EncodedRaft> = vec![];
     for lab in farm
         .growing_labels()?
         .into_iter()
@@ -144,23 +196,26 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
     {
         let lens = lenses.get(&farm, &lab.robot)?;
         let img = camera::read_image(&farm.root.join(&lab.image))?;
-        let t = Instant::now();
-        let fits = aligner.align(&img, lens, false)?;
-        t_align.push(t.elapsed().as_secs_f64() * 1e3);
+        let (rafts, times) = grower.process(&img, lens)?;
+        stages[1].push(times);
+        let fits: Vec<RaftFit> = rafts.iter().map(|r| r.fit.clone()).collect();
         let labels: Vec<_> = lab
             .rafts
             .iter()
             .map(|r| (pts(&r.corners), cell_px(&r.vertices, grid.cols)))
             .collect();
         let paired = pair(&labels, &fits);
-        for (n, f) in fits.iter().enumerate() {
-            if let Some(raft) = normalize(&img, lens, f)? {
+        for ((r, (_, cell)), p) in lab.rafts.iter().zip(&labels).zip(&paired) {
+            scores[1].add(&r.corners, &r.vertices, *cell, p.map(|n| &fits[n]));
+        }
+        for (n, r) in rafts.into_iter().enumerate() {
+            if r.accepted() {
                 let id = paired
                     .iter()
                     .position(|p| *p == Some(n))
                     .map(|k| format!("{}/{}", lab.robot, lab.rafts[k].slot));
                 grow_ids.push(id);
-                growing.push(raft);
+                growing.push(r);
             }
         }
     }
@@ -179,7 +234,7 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
                 .map(move |r| format!("{}/{}", l.robot, r.slot))
         })
         .collect();
-    let queries: Vec<&(String, Option<Mat>)> = seeding
+    let queries: Vec<&(String, Option<EncodedRaft>)> = seeding
         .iter()
         .filter(|(id, _)| truth_of.get(id).is_some_and(|g| labelled_grow.contains(g)))
         .collect();
@@ -195,42 +250,27 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
         })
         .collect();
 
-    // Features once per raft (grow rafts in both orientations).
-    let mut feat = |enc: &mut Encoder, r: &Mat, turned: bool| -> anyhow::Result<Array2<f32>> {
-        let t = Instant::now();
-        let f = enc.features(r, turned)?;
-        t_feat.push(t.elapsed().as_secs_f64() * 1e3);
-        Ok(f)
-    };
-    let fs: Vec<Option<Array2<f32>>> = queries
-        .iter()
-        .map(|(_, r)| r.as_ref().map(|r| feat(&mut enc_s, r, false)).transpose())
-        .collect::<anyhow::Result<_>>()?;
-    let fg: Vec<[Array2<f32>; 2]> = growing
-        .iter()
-        .map(|r| Ok([feat(&mut enc_g, r, false)?, feat(&mut enc_g, r, true)?]))
-        .collect::<anyhow::Result<_>>()?;
-
-    // Codes of every pass at both sizes, computed once.
+    // Codes of every pass at both sizes, computed once: seeding rafts in both readings,
+    // grow rafts as they lie.
     let n_passes = 2 * PASSES;
-    type Codes = (Vec<Option<Vec<f32>>>, Vec<[Vec<f32>; 2]>);
+    type Codes = (Vec<Option<Vec<Vec<f32>>>>, Vec<Vec<f32>>);
     let mut codes: std::collections::HashMap<(usize, u32), Codes> =
         std::collections::HashMap::new();
     for dim in [Dim::F16, Dim::F128] {
         for c in 0..n_passes {
-            let mut code = |enc: &mut Encoder, f: &Array2<f32>| -> anyhow::Result<Vec<f32>> {
+            let mut code = |p: &mut Pipeline, r: &EncodedRaft| -> anyhow::Result<Vec<Vec<f32>>> {
                 let t = Instant::now();
-                let v = enc.code(f, c, dim)?;
-                t_code.push(t.elapsed().as_secs_f64() * 1e3);
+                let v = p.codes(r, c, dim)?;
+                t_code.push(t.elapsed().as_secs_f64() * 1e3 / v.len() as f64);
                 Ok(v)
             };
-            let gs: Vec<[Vec<f32>; 2]> = fg
+            let gs: Vec<Vec<f32>> = growing
                 .iter()
-                .map(|f| Ok([code(&mut enc_g, &f[0])?, code(&mut enc_g, &f[1])?]))
+                .map(|r| Ok(code(&mut grower, r)?.remove(0)))
                 .collect::<anyhow::Result<_>>()?;
-            let ss: Vec<Option<Vec<f32>>> = fs
+            let ss: Vec<Option<Vec<Vec<f32>>>> = queries
                 .iter()
-                .map(|f| f.as_ref().map(|f| code(&mut enc_s, f)).transpose())
+                .map(|(_, r)| r.as_ref().map(|r| code(&mut seeder, r)).transpose())
                 .collect::<anyhow::Result<_>>()?;
             codes.insert((dim.floats(), c), (ss, gs));
         }
@@ -241,14 +281,11 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
         // grow codes as the seeder receives them in this format.
         let mut dist = std::collections::HashMap::new();
         for (key, (ss, gs)) in &codes {
-            let gq: Vec<[Vec<f32>; 2]> = gs
-                .iter()
-                .map(|g| [quant.round_trip(&g[0]), quant.round_trip(&g[1])])
-                .collect();
+            let gq: Vec<Vec<f32>> = gs.iter().map(|g| quant.round_trip(g)).collect();
             let d: Vec<Vec<[f32; 2]>> = ss
                 .iter()
                 .map(|s| match s {
-                    Some(s) => gq.iter().map(|g| [l2(s, &g[0]), l2(s, &g[1])]).collect(),
+                    Some(s) => gq.iter().map(|g| [l2(&s[0], g), l2(&s[1], g)]).collect(),
                     None => vec![[f32::INFINITY; 2]; gq.len()],
                 })
                 .collect();
@@ -272,23 +309,37 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
         "model_version": manifest.model_version,
         "queries": n_q,
         "candidates": n_c,
-        "aligned_queries": fs.iter().filter(|f| f.is_some()).count(),
+        "aligned_queries": queries.iter().filter(|(_, r)| r.is_some()).count(),
         "top1": f128["top1"], "top3": f128["top3"], "top5": f128["top5"],
         "one_vs_one": table2["F128"]["one_vs_one"],
         "bytes_per_grow_raft": default["bytes_per_grow_raft"],
         "packets_per_grow_raft": default["packets_per_grow_raft"],
         "policy": "alpha 0.3, contention 0.3 (docs/results.md Table IV)",
+        "alignment": {"seeding": scores[0].json(), "growing": scores[1].json()},
         "table2": table2,
         "table4": table4,
         "formats": by_format,
+        "ort_threads": 2,
         "stage_median_ms": {
-            "align_image": median(t_align),
-            "patch_features_per_raft": median(t_feat),
+            "seeding_image": stage_medians(&stages[0]),
+            "bench_image": stage_medians(&stages[1]),
             "code_per_pass": median(t_code),
             "policy_per_query": median(t_policy),
         },
     }))
     .context("eval")
+}
+
+fn stage_medians(t: &[StageTimes]) -> Value {
+    let m = |f: fn(&StageTimes) -> f64| median(t.iter().map(f).collect());
+    json!({
+        "undistort": m(|s| s.undistort),
+        "bbox_nn": m(|s| s.bbox_nn),
+        "vertex_nn": m(|s| s.vertex_nn),
+        "patch_extraction": m(|s| s.patch_extraction),
+        "matching_nn": m(|s| s.matching_nn),
+        "total": m(StageTimes::total),
+    })
 }
 
 type Dist = std::collections::HashMap<(usize, u32), Vec<Vec<[f32; 2]>>>;
@@ -406,4 +457,95 @@ fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<
         }));
     }
     json!({"table2": table2, "table4": table4})
+}
+
+/// The tables of an `eval` result, as `nqr-train eval --markdown` prints them.
+pub fn markdown(res: &Value) -> String {
+    let mut l = vec![format!(
+        "Farm: {}; models: {} ({}); {} queries, {} candidates, {} queries aligned",
+        res["data"].as_str().unwrap_or("?"),
+        res["models"].as_str().unwrap_or("?"),
+        res["model_version"].as_str().unwrap_or("?"),
+        res["queries"],
+        res["candidates"],
+        res["aligned_queries"],
+    )];
+    l.push(String::new());
+    l.push("| alignment | rafts | found % | corners within 0.25 cell % | corner RMSE px | fitted vertices within 0.1 cell % |".into());
+    l.push("|---|---|---|---|---|---|".into());
+    for side in ["seeding", "growing"] {
+        let a = &res["alignment"][side];
+        l.push(format!(
+            "| {side} | {} | {} | {} | {} | {} |",
+            a["rafts"],
+            a["detection_accuracy"],
+            a["corner_accuracy"],
+            a["corner_rmse_px"],
+            a["fitted_vertex_accuracy"]
+        ));
+    }
+    l.push(String::new());
+    l.push("Table II (network alignment):".into());
+    l.push(String::new());
+    l.push(
+        "| F | 1-vs-1 | single top1 | top3 | top5 | multi top1 | top3 | top5 | one-to-one top1 |"
+            .into(),
+    );
+    l.push("|---|---|---|---|---|---|---|---|---|".into());
+    for f in ["F16", "F128"] {
+        let r = &res["table2"][f];
+        let (s, m) = (&r["single"], &r["multi"]);
+        l.push(format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            &f[1..],
+            r["one_vs_one"],
+            s["top1"],
+            s["top3"],
+            s["top5"],
+            m["top1"],
+            m["top3"],
+            m["top5"],
+            r["one_to_one_top1"]
+        ));
+    }
+    l.push(String::new());
+    l.push("Table IV (the policy replayed; bytes as float32):".into());
+    l.push(String::new());
+    l.push(
+        "| alpha | asked | floats per grow raft | packets per grow raft | bytes | top1 | top3 |"
+            .into(),
+    );
+    l.push("|---|---|---|---|---|---|---|".into());
+    for r in res["table4"].as_array().into_iter().flatten() {
+        let alpha = match &r["alpha"] {
+            Value::Number(n) => format!("{:.3}", n.as_f64().unwrap_or(f64::NAN)),
+            other => other.as_str().unwrap_or("?").to_string(),
+        };
+        let asked = match r["contention"].as_f64() {
+            Some(c) => format!("within {c:.2}"),
+            None => "all".into(),
+        };
+        l.push(format!(
+            "| {alpha} | {asked} | {} | {} | {} | {} | {} |",
+            r["floats_per_candidate"],
+            r["packets_per_grow_raft"],
+            r["bytes_per_grow_raft"],
+            r["top1"],
+            r["top3"]
+        ));
+    }
+    l.push(String::new());
+    l.push("Code formats (policy alpha 0.3, contention 0.3):".into());
+    l.push(String::new());
+    l.push("| format | multi top1 (F128) | bytes per grow raft | top1 |".into());
+    l.push("|---|---|---|---|".into());
+    for (name, f) in res["formats"].as_object().into_iter().flatten() {
+        let d = &f["table4"][5];
+        l.push(format!(
+            "| {name} | {} | {} | {} |",
+            f["table2"]["F128"]["multi"]["top1"], d["bytes_per_grow_raft"], d["top1"]
+        ));
+    }
+    l.push(String::new());
+    l.join("\n")
 }

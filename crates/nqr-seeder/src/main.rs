@@ -42,13 +42,14 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         captures: u32,
     },
-    /// Run the whole Rust pipeline on a farm and score it like `nqr-train eval` (JSON).
+    /// Run the whole Rust pipeline on a farm and score it like `nqr-train eval`: prints
+    /// the tables (markdown), writes every figure as JSON.
     Eval {
         #[arg(long)]
         data: PathBuf,
         #[arg(long, default_value = "models")]
         models: PathBuf,
-        /// Also write the JSON here.
+        /// Write the JSON here (`-`: to standard output, instead of the tables).
         #[arg(long)]
         json: Option<PathBuf>,
     },
@@ -92,11 +93,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             serde_json::to_string_pretty(&serde_json::json!({ "rafts": n, "out": out }))?
         }
         Command::Eval { data, models, json } => {
-            let res = serde_json::to_string_pretty(&nqr_seeder::eval::eval(&data, &models)?)?;
-            if let Some(p) = json {
-                std::fs::write(&p, format!("{res}\n"))?;
+            let res = nqr_seeder::eval::eval(&data, &models)?;
+            let text = serde_json::to_string_pretty(&res)?;
+            match json {
+                Some(p) if p.as_os_str() == "-" => text,
+                Some(p) => {
+                    std::fs::write(&p, format!("{text}\n"))?;
+                    nqr_seeder::eval::markdown(&res)
+                }
+                None => nqr_seeder::eval::markdown(&res),
             }
-            res
         }
         Command::Align {
             data,
