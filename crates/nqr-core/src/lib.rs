@@ -14,12 +14,16 @@ pub mod encode;
 pub mod ensemble;
 pub mod error;
 pub mod grid;
+pub mod link;
 pub mod locations;
+pub mod logging;
 pub mod models;
 pub mod pipeline;
 pub mod policy;
+pub mod protocol;
 pub mod quant;
 pub mod runtime;
+pub mod watch;
 
 pub use error::{Error, Result};
 pub use grid::RaftGrid;

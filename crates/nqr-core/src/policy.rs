@@ -15,8 +15,11 @@ use std::collections::BTreeSet;
 
 use crate::ensemble::RunningDistances;
 
+/// Passes after which a query whose best candidate is beyond `max_distance` stops.
+pub const HOPELESS_AFTER: u32 = 3;
+
 /// Code size of a pass.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Dim {
     F16,
     F128,
@@ -183,6 +186,20 @@ impl QueryPolicy {
             };
         };
         let margin = self.dist.margin().unwrap_or(f32::INFINITY);
+        // A seeding raft never placed on a bench has no near candidate: once a few passes
+        // agree that even the best is beyond max_distance, stop asking.
+        if let Some(max) = self.cfg.max_distance
+            && done >= HOPELESS_AFTER
+            && d0 > max
+            && margin < self.cfg.alpha
+        {
+            self.finished = true;
+            return Action::NoMatch {
+                reason: format!(
+                    "best candidate at distance {d0:.3} after {done} passes is beyond {max:.3}"
+                ),
+            };
+        }
         if margin >= self.cfg.alpha || done >= self.cfg.max_passes() {
             self.finished = true;
             if let Some(max) = self.cfg.max_distance
@@ -331,6 +348,23 @@ mod tests {
             answer(&mut q, &[0.9, 1.0]),
             Some(Action::NoMatch { .. })
         ));
+    }
+
+    #[test]
+    fn a_query_with_only_far_candidates_stops_early() {
+        let cfg = PolicyConfig {
+            max_distance: Some(1.0),
+            ..Default::default()
+        };
+        let (mut q, _) = QueryPolicy::start(cfg, 3);
+        for pass in 0..HOPELESS_AFTER {
+            let a = answer(&mut q, &[1.30, 1.35, 1.32]);
+            if pass + 1 < HOPELESS_AFTER {
+                assert!(matches!(a, Some(Action::Request { .. })), "{a:?}");
+            } else {
+                assert!(matches!(a, Some(Action::NoMatch { .. })), "{a:?}");
+            }
+        }
     }
 
     #[test]

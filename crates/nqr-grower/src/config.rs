@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use nqr_core::config::{NetworkConfig, check_robot_name, load_toml};
 use nqr_core::dataset::CameraCalibration;
+use nqr_core::quant::Quant;
 use nqr_core::{Error, Result};
 use serde::{Deserialize, Serialize};
 
@@ -23,8 +24,81 @@ pub struct GrowerConfig {
     /// ONNX Runtime shared library; unset means $ORT_DYLIB_PATH.
     #[serde(default)]
     pub onnxruntime: Option<PathBuf>,
+    /// Code format on the wire: "int8" (measured lossless, docs/results.md), "f16", "f32".
+    #[serde(default = "default_format")]
+    pub format: Quant,
+    /// ONNX Runtime threads per model.
+    #[serde(default = "default_threads")]
+    pub threads: usize,
+    /// How often the camera directory is looked at.
+    #[serde(default = "default_poll_ms")]
+    pub poll_ms: u64,
+    /// Re-announce the latest capture this often, so seeders that (re)start or a
+    /// router that comes back hear about it without waiting for the next capture.
+    #[serde(default = "default_announce_every_s")]
+    pub announce_every_s: u64,
+    /// Captures whose features stay in memory to answer late requests.
+    #[serde(default = "default_keep_captures")]
+    pub keep_captures: usize,
+    #[serde(default)]
+    pub bench_layout: BenchLayout,
     #[serde(default)]
     pub network: NetworkConfig,
+}
+
+/// Where the bench's slots lie in the camera image: slot = row * cols + col, the
+/// slot nearest to a raft's centre.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct BenchLayout {
+    pub rows: u32,
+    pub cols: u32,
+    /// Distance between neighbouring slot centres in image pixels (x, y).
+    pub pitch_px: [f64; 2],
+    /// Centre of the slot grid in image pixels; default: the image centre.
+    #[serde(default)]
+    pub centre_px: Option<[f64; 2]>,
+}
+
+impl Default for BenchLayout {
+    fn default() -> Self {
+        Self {
+            rows: 2,
+            cols: 5,
+            pitch_px: [216.0, 312.0],
+            centre_px: None,
+        }
+    }
+}
+
+impl BenchLayout {
+    /// The slot of a raft centred at `c` in a `width` x `height` image.
+    pub fn slot(&self, c: [f64; 2], width: i32, height: i32) -> u8 {
+        let centre = self
+            .centre_px
+            .unwrap_or([f64::from(width) / 2.0, f64::from(height) / 2.0]);
+        let pick = |v: f64, k: usize, n: u32| {
+            let x = (v - centre[k]) / self.pitch_px[k] + (f64::from(n) - 1.0) / 2.0;
+            x.round().clamp(0.0, f64::from(n) - 1.0) as u32
+        };
+        (pick(c[1], 1, self.rows) * self.cols + pick(c[0], 0, self.cols)).min(255) as u8
+    }
+}
+
+fn default_format() -> Quant {
+    Quant::Int8
+}
+fn default_threads() -> usize {
+    2
+}
+fn default_poll_ms() -> u64 {
+    1000
+}
+fn default_announce_every_s() -> u64 {
+    30
+}
+fn default_keep_captures() -> usize {
+    8
 }
 
 /// Values from the environment or flags that replace the file's.
@@ -58,6 +132,24 @@ impl GrowerConfig {
     /// Checks that need nothing but the values; files are checked by [`Self::check_files`].
     pub fn validate(&self) -> Result<()> {
         check_robot_name("bench", &self.bench)?;
+        let l = &self.bench_layout;
+        if l.rows == 0
+            || l.cols == 0
+            || l.rows * l.cols > 256
+            || !l.pitch_px.iter().all(|p| *p > 0.0)
+        {
+            return Err(Error::ConfigValue {
+                key: "bench_layout".into(),
+                message: "rows and cols must be 1.. with at most 256 slots, pitch_px positive"
+                    .into(),
+            });
+        }
+        if self.threads == 0 || self.poll_ms == 0 || self.keep_captures == 0 {
+            return Err(Error::ConfigValue {
+                key: "threads / poll_ms / keep_captures".into(),
+                message: "must be at least 1".into(),
+            });
+        }
         self.network.validate("network")
     }
 
@@ -100,6 +192,16 @@ mod tests {
         let cfg: GrowerConfig = nqr_core::config::parse_toml(EXAMPLE).unwrap();
         cfg.validate().unwrap();
         assert_eq!(cfg.network.mode, "client");
+    }
+
+    #[test]
+    fn rafts_take_the_nearest_slot() {
+        let l = BenchLayout::default();
+        // Centres of the simulator's slots 0, 4, 5 and 9 (docs/dataset.md), jittered.
+        assert_eq!(l.slot([190.0, 240.0], 1280, 720), 0);
+        assert_eq!(l.slot([1090.0, 197.0], 1280, 720), 4);
+        assert_eq!(l.slot([196.0, 479.0], 1280, 720), 5);
+        assert_eq!(l.slot([1300.0, 900.0], 1280, 720), 9);
     }
 
     #[test]

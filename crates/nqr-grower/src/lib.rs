@@ -1,8 +1,9 @@
 //! nqr-grower: the daemon of the grower robots (Pi-class ARM boards), one per bench.
 //!
-//! For now this crate holds the daemon's configuration; the capture loop, the
-//! pipeline and the Zenoh publisher build on it.
+//! `config` is `/etc/nqr/grower.toml`; `daemon::run` is the whole daemon (watch the
+//! camera directory, align and encode with nqr-core, talk to seeders over Zenoh).
 
 pub mod config;
+pub mod daemon;
 
 pub use config::{GrowerConfig, Overrides};

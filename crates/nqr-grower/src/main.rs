@@ -34,6 +34,21 @@ enum Command {
         #[arg(long)]
         files: bool,
     },
+    /// Run the daemon until SIGTERM or Ctrl-C.
+    Run {
+        #[arg(
+            long,
+            env = "NQR_GROWER_CONFIG",
+            default_value = "/etc/nqr/grower.toml"
+        )]
+        config: PathBuf,
+        #[arg(long, env = "NQR_BENCH")]
+        bench: Option<String>,
+        #[arg(long, env = "NQR_CAMERA_DIR")]
+        camera_dir: Option<PathBuf>,
+        #[arg(long, env = "NQR_CONNECT", value_delimiter = ',')]
+        connect: Option<Vec<String>>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -65,6 +80,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 cfg.check_files()?;
             }
             println!("{}", serde_json::to_string_pretty(&cfg)?);
+            Ok(())
+        }
+        Command::Run {
+            config,
+            bench,
+            camera_dir,
+            connect,
+        } => {
+            nqr_core::logging::init();
+            let overrides = Overrides {
+                bench,
+                camera_dir,
+                connect,
+            };
+            let cfg = GrowerConfig::load(&config, &overrides)?;
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(nqr_grower::daemon::run(
+                cfg,
+                nqr_core::logging::terminated(),
+            ))?;
             Ok(())
         }
     }

@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use nqr_core::config::{NetworkConfig, check_robot_name, load_toml};
+use nqr_core::quant::Quant;
 use nqr_core::{Error, Result};
 use serde::{Deserialize, Serialize};
 
@@ -19,10 +20,32 @@ pub struct SeederConfig {
     pub database: PathBuf,
     #[serde(default)]
     pub onnxruntime: Option<PathBuf>,
+    /// Code format asked of growers: "int8" (measured lossless), "f16", "f32".
+    #[serde(default = "default_format")]
+    pub format: Quant,
+    /// ONNX Runtime threads per model.
+    #[serde(default = "default_threads")]
+    pub threads: usize,
+    /// How often the camera directory is looked at.
+    #[serde(default = "default_poll_ms")]
+    pub poll_ms: u64,
+    /// Where to write a JSON summary of the daemon's state every second (optional).
+    #[serde(default)]
+    pub status_file: Option<PathBuf>,
     #[serde(default)]
     pub policy: PolicyConfig,
     #[serde(default)]
     pub network: NetworkConfig,
+}
+
+fn default_format() -> Quant {
+    Quant::Int8
+}
+fn default_threads() -> usize {
+    2
+}
+fn default_poll_ms() -> u64 {
+    1000
 }
 
 /// The transmission policy (paper eq. 15) and the time window of plausible matches.
@@ -36,15 +59,55 @@ pub struct PolicyConfig {
     pub passes_128: u32,
     /// A grow raft matches only seeding rafts seeded this many days before its first capture.
     pub germination_days: [f64; 2],
+    /// Ask further passes only of grow rafts within this distance of the best (docs/results.md,
+    /// Table IV); absent: ask every candidate, as the paper does.
+    #[serde(default = "default_contention")]
+    pub contention: Option<f64>,
+    /// A best grow raft farther than this is "no match" (absent: always decide).
+    #[serde(default)]
+    pub max_distance: Option<f64>,
+    /// Start matching a seeding raft once no new grow raft has appeared for this long.
+    #[serde(default = "default_settle_s")]
+    pub settle_s: f64,
+    /// A grower that has not answered a request by then is left out of that pass.
+    #[serde(default = "default_request_timeout_ms")]
+    pub request_timeout_ms: u64,
+}
+
+fn default_contention() -> Option<f64> {
+    Some(0.3)
+}
+fn default_settle_s() -> f64 {
+    10.0
+}
+fn default_request_timeout_ms() -> u64 {
+    2000
+}
+
+impl PolicyConfig {
+    /// The core's policy settings.
+    pub fn core(&self) -> nqr_core::policy::PolicyConfig {
+        nqr_core::policy::PolicyConfig {
+            alpha: self.alpha as f32,
+            passes_16: self.passes_16,
+            passes_128: self.passes_128,
+            contention: self.contention.map(|c| c as f32),
+            max_distance: self.max_distance.map(|d| d as f32),
+        }
+    }
 }
 
 impl Default for PolicyConfig {
     fn default() -> Self {
         Self {
-            alpha: 0.2,
+            alpha: 0.3,
             passes_16: 10,
             passes_128: 10,
             germination_days: [7.0, 14.0],
+            contention: default_contention(),
+            max_distance: None,
+            settle_s: default_settle_s(),
+            request_timeout_ms: default_request_timeout_ms(),
         }
     }
 }
@@ -81,6 +144,15 @@ impl SeederConfig {
                 format!("[{lo}, {hi}] is not a window 0 <= min < max"),
             );
         }
+        if !(p.settle_s.is_finite() && p.settle_s >= 0.0) || p.request_timeout_ms == 0 {
+            return bad(
+                "policy.settle_s / policy.request_timeout_ms",
+                "settle_s must be >= 0 and request_timeout_ms >= 1".into(),
+            );
+        }
+        if self.threads == 0 || self.poll_ms == 0 {
+            return bad("threads / poll_ms", "must be at least 1".into());
+        }
         self.network.validate("network")
     }
 }
@@ -103,7 +175,7 @@ mod tests {
     #[test]
     fn infinite_alpha_means_always_send_every_pass() {
         let cfg: SeederConfig =
-            nqr_core::config::parse_toml(&EXAMPLE.replace("alpha = 0.2", "alpha = inf")).unwrap();
+            nqr_core::config::parse_toml(&EXAMPLE.replace("alpha = 0.3", "alpha = inf")).unwrap();
         cfg.validate().unwrap();
         assert!(cfg.policy.alpha.is_infinite());
     }

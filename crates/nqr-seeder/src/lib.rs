@@ -1,10 +1,13 @@
 //! nqr-seeder: the matcher daemon of the seeder desktops.
 //!
-//! For now this crate holds the daemon's configuration and the offline tools
-//! (`dataset-info`, `normalize`, `align`, `eval`); the Zenoh side builds on them.
+//! `daemon::run` is the matcher (Zenoh, policy, SQLite `store`); `eval` and the
+//! other functions here are the offline tools (`dataset-info`, `normalize`, `align`,
+//! `eval`).
 
 pub mod config;
+pub mod daemon;
 pub mod eval;
+pub mod store;
 
 pub use config::SeederConfig;
 

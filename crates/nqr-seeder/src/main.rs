@@ -24,6 +24,20 @@ enum Command {
         )]
         config: PathBuf,
     },
+    /// Run the matcher daemon until SIGTERM or Ctrl-C.
+    Run {
+        #[arg(
+            long,
+            env = "NQR_SEEDER_CONFIG",
+            default_value = "/etc/nqr/seeder.toml"
+        )]
+        config: PathBuf,
+    },
+    /// A Zenoh router on the given endpoints (tests and demos; farms run zenohd).
+    Router {
+        #[arg(long, required = true, value_delimiter = ',')]
+        listen: Vec<String>,
+    },
     /// Open a farm dataset directory, check its labels and print what it holds as JSON.
     DatasetInfo {
         #[arg(long)]
@@ -79,6 +93,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let json = match cli.command {
         Command::CheckConfig { config } => {
             serde_json::to_string_pretty(&SeederConfig::load(&config)?)?
+        }
+        Command::Run { config } => {
+            nqr_core::logging::init();
+            let cfg = SeederConfig::load(&config)?;
+            let rt = tokio::runtime::Runtime::new()?;
+            let stats = rt.block_on(nqr_seeder::daemon::run(
+                cfg,
+                nqr_core::logging::terminated(),
+            ))?;
+            serde_json::to_string_pretty(&stats)?
+        }
+        Command::Router { listen } => {
+            nqr_core::logging::init();
+            let net = nqr_core::config::NetworkConfig {
+                mode: "router".into(),
+                connect: vec![],
+                listen,
+                multicast_scouting: false,
+            };
+            net.validate("router")?;
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(async {
+                let session = nqr_core::link::open(&net).await?;
+                tracing::info!(endpoints = ?net.listen, "router up");
+                nqr_core::logging::terminated().await;
+                session.close().await.map_err(|e| anyhow::anyhow!("{e}"))
+            })?;
+            String::new()
         }
         Command::DatasetInfo { data } => {
             serde_json::to_string_pretty(&nqr_seeder::dataset_info(&data)?)?

@@ -1,0 +1,52 @@
+//! Opening a Zenoh session from a robot's `[network]` settings.
+//!
+//! Robots must start and keep running while the farm network or its routers are
+//! down: connecting never fails the start-up, and lost connections are retried
+//! every few seconds (Zenoh does the retrying; the daemons re-announce).
+
+use crate::config::NetworkConfig;
+use crate::{Error, Result};
+
+fn set(c: &mut zenoh::Config, key: &str, json: &str) -> Result<()> {
+    c.insert_json5(key, json).map_err(|e| Error::ConfigValue {
+        key: format!("network ({key})"),
+        message: e.to_string(),
+    })
+}
+
+/// The Zenoh configuration of `net`: mode, explicit endpoints, multicast scouting as set.
+pub fn zenoh_config(net: &NetworkConfig) -> Result<zenoh::Config> {
+    let list = |v: &[String]| serde_json::to_string(v).expect("strings serialize");
+    let mut c = zenoh::Config::default();
+    set(&mut c, "mode", &format!("{:?}", net.mode))?;
+    set(&mut c, "connect/endpoints", &list(&net.connect))?;
+    set(&mut c, "listen/endpoints", &list(&net.listen))?;
+    set(
+        &mut c,
+        "scouting/multicast/enabled",
+        if net.multicast_scouting {
+            "true"
+        } else {
+            "false"
+        },
+    )?;
+    // Start without the router and keep retrying it; never exit because it is away.
+    set(&mut c, "connect/timeout_ms", "0")?;
+    set(&mut c, "connect/exit_on_failure", "false")?;
+    set(
+        &mut c,
+        "connect/retry",
+        "{period_init_ms: 500, period_max_ms: 2000, period_increase_factor: 2}",
+    )?;
+    Ok(c)
+}
+
+/// Open a session; errors name the network settings.
+pub async fn open(net: &NetworkConfig) -> Result<zenoh::Session> {
+    zenoh::open(zenoh_config(net)?)
+        .await
+        .map_err(|e| Error::ConfigValue {
+            key: "network".into(),
+            message: format!("cannot open the Zenoh session: {e}"),
+        })
+}

@@ -1,0 +1,625 @@
+//! The wire protocol between growers and seeders (`docs/protocol.md`, byte by byte).
+//!
+//! Pure encoding and decoding, no networking: every message starts with the same
+//! 8-byte header, then the model version, then its body; integers and floats are
+//! little-endian, strings a u8 length and UTF-8. Decoding never panics: a short,
+//! long, unknown or mismatched message is a [`WireError`] the daemons log and count.
+
+use crate::quant::Quant;
+
+pub const MAGIC: [u8; 3] = *b"NQR";
+pub const VERSION: u8 = 1;
+/// Key-expression prefix; carries the protocol version so two versions never mix.
+pub const PREFIX: &str = "nqr/v1";
+
+/// What went wrong with a message off the wire.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WireError {
+    #[error("not an N-QR message (bad magic)")]
+    Magic,
+    #[error("protocol version {0}, this build speaks {VERSION}")]
+    Version(u8),
+    #[error("model version {got:?}, this robot runs {want:?}")]
+    Model { got: String, want: String },
+    #[error("unknown message kind {0}")]
+    Kind(u8),
+    #[error("expected a {want} message, got kind {got}")]
+    Unexpected { want: &'static str, got: u8 },
+    #[error("unknown code format {0}")]
+    Format(u8),
+    #[error("message ends early (at byte {0})")]
+    Short(usize),
+    #[error("{0} bytes left over after the message")]
+    Long(usize),
+    #[error("invalid UTF-8 in a name")]
+    Utf8,
+    #[error("invalid value: {0}")]
+    Value(String),
+}
+
+/// Message kinds (header byte 4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Kind {
+    Announce = 1,
+    Codes = 2,
+    Request = 3,
+    Decision = 4,
+}
+
+impl Kind {
+    fn from_u8(b: u8) -> Result<Self, WireError> {
+        Ok(match b {
+            1 => Kind::Announce,
+            2 => Kind::Codes,
+            3 => Kind::Request,
+            4 => Kind::Decision,
+            k => return Err(WireError::Kind(k)),
+        })
+    }
+    fn name(self) -> &'static str {
+        match self {
+            Kind::Announce => "announce",
+            Kind::Codes => "codes",
+            Kind::Request => "request",
+            Kind::Decision => "decision",
+        }
+    }
+}
+
+fn quant_id(q: Quant) -> u8 {
+    match q {
+        Quant::F32 => 0,
+        Quant::F16 => 1,
+        Quant::Int8 => 2,
+    }
+}
+
+fn quant_from(b: u8) -> Result<Quant, WireError> {
+    Ok(match b {
+        0 => Quant::F32,
+        1 => Quant::F16,
+        2 => Quant::Int8,
+        f => return Err(WireError::Format(f)),
+    })
+}
+
+/// One raft of a bench capture, as its grower found it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RaftInfo {
+    /// Position on the bench (0-based, row-major by image position).
+    pub slot: u8,
+    /// Inlier share of the fitted grid, 0..1 (the alignment's confidence).
+    pub score: f32,
+    /// Raft centre in raw image pixels.
+    pub centre: [f32; 2],
+}
+
+/// A grower's bench capture: which rafts it holds (accepted fits only).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Announce {
+    pub grower: String,
+    pub capture: u32,
+    /// Capture time, Unix milliseconds.
+    pub captured_ms: i64,
+    pub rafts: Vec<RaftInfo>,
+}
+
+/// Which code: a raft of a capture, a pass, a size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct CodeId {
+    pub slot: u8,
+    pub capture: u32,
+    pub pass: u16,
+    pub floats: u16,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Codes {
+    pub grower: String,
+    pub format: Quant,
+    pub codes: Vec<(CodeId, Vec<f32>)>,
+}
+
+/// A seeder asks a grower for these codes (the answer is a [`Codes`] message).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Request {
+    pub seeder: String,
+    pub grower: String,
+    pub format: Quant,
+    pub wanted: Vec<CodeId>,
+}
+
+/// Which grow raft a seeding raft became, or that none could be told.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub seeder: String,
+    pub raft: String,
+    pub seeded_ms: i64,
+    /// None: no match (the reason is in the seeder's log and database).
+    pub matched: Option<Match>,
+    pub decided_ms: i64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Match {
+    pub grower: String,
+    pub slot: u8,
+    pub capture: u32,
+    pub turned: bool,
+    pub distance: f32,
+    pub margin: f32,
+    pub passes: u16,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Message {
+    Announce(Announce),
+    Codes(Codes),
+    Request(Request),
+    Decision(Decision),
+}
+
+// ---- writing -------------------------------------------------------------------------
+
+struct Writer(Vec<u8>);
+
+impl Writer {
+    fn new(kind: Kind, format: u8, model: &str) -> Self {
+        let mut w = Writer(Vec::with_capacity(64));
+        w.0.extend_from_slice(&MAGIC);
+        w.0.extend_from_slice(&[VERSION, kind as u8, format, 0, 0]);
+        w.str(model);
+        w
+    }
+    fn u8(&mut self, v: u8) {
+        self.0.push(v);
+    }
+    fn u16(&mut self, v: u16) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn u32(&mut self, v: u32) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn i64(&mut self, v: i64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn f32(&mut self, v: f32) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    /// Names longer than 255 bytes are cut (at a character boundary).
+    fn str(&mut self, s: &str) {
+        let mut end = s.len().min(255);
+        while !s.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.u8(end as u8);
+        self.0.extend_from_slice(&s.as_bytes()[..end]);
+    }
+    fn id(&mut self, c: &CodeId) {
+        self.u8(c.slot);
+        self.u32(c.capture);
+        self.u16(c.pass);
+        self.u16(c.floats);
+    }
+}
+
+impl Message {
+    pub fn kind(&self) -> Kind {
+        match self {
+            Message::Announce(_) => Kind::Announce,
+            Message::Codes(_) => Kind::Codes,
+            Message::Request(_) => Kind::Request,
+            Message::Decision(_) => Kind::Decision,
+        }
+    }
+
+    /// The bytes of this message, stamped with the sender's model version.
+    pub fn encode(&self, model: &str) -> Vec<u8> {
+        match self {
+            Message::Announce(a) => {
+                let mut w = Writer::new(Kind::Announce, 0, model);
+                w.str(&a.grower);
+                w.u32(a.capture);
+                w.i64(a.captured_ms);
+                w.u8(a.rafts.len().min(255) as u8);
+                for r in a.rafts.iter().take(255) {
+                    w.u8(r.slot);
+                    w.f32(r.score);
+                    w.f32(r.centre[0]);
+                    w.f32(r.centre[1]);
+                }
+                w.0
+            }
+            Message::Codes(c) => {
+                let mut w = Writer::new(Kind::Codes, quant_id(c.format), model);
+                w.str(&c.grower);
+                w.u16(c.codes.len().min(65535) as u16);
+                for (id, v) in c.codes.iter().take(65535) {
+                    let id = CodeId {
+                        floats: v.len() as u16,
+                        ..*id
+                    };
+                    w.id(&id);
+                    w.0.extend_from_slice(&c.format.encode(v));
+                }
+                w.0
+            }
+            Message::Request(r) => {
+                let mut w = Writer::new(Kind::Request, quant_id(r.format), model);
+                w.str(&r.seeder);
+                w.str(&r.grower);
+                w.u16(r.wanted.len().min(65535) as u16);
+                for id in r.wanted.iter().take(65535) {
+                    w.id(id);
+                }
+                w.0
+            }
+            Message::Decision(d) => {
+                let mut w = Writer::new(Kind::Decision, 0, model);
+                w.str(&d.seeder);
+                w.str(&d.raft);
+                w.i64(d.seeded_ms);
+                w.i64(d.decided_ms);
+                match &d.matched {
+                    None => w.u8(0),
+                    Some(m) => {
+                        w.u8(1);
+                        w.str(&m.grower);
+                        w.u8(m.slot);
+                        w.u32(m.capture);
+                        w.u8(u8::from(m.turned));
+                        w.f32(m.distance);
+                        w.f32(m.margin);
+                        w.u16(m.passes);
+                    }
+                }
+                w.0
+            }
+        }
+    }
+}
+
+// ---- reading -------------------------------------------------------------------------
+
+struct Reader<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], WireError> {
+        let end = self.at.checked_add(n).ok_or(WireError::Short(self.at))?;
+        let s = self.b.get(self.at..end).ok_or(WireError::Short(self.at))?;
+        self.at = end;
+        Ok(s)
+    }
+    fn u8(&mut self) -> Result<u8, WireError> {
+        Ok(self.take(1)?[0])
+    }
+    fn u16(&mut self) -> Result<u16, WireError> {
+        let s = self.take(2)?;
+        Ok(u16::from_le_bytes([s[0], s[1]]))
+    }
+    fn u32(&mut self) -> Result<u32, WireError> {
+        let s = self.take(4)?;
+        Ok(u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+    }
+    fn i64(&mut self) -> Result<i64, WireError> {
+        let s = self.take(8)?;
+        Ok(i64::from_le_bytes(s.try_into().expect("8 bytes")))
+    }
+    fn f32(&mut self) -> Result<f32, WireError> {
+        let s = self.take(4)?;
+        Ok(f32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+    }
+    fn str(&mut self) -> Result<String, WireError> {
+        let n = self.u8()? as usize;
+        let s = self.take(n)?;
+        String::from_utf8(s.to_vec()).map_err(|_| WireError::Utf8)
+    }
+    fn id(&mut self) -> Result<CodeId, WireError> {
+        Ok(CodeId {
+            slot: self.u8()?,
+            capture: self.u32()?,
+            pass: self.u16()?,
+            floats: self.u16()?,
+        })
+    }
+}
+
+/// The header of a message: kind, code format byte, model version.
+pub fn peek(bytes: &[u8]) -> Result<(Kind, u8, String), WireError> {
+    let mut r = Reader { b: bytes, at: 0 };
+    if r.take(3)? != MAGIC {
+        return Err(WireError::Magic);
+    }
+    let v = r.u8()?;
+    if v != VERSION {
+        return Err(WireError::Version(v));
+    }
+    let kind = Kind::from_u8(r.u8()?)?;
+    let format = r.u8()?;
+    r.take(2)?;
+    Ok((kind, format, r.str()?))
+}
+
+/// Decode a message; its model version must be `model` (mixing models gives wrong answers).
+pub fn decode(bytes: &[u8], model: &str) -> Result<Message, WireError> {
+    let (kind, format, got) = peek(bytes)?;
+    if got != model {
+        return Err(WireError::Model {
+            got,
+            want: model.to_string(),
+        });
+    }
+    let mut r = Reader {
+        b: bytes,
+        at: 8 + 1 + got.len(),
+    };
+    let msg = match kind {
+        Kind::Announce => {
+            let grower = r.str()?;
+            let capture = r.u32()?;
+            let captured_ms = r.i64()?;
+            let n = r.u8()?;
+            let mut rafts = Vec::with_capacity(n as usize);
+            for _ in 0..n {
+                rafts.push(RaftInfo {
+                    slot: r.u8()?,
+                    score: r.f32()?,
+                    centre: [r.f32()?, r.f32()?],
+                });
+            }
+            Message::Announce(Announce {
+                grower,
+                capture,
+                captured_ms,
+                rafts,
+            })
+        }
+        Kind::Codes => {
+            let format = quant_from(format)?;
+            let grower = r.str()?;
+            let n = r.u16()?;
+            let mut codes = Vec::with_capacity(n.min(1024) as usize);
+            for _ in 0..n {
+                let id = r.id()?;
+                if id.floats == 0 || id.floats > 1024 {
+                    return Err(WireError::Value(format!("a code of {} floats", id.floats)));
+                }
+                let raw = r.take(id.floats as usize * format.bytes_per_float())?;
+                let v = format.decode(raw).expect("whole floats");
+                if !v.iter().all(|x| x.is_finite()) {
+                    return Err(WireError::Value("a code with a non-finite value".into()));
+                }
+                codes.push((id, v));
+            }
+            Message::Codes(Codes {
+                grower,
+                format,
+                codes,
+            })
+        }
+        Kind::Request => {
+            let format = quant_from(format)?;
+            let seeder = r.str()?;
+            let grower = r.str()?;
+            let n = r.u16()?;
+            let mut wanted = Vec::with_capacity(n.min(1024) as usize);
+            for _ in 0..n {
+                wanted.push(r.id()?);
+            }
+            Message::Request(Request {
+                seeder,
+                grower,
+                format,
+                wanted,
+            })
+        }
+        Kind::Decision => {
+            let seeder = r.str()?;
+            let raft = r.str()?;
+            let seeded_ms = r.i64()?;
+            let decided_ms = r.i64()?;
+            let matched = match r.u8()? {
+                0 => None,
+                1 => Some(Match {
+                    grower: r.str()?,
+                    slot: r.u8()?,
+                    capture: r.u32()?,
+                    turned: r.u8()? != 0,
+                    distance: r.f32()?,
+                    margin: r.f32()?,
+                    passes: r.u16()?,
+                }),
+                b => return Err(WireError::Value(format!("match flag {b}"))),
+            };
+            Message::Decision(Decision {
+                seeder,
+                raft,
+                seeded_ms,
+                matched,
+                decided_ms,
+            })
+        }
+    };
+    if r.at != bytes.len() {
+        return Err(WireError::Long(bytes.len() - r.at));
+    }
+    Ok(msg)
+}
+
+/// Decode and insist on one kind.
+pub fn expect(bytes: &[u8], model: &str, want: Kind) -> Result<Message, WireError> {
+    let m = decode(bytes, model)?;
+    if m.kind() != want {
+        return Err(WireError::Unexpected {
+            want: want.name(),
+            got: m.kind() as u8,
+        });
+    }
+    Ok(m)
+}
+
+/// Key expressions (all under [`PREFIX`]).
+pub mod keys {
+    use super::PREFIX;
+
+    /// A grower's bench captures (put), and the latest of them (queryable).
+    pub fn announce(grower: &str) -> String {
+        format!("{PREFIX}/announce/{grower}")
+    }
+    /// A grower's first-pass codes, put with each capture.
+    pub fn codes(grower: &str) -> String {
+        format!("{PREFIX}/codes/{grower}")
+    }
+    /// A grower's queryable for further passes and earlier codes (get with a Request).
+    pub fn request(grower: &str) -> String {
+        format!("{PREFIX}/request/{grower}")
+    }
+    /// A seeder's decision about one of its rafts (put; the seeder's queryable too).
+    pub fn decision(seeder: &str, raft: &str) -> String {
+        format!(
+            "{PREFIX}/decision/{seeder}/{}",
+            raft.replace(['/', '*', '$', '#', '?'], "_")
+        )
+    }
+    pub const ALL_ANNOUNCE: &str = "nqr/v1/announce/*";
+    pub const ALL_CODES: &str = "nqr/v1/codes/*";
+    pub const ALL_DECISIONS: &str = "nqr/v1/decision/**";
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn samples() -> Vec<Message> {
+        vec![
+            Message::Announce(Announce {
+                grower: "G007".into(),
+                capture: 3,
+                captured_ms: 1_765_000_000_000,
+                rafts: vec![RaftInfo {
+                    slot: 4,
+                    score: 0.93,
+                    centre: [612.5, 301.0],
+                }],
+            }),
+            Message::Codes(Codes {
+                grower: "G007".into(),
+                format: Quant::Int8,
+                codes: vec![(
+                    CodeId {
+                        slot: 4,
+                        capture: 3,
+                        pass: 0,
+                        floats: 2,
+                    },
+                    vec![0.5, -1.0],
+                )],
+            }),
+            Message::Request(Request {
+                seeder: "S00".into(),
+                grower: "G007".into(),
+                format: Quant::F16,
+                wanted: vec![CodeId {
+                    slot: 4,
+                    capture: 3,
+                    pass: 11,
+                    floats: 128,
+                }],
+            }),
+            Message::Decision(Decision {
+                seeder: "S00".into(),
+                raft: "S00/000012".into(),
+                seeded_ms: 1,
+                decided_ms: 2,
+                matched: Some(Match {
+                    grower: "G007".into(),
+                    slot: 4,
+                    capture: 3,
+                    turned: true,
+                    distance: 0.21,
+                    margin: 0.34,
+                    passes: 2,
+                }),
+            }),
+        ]
+    }
+
+    #[test]
+    fn messages_round_trip() {
+        for m in samples() {
+            let b = m.encode("nqr-0.2");
+            let back = decode(&b, "nqr-0.2").unwrap();
+            match (&m, &back) {
+                (Message::Codes(a), Message::Codes(b)) => {
+                    assert_eq!(a.codes[0].0, b.codes[0].0);
+                    assert!((b.codes[0].1[0] - 0.5).abs() < 0.005);
+                }
+                _ => assert_eq!(m, back),
+            }
+        }
+    }
+
+    /// The example in docs/protocol.md, byte for byte.
+    #[test]
+    fn the_documented_example_is_what_is_sent() {
+        let a = Message::Announce(Announce {
+            grower: "G007".into(),
+            capture: 3,
+            captured_ms: 1_765_000_000_000,
+            rafts: vec![RaftInfo {
+                slot: 4,
+                score: 0.5,
+                centre: [612.5, 301.0],
+            }],
+        });
+        let hex: Vec<String> = a
+            .encode("nqr-0.2")
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        let doc = include_str!("../../../docs/protocol.md");
+        let block = doc.split("```").nth(1).expect("the example block");
+        let want: Vec<&str> = block
+            .lines()
+            .flat_map(|l| l.split("   ").next().unwrap_or("").split_whitespace())
+            .collect();
+        assert_eq!(hex, want);
+    }
+
+    #[test]
+    fn every_truncation_and_extension_is_an_error() {
+        for m in samples() {
+            let b = m.encode("nqr-0.2");
+            for n in 0..b.len() {
+                assert!(decode(&b[..n], "nqr-0.2").is_err(), "{m:?} cut at {n}");
+            }
+            let mut long = b.clone();
+            long.push(0);
+            assert_eq!(decode(&long, "nqr-0.2"), Err(WireError::Long(1)));
+        }
+    }
+
+    #[test]
+    fn another_model_or_protocol_version_is_refused() {
+        let b = samples()[0].encode("nqr-0.1");
+        assert!(matches!(
+            decode(&b, "nqr-0.2"),
+            Err(WireError::Model { .. })
+        ));
+        let mut v = samples()[0].encode("nqr-0.2");
+        v[3] = 2;
+        assert_eq!(decode(&v, "nqr-0.2"), Err(WireError::Version(2)));
+        assert_eq!(decode(b"XYZ", "nqr-0.2"), Err(WireError::Magic));
+        assert_eq!(
+            expect(&samples()[1].encode("m"), "m", Kind::Announce),
+            Err(WireError::Unexpected {
+                want: "announce",
+                got: 2
+            })
+        );
+    }
+}

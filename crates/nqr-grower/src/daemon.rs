@@ -1,0 +1,342 @@
+//! The grower daemon: watch the camera directory, align and encode each bench
+//! capture, announce it with its first-pass codes, answer seeders' requests for
+//! further passes (and for earlier codes, so a late or restarted seeder catches up).
+//!
+//! Nothing a camera or the network sends can stop it: a capture that cannot be read
+//! is logged, counted and skipped; a malformed or foreign request is dropped and
+//! counted; a router that goes away is retried (and the latest capture re-announced
+//! every `announce_every_s`).
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::Context;
+use ndarray::Array2;
+use nqr_core::camera::Lens;
+use nqr_core::models::Manifest;
+use nqr_core::pipeline::{Pipeline, Side};
+use nqr_core::policy::Dim;
+use nqr_core::protocol::{self, Announce, CodeId, Codes, Kind, Message, RaftInfo, keys};
+use nqr_core::watch::{DirWatch, modified_ms};
+use nqr_core::{RaftGrid, link, runtime};
+use serde::Serialize;
+use tracing::{info, warn};
+
+use crate::GrowerConfig;
+
+/// What the daemon did, for its log and for tests.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Stats {
+    pub captures: u64,
+    pub bad_captures: u64,
+    pub rafts_announced: u64,
+    pub rafts_rejected: u64,
+    pub requests: u64,
+    pub bad_requests: u64,
+    pub codes_sent: u64,
+    /// Payload bytes put or replied (announcements, codes).
+    pub bytes_sent: u64,
+}
+
+struct Capture {
+    announce: Announce,
+    features: BTreeMap<u8, Array2<f32>>,
+}
+
+struct State {
+    pipeline: Pipeline,
+    lens: Lens,
+    model: String,
+    captures: BTreeMap<u32, Capture>,
+    stats: Stats,
+}
+
+impl State {
+    fn code(&mut self, id: &CodeId) -> Option<Vec<f32>> {
+        let dim = match id.floats {
+            16 => Dim::F16,
+            128 => Dim::F128,
+            _ => return None,
+        };
+        let f = self.captures.get(&id.capture)?.features.get(&id.slot)?;
+        self.pipeline
+            .encoder
+            .code(f, u32::from(id.pass), dim)
+            .map_err(|e| warn!("code {id:?}: {e}"))
+            .ok()
+    }
+}
+
+/// The capture number of a file: its numeric name (the dataset's `0007.jpg`), else `next`.
+fn capture_number(path: &Path, next: u32) -> u32 {
+    path.file_stem()
+        .and_then(|s| s.to_str())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(next)
+}
+
+/// Run until `shutdown` completes; returns what was done.
+pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyhow::Result<Stats> {
+    let cal = cfg.check_files()?;
+    let rt = runtime::init(cfg.onnxruntime.as_deref())?;
+    let manifest = Manifest::load(&cfg.models)?;
+    let grid = RaftGrid::new(8, 12)?;
+    let grid = manifest
+        .entry("matching_G_patches.onnx")
+        .ok()
+        .and_then(|e| Some((e.meta_u64("grid_rows")?, e.meta_u64("grid_cols")?)))
+        .map_or(Ok(grid), |(r, c)| RaftGrid::new(r as usize, c as usize))?;
+    let pipeline = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
+    let state = Arc::new(Mutex::new(State {
+        pipeline,
+        lens: Lens::new(&cal)?,
+        model: manifest.model_version.clone(),
+        captures: BTreeMap::new(),
+        stats: Stats::default(),
+    }));
+    let session = link::open(&cfg.network).await?;
+    let bench = cfg.bench.clone();
+    info!(
+        bench,
+        model = manifest.model_version,
+        camera_dir = %cfg.camera_dir.display(),
+        "grower started"
+    );
+
+    // Requests for further passes and earlier codes.
+    let queryable = session
+        .declare_queryable(keys::request(&bench))
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys::request(&bench)))?;
+    let serving = {
+        let state = state.clone();
+        let bench = bench.clone();
+        tokio::spawn(async move {
+            while let Ok(query) = queryable.recv_async().await {
+                let bytes = query
+                    .payload()
+                    .map(|p| p.to_bytes().to_vec())
+                    .unwrap_or_default();
+                let state = state.clone();
+                let bench = bench.clone();
+                let reply = tokio::task::spawn_blocking(move || {
+                    let mut s = state.lock().expect("grower state");
+                    s.stats.requests += 1;
+                    let req = match protocol::expect(&bytes, &s.model, Kind::Request) {
+                        Ok(Message::Request(r)) if r.grower == bench => r,
+                        Ok(_) => {
+                            s.stats.bad_requests += 1;
+                            warn!("dropped a request addressed to another grower");
+                            return None;
+                        }
+                        Err(e) => {
+                            s.stats.bad_requests += 1;
+                            warn!("dropped a request: {e}");
+                            return None;
+                        }
+                    };
+                    let codes: Vec<(CodeId, Vec<f32>)> = req
+                        .wanted
+                        .iter()
+                        .take(4096)
+                        .filter_map(|id| s.code(id).map(|v| (*id, v)))
+                        .collect();
+                    s.stats.codes_sent += codes.len() as u64;
+                    let out = Message::Codes(Codes {
+                        grower: bench.clone(),
+                        format: req.format,
+                        codes,
+                    })
+                    .encode(&s.model);
+                    s.stats.bytes_sent += out.len() as u64;
+                    Some(out)
+                })
+                .await
+                .ok()
+                .flatten();
+                if let Some(out) = reply
+                    && let Err(e) = query.reply(query.key_expr().clone(), out).await
+                {
+                    warn!("reply to a request: {e}");
+                }
+            }
+        })
+    };
+    // The latest announcements, for seeders that start after them.
+    let announcing = session
+        .declare_queryable(keys::announce(&bench))
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys::announce(&bench)))?;
+    let answering = {
+        let state = state.clone();
+        tokio::spawn(async move {
+            while let Ok(query) = announcing.recv_async().await {
+                let replies: Vec<Vec<u8>> = {
+                    let s = state.lock().expect("grower state");
+                    s.captures
+                        .values()
+                        .map(|c| Message::Announce(c.announce.clone()).encode(&s.model))
+                        .collect()
+                };
+                for r in replies {
+                    let _ = query.reply(query.key_expr().clone(), r).await;
+                }
+            }
+        })
+    };
+
+    let mut watch = DirWatch::new(&cfg.camera_dir);
+    let mut poll = tokio::time::interval(Duration::from_millis(cfg.poll_ms));
+    let mut heartbeat = tokio::time::interval(Duration::from_secs(cfg.announce_every_s.max(1)));
+    heartbeat.tick().await;
+    tokio::pin!(shutdown);
+    let mut next = 0u32;
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            _ = heartbeat.tick() => {
+                let latest = {
+                    let s = state.lock().expect("grower state");
+                    s.captures.values().next_back().map(|c| Message::Announce(c.announce.clone()).encode(&s.model))
+                };
+                if let Some(b) = latest {
+                    put(&session, &keys::announce(&bench), b, &state).await;
+                }
+            }
+            _ = poll.tick() => {
+                let files = match watch.poll() {
+                    Ok(f) => f,
+                    Err(e) => { warn!("{e}"); continue; }
+                };
+                for path in files {
+                    let capture = capture_number(&path, next);
+                    next = next.max(capture + 1);
+                    let msgs = {
+                        let state = state.clone();
+                        let (layout, keep, bench, format) =
+                            (cfg.bench_layout.clone(), cfg.keep_captures, bench.clone(), cfg.format);
+                        let path = path.clone();
+                        tokio::task::spawn_blocking(move || {
+                            encode_capture(&state, &path, capture, &layout, keep, &bench, format)
+                        })
+                        .await
+                        .context("capture task")?
+                    };
+                    match msgs {
+                        Ok(Some((announce, codes))) => {
+                            put(&session, &keys::announce(&bench), announce, &state).await;
+                            put(&session, &keys::codes(&bench), codes, &state).await;
+                        }
+                        Ok(None) => {}
+                        Err(e) => {
+                            state.lock().expect("grower state").stats.bad_captures += 1;
+                            warn!("skipped capture: {e}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+    info!("grower stopping");
+    serving.abort();
+    answering.abort();
+    let stats = state.lock().expect("grower state").stats.clone();
+    if let Err(e) = session.close().await {
+        warn!("closing the session: {e}");
+    }
+    info!(?stats, "grower stopped");
+    Ok(stats)
+}
+
+async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>, state: &Arc<Mutex<State>>) {
+    let n = bytes.len() as u64;
+    match session.put(key, bytes).await {
+        Ok(()) => state.lock().expect("grower state").stats.bytes_sent += n,
+        Err(e) => warn!("put {key}: {e}"),
+    }
+}
+
+/// Align and encode one capture; the announcement and first-pass codes to send.
+fn encode_capture(
+    state: &Arc<Mutex<State>>,
+    path: &Path,
+    capture: u32,
+    layout: &crate::config::BenchLayout,
+    keep: usize,
+    bench: &str,
+    format: nqr_core::quant::Quant,
+) -> nqr_core::Result<Option<(Vec<u8>, Vec<u8>)>> {
+    let mut guard = state.lock().expect("grower state");
+    let s = &mut *guard;
+    let (rafts, times) = s.pipeline.process_file(path, &mut s.lens)?;
+    s.stats.captures += 1;
+    let mut infos = vec![];
+    let mut features = BTreeMap::new();
+    let mut codes = vec![];
+    for r in &rafts {
+        if !r.accepted() {
+            s.stats.rafts_rejected += 1;
+            info!(capture, reason = r.fit.reason, "raft rejected");
+            continue;
+        }
+        let n = r.fit.vertices.len() as f64;
+        let c = [
+            r.fit.vertices.iter().map(|p| p.x).sum::<f64>() / n,
+            r.fit.vertices.iter().map(|p| p.y).sum::<f64>() / n,
+        ];
+        let slot = layout.slot(c, s.lens.width, s.lens.height);
+        if features.contains_key(&slot) {
+            warn!(
+                capture,
+                slot, "two rafts in one slot: keeping the first (check bench_layout)"
+            );
+            continue;
+        }
+        infos.push(RaftInfo {
+            slot,
+            score: r.fit.score as f32,
+            centre: [c[0] as f32, c[1] as f32],
+        });
+        let code = s.pipeline.codes(r, 0, Dim::F16)?.remove(0);
+        codes.push((
+            CodeId {
+                slot,
+                capture,
+                pass: 0,
+                floats: 16,
+            },
+            code,
+        ));
+        features.insert(slot, r.features[0].clone());
+    }
+    s.stats.rafts_announced += infos.len() as u64;
+    info!(
+        capture,
+        file = %path.display(),
+        rafts = infos.len(),
+        ms = format!("{:.0}", times.total()),
+        "capture encoded"
+    );
+    let announce = Announce {
+        grower: bench.to_string(),
+        capture,
+        captured_ms: modified_ms(path),
+        rafts: infos,
+    };
+    let a = Message::Announce(announce.clone()).encode(&s.model);
+    let c = Message::Codes(Codes {
+        grower: bench.to_string(),
+        format,
+        codes,
+    })
+    .encode(&s.model);
+    s.captures.insert(capture, Capture { announce, features });
+    while s.captures.len() > keep {
+        let first = *s.captures.keys().next().expect("non-empty");
+        s.captures.remove(&first);
+    }
+    Ok(Some((a, c)))
+}

@@ -1,0 +1,751 @@
+//! The seeder daemon: encode its own seeding captures, hear of grow rafts over
+//! Zenoh, run the transmission policy per seeding raft (asking growers for further
+//! passes only where a decision is still open), decide, persist and publish.
+//!
+//! One task owns all state and ticks every 100 ms; network input arrives through a
+//! channel (subscribers, replies), so no lock is held across the network and nothing
+//! a peer sends can stop the loop: malformed or foreign payloads are dropped and
+//! counted, growers that vanish time out of a pass.
+
+use std::collections::{BTreeSet, HashMap, HashSet};
+use std::future::Future;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use ndarray::Array2;
+use nqr_core::camera::Lens;
+use nqr_core::ensemble::l2;
+use nqr_core::models::Manifest;
+use nqr_core::pipeline::{Pipeline, Side};
+use nqr_core::policy::{Action, Decision as PolicyDecision, Dim, QueryPolicy};
+use nqr_core::protocol::{self, CodeId, Message, Request, keys};
+use nqr_core::watch::{DirWatch, modified_ms};
+use nqr_core::{RaftGrid, link, runtime};
+use serde::Serialize;
+use tokio::sync::mpsc;
+use tracing::{info, warn};
+
+use crate::SeederConfig;
+use crate::store::{CandidateRow, DecisionRow, SeedingRow, Store};
+
+const DAY_MS: f64 = 86_400_000.0;
+
+/// What the daemon did; also written to `status_file`.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Stats {
+    pub seeding_images: u64,
+    pub bad_images: u64,
+    pub queries: u64,
+    pub decisions: u64,
+    pub matched: u64,
+    pub open: u64,
+    pub candidates: u64,
+    pub messages: u64,
+    pub bad_messages: u64,
+    /// Payload bytes received (announcements, codes).
+    pub bytes_received: u64,
+    pub codes_received: u64,
+    pub requests_sent: u64,
+    pub bytes_sent: u64,
+    pub timeouts: u64,
+}
+
+/// A grow raft: a grower's slot, at its earliest capture heard of.
+type Cand = (String, u8);
+
+struct Round {
+    policy: QueryPolicy,
+    cands: Vec<Cand>,
+    pass: u32,
+    dim: Dim,
+    awaiting: BTreeSet<usize>,
+    deadline: Instant,
+}
+
+struct Query {
+    raft: String,
+    seeded_ms: i64,
+    features: [Array2<f32>; 2],
+    codes: HashMap<(u32, Dim), [Vec<f32>; 2]>,
+    round: Option<Round>,
+    /// Candidates in the window when the last round ended without a match.
+    tried_with: Option<usize>,
+    decided: bool,
+}
+
+enum Incoming {
+    Payload(Vec<u8>),
+    RequestDone(String),
+}
+
+struct Seeder {
+    cfg: SeederConfig,
+    model: String,
+    store: Store,
+    pipeline: Pipeline,
+    lens: Lens,
+    queries: Vec<Query>,
+    candidates: HashMap<Cand, CandidateRow>,
+    codes: HashMap<(Cand, u32, u16, u16), Vec<f32>>,
+    last_change: Instant,
+    in_flight: HashMap<String, Instant>,
+    /// Decisions to publish.
+    outbox: Vec<(String, Vec<u8>)>,
+    stats: Stats,
+}
+
+/// Run until `shutdown` completes; returns what was done.
+pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyhow::Result<Stats> {
+    let cal_text = std::fs::read_to_string(&cfg.calibration)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", cfg.calibration.display()))?;
+    let cal: nqr_core::dataset::CameraCalibration = serde_json::from_str(&cal_text)
+        .map_err(|e| anyhow::anyhow!("{}: invalid JSON: {e}", cfg.calibration.display()))?;
+    cal.validate(&cfg.calibration)?;
+    let rt = runtime::init(cfg.onnxruntime.as_deref())?;
+    let manifest = Manifest::load(&cfg.models)?;
+    let entry = manifest.entry("matching_S_patches.onnx")?;
+    let grid = RaftGrid::new(
+        entry.meta_u64("grid_rows").unwrap_or(8) as usize,
+        entry.meta_u64("grid_cols").unwrap_or(12) as usize,
+    )?;
+    let pipeline = Pipeline::open(rt, &manifest, &grid, Side::Seeding, cfg.threads)?;
+    let store = Store::open(&cfg.database, &manifest.model_version)?;
+    let mut s = Seeder {
+        model: manifest.model_version.clone(),
+        lens: Lens::new(&cal)?,
+        store,
+        pipeline,
+        queries: vec![],
+        candidates: HashMap::new(),
+        codes: HashMap::new(),
+        last_change: Instant::now(),
+        in_flight: HashMap::new(),
+        outbox: vec![],
+        stats: Stats::default(),
+        cfg,
+    };
+    let mut watch = DirWatch::new(&s.cfg.camera_dir);
+    s.reload(&mut watch)?;
+
+    let session = link::open(&s.cfg.network).await?;
+    let (tx, mut rx) = mpsc::channel::<Incoming>(4096);
+    let mut tasks = vec![];
+    for key in [keys::ALL_ANNOUNCE, keys::ALL_CODES] {
+        let sub = session
+            .declare_subscriber(key)
+            .await
+            .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
+        let tx = tx.clone();
+        tasks.push(tokio::spawn(async move {
+            while let Ok(sample) = sub.recv_async().await {
+                if tx
+                    .send(Incoming::Payload(sample.payload().to_bytes().to_vec()))
+                    .await
+                    .is_err()
+                {
+                    break;
+                }
+            }
+        }));
+    }
+    // Decisions stay queryable.
+    let decisions_q = session
+        .declare_queryable(format!("{}/decision/{}/**", protocol::PREFIX, s.cfg.seeder))
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring the decision queryable: {e}"))?;
+    let db_path = s.cfg.database.clone();
+    let (seeder_name, model) = (s.cfg.seeder.clone(), s.model.clone());
+    tasks.push(tokio::spawn(async move {
+        while let Ok(query) = decisions_q.recv_async().await {
+            let rows = Store::open(&db_path, &model).and_then(|st| Ok(st.decisions()?));
+            for d in rows.unwrap_or_default() {
+                let msg = decision_message(&seeder_name, &d, 0);
+                let key = keys::decision(&seeder_name, &d.raft);
+                let _ = query.reply(key, msg.encode(&model)).await;
+            }
+        }
+    }));
+    catch_up(&session, &tx);
+    info!(
+        seeder = s.cfg.seeder,
+        model = s.model,
+        queries = s.queries.len(),
+        "seeder started"
+    );
+
+    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    let mut poll = tokio::time::interval(Duration::from_millis(s.cfg.poll_ms));
+    let mut status = tokio::time::interval(Duration::from_secs(1));
+    let mut catchup = tokio::time::interval(Duration::from_secs(30));
+    catchup.tick().await;
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            Some(msg) = rx.recv() => match msg {
+                Incoming::Payload(b) => s.on_payload(&b),
+                Incoming::RequestDone(g) => { s.in_flight.remove(&g); }
+            },
+            _ = poll.tick() => {
+                match watch.poll() {
+                    Ok(files) => for f in files { s.on_seeding_image(&f); },
+                    Err(e) => warn!("{e}"),
+                }
+            }
+            _ = tick.tick() => {
+                for (grower, req) in s.step() {
+                    let bytes = Message::Request(req).encode(&s.model);
+                    s.stats.bytes_sent += bytes.len() as u64;
+                    s.stats.requests_sent += 1;
+                    send_request(&session, &tx, grower, bytes, s.cfg.policy.request_timeout_ms);
+                }
+                for (key, bytes) in std::mem::take(&mut s.outbox) {
+                    s.stats.bytes_sent += bytes.len() as u64;
+                    if let Err(e) = session.put(&key, bytes).await {
+                        warn!("put {key}: {e}");
+                    }
+                }
+            }
+            _ = status.tick() => s.write_status(),
+            _ = catchup.tick() => catch_up(&session, &tx),
+        }
+    }
+    info!("seeder stopping");
+    s.write_status();
+    for t in tasks {
+        t.abort();
+    }
+    if let Err(e) = session.close().await {
+        warn!("closing the session: {e}");
+    }
+    info!(stats = ?s.stats, "seeder stopped");
+    Ok(s.stats)
+}
+
+/// Ask every grower for its announcements (a seeder that starts late, or after a restart).
+fn catch_up(session: &zenoh::Session, tx: &mpsc::Sender<Incoming>) {
+    let (session, tx) = (session.clone(), tx.clone());
+    tokio::spawn(async move {
+        let Ok(replies) = session
+            .get(keys::ALL_ANNOUNCE)
+            .timeout(Duration::from_secs(3))
+            .await
+        else {
+            return;
+        };
+        while let Ok(r) = replies.recv_async().await {
+            if let Ok(sample) = r.result() {
+                let _ = tx
+                    .send(Incoming::Payload(sample.payload().to_bytes().to_vec()))
+                    .await;
+            }
+        }
+    });
+}
+
+fn send_request(
+    session: &zenoh::Session,
+    tx: &mpsc::Sender<Incoming>,
+    grower: String,
+    bytes: Vec<u8>,
+    timeout_ms: u64,
+) {
+    let (session, tx) = (session.clone(), tx.clone());
+    tokio::spawn(async move {
+        let key = keys::request(&grower);
+        match session
+            .get(&key)
+            .payload(bytes)
+            .timeout(Duration::from_millis(timeout_ms))
+            .await
+        {
+            Ok(replies) => {
+                while let Ok(r) = replies.recv_async().await {
+                    if let Ok(sample) = r.result() {
+                        let _ = tx
+                            .send(Incoming::Payload(sample.payload().to_bytes().to_vec()))
+                            .await;
+                    }
+                }
+            }
+            Err(e) => warn!("request to {grower}: {e}"),
+        }
+        let _ = tx.send(Incoming::RequestDone(grower)).await;
+    });
+}
+
+fn decision_message(seeder: &str, d: &DecisionRow, seeded_ms: i64) -> Message {
+    Message::Decision(protocol::Decision {
+        seeder: seeder.to_string(),
+        raft: d.raft.clone(),
+        seeded_ms,
+        decided_ms: d.decided_ms,
+        matched: d
+            .matched
+            .as_ref()
+            .map(|(g, slot, capture, turned)| protocol::Match {
+                grower: g.clone(),
+                slot: *slot,
+                capture: *capture,
+                turned: *turned,
+                distance: d.distance,
+                margin: d.margin,
+                passes: d.passes as u16,
+            }),
+    })
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+impl Seeder {
+    /// State from the database: seeding rafts, decisions, grow rafts and their codes.
+    fn reload(&mut self, watch: &mut DirWatch) -> anyhow::Result<()> {
+        let rows = self.store.decisions()?;
+        let decided: HashSet<String> = rows.iter().map(|d| d.raft.clone()).collect();
+        let unmatched: HashSet<String> = rows
+            .iter()
+            .filter(|d| d.matched.is_none())
+            .map(|d| d.raft.clone())
+            .collect();
+        for row in self.store.seeding()? {
+            watch.mark_taken(&self.cfg.camera_dir.join(&row.image));
+            self.stats.seeding_images += 1;
+            if let Some(features) = row.features {
+                let decided = decided.contains(&row.raft);
+                // A "no match" is tried again with whatever grow rafts are heard of now.
+                let tried_with = unmatched.contains(&row.raft).then_some(usize::MAX);
+                self.queries.push(Query {
+                    raft: row.raft,
+                    seeded_ms: row.seeded_ms,
+                    features,
+                    codes: HashMap::new(),
+                    round: None,
+                    tried_with,
+                    decided,
+                });
+            }
+        }
+        for c in self.store.candidates()? {
+            self.candidates.insert((c.grower.clone(), c.slot), c);
+        }
+        for (g, id, code) in self.store.codes()? {
+            self.codes
+                .insert(((g, id.slot), id.capture, id.pass, id.floats), code);
+        }
+        self.refresh_counts();
+        if !self.queries.is_empty() {
+            info!(
+                queries = self.queries.len(),
+                decided = decided.len(),
+                candidates = self.candidates.len(),
+                "resumed from the database"
+            );
+        }
+        Ok(())
+    }
+
+    fn refresh_counts(&mut self) {
+        self.stats.queries = self.queries.len() as u64;
+        self.stats.open = self.queries.iter().filter(|q| !q.decided).count() as u64;
+        self.stats.candidates = self.candidates.len() as u64;
+        if let Ok(d) = self.store.decisions() {
+            self.stats.decisions = d.len() as u64;
+            self.stats.matched = d.iter().filter(|d| d.matched.is_some()).count() as u64;
+        }
+    }
+
+    fn on_seeding_image(&mut self, path: &Path) {
+        let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("raft");
+        let raft = format!("{}/{stem}", self.cfg.seeder);
+        let image = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default()
+            .to_string();
+        let seeded_ms = modified_ms(path);
+        self.stats.seeding_images += 1;
+        let features = match self.pipeline.process_file(path, &mut self.lens) {
+            Ok((rafts, _)) => match rafts.into_iter().find(|r| r.accepted()) {
+                Some(r) => {
+                    let [a, b]: [Array2<f32>; 2] = match r.features.try_into() {
+                        Ok(f) => f,
+                        Err(_) => {
+                            warn!(raft, "expected two readings of the seeding raft");
+                            return;
+                        }
+                    };
+                    info!(
+                        raft,
+                        score = format!("{:.2}", r.fit.score),
+                        "seeding raft encoded"
+                    );
+                    Some([a, b])
+                }
+                None => {
+                    warn!(raft, file = %path.display(), "no raft could be aligned in the seeding image");
+                    None
+                }
+            },
+            Err(e) => {
+                self.stats.bad_images += 1;
+                warn!("skipped seeding image: {e}");
+                return;
+            }
+        };
+        let row = SeedingRow {
+            raft: raft.clone(),
+            image,
+            seeded_ms,
+            features: features.clone(),
+        };
+        if let Err(e) = self.store.add_seeding(&row) {
+            warn!(raft, "database: {e}");
+        }
+        if let Some(features) = features {
+            self.queries.push(Query {
+                raft,
+                seeded_ms,
+                features,
+                codes: HashMap::new(),
+                round: None,
+                tried_with: None,
+                decided: false,
+            });
+        }
+        self.refresh_counts();
+    }
+
+    fn on_payload(&mut self, bytes: &[u8]) {
+        self.stats.messages += 1;
+        self.stats.bytes_received += bytes.len() as u64;
+        match protocol::decode(bytes, &self.model) {
+            Ok(Message::Announce(a)) => {
+                for r in &a.rafts {
+                    let c = CandidateRow {
+                        grower: a.grower.clone(),
+                        slot: r.slot,
+                        capture: a.capture,
+                        captured_ms: a.captured_ms,
+                        score: r.score,
+                    };
+                    let key = (a.grower.clone(), r.slot);
+                    let newer = self
+                        .candidates
+                        .get(&key)
+                        .is_none_or(|old| c.capture < old.capture);
+                    if newer {
+                        if let Err(e) = self.store.add_candidate(&c) {
+                            warn!("database: {e}");
+                        }
+                        self.candidates.insert(key, c);
+                        self.last_change = Instant::now();
+                    }
+                }
+                self.stats.candidates = self.candidates.len() as u64;
+            }
+            Ok(Message::Codes(c)) => {
+                for (id, code) in c.codes {
+                    if id.floats as usize != code.len() {
+                        continue;
+                    }
+                    self.stats.codes_received += 1;
+                    if let Err(e) = self.store.add_code(&c.grower, &id, &code) {
+                        warn!("database: {e}");
+                    }
+                    self.codes.insert(
+                        ((c.grower.clone(), id.slot), id.capture, id.pass, id.floats),
+                        code,
+                    );
+                }
+            }
+            Ok(Message::Decision(_) | Message::Request(_)) => {}
+            Err(e) => {
+                self.stats.bad_messages += 1;
+                warn!("dropped a message: {e}");
+            }
+        }
+    }
+
+    fn in_window(&self, q: &Query, c: &CandidateRow) -> bool {
+        let days = (c.captured_ms - q.seeded_ms) as f64 / DAY_MS;
+        let [lo, hi] = self.cfg.policy.germination_days;
+        (lo..=hi).contains(&days)
+    }
+
+    /// One tick: start rounds, feed them the codes that arrived, time them out, decide.
+    /// Returns the requests to send, one per grower.
+    fn step(&mut self) -> Vec<(String, Request)> {
+        let settled = self.last_change.elapsed().as_secs_f64() >= self.cfg.policy.settle_s;
+        let cfg = self.cfg.policy.core();
+        let mut needs: HashMap<String, BTreeSet<CodeId>> = HashMap::new();
+        let mut done: Vec<(usize, Action)> = vec![];
+        for qi in 0..self.queries.len() {
+            if self.queries[qi].decided {
+                let q = &self.queries[qi];
+                let Some(tried) = q.tried_with else { continue };
+                let now_in = self
+                    .candidates
+                    .values()
+                    .filter(|c| self.in_window(q, c))
+                    .count();
+                if !settled || now_in == tried {
+                    continue;
+                }
+                self.queries[qi].decided = false; // a "no match" meets new grow rafts
+            }
+            if self.queries[qi].round.is_none() {
+                if !settled {
+                    continue;
+                }
+                let q = &self.queries[qi];
+                let mut cands: Vec<Cand> = self
+                    .candidates
+                    .iter()
+                    .filter(|(_, c)| self.in_window(q, c))
+                    .map(|(k, _)| k.clone())
+                    .collect();
+                if cands.is_empty() || q.tried_with == Some(cands.len()) {
+                    continue;
+                }
+                cands.sort();
+                let (policy, first) = QueryPolicy::start(cfg, cands.len());
+                let q = &mut self.queries[qi];
+                q.round = Some(Round {
+                    policy,
+                    cands,
+                    pass: 0,
+                    dim: Dim::F16,
+                    awaiting: BTreeSet::new(),
+                    deadline: Instant::now(),
+                });
+                if let Some(a) = self.apply(qi, first) {
+                    done.push((qi, a));
+                    continue;
+                }
+            }
+            // Feed codes that are here; time out the pass; collect what is missing.
+            while let Some(action) = self.feed(qi) {
+                if let Some(a) = self.apply(qi, action) {
+                    done.push((qi, a));
+                    break;
+                }
+            }
+            let Some(round) = &self.queries[qi].round else {
+                continue;
+            };
+            if round.awaiting.is_empty() {
+                continue;
+            }
+            if Instant::now() > round.deadline {
+                self.stats.timeouts += 1;
+                let action = self.queries[qi].round.as_mut().and_then(|r| {
+                    r.awaiting.clear();
+                    r.policy.on_timeout()
+                });
+                if let Some(a) = action.and_then(|a| self.apply(qi, a)) {
+                    done.push((qi, a));
+                }
+                continue;
+            }
+            for &i in &round.awaiting {
+                let (g, slot) = &round.cands[i];
+                let Some(c) = self.candidates.get(&(g.clone(), *slot)) else {
+                    continue;
+                };
+                needs.entry(g.clone()).or_default().insert(CodeId {
+                    slot: *slot,
+                    capture: c.capture,
+                    pass: round.pass as u16,
+                    floats: round.dim.floats() as u16,
+                });
+            }
+        }
+        for (qi, action) in done {
+            self.finish(qi, action);
+        }
+        let now = Instant::now();
+        let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
+        self.in_flight
+            .retain(|_, t| now.duration_since(*t) < timeout * 2);
+        let mut out = vec![];
+        for (grower, wanted) in needs {
+            if self.in_flight.contains_key(&grower) {
+                continue;
+            }
+            self.in_flight.insert(grower.clone(), now);
+            out.push((
+                grower.clone(),
+                Request {
+                    seeder: self.cfg.seeder.clone(),
+                    grower,
+                    format: self.cfg.format,
+                    wanted: wanted.into_iter().collect(),
+                },
+            ));
+        }
+        out
+    }
+
+    /// Give the round every awaited code that has arrived; the policy's next action, if any.
+    fn feed(&mut self, qi: usize) -> Option<Action> {
+        let q = &mut self.queries[qi];
+        let r = q.round.as_mut()?;
+        let (pass, dim) = (r.pass, r.dim);
+        let ready: Vec<(usize, Vec<f32>)> = r
+            .awaiting
+            .iter()
+            .filter_map(|&i| {
+                let key = r.cands[i].clone();
+                let c = self.candidates.get(&key)?;
+                let code = self
+                    .codes
+                    .get(&(key, c.capture, pass as u16, dim.floats() as u16))?;
+                Some((i, code.clone()))
+            })
+            .collect();
+        if ready.is_empty() {
+            return None;
+        }
+        if !q.codes.contains_key(&(pass, dim)) {
+            let codes = [0, 1].map(|k| self.pipeline.encoder.code(&q.features[k], pass, dim));
+            match codes {
+                [Ok(a), Ok(b)] => {
+                    q.codes.insert((pass, dim), [a, b]);
+                }
+                _ => {
+                    warn!(raft = q.raft, pass, "cannot encode the seeding raft");
+                    return None;
+                }
+            }
+        }
+        let s = &q.codes[&(pass, dim)];
+        let mut next = None;
+        for (i, g) in ready {
+            r.awaiting.remove(&i);
+            let d = [l2(&s[0], &g), l2(&s[1], &g)];
+            if let Some(a) = r.policy.on_codes(i, pass, d) {
+                next = Some(a);
+            }
+        }
+        if next.is_some() {
+            r.awaiting.clear();
+        }
+        next
+    }
+
+    /// Act on a policy action; a final action (decide, no match) is returned.
+    fn apply(&mut self, qi: usize, action: Action) -> Option<Action> {
+        let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
+        let r = self.queries[qi].round.as_mut()?;
+        match action {
+            Action::Request {
+                pass,
+                dim,
+                candidates,
+            } => {
+                r.pass = pass;
+                r.dim = dim;
+                r.awaiting = candidates.into_iter().collect();
+                r.deadline = Instant::now() + timeout;
+                None
+            }
+            other => Some(other),
+        }
+    }
+
+    fn finish(&mut self, qi: usize, action: Action) {
+        let Some(round) = self.queries[qi].round.take() else {
+            return;
+        };
+        let (n_in_window, cands) = (round.cands.len(), round.cands);
+        let ranking: Vec<(String, u8, f32)> = round
+            .policy
+            .distances()
+            .ranking()
+            .into_iter()
+            .take(5)
+            .map(|(c, d)| (cands[c].0.clone(), cands[c].1, d))
+            .collect();
+        let q = &mut self.queries[qi];
+        let row = match action {
+            Action::Decide(PolicyDecision {
+                candidate,
+                turned,
+                distance,
+                margin,
+                passes,
+            }) => {
+                let (g, slot) = cands[candidate].clone();
+                let capture = self
+                    .candidates
+                    .get(&(g.clone(), slot))
+                    .map_or(0, |c| c.capture);
+                info!(
+                    raft = q.raft,
+                    grower = g,
+                    slot,
+                    distance = format!("{distance:.3}"),
+                    margin = format!("{margin:.3}"),
+                    passes,
+                    candidates = n_in_window,
+                    "decided: seeding raft {} is {g} slot {slot}",
+                    q.raft
+                );
+                DecisionRow {
+                    raft: q.raft.clone(),
+                    matched: Some((g, slot, capture, turned)),
+                    distance,
+                    margin,
+                    passes,
+                    reason: String::new(),
+                    decided_ms: now_ms(),
+                    ranking,
+                }
+            }
+            Action::NoMatch { reason } => {
+                info!(
+                    raft = q.raft,
+                    reason, "no match; retried when other grow rafts appear"
+                );
+                q.tried_with = Some(n_in_window);
+                DecisionRow {
+                    raft: q.raft.clone(),
+                    matched: None,
+                    distance: ranking.first().map_or(f32::NAN, |r| r.2),
+                    margin: f32::NAN,
+                    passes: round.policy.pass() + 1,
+                    reason,
+                    decided_ms: now_ms(),
+                    ranking,
+                }
+            }
+            Action::Request { .. } => return,
+        };
+        q.decided = true;
+        if let Err(e) = self.store.add_decision(&row) {
+            warn!(raft = row.raft, "database: {e}");
+        }
+        let msg = decision_message(&self.cfg.seeder, &row, q.seeded_ms).encode(&self.model);
+        self.outbox
+            .push((keys::decision(&self.cfg.seeder, &row.raft), msg));
+        self.refresh_counts();
+    }
+
+    fn write_status(&self) {
+        let Some(path) = &self.cfg.status_file else {
+            return;
+        };
+        let tmp = path.with_extension("tmp");
+        let text = serde_json::to_string_pretty(&self.stats).unwrap_or_default();
+        if std::fs::write(&tmp, text)
+            .and_then(|_| std::fs::rename(&tmp, path))
+            .is_err()
+        {
+            warn!(file = %path.display(), "cannot write the status file");
+        }
+    }
+}

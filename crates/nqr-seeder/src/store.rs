@@ -1,0 +1,341 @@
+//! The seeder's database (SQLite, WAL): seeding rafts with their features, the grow
+//! rafts heard of, every code received, and decisions. A restart reloads it all, so
+//! no decision is lost and open queries resume where they were: the running
+//! distances are the codes' distances, recomputed from what is stored.
+
+use std::path::Path;
+
+use ndarray::Array2;
+use nqr_core::protocol::CodeId;
+use rusqlite::{Connection, OptionalExtension, params};
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS seeding_rafts (
+    raft TEXT PRIMARY KEY, image TEXT NOT NULL UNIQUE, seeded_ms INTEGER NOT NULL,
+    score REAL, cells INTEGER, dim INTEGER, features BLOB, reason TEXT);
+CREATE TABLE IF NOT EXISTS candidates (
+    grower TEXT NOT NULL, slot INTEGER NOT NULL, capture INTEGER NOT NULL,
+    captured_ms INTEGER NOT NULL, score REAL NOT NULL, PRIMARY KEY (grower, slot));
+CREATE TABLE IF NOT EXISTS codes (
+    grower TEXT NOT NULL, slot INTEGER NOT NULL, capture INTEGER NOT NULL,
+    pass INTEGER NOT NULL, floats INTEGER NOT NULL, code BLOB NOT NULL,
+    PRIMARY KEY (grower, slot, capture, pass, floats));
+CREATE TABLE IF NOT EXISTS decisions (
+    raft TEXT PRIMARY KEY, matched INTEGER NOT NULL, grower TEXT, slot INTEGER,
+    capture INTEGER, turned INTEGER, distance REAL, margin REAL, passes INTEGER,
+    reason TEXT, decided_ms INTEGER NOT NULL, ranking TEXT);
+";
+
+/// A seeding raft as stored: both readings' cell features, or why it was not aligned.
+pub struct SeedingRow {
+    pub raft: String,
+    pub image: String,
+    pub seeded_ms: i64,
+    pub features: Option<[Array2<f32>; 2]>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct CandidateRow {
+    pub grower: String,
+    pub slot: u8,
+    pub capture: u32,
+    pub captured_ms: i64,
+    pub score: f32,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecisionRow {
+    pub raft: String,
+    pub matched: Option<(String, u8, u32, bool)>,
+    pub distance: f32,
+    pub margin: f32,
+    pub passes: u32,
+    pub reason: String,
+    pub decided_ms: i64,
+    /// The nearest grow rafts at the decision, best first: (grower, slot, distance).
+    pub ranking: Vec<(String, u8, f32)>,
+}
+
+pub struct Store {
+    db: Connection,
+}
+
+fn blob(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn floats(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+type Sql<T> = rusqlite::Result<T>;
+
+impl Store {
+    /// Open (or create) the database; one made for another model version is refused.
+    pub fn open(path: &Path, model: &str) -> anyhow::Result<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+        }
+        let db = Connection::open(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let init = || -> Sql<Option<String>> {
+            db.pragma_update(None, "journal_mode", "WAL")?;
+            db.pragma_update(None, "synchronous", "NORMAL")?;
+            db.execute_batch(SCHEMA)?;
+            let got: Option<String> = db
+                .query_row(
+                    "SELECT value FROM meta WHERE key = 'model_version'",
+                    [],
+                    |r| r.get(0),
+                )
+                .optional()?;
+            if got.is_none() {
+                db.execute(
+                    "INSERT INTO meta (key, value) VALUES ('model_version', ?1)",
+                    [model],
+                )?;
+            }
+            Ok(got)
+        };
+        match init().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))? {
+            Some(v) if v != model => anyhow::bail!(
+                "{}: made with models {v}, these are {model}; move it aside to start afresh",
+                path.display()
+            ),
+            _ => Ok(Self { db }),
+        }
+    }
+
+    pub fn add_seeding(&self, row: &SeedingRow) -> Sql<()> {
+        let (cells, dim, data) = match &row.features {
+            Some([a, b]) => {
+                let mut v: Vec<f32> = a.iter().copied().collect();
+                v.extend(b.iter().copied());
+                (
+                    Some(a.nrows() as i64),
+                    Some(a.ncols() as i64),
+                    Some(blob(&v)),
+                )
+            }
+            None => (None, None, None),
+        };
+        self.db.execute(
+            "INSERT OR REPLACE INTO seeding_rafts (raft, image, seeded_ms, cells, dim, features)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            params![row.raft, row.image, row.seeded_ms, cells, dim, data],
+        )?;
+        Ok(())
+    }
+
+    pub fn seeding(&self) -> Sql<Vec<SeedingRow>> {
+        let mut st = self.db.prepare(
+            "SELECT raft, image, seeded_ms, cells, dim, features FROM seeding_rafts ORDER BY raft",
+        )?;
+        let rows = st.query_map([], |r| {
+            let cells: Option<i64> = r.get(3)?;
+            let dim: Option<i64> = r.get(4)?;
+            let data: Option<Vec<u8>> = r.get(5)?;
+            let features = match (cells, dim, data) {
+                (Some(c), Some(d), Some(b)) if b.len() == 2 * 4 * (c * d) as usize => {
+                    let v = floats(&b);
+                    let (c, d) = (c as usize, d as usize);
+                    let half = c * d;
+                    Array2::from_shape_vec((c, d), v[..half].to_vec())
+                        .ok()
+                        .zip(Array2::from_shape_vec((c, d), v[half..].to_vec()).ok())
+                        .map(|(a, b)| [a, b])
+                }
+                _ => None,
+            };
+            Ok(SeedingRow {
+                raft: r.get(0)?,
+                image: r.get(1)?,
+                seeded_ms: r.get(2)?,
+                features,
+            })
+        })?;
+        rows.collect()
+    }
+
+    /// Keep the earliest capture of each grow raft; true when the row is new or changed.
+    pub fn add_candidate(&self, c: &CandidateRow) -> Sql<bool> {
+        let n = self.db.execute(
+            "INSERT INTO candidates (grower, slot, capture, captured_ms, score) VALUES (?1, ?2, ?3, ?4, ?5)
+             ON CONFLICT (grower, slot) DO UPDATE SET capture = excluded.capture,
+                 captured_ms = excluded.captured_ms, score = excluded.score
+             WHERE excluded.capture < candidates.capture",
+            params![c.grower, c.slot, c.capture, c.captured_ms, f64::from(c.score)],
+        )?;
+        Ok(n > 0)
+    }
+
+    pub fn candidates(&self) -> Sql<Vec<CandidateRow>> {
+        let mut st = self
+            .db
+            .prepare("SELECT grower, slot, capture, captured_ms, score FROM candidates ORDER BY grower, slot")?;
+        let rows = st.query_map([], |r| {
+            Ok(CandidateRow {
+                grower: r.get(0)?,
+                slot: r.get(1)?,
+                capture: r.get(2)?,
+                captured_ms: r.get(3)?,
+                score: r.get::<_, f64>(4)? as f32,
+            })
+        })?;
+        rows.collect()
+    }
+
+    pub fn add_code(&self, grower: &str, id: &CodeId, code: &[f32]) -> Sql<()> {
+        self.db.execute(
+            "INSERT OR IGNORE INTO codes (grower, slot, capture, pass, floats, code) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            params![grower, id.slot, id.capture, id.pass, id.floats, blob(code)],
+        )?;
+        Ok(())
+    }
+
+    pub fn codes(&self) -> Sql<Vec<(String, CodeId, Vec<f32>)>> {
+        let mut st = self
+            .db
+            .prepare("SELECT grower, slot, capture, pass, floats, code FROM codes")?;
+        let rows = st.query_map([], |r| {
+            Ok((
+                r.get(0)?,
+                CodeId {
+                    slot: r.get(1)?,
+                    capture: r.get(2)?,
+                    pass: r.get(3)?,
+                    floats: r.get(4)?,
+                },
+                floats(&r.get::<_, Vec<u8>>(5)?),
+            ))
+        })?;
+        rows.collect()
+    }
+
+    pub fn add_decision(&self, d: &DecisionRow) -> Sql<()> {
+        let (g, s, c, t) = match &d.matched {
+            Some((g, s, c, t)) => (Some(g.as_str()), Some(*s), Some(*c), Some(*t)),
+            None => (None, None, None, None),
+        };
+        self.db.execute(
+            "INSERT OR REPLACE INTO decisions (raft, matched, grower, slot, capture, turned, distance, margin,
+                 passes, reason, decided_ms, ranking) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
+            params![
+                d.raft,
+                d.matched.is_some(),
+                g,
+                s,
+                c,
+                t,
+                f64::from(d.distance),
+                f64::from(d.margin),
+                d.passes,
+                d.reason,
+                d.decided_ms,
+                serde_json::to_string(&d.ranking).unwrap_or_default()
+            ],
+        )?;
+        Ok(())
+    }
+
+    pub fn decisions(&self) -> Sql<Vec<DecisionRow>> {
+        let mut st = self.db.prepare(
+            "SELECT raft, matched, grower, slot, capture, turned, distance, margin, passes, reason, decided_ms,
+                 ranking FROM decisions ORDER BY raft",
+        )?;
+        let rows = st.query_map([], |r| {
+            let matched: bool = r.get(1)?;
+            Ok(DecisionRow {
+                raft: r.get(0)?,
+                matched: if matched {
+                    Some((r.get(2)?, r.get(3)?, r.get(4)?, r.get(5)?))
+                } else {
+                    None
+                },
+                distance: r.get::<_, Option<f64>>(6)?.unwrap_or(f64::NAN) as f32,
+                margin: r.get::<_, Option<f64>>(7)?.unwrap_or(f64::NAN) as f32,
+                passes: r.get(8)?,
+                reason: r.get::<_, Option<String>>(9)?.unwrap_or_default(),
+                decided_ms: r.get(10)?,
+                ranking: r
+                    .get::<_, Option<String>>(11)?
+                    .and_then(|t| serde_json::from_str(&t).ok())
+                    .unwrap_or_default(),
+            })
+        })?;
+        rows.collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn what_is_stored_comes_back_after_reopening() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.sqlite");
+        {
+            let s = Store::open(&path, "m1").unwrap();
+            let f = Array2::from_shape_fn((3, 2), |(i, j)| (i * 2 + j) as f32);
+            s.add_seeding(&SeedingRow {
+                raft: "S00/000001".into(),
+                image: "000001.jpg".into(),
+                seeded_ms: 5,
+                features: Some([f.clone(), f + 1.0]),
+            })
+            .unwrap();
+            let c = CandidateRow {
+                grower: "G001".into(),
+                slot: 3,
+                capture: 2,
+                captured_ms: 9,
+                score: 0.9,
+            };
+            assert!(s.add_candidate(&c).unwrap());
+            assert!(
+                !s.add_candidate(&CandidateRow {
+                    capture: 4,
+                    ..c.clone()
+                })
+                .unwrap(),
+                "later capture kept out"
+            );
+            assert!(
+                s.add_candidate(&CandidateRow { capture: 1, ..c }).unwrap(),
+                "earlier capture wins"
+            );
+            let id = CodeId {
+                slot: 3,
+                capture: 1,
+                pass: 0,
+                floats: 2,
+            };
+            s.add_code("G001", &id, &[0.5, -0.5]).unwrap();
+            s.add_decision(&DecisionRow {
+                raft: "S00/000001".into(),
+                matched: Some(("G001".into(), 3, 1, true)),
+                distance: 0.2,
+                margin: 0.4,
+                passes: 2,
+                reason: String::new(),
+                decided_ms: 11,
+                ranking: vec![("G001".into(), 3, 0.2)],
+            })
+            .unwrap();
+        }
+        let s = Store::open(&path, "m1").unwrap();
+        let seeding = s.seeding().unwrap();
+        assert_eq!(seeding[0].features.as_ref().unwrap()[1][[2, 1]], 6.0);
+        assert_eq!(s.candidates().unwrap()[0].capture, 1);
+        assert_eq!(s.codes().unwrap()[0].2, vec![0.5, -0.5]);
+        assert_eq!(
+            s.decisions().unwrap()[0].matched,
+            Some(("G001".into(), 3, 1, true))
+        );
+        let e = Store::open(&path, "m2").err().unwrap().to_string();
+        assert!(e.contains("made with models m1"), "{e}");
+    }
+}

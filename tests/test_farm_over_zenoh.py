@@ -1,0 +1,139 @@
+"""End to end: real daemons (a Zenoh router, growers, a seeder) on loopback match a small
+simulated farm; a restarted seeder loses no decision; a restarted grower and a restarted
+router are caught up; malformed and foreign payloads are dropped and counted; the Python
+Zenoh client decodes what the daemons publish from docs/protocol.md alone."""
+
+import json
+import socket
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from nqr_train import protocol
+from nqr_train.dataset import Farm
+from nqr_train.farmrun import FarmRun, binary
+from nqr_train.sim import config, farm
+
+PROFILE = "debug"  # what scripts/test builds
+
+
+def _free_port() -> int:
+    # Two consecutive free ports: the router's and the relay's.
+    for _ in range(50):
+        with socket.socket() as a, socket.socket() as b:
+            a.bind(("127.0.0.1", 0))
+            port = a.getsockname()[1]
+            try:
+                b.bind(("127.0.0.1", port + 1))
+                return port
+            except OSError:
+                continue
+    raise RuntimeError("no free port pair")
+
+
+@pytest.fixture(scope="module")
+def small_farm(tmp_path_factory):
+    for name in ("nqr-seeder", "nqr-grower"):
+        binary(name, PROFILE)  # built by scripts/test
+    d = tmp_path_factory.mktemp("farm") / "paper-g4"
+    farm.generate(config.preset("paper", growers=4, seed=77, captures=1), d, workers=1, progress=False)
+    return Farm.open(d)
+
+
+def _wait(cond, timeout: float, what: str):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.5)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _listener(port: int, seen: list):
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    s = zenoh.open(c)
+    s.declare_subscriber("nqr/v1/**", lambda sample: seen.append(bytes(sample.payload.to_bytes())))
+    return s
+
+
+def _publish(port: int, key: str, payload: bytes):
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(c) as s:
+        time.sleep(0.5)
+        s.put(key, payload)
+        time.sleep(0.5)
+
+
+def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
+    port = _free_port()
+    run = FarmRun(small_farm, tmp_path / "robots", port, profile=PROFILE, settle_s=2.0)
+    run.layout()
+    expected = run.expected_queries()
+    assert expected >= 8
+    seen: list[bytes] = []
+    run.start()
+    listener = None
+    try:
+        listener = _listener(port, seen)
+        time.sleep(2.0)
+        run.feed_seeding()
+        # Hostile input first: garbage, a wrong model version, a request for another grower.
+        _publish(port, "nqr/v1/announce/G999", b"\x00garbage")
+        _publish(port, "nqr/v1/announce/G998", b"NQR\x01\x01\x00\x00\x00\x07nqr-9.9\x04G998\x00\x00\x00\x00" + bytes(9))
+        _wait(lambda: run.status().get("bad_messages", 0) >= 2, 30, "the seeder to drop two bad messages")
+
+        # The seeding rafts are in; kill the seeder (no clean shutdown) and bring it back.
+        _wait(lambda: run.status().get("queries", 0) >= expected, 120, "seeding rafts encoded")
+        run.stop(run.seeder, sig=9)
+        run.start_seeder()
+        run.feed_growing(0)
+        # Half-way, restart one grower and the router; both must be caught up.
+        _wait(lambda: run.status().get("candidates", 0) >= 4, 90, "grow rafts announced")
+        run.stop(run.growers[0])
+        run.start_grower(run.growers[0])
+        run.stop("router")
+        time.sleep(1.0)
+        run.start_router()
+        _wait(lambda: run.status().get("decisions", 0) >= expected, 180, f"{expected} decisions")
+        before = {d["raft"]: d for d in run.decisions()}
+        # A decision survives a restart and is not made again.
+        run.stop(run.seeder)
+        run.start_seeder()
+        _wait(lambda: run.status().get("queries", 0) >= expected, 60, "the seeder to reload")
+        after = {d["raft"]: d for d in run.decisions()}
+        assert before == after
+        res = run.score()
+        assert res["decisions"] == expected and res["top1"] >= 80, res
+    finally:
+        if listener is not None:
+            listener.close()
+        codes = run.stop_all()
+    logs = "\n".join(p.read_text(errors="replace") for p in (tmp_path / "robots" / "logs").glob("*.log"))
+    assert "panicked" not in logs
+    assert codes[run.seeder] == 0, codes
+
+    # What the Python client heard decodes per docs/protocol.md.
+    kinds = {}
+    for b in seen:
+        try:
+            m = protocol.decode(b)
+        except protocol.WireError:
+            continue  # the garbage sent above
+        kinds.setdefault(m["kind"], m)
+    assert {"announce", "codes", "decision"} <= set(kinds), set(kinds)
+    a = kinds["announce"]
+    assert a["model"] == json.loads((Path(run.models) / "manifest.json").read_text())["model_version"]
+    assert a["rafts"] and 0 < a["rafts"][0]["score"] <= 1
+    c = kinds["codes"]["codes"][0]
+    assert c["pass"] == 0 and c["floats"] == 16 and abs(sum(x * x for x in c["code"]) - 1) < 0.05
+    d = kinds["decision"]
+    assert d["raft"].startswith("S00/") and d["match"]["passes"] >= 1
