@@ -62,15 +62,19 @@ def _listener(port: int, seen: list):
     return s
 
 
-def _publish(port: int, key: str, payload: bytes):
+def _publish(port: int, key: str, payload: bytes, query: bool = False) -> int:
+    """Put (or query with) a payload; how many replies came back."""
     c = zenoh.Config()
     c.insert_json5("mode", '"client"')
     c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
     c.insert_json5("scouting/multicast/enabled", "false")
     with zenoh.open(c) as s:
         time.sleep(0.5)
+        if query:
+            return sum(1 for r in s.get(key, payload=payload, timeout=3.0) if r.ok is not None)
         s.put(key, payload)
         time.sleep(0.5)
+        return 0
 
 
 def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
@@ -90,6 +94,7 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         _publish(port, "nqr/v1/announce/G999", b"\x00garbage")
         _publish(port, "nqr/v1/announce/G998", b"NQR\x01\x01\x00\x00\x00\x07nqr-9.9\x04G998\x00\x00\x00\x00" + bytes(9))
         _wait(lambda: run.status().get("bad_messages", 0) >= 2, 30, "the seeder to drop two bad messages")
+        assert _publish(port, f"nqr/v1/request/{run.growers[1]}", b"NQR\x01\x03junk", query=True) == 0
 
         # The seeding rafts are in; kill the seeder (no clean shutdown) and bring it back.
         _wait(lambda: run.status().get("queries", 0) >= expected, 120, "seeding rafts encoded")
@@ -119,20 +124,22 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         codes = run.stop_all()
     logs = "\n".join(p.read_text(errors="replace") for p in (tmp_path / "robots" / "logs").glob("*.log"))
     assert "panicked" not in logs
-    assert codes[run.seeder] == 0, codes
+    assert "dropped a request" in (tmp_path / "robots" / "logs" / f"{run.growers[1]}.log").read_text()
+    assert all(c == 0 for c in codes.values()), codes  # SIGTERM: clean stops
 
     # What the Python client heard decodes per docs/protocol.md.
+    model = json.loads((Path(run.models) / "manifest.json").read_text())["model_version"]
     kinds = {}
     for b in seen:
         try:
             m = protocol.decode(b)
         except protocol.WireError:
             continue  # the garbage sent above
-        kinds.setdefault(m["kind"], m)
+        if m["model"] == model:  # not the foreign-model announcement sent above
+            kinds.setdefault(m["kind"], m)
     assert {"announce", "codes", "decision"} <= set(kinds), set(kinds)
     a = kinds["announce"]
-    assert a["model"] == json.loads((Path(run.models) / "manifest.json").read_text())["model_version"]
-    assert a["rafts"] and 0 < a["rafts"][0]["score"] <= 1
+    assert a["grower"] in run.growers and a["rafts"] and 0 < a["rafts"][0]["score"] <= 1
     c = kinds["codes"]["codes"][0]
     assert c["pass"] == 0 and c["floats"] == 16 and abs(sum(x * x for x in c["code"]) - 1) < 0.05
     d = kinds["decision"]

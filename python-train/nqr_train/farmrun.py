@@ -83,8 +83,11 @@ class Relay:
     async def _serve(self) -> None:
         self._server = await asyncio.start_server(self._handle, "127.0.0.1", self.listen_port)
         self._ready.set()
-        async with self._server:
-            await self._server.serve_forever()
+        try:
+            async with self._server:
+                await self._server.serve_forever()
+        except asyncio.CancelledError:
+            pass
 
     def close(self) -> None:
         self._loop.call_soon_threadsafe(self._server.close)
@@ -235,10 +238,13 @@ class FarmRun:
     # ---- watching and scoring ---------------------------------------------------------------
 
     def status(self) -> dict:
+        """The running seeder's status file ({} until the current process has written one)."""
         try:
-            return json.loads((self.robot_dir(self.seeder) / "status.json").read_text())
+            st = json.loads((self.robot_dir(self.seeder) / "status.json").read_text())
         except (OSError, json.JSONDecodeError):
             return {}
+        p = self.procs.get(self.seeder)
+        return st if p is None or st.get("pid") == p.pid else {}
 
     def decisions(self) -> list[dict]:
         db = self.robot_dir(self.seeder) / "seeder.sqlite"

@@ -50,3 +50,19 @@ pub async fn open(net: &NetworkConfig) -> Result<zenoh::Session> {
             message: format!("cannot open the Zenoh session: {e}"),
         })
 }
+
+/// Open a session, retrying every few seconds while no router answers (a robot that
+/// boots before the network, or while its router restarts); logs each failure.
+pub async fn open_retrying(net: &NetworkConfig) -> Result<zenoh::Session> {
+    let mut wait = std::time::Duration::from_millis(500);
+    loop {
+        match zenoh::open(zenoh_config(net)?).await {
+            Ok(s) => return Ok(s),
+            Err(e) => {
+                tracing::warn!(endpoints = ?net.connect, "no router yet ({e}); retrying in {wait:?}");
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(std::time::Duration::from_secs(5));
+            }
+        }
+    }
+}

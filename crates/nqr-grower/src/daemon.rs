@@ -97,7 +97,11 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         captures: BTreeMap::new(),
         stats: Stats::default(),
     }));
-    let session = link::open(&cfg.network).await?;
+    tokio::pin!(shutdown);
+    let session = tokio::select! {
+        s = link::open_retrying(&cfg.network) => s?,
+        _ = &mut shutdown => return Ok(Stats::default()),
+    };
     let bench = cfg.bench.clone();
     info!(
         bench,
@@ -192,7 +196,6 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     let mut poll = tokio::time::interval(Duration::from_millis(cfg.poll_ms));
     let mut heartbeat = tokio::time::interval(Duration::from_secs(cfg.announce_every_s.max(1)));
     heartbeat.tick().await;
-    tokio::pin!(shutdown);
     let mut next = 0u32;
     loop {
         tokio::select! {

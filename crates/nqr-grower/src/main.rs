@@ -96,10 +96,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let cfg = GrowerConfig::load(&config, &overrides)?;
             let rt = tokio::runtime::Runtime::new()?;
-            rt.block_on(nqr_grower::daemon::run(
-                cfg,
-                nqr_core::logging::terminated(),
-            ))?;
+            rt.block_on(async {
+                // Signal handlers first: a stop during start-up is honoured, not fatal.
+                let stop = nqr_core::logging::terminated();
+                nqr_grower::daemon::run(cfg, stop).await
+            })?;
             Ok(())
         }
     }

@@ -33,6 +33,8 @@ const DAY_MS: f64 = 86_400_000.0;
 /// What the daemon did; also written to `status_file`.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Stats {
+    /// The process writing the status (a restarted seeder has a new one).
+    pub pid: u32,
     pub seeding_images: u64,
     pub bad_images: u64,
     pub queries: u64,
@@ -121,13 +123,20 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         last_change: Instant::now(),
         in_flight: HashMap::new(),
         outbox: vec![],
-        stats: Stats::default(),
+        stats: Stats {
+            pid: std::process::id(),
+            ..Default::default()
+        },
         cfg,
     };
     let mut watch = DirWatch::new(&s.cfg.camera_dir);
     s.reload(&mut watch)?;
 
-    let session = link::open(&s.cfg.network).await?;
+    tokio::pin!(shutdown);
+    let session = tokio::select! {
+        r = link::open_retrying(&s.cfg.network) => r?,
+        _ = &mut shutdown => return Ok(s.stats),
+    };
     let (tx, mut rx) = mpsc::channel::<Incoming>(4096);
     let mut tasks = vec![];
     for key in [keys::ALL_ANNOUNCE, keys::ALL_CODES] {
@@ -178,7 +187,6 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
     let mut status = tokio::time::interval(Duration::from_secs(1));
     let mut catchup = tokio::time::interval(Duration::from_secs(30));
     catchup.tick().await;
-    tokio::pin!(shutdown);
     loop {
         tokio::select! {
             _ = &mut shutdown => break,

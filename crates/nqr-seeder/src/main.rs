@@ -98,10 +98,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             nqr_core::logging::init();
             let cfg = SeederConfig::load(&config)?;
             let rt = tokio::runtime::Runtime::new()?;
-            let stats = rt.block_on(nqr_seeder::daemon::run(
-                cfg,
-                nqr_core::logging::terminated(),
-            ))?;
+            let stats = rt.block_on(async {
+                // Signal handlers first: a stop during start-up is honoured, not fatal.
+                let stop = nqr_core::logging::terminated();
+                nqr_seeder::daemon::run(cfg, stop).await
+            })?;
             serde_json::to_string_pretty(&stats)?
         }
         Command::Router { listen } => {
