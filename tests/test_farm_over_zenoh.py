@@ -100,6 +100,8 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         _wait(lambda: run.status().get("queries", 0) >= expected, 120, "seeding rafts encoded")
         run.stop(run.seeder, sig=9)
         run.start_seeder()
+        # A corrupt capture first: the grower logs it, counts it and goes on.
+        (run.robot_dir(run.growers[2]) / "camera" / "9999.jpg").write_bytes(b"\xff\xd8 not a picture")
         run.feed_growing(0)
         # Half-way, restart one grower and the router; both must be caught up.
         _wait(lambda: run.status().get("candidates", 0) >= 4, 90, "grow rafts announced")
@@ -116,6 +118,16 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         _wait(lambda: run.status().get("queries", 0) >= expected, 60, "the seeder to reload")
         after = {d["raft"]: d for d in run.decisions()}
         assert before == after
+        # Decisions stay queryable on Zenoh.
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(c) as s:
+            time.sleep(0.5)
+            replies = [r.ok for r in s.get(f"nqr/v1/decision/{run.seeder}/**", timeout=5.0) if r.ok is not None]
+        queried = {protocol.decode(bytes(r.payload.to_bytes()))["raft"] for r in replies}
+        assert queried == set(after), (len(queried), len(after))
         res = run.score()
         assert res["decisions"] == expected and res["top1"] >= 80, res
     finally:
@@ -125,6 +137,8 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
     logs = "\n".join(p.read_text(errors="replace") for p in (tmp_path / "robots" / "logs").glob("*.log"))
     assert "panicked" not in logs
     assert "dropped a request" in (tmp_path / "robots" / "logs" / f"{run.growers[1]}.log").read_text()
+    corrupt = (tmp_path / "robots" / "logs" / f"{run.growers[2]}.log").read_text()
+    assert "skipped capture" in corrupt and "9999.jpg" in corrupt
     assert all(c == 0 for c in codes.values()), codes  # SIGTERM: clean stops
 
     # What the Python client heard decodes per docs/protocol.md.

@@ -232,7 +232,7 @@ def decode(out: np.ndarray, channel: int, heatmaps: int, threshold: float) -> tu
 @dataclass
 class AlignConf:
     box_scale: int = 5
-    box_threshold: float = 0.3
+    box_threshold: float = 0.2  # 0.3 missed 2 of 45 rafts whose corner peaks were faint (docs/results.md)
     vertex_threshold: float = 0.3
     vertex_assign: float = 0.35  # cells: a peak farther from every grid vertex is spurious
     ransac_px: float = 0.08  # cells (scaled by the raft's size in the image)

@@ -146,8 +146,8 @@ class FarmRun:
             f'seeder = "{self.seeder}"\ncamera_dir = "{d / "camera"}"\ncalibration = "{d / "camera.json"}"\n'
             f'models = "{self.models}"\ndatabase = "{d / "seeder.sqlite"}"\nstatus_file = "{d / "status.json"}"\n'
             f'format = "int8"\nthreads = 2\npoll_ms = 200\n'
-            f"[policy]\nalpha = 0.3\npasses_16 = 10\npasses_128 = 10\ngermination_days = [3.0, 30.0]\n"
-            f"contention = 0.3\nmax_distance = 1.1\nsettle_s = {self.settle_s}\nrequest_timeout_ms = 3000\n" + net
+            f"[policy]\nalpha = 0.2\npasses_16 = 10\npasses_128 = 10\ngermination_days = [3.0, 30.0]\n"
+            f"contention = 0.15\nmax_distance = 1.25\nsettle_s = {self.settle_s}\nrequest_timeout_ms = 3000\n" + net
         )
 
     def _start(self, name: str, args: list) -> None:
@@ -354,6 +354,7 @@ def demo(farm_dir: Path, out: Path, port: int = 17500, timeout: float = 240, pro
         bytes_per_grow_raft=round((wire - setup) / grow_rafts, 1),
         wire_bytes_per_grow_raft_with_sessions=round(wire / grow_rafts, 1),
         payload_bytes_per_grow_raft=round(payload / grow_rafts, 1),
+        bytes_per_decision=round((wire - setup) / max(res["decisions"], 1), 1),
         bytes_centralized=central,
         seconds=round(seconds, 1),
         finished=done_at is not None,

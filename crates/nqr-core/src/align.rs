@@ -338,7 +338,7 @@ impl Default for AlignConf {
     fn default() -> Self {
         Self {
             box_scale: 4,
-            box_threshold: 0.3,
+            box_threshold: 0.2,
             vertex_threshold: 0.3,
             vertex_assign: 0.35,
             ransac_cells: 0.08,

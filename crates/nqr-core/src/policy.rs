@@ -16,7 +16,7 @@ use std::collections::BTreeSet;
 use crate::ensemble::RunningDistances;
 
 /// Passes after which a query whose best candidate is beyond `max_distance` stops.
-pub const HOPELESS_AFTER: u32 = 3;
+pub const HOPELESS_AFTER: u32 = 5;
 
 /// Code size of a pass.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -108,6 +108,8 @@ pub struct QueryPolicy {
     dist: RunningDistances,
     pass: u32,
     awaiting: BTreeSet<usize>,
+    /// Candidates taken by another query's decision: out of the ranking and the margin.
+    excluded: BTreeSet<usize>,
     finished: bool,
 }
 
@@ -119,6 +121,7 @@ impl QueryPolicy {
             dist: RunningDistances::new(candidates),
             pass: 0,
             awaiting: (0..candidates).collect(),
+            excluded: BTreeSet::new(),
             finished: false,
         };
         let first = if candidates == 0 || cfg.max_passes() == 0 {
@@ -162,6 +165,16 @@ impl QueryPolicy {
         self.complete_if_done()
     }
 
+    /// `candidate` was matched to another query: leave it out from now on (one grow raft
+    /// comes from one seeding raft). Returns the next action when the pass was only
+    /// waiting for it.
+    pub fn exclude(&mut self, candidate: usize) -> Option<Action> {
+        if self.finished || !self.excluded.insert(candidate) {
+            return None;
+        }
+        (self.awaiting.remove(&candidate) && self.awaiting.is_empty()).then(|| self.step())
+    }
+
     /// The pass timed out: candidates that did not answer are left out of it (a vanished
     /// peer), and the query moves on with what arrived.
     pub fn on_timeout(&mut self) -> Option<Action> {
@@ -178,14 +191,19 @@ impl QueryPolicy {
 
     fn step(&mut self) -> Action {
         let done = self.pass + 1;
-        let ranking = self.dist.ranking();
+        let ranking: Vec<(usize, f32)> = self
+            .dist
+            .ranking()
+            .into_iter()
+            .filter(|(c, _)| !self.excluded.contains(c))
+            .collect();
         let Some(&(best, d0)) = ranking.first() else {
             self.finished = true;
             return Action::NoMatch {
                 reason: format!("no candidate answered in {done} pass(es)"),
             };
         };
-        let margin = self.dist.margin().unwrap_or(f32::INFINITY);
+        let margin = ranking.get(1).map_or(f32::INFINITY, |r| r.1 - d0);
         // A seeding raft never placed on a bench has no near candidate: once a few passes
         // agree that even the best is beyond max_distance, stop asking.
         if let Some(max) = self.cfg.max_distance
@@ -348,6 +366,25 @@ mod tests {
             answer(&mut q, &[0.9, 1.0]),
             Some(Action::NoMatch { .. })
         ));
+    }
+
+    #[test]
+    fn a_candidate_taken_elsewhere_leaves_the_ranking() {
+        let (mut q, _) = QueryPolicy::start(PolicyConfig::default(), 3);
+        // 0 is nearest but 1 is close behind: another pass is asked of all three.
+        assert!(matches!(
+            answer(&mut q, &[0.50, 0.55, 1.2]),
+            Some(Action::Request { pass: 1, .. })
+        ));
+        assert_eq!(q.on_codes(0, 1, [0.5, 1.0]), None);
+        assert_eq!(q.on_codes(2, 1, [1.2, 1.5]), None);
+        // 1 is matched to another seeding raft while this pass waits for it: 0 now
+        // beats the next (2) by far more than alpha.
+        match q.exclude(1) {
+            Some(Action::Decide(d)) => assert_eq!(d.candidate, 0),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(q.exclude(2), None, "finished");
     }
 
     #[test]

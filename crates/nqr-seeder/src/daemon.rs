@@ -91,6 +91,8 @@ struct Seeder {
     codes: HashMap<(Cand, u32, u16, u16), Vec<f32>>,
     last_change: Instant,
     in_flight: HashMap<String, Instant>,
+    /// Grow rafts matched to one of this seeder's rafts: a grow raft has one origin.
+    claimed: HashSet<Cand>,
     /// Decisions to publish.
     outbox: Vec<(String, Vec<u8>)>,
     stats: Stats,
@@ -122,6 +124,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         codes: HashMap::new(),
         last_change: Instant::now(),
         in_flight: HashMap::new(),
+        claimed: HashSet::new(),
         outbox: vec![],
         stats: Stats {
             pid: std::process::id(),
@@ -513,7 +516,7 @@ impl Seeder {
                 let mut cands: Vec<Cand> = self
                     .candidates
                     .iter()
-                    .filter(|(_, c)| self.in_window(q, c))
+                    .filter(|(k, c)| self.in_window(q, c) && !self.claimed.contains(*k))
                     .map(|(k, _)| k.clone())
                     .collect();
                 if cands.is_empty() || q.tried_with == Some(cands.len()) {
@@ -572,8 +575,33 @@ impl Seeder {
                 });
             }
         }
-        for (qi, action) in done {
-            self.finish(qi, action);
+        while let Some((qi, action)) = done.pop() {
+            if let Some(taken) = self.finish(qi, action) {
+                // Other open rounds lose that grow raft; some may decide because of it.
+                for (oi, q) in self.queries.iter_mut().enumerate() {
+                    let Some(r) = q.round.as_mut() else { continue };
+                    let Some(i) = r.cands.iter().position(|c| *c == taken) else {
+                        continue;
+                    };
+                    r.awaiting.remove(&i);
+                    if let Some(a) = r.policy.exclude(i) {
+                        match a {
+                            Action::Request {
+                                pass,
+                                dim,
+                                candidates,
+                            } => {
+                                r.pass = pass;
+                                r.dim = dim;
+                                r.awaiting = candidates.into_iter().collect();
+                                r.deadline = Instant::now()
+                                    + Duration::from_millis(self.cfg.policy.request_timeout_ms);
+                            }
+                            other => done.push((oi, other)),
+                        }
+                    }
+                }
+            }
         }
         let now = Instant::now();
         let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
@@ -665,16 +693,16 @@ impl Seeder {
         }
     }
 
-    fn finish(&mut self, qi: usize, action: Action) {
-        let Some(round) = self.queries[qi].round.take() else {
-            return;
-        };
+    /// Record a round's end; the grow raft it took, if it matched one.
+    fn finish(&mut self, qi: usize, action: Action) -> Option<Cand> {
+        let round = self.queries[qi].round.take()?;
         let (n_in_window, cands) = (round.cands.len(), round.cands);
         let ranking: Vec<(String, u8, f32)> = round
             .policy
             .distances()
             .ranking()
             .into_iter()
+            .filter(|(c, _)| !self.claimed.contains(&cands[*c])) // as the policy ranked them
             .take(5)
             .map(|(c, d)| (cands[c].0.clone(), cands[c].1, d))
             .collect();
@@ -731,9 +759,13 @@ impl Seeder {
                     ranking,
                 }
             }
-            Action::Request { .. } => return,
+            Action::Request { .. } => return None,
         };
         q.decided = true;
+        let taken = row.matched.as_ref().map(|(g, s, _, _)| (g.clone(), *s));
+        if let Some(t) = &taken {
+            self.claimed.insert(t.clone());
+        }
         if let Err(e) = self.store.add_decision(&row) {
             warn!(raft = row.raft, "database: {e}");
         }
@@ -741,6 +773,7 @@ impl Seeder {
         self.outbox
             .push((keys::decision(&self.cfg.seeder, &row.raft), msg));
         self.refresh_counts();
+        taken
     }
 
     fn write_status(&self) {
