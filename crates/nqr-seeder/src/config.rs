@@ -75,7 +75,7 @@ pub struct PolicyConfig {
 }
 
 fn default_contention() -> Option<f64> {
-    Some(0.3)
+    Some(0.15)
 }
 fn default_settle_s() -> f64 {
     10.0
@@ -100,7 +100,7 @@ impl PolicyConfig {
 impl Default for PolicyConfig {
     fn default() -> Self {
         Self {
-            alpha: 0.3,
+            alpha: 0.2,
             passes_16: 10,
             passes_128: 10,
             germination_days: [7.0, 14.0],
@@ -175,7 +175,7 @@ mod tests {
     #[test]
     fn infinite_alpha_means_always_send_every_pass() {
         let cfg: SeederConfig =
-            nqr_core::config::parse_toml(&EXAMPLE.replace("alpha = 0.3", "alpha = inf")).unwrap();
+            nqr_core::config::parse_toml(&EXAMPLE.replace("alpha = 0.2", "alpha = inf")).unwrap();
         cfg.validate().unwrap();
         assert!(cfg.policy.alpha.is_infinite());
     }
