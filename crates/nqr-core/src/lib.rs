@@ -14,6 +14,7 @@ pub mod encode;
 pub mod ensemble;
 pub mod error;
 pub mod grid;
+pub mod growth;
 pub mod link;
 pub mod locations;
 pub mod logging;

@@ -7,6 +7,7 @@
 pub mod config;
 pub mod daemon;
 pub mod eval;
+pub mod growth;
 pub mod store;
 
 pub use config::SeederConfig;

@@ -67,6 +67,19 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Seed position against growth (paper §IV-C) on a farm directory: JSON, CSV,
+    /// markdown and a histogram plot in OUT; prints the markdown.
+    Growth {
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "models")]
+        models: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Only the first N seeding rafts (and the benches their grow rafts are on).
+        #[arg(long)]
+        limit: Option<usize>,
+    },
     /// Align a farm's images with the exported networks and print every raft found as JSON.
     Align {
         #[arg(long)]
@@ -146,6 +159,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
                 None => nqr_seeder::eval::markdown(&res),
             }
+        }
+        Command::Growth {
+            data,
+            models,
+            out,
+            limit,
+        } => {
+            nqr_seeder::growth::analyse(&data, &models, &out, limit)?;
+            std::fs::read_to_string(out.join("growth.md"))?
         }
         Command::Align {
             data,

@@ -1,0 +1,270 @@
+//! Growth measurement (paper §III, "Plant Growth"): per grow raft, MOG2 background
+//! subtraction over its normalized images, capture after capture; the cumulative
+//! foreground mask C(t) = OR of the masks so far; growth h(t) = the share of C(t)
+//! inside each cell's 5 x 5 sub-patches. Also a plain plant-pixel measure to compare
+//! against: excess green (2G - R - B) above a threshold, as PlantCV does.
+//!
+//! A capture whose mask covers an implausible share of the raft (a lighting jump
+//! marks everything foreground) is not accumulated; it is counted instead.
+
+use opencv::core::{self, Mat, Ptr};
+use opencv::prelude::*;
+use opencv::video;
+
+use crate::{Error, RaftGrid, Result};
+
+/// Sub-patches per cell side (the paper's 5 x 5).
+pub const SUB: usize = 5;
+
+fn cv(e: opencv::Error) -> Error {
+    Error::Geometry(e.to_string())
+}
+
+/// Share of `mask` (8-bit, nonzero = set) in each sub-patch of each cell, cell-major:
+/// index = cell * 25 + i * 5 + j, sub-patch (i, j) = (row, column) within the cell.
+pub fn subpatch_shares(mask: &Mat, grid: &RaftGrid, cell_px: usize) -> Result<Vec<f32>> {
+    let (rows, cols) = (grid.rows, grid.cols);
+    if mask.rows() as usize != rows * cell_px || mask.cols() as usize != cols * cell_px {
+        return Err(Error::Geometry(format!(
+            "mask {}x{} is not a {rows}x{cols} raft at {cell_px} px per cell",
+            mask.cols(),
+            mask.rows()
+        )));
+    }
+    let m = mask.try_clone().map_err(cv)?;
+    let data = m.data_bytes().map_err(cv)?;
+    let width = cols * cell_px;
+    let mut set = vec![0u32; rows * cols * SUB * SUB];
+    let mut count = vec![0u32; rows * cols * SUB * SUB];
+    for y in 0..rows * cell_px {
+        let (r, i) = (y / cell_px, (y % cell_px) * SUB / cell_px);
+        for x in 0..width {
+            let (c, j) = (x / cell_px, (x % cell_px) * SUB / cell_px);
+            let k = (r * cols + c) * SUB * SUB + i * SUB + j;
+            count[k] += 1;
+            set[k] += u32::from(data[y * width + x] != 0);
+        }
+    }
+    Ok(set
+        .iter()
+        .zip(&count)
+        .map(|(s, n)| *s as f32 / (*n).max(1) as f32)
+        .collect())
+}
+
+/// The same shares for the raft read turned 180°.
+pub fn turn_shares(h: &[f32], grid: &RaftGrid) -> Vec<f32> {
+    let cells = grid.rows * grid.cols;
+    let per = SUB * SUB;
+    let mut out = vec![0.0; h.len()];
+    for cell in 0..cells {
+        for k in 0..per {
+            out[(cells - 1 - cell) * per + (per - 1 - k)] = h[cell * per + k];
+        }
+    }
+    out
+}
+
+/// Plant pixels by excess green: 2G - R - B > `threshold` (8-bit BGR image).
+pub fn excess_green_mask(img: &Mat, threshold: f64) -> Result<Mat> {
+    let mut f = Mat::default();
+    img.convert_to(&mut f, core::CV_32FC3, 1.0, 0.0)
+        .map_err(cv)?;
+    let mut ch = core::Vector::<Mat>::new();
+    core::split(&f, &mut ch).map_err(cv)?;
+    let (b, g, r) = (
+        ch.get(0).map_err(cv)?,
+        ch.get(1).map_err(cv)?,
+        ch.get(2).map_err(cv)?,
+    );
+    let mut exg = Mat::default();
+    // 2G - R - B
+    let mut g2 = Mat::default();
+    core::add_weighted(&g, 2.0, &r, -1.0, 0.0, &mut g2, -1).map_err(cv)?;
+    core::subtract(&g2, &b, &mut exg, &core::no_array(), -1).map_err(cv)?;
+    let mut mask = Mat::default();
+    opencv::imgproc::threshold(
+        &exg,
+        &mut mask,
+        threshold,
+        255.0,
+        opencv::imgproc::THRESH_BINARY,
+    )
+    .map_err(cv)?;
+    let mut out = Mat::default();
+    mask.convert_to(&mut out, core::CV_8U, 1.0, 0.0)
+        .map_err(cv)?;
+    Ok(out)
+}
+
+/// One grow raft's growth over its captures.
+pub struct GrowthTracker {
+    mog: Ptr<video::BackgroundSubtractorMOG2>,
+    cumulative: Option<Mat>,
+    grid: RaftGrid,
+    cell_px: usize,
+    /// A capture whose foreground covers more than this share of the raft is rejected.
+    pub max_new_share: f64,
+    /// Captures rejected for an implausible mask.
+    pub rejected: u32,
+    /// Plant pixels of the first capture by excess green above this (None: the first
+    /// capture counts as bare soil, as MOG2 alone would have it).
+    pub initial_exg: Option<f64>,
+    /// Keep only foreground that is also plant-coloured (excess green above this):
+    /// misregistration between captures and soil drying change soil pixels too.
+    pub gate_exg: Option<f64>,
+    /// Morphological opening of each mask with a square this wide (0: none): removes
+    /// the thin foreground that misregistration between captures leaves along walls.
+    pub open_px: i32,
+    /// h(t) per capture accepted so far (cell-major sub-patch shares).
+    pub series: Vec<Vec<f32>>,
+}
+
+impl GrowthTracker {
+    pub fn new(grid: &RaftGrid, cell_px: usize) -> Result<Self> {
+        // History long enough to keep the soil of the first captures as background;
+        // shadows off (plants cast none worth a class of their own here).
+        let mog = video::create_background_subtractor_mog2(50, 16.0, false).map_err(cv)?;
+        Ok(Self {
+            mog,
+            cumulative: None,
+            grid: *grid,
+            cell_px,
+            max_new_share: 0.6,
+            rejected: 0,
+            initial_exg: None,
+            gate_exg: None,
+            open_px: 0,
+            series: vec![],
+        })
+    }
+
+    /// Add the next capture's normalized raft; its h(t), or None when rejected.
+    pub fn add(&mut self, raft: &Mat) -> Result<Option<Vec<f32>>> {
+        let mut fg = Mat::default();
+        video::BackgroundSubtractorMOG2Trait::apply(&mut self.mog, raft, &mut fg, -1.0)
+            .map_err(cv)?;
+        let Some(cum) = &mut self.cumulative else {
+            // The first capture is the background (MOG2 marks all of it foreground): the
+            // plants already there are found by colour, or taken as none.
+            let first = match self.initial_exg {
+                Some(t) => excess_green_mask(raft, t)?,
+                None => Mat::zeros(raft.rows(), raft.cols(), core::CV_8U)
+                    .map_err(cv)?
+                    .to_mat()
+                    .map_err(cv)?,
+            };
+            let h = subpatch_shares(&first, &self.grid, self.cell_px)?;
+            self.cumulative = Some(first);
+            self.series.push(h.clone());
+            return Ok(Some(h));
+        };
+        let new =
+            core::count_non_zero(&fg).map_err(cv)? as f64 / (fg.rows() * fg.cols()).max(1) as f64;
+        if new > self.max_new_share {
+            self.rejected += 1;
+            return Ok(None);
+        }
+        if self.open_px > 1 {
+            let k = opencv::imgproc::get_structuring_element(
+                opencv::imgproc::MORPH_RECT,
+                core::Size::new(self.open_px, self.open_px),
+                core::Point::new(-1, -1),
+            )
+            .map_err(cv)?;
+            let mut opened = Mat::default();
+            opencv::imgproc::morphology_ex(
+                &fg,
+                &mut opened,
+                opencv::imgproc::MORPH_OPEN,
+                &k,
+                core::Point::new(-1, -1),
+                1,
+                core::BORDER_CONSTANT,
+                core::Scalar::all(0.0),
+            )
+            .map_err(cv)?;
+            fg = opened;
+        }
+        if let Some(t) = self.gate_exg {
+            let green = excess_green_mask(raft, t)?;
+            let mut gated = Mat::default();
+            core::bitwise_and(&fg, &green, &mut gated, &core::no_array()).map_err(cv)?;
+            fg = gated;
+        }
+        let mut merged = Mat::default();
+        core::bitwise_or(&*cum, &fg, &mut merged, &core::no_array()).map_err(cv)?;
+        *cum = merged;
+        let h = subpatch_shares(cum, &self.grid, self.cell_px)?;
+        self.series.push(h.clone());
+        Ok(Some(h))
+    }
+}
+
+/// A seed's sub-patch and its l1 distance r from the centre sub-patch (docs/dataset.md).
+pub fn seed_subpatch(u: f64, v: f64, grid: &RaftGrid) -> Option<(usize, usize, usize, usize)> {
+    if !(u >= 0.0 && v >= 0.0 && u < grid.cols as f64 && v < grid.rows as f64) {
+        return None;
+    }
+    let cell = v.floor() as usize * grid.cols + u.floor() as usize;
+    let i = ((v.fract() * SUB as f64).floor() as usize).min(SUB - 1);
+    let j = ((u.fract() * SUB as f64).floor() as usize).min(SUB - 1);
+    let r = i.abs_diff(2) + j.abs_diff(2);
+    Some((cell, i, j, r))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use opencv::core::{Rect, Scalar};
+
+    #[test]
+    fn shares_follow_the_sub_patch_layout_and_turn() {
+        let grid = RaftGrid::new(2, 3).unwrap();
+        let mut m = Mat::zeros(20, 30, core::CV_8U).unwrap().to_mat().unwrap();
+        // Cell (0, 1), sub-patch (0, 0): pixels x 10..12, y 0..2 at 10 px per cell.
+        let mut roi = Mat::roi_mut(&mut m, Rect::new(10, 0, 2, 2)).unwrap();
+        roi.set_to(&Scalar::all(255.0), &core::no_array()).unwrap();
+        let h = subpatch_shares(&m, &grid, 10).unwrap();
+        assert_eq!(h[25], 1.0);
+        assert_eq!(h.iter().filter(|x| **x > 0.0).count(), 1);
+        let t = turn_shares(&h, &grid);
+        assert_eq!(t[(6 - 1 - 1) * 25 + 24], 1.0);
+    }
+
+    #[test]
+    fn growth_accumulates_and_a_lighting_jump_is_rejected() {
+        let grid = RaftGrid::new(1, 1).unwrap();
+        let mut g = GrowthTracker::new(&grid, 20).unwrap();
+        let soil = Mat::new_rows_cols_with_default(
+            20,
+            20,
+            core::CV_8UC3,
+            Scalar::new(40.0, 60.0, 90.0, 0.0),
+        )
+        .unwrap();
+        for _ in 0..3 {
+            assert!(g.add(&soil).unwrap().unwrap().iter().all(|x| *x == 0.0));
+        }
+        let mut plant = soil.clone();
+        let mut leaf = Mat::roi_mut(&mut plant, Rect::new(8, 8, 4, 4)).unwrap();
+        leaf.set_to(&Scalar::new(40.0, 200.0, 40.0, 0.0), &core::no_array())
+            .unwrap();
+        let h = g.add(&plant).unwrap().unwrap();
+        assert_eq!(h[12], 1.0, "{h:?}"); // the centre sub-patch (2, 2)
+        let bright =
+            Mat::new_rows_cols_with_default(20, 20, core::CV_8UC3, Scalar::all(250.0)).unwrap();
+        assert!(g.add(&bright).unwrap().is_none());
+        assert_eq!(g.rejected, 1);
+        let exg = excess_green_mask(&plant, 20.0).unwrap();
+        assert_eq!(core::count_non_zero(&exg).unwrap(), 16);
+    }
+
+    #[test]
+    fn seeds_find_their_sub_patch() {
+        let grid = RaftGrid::new(8, 12).unwrap();
+        assert_eq!(seed_subpatch(0.5, 0.5, &grid), Some((0, 2, 2, 0)));
+        assert_eq!(seed_subpatch(1.05, 0.95, &grid), Some((1, 4, 0, 4)));
+        assert_eq!(seed_subpatch(12.0, 1.0, &grid), None);
+    }
+}

@@ -1,0 +1,570 @@
+//! `nqr-seeder growth`: does seed position decide growth? (paper §III, §IV-C)
+//!
+//! Every seeding image is aligned and its raft run through the seed detector; every
+//! bench's capture series is aligned capture by capture and each raft's growth h(t)
+//! measured with MOG2 (`nqr_core::growth`), with excess green beside it. Seeds are
+//! linked to the growth of their sub-patch through the correspondences — here the
+//! simulator's truth, so that H and the seed detector are measured alone — and the
+//! growth score of a seed is the mean of h(t) over the captures (eq. 17). On a
+//! simulated farm the same statistics from the true seeds and true plant cover are
+//! reported beside the estimates.
+
+use std::collections::HashMap;
+use std::io::Read;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Context;
+use nalgebra::Point2;
+use nqr_core::align::{self, Aligner, Lenses, RaftFit};
+use nqr_core::camera;
+use nqr_core::dataset::Farm;
+use nqr_core::growth::{
+    GrowthTracker, SUB, excess_green_mask, seed_subpatch, subpatch_shares, turn_shares,
+};
+use nqr_core::models::{Manifest, Model};
+use nqr_core::{RaftGrid, runtime};
+use opencv::core::Mat;
+use serde_json::{Value, json};
+
+const GROWTH_CELL_PX: u32 = 40; // 8 px per sub-patch
+const SEED_THRESHOLD: f64 = 0.5;
+const SEED_TOL: f64 = 0.05; // cells, as in nqr-train eval
+/// Excess-green threshold (2G - R - B, 8-bit) for plant pixels; with the opening below,
+/// chosen on the 10-grower farm seed 1002 (docs/results.md) and reported on others.
+const EXG_THRESHOLD: f64 = 10.0;
+const OPEN_PX: i32 = 3;
+
+/// Does the fit read the raft the other way round from its labelled vertices?
+fn reversed(fit: &RaftFit, label: &[[f64; 2]]) -> bool {
+    let (first, last) = (label[0], label[label.len() - 1]);
+    let d = |p: Point2<f64>, q: [f64; 2]| (p - Point2::new(q[0], q[1])).norm();
+    d(fit.vertices[0], last) < d(fit.vertices[0], first)
+}
+
+fn centre(p: &[Point2<f64>]) -> Point2<f64> {
+    let n = p.len() as f64;
+    Point2::new(
+        p.iter().map(|q| q.x).sum::<f64>() / n,
+        p.iter().map(|q| q.y).sum::<f64>() / n,
+    )
+}
+
+/// Arrays of a simulator truth file (`.npz` of float16 / unicode arrays).
+fn npz_member(path: &Path, name: &str) -> anyhow::Result<(String, Vec<usize>, Vec<u8>)> {
+    let f = std::fs::File::open(path).with_context(|| format!("{}", path.display()))?;
+    let mut z =
+        zip::ZipArchive::new(f).with_context(|| format!("{}: not an npz file", path.display()))?;
+    let mut e = z
+        .by_name(&format!("{name}.npy"))
+        .with_context(|| format!("{}: no array {name}", path.display()))?;
+    let mut b = vec![];
+    e.read_to_end(&mut b)?;
+    anyhow::ensure!(
+        b.len() > 10 && &b[..6] == b"\x93NUMPY",
+        "{}: {name} is not .npy",
+        path.display()
+    );
+    let (hl, start) = if b[6] == 1 {
+        (u16::from_le_bytes([b[8], b[9]]) as usize, 10)
+    } else {
+        (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12)
+    };
+    let header = String::from_utf8_lossy(&b[start..start + hl]).to_string();
+    let field = |k: &str| -> Option<String> {
+        let i = header.find(k)? + k.len();
+        Some(header[i..].trim_start_matches([':', ' ', '\'']).to_string())
+    };
+    let descr = field("'descr'")
+        .and_then(|s| s.split('\'').next().map(str::to_string))
+        .unwrap_or_default();
+    let shape: Vec<usize> = field("'shape'")
+        .and_then(|s| {
+            s.split(')')
+                .next()
+                .map(|t| t.trim_start_matches('(').to_string())
+        })
+        .unwrap_or_default()
+        .split(',')
+        .filter_map(|x| x.trim().parse().ok())
+        .collect();
+    Ok((descr, shape, b[start + hl..].to_vec()))
+}
+
+/// A grow raft's h(t) by MOG2 and by excess green (raft frame), and captures rejected.
+type Measured = (Vec<Vec<f32>>, Vec<Vec<f32>>, u32);
+/// A grow raft being measured: tracker, excess-green series, read the other way round.
+type Tracked = (GrowthTracker, Vec<Vec<f32>>, Option<bool>);
+
+struct Truth {
+    ids: HashMap<String, usize>,
+    /// [grow raft][capture][cell * 25 + sub-patch]
+    coverage: Vec<Vec<Vec<f32>>>,
+}
+
+fn read_truth(path: &Path) -> anyhow::Result<Truth> {
+    let (d, shape, raw) = npz_member(path, "grow_raft")?;
+    let width: usize = d
+        .trim_start_matches("<U")
+        .parse()
+        .context("grow_raft dtype")?;
+    let ids: HashMap<String, usize> = raw
+        .chunks_exact(4 * width)
+        .enumerate()
+        .map(|(n, c)| {
+            let s: String = c
+                .chunks_exact(4)
+                .filter_map(|u| char::from_u32(u32::from_le_bytes([u[0], u[1], u[2], u[3]])))
+                .filter(|ch| *ch != '\0')
+                .collect();
+            (s, n)
+        })
+        .collect();
+    anyhow::ensure!(ids.len() == shape[0], "grow_raft ids");
+    let (d, shape, raw) = npz_member(path, "coverage")?;
+    anyhow::ensure!(d == "<f2" && shape.len() == 6, "coverage: {d} {shape:?}");
+    let per = shape[2] * shape[3] * shape[4] * shape[5];
+    let vals: Vec<f32> = raw
+        .chunks_exact(2)
+        .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+        .collect();
+    let coverage = (0..shape[0])
+        .map(|g| {
+            (0..shape[1])
+                .map(|t| vals[(g * shape[1] + t) * per..][..per].to_vec())
+                .collect()
+        })
+        .collect();
+    Ok(Truth { ids, coverage })
+}
+
+/// The four statistics of the paper's §IV-C from (r, growth score) per seed.
+fn stats(seeds: &[(usize, f64)]) -> Value {
+    let (mut c, mut e) = (vec![], vec![]);
+    for &(r, h) in seeds {
+        if r <= 1 { c.push(h) } else { e.push(h) }
+    }
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    let total: f64 = c.iter().chain(&e).sum();
+    let r4 = |x: f64| (x * 1e4).round() / 1e4;
+    json!({
+        "seeds": seeds.len(),
+        "center_mean_growth": r4(mean(&c)),
+        "edge_mean_growth": r4(mean(&e)),
+        "edge_seed_share": r4(e.len() as f64 / seeds.len().max(1) as f64),
+        "edge_growth_share": r4(e.iter().sum::<f64>() / total.max(1e-12)),
+    })
+}
+
+fn mean_over(series: &[Vec<f32>]) -> Vec<f64> {
+    let n = series.len().max(1) as f64;
+    let mut m = vec![0.0; series.first().map_or(0, |s| s.len())];
+    for s in series {
+        for (a, b) in m.iter_mut().zip(s) {
+            *a += f64::from(*b) / n;
+        }
+    }
+    m
+}
+
+/// Run the analysis; writes growth.json, seeds.csv, growth.md and growth.png into `out`.
+pub fn analyse(
+    data: &Path,
+    models: &Path,
+    out: &Path,
+    limit: Option<usize>,
+) -> anyhow::Result<Value> {
+    let t0 = Instant::now();
+    let farm = Farm::open(data)?;
+    let grid: RaftGrid = farm.grid();
+    let rt = runtime::init(None)?;
+    let manifest = Manifest::load(models)?;
+    let mut aligner = Aligner::open(rt, &manifest, &grid, 2)?;
+    let mut seeds_net = Model::open(rt, &manifest, "seeds.onnx", "image", "heatmaps", 2)?;
+    let seed_px = manifest
+        .entry("seeds.onnx")?
+        .meta_u64("cell_px")
+        .unwrap_or(64) as u32;
+    let mut lenses = Lenses::default();
+    std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
+    let corr = farm.correspondence()?;
+
+    // Seeds: detected (raft frame, via the labels' reading) and true.
+    let mut seeding_labels = farm.seeding_labels()?;
+    if let Some(n) = limit {
+        seeding_labels.truncate(n);
+    }
+    let wanted: std::collections::HashSet<&str> =
+        seeding_labels.iter().map(|l| l.raft.as_str()).collect();
+    let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
+    let mut detected: HashMap<String, Vec<(f64, f64)>> = HashMap::new();
+    let mut true_seeds: HashMap<String, Vec<(f64, f64)>> = HashMap::new();
+    let t_seeds = Instant::now();
+    for (n, lab) in seeding_labels.iter().enumerate() {
+        if n % 50 == 0 {
+            eprintln!("growth: seeding rafts {n}/{}", seeding_labels.len());
+        }
+        let lens = lenses.get(&farm, &lab.robot)?;
+        let img = camera::read_image(&farm.root.join(&lab.image))?;
+        let fits = aligner.align(&img, lens, true)?;
+        let Some(fit) = fits.into_iter().find(|f| f.homography.is_some()) else {
+            continue;
+        };
+        let h = fit.homography.expect("accepted");
+        let raft = align::normalize(&img, lens, &h, &grid, seed_px)?;
+        let heat = seeds_net.run(align::to_input(&raft)?.view().into_dyn())?;
+        let heat = heat
+            .index_axis_move(ndarray::Axis(0), 0)
+            .into_dimensionality::<ndarray::Ix3>()?;
+        let rev = reversed(&fit, &lab.vertices);
+        let (rows, cols) = (grid.rows as f64, grid.cols as f64);
+        let det: Vec<(f64, f64)> = align::decode(&heat.view(), 0, 1, SEED_THRESHOLD)
+            .iter()
+            .map(|p| {
+                let (u, v) = (
+                    (p.x + 0.5) / f64::from(seed_px),
+                    (p.y + 0.5) / f64::from(seed_px),
+                );
+                if rev { (cols - u, rows - v) } else { (u, v) }
+            })
+            .collect();
+        let truth: Vec<(f64, f64)> = lab.seeds.iter().map(|s| (s[2], s[3])).collect();
+        // Greedy one-to-one within the tolerance, nearest pairs first.
+        let mut pairs: Vec<(f64, usize, usize)> = vec![];
+        for (i, d) in det.iter().enumerate() {
+            for (j, t) in truth.iter().enumerate() {
+                let dist = ((d.0 - t.0).powi(2) + (d.1 - t.1).powi(2)).sqrt();
+                if dist <= SEED_TOL {
+                    pairs.push((dist, i, j));
+                }
+            }
+        }
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (mut ud, mut ut) = (vec![false; det.len()], vec![false; truth.len()]);
+        let mut hits = 0;
+        for (_, i, j) in pairs {
+            if !ud[i] && !ut[j] {
+                ud[i] = true;
+                ut[j] = true;
+                hits += 1;
+            }
+        }
+        tp += hits;
+        fp += det.len() - hits;
+        fn_ += truth.len() - hits;
+        detected.insert(lab.raft.clone(), det);
+        true_seeds.insert(lab.raft.clone(), truth);
+    }
+    let seconds_seeds = t_seeds.elapsed().as_secs_f64();
+
+    // Growth: each bench's capture series, raft by raft (tracked by centre).
+    let pairs_wanted: Vec<_> = corr
+        .pairs
+        .iter()
+        .filter(|p| wanted.contains(p.seeding.as_str()))
+        .collect();
+    let growers: std::collections::BTreeSet<&str> =
+        pairs_wanted.iter().map(|p| p.grower.as_str()).collect();
+    let mut labels_by_grower: HashMap<String, Vec<nqr_core::dataset::GrowingLabel>> =
+        HashMap::new();
+    for l in farm.growing_labels()? {
+        if growers.contains(l.robot.as_str()) {
+            labels_by_grower.entry(l.robot.clone()).or_default().push(l);
+        }
+    }
+    // grow raft id -> (MOG2 series, excess-green series), in the raft frame.
+    let mut measured: HashMap<String, Measured> = HashMap::new();
+    let t_growth = Instant::now();
+    let mut images = 0;
+    for (k, g) in growers.iter().enumerate() {
+        eprintln!("growth: benches {k}/{}", growers.len());
+        let mut caps = labels_by_grower.remove(*g).unwrap_or_default();
+        caps.sort_by_key(|l| l.capture);
+        let Some(first) = caps.first() else { continue };
+        let slots: Vec<(String, Point2<f64>, Vec<[f64; 2]>)> = first
+            .rafts
+            .iter()
+            .map(|r| {
+                let c = centre(
+                    &r.corners
+                        .iter()
+                        .map(|p| Point2::new(p[0], p[1]))
+                        .collect::<Vec<_>>(),
+                );
+                (format!("{g}/{}", r.slot), c, r.vertices.clone())
+            })
+            .collect();
+        let mut trackers: HashMap<String, Tracked> = HashMap::new();
+        for lab in &caps {
+            let lens = lenses.get(&farm, &lab.robot)?;
+            let img = camera::read_image(&farm.root.join(&lab.image))?;
+            images += 1;
+            for fit in aligner.align(&img, lens, false)? {
+                let Some(h) = fit.homography else { continue };
+                let c = centre(&fit.corners);
+                let Some((id, _, verts)) = slots
+                    .iter()
+                    .filter(|(_, sc, _)| (sc - c).norm() < 60.0)
+                    .min_by(|a, b| (a.1 - c).norm().total_cmp(&(b.1 - c).norm()))
+                else {
+                    continue;
+                };
+                let raft: Mat = align::normalize(&img, lens, &h, &grid, GROWTH_CELL_PX)?;
+                let entry = match trackers.entry(id.clone()) {
+                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(e) => {
+                        let mut t = GrowthTracker::new(&grid, GROWTH_CELL_PX as usize)?;
+                        t.initial_exg = Some(EXG_THRESHOLD);
+                        t.open_px = OPEN_PX;
+                        e.insert((t, vec![], None))
+                    }
+                };
+                // The reading of the first capture holds for the series (same raft, same place).
+                let rev = *entry.2.get_or_insert_with(|| reversed(&fit, verts));
+                if entry.0.add(&raft)?.is_some() {
+                    let exg = subpatch_shares(
+                        &excess_green_mask(&raft, EXG_THRESHOLD)?,
+                        &grid,
+                        GROWTH_CELL_PX as usize,
+                    )?;
+                    entry
+                        .1
+                        .push(if rev { turn_shares(&exg, &grid) } else { exg });
+                }
+                let _ = rev;
+            }
+        }
+        for (id, (tr, exg, rev)) in trackers {
+            let series: Vec<Vec<f32>> = tr
+                .series
+                .iter()
+                .map(|s| {
+                    if rev == Some(true) {
+                        turn_shares(s, &grid)
+                    } else {
+                        s.clone()
+                    }
+                })
+                .collect();
+            measured.insert(id, (series, exg, tr.rejected));
+        }
+    }
+    let seconds_growth = t_growth.elapsed().as_secs_f64();
+
+    // Link seeds to growth (the truth's correspondences) and score.
+    let truth_path = farm.root.join("truth").join("growth.npz");
+    let truth = read_truth(&truth_path).ok();
+    let (mut est, mut est_exg, mut tru, mut tru_detected) = (vec![], vec![], vec![], vec![]);
+    let (mut err_mog, mut err_exg, mut n_err) = (0.0, 0.0, 0usize);
+    let mut csv = String::from("seeding_raft,grow_raft,cell,i,j,r,growth_mog2,growth_exg\n");
+    let mut links: Vec<(String, String)> = vec![];
+    for p in &pairs_wanted {
+        let gid = format!("{}/{}", p.grower, p.slot);
+        links.push((p.seeding.clone(), gid.clone()));
+        let Some((series, exg, _)) = measured.get(&gid) else {
+            continue;
+        };
+        let (hbar, ebar) = (mean_over(series), mean_over(exg));
+        for &(u, v) in detected.get(&p.seeding).into_iter().flatten() {
+            if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
+                let k = cell * SUB * SUB + i * SUB + j;
+                est.push((r, hbar[k]));
+                est_exg.push((r, ebar.get(k).copied().unwrap_or(f64::NAN)));
+                csv += &format!(
+                    "{},{gid},{cell},{i},{j},{r},{:.4},{:.4}\n",
+                    p.seeding,
+                    hbar[k],
+                    ebar.get(k).copied().unwrap_or(f64::NAN)
+                );
+            }
+        }
+        if let Some(t) = &truth
+            && let Some(&gi) = t.ids.get(&gid)
+        {
+            let cov = &t.coverage[gi];
+            let tbar = mean_over(cov);
+            for &(u, v) in true_seeds.get(&p.seeding).into_iter().flatten() {
+                if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
+                    tru.push((r, tbar[cell * SUB * SUB + i * SUB + j]));
+                }
+            }
+            for &(u, v) in detected.get(&p.seeding).into_iter().flatten() {
+                if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
+                    tru_detected.push((r, tbar[cell * SUB * SUB + i * SUB + j]));
+                }
+            }
+            for (t_, (m, e)) in cov.iter().zip(series.iter().zip(exg)) {
+                for k in 0..t_.len() {
+                    err_mog += f64::from((m[k] - t_[k]).abs());
+                    err_exg += f64::from((e[k] - t_[k]).abs());
+                    n_err += 1;
+                }
+            }
+        }
+    }
+    // Wrong correspondences: a share of the links shuffled among themselves.
+    let mut degraded = vec![];
+    for share in [0.0, 0.05, 0.1, 0.25, 0.5] {
+        let n = ((links.len() as f64) * share).round() as usize;
+        let mut targets: Vec<String> = links.iter().map(|l| l.1.clone()).collect();
+        if n >= 2 {
+            targets[..n].rotate_left(1); // the first n seeding rafts take each other's grow rafts
+        }
+        let mut s = vec![];
+        for ((seeding, _), gid) in links.iter().zip(&targets) {
+            let Some((series, _, _)) = measured.get(gid) else {
+                continue;
+            };
+            let hbar = mean_over(series);
+            for &(u, v) in detected.get(seeding).into_iter().flatten() {
+                if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
+                    s.push((r, hbar[cell * SUB * SUB + i * SUB + j]));
+                }
+            }
+        }
+        let st = stats(&s);
+        degraded.push(json!({"wrong_share": share, "center_mean_growth": st["center_mean_growth"], "edge_mean_growth": st["edge_mean_growth"]}));
+    }
+    let e = stats(&est);
+    let mut res = json!({
+        "data": data, "models": models,
+        "seeding_rafts": seeding_labels.len(), "grow_rafts": measured.len(), "bench_images": images,
+        "center_mean_growth": e["center_mean_growth"], "edge_mean_growth": e["edge_mean_growth"],
+        "edge_seed_share": e["edge_seed_share"], "edge_growth_share": e["edge_growth_share"],
+        "estimate": e,
+        "excess_green": stats(&est_exg),
+        "seed_detector": {
+            "precision": (1000.0 * tp as f64 / (tp + fp).max(1) as f64).round() / 10.0,
+            "recall": (1000.0 * tp as f64 / (tp + fn_).max(1) as f64).round() / 10.0,
+            "tolerance_cells": SEED_TOL, "threshold": SEED_THRESHOLD, "true_seeds": tp + fn_,
+        },
+        "rejected_captures": measured.values().map(|m| m.2).sum::<u32>(),
+        "wrong_links": degraded,
+        "links": "simulator truth",
+        "seconds": {"seeds": seconds_seeds, "growth": seconds_growth, "total": t0.elapsed().as_secs_f64()},
+    });
+    if truth.is_some() {
+        let t = stats(&tru);
+        let td = stats(&tru_detected);
+        res["truth"] = t.clone();
+        res["truth_center_mean_growth"] = t["center_mean_growth"].clone();
+        res["truth_edge_mean_growth"] = t["edge_mean_growth"].clone();
+        res["truth_at_detected_seeds"] = td;
+        res["growth_mean_abs_error"] = json!({
+            "mog2": (err_mog / n_err.max(1) as f64 * 1e4).round() / 1e4,
+            "excess_green": (err_exg / n_err.max(1) as f64 * 1e4).round() / 1e4,
+            "subpatch_captures": n_err,
+        });
+    }
+    std::fs::write(out.join("seeds.csv"), csv)?;
+    std::fs::write(
+        out.join("growth.json"),
+        serde_json::to_string_pretty(&res)? + "\n",
+    )?;
+    std::fs::write(out.join("growth.md"), markdown(&res))?;
+    plot(&est, &out.join("growth.png"))?;
+    Ok(res)
+}
+
+fn markdown(r: &Value) -> String {
+    let row = |name: &str, s: &Value| {
+        format!(
+            "| {name} | {} | {} | {} | {} | {} |",
+            s["seeds"],
+            s["center_mean_growth"],
+            s["edge_mean_growth"],
+            s["edge_seed_share"],
+            s["edge_growth_share"]
+        )
+    };
+    let mut l = vec![
+        format!("Farm {}: {} seeding rafts, {} grow rafts, {} bench images", r["data"].as_str().unwrap_or("?"), r["seeding_rafts"], r["grow_rafts"], r["bench_images"]),
+        String::new(),
+        "| seeds, growth | seeds | centre (r <= 1) mean growth | edge (r > 1) mean growth | edge seed share | edge growth share |".into(),
+        "|---|---|---|---|---|---|".into(),
+        row("detected seeds, MOG2 growth", &r["estimate"]),
+        row("detected seeds, excess-green growth", &r["excess_green"]),
+    ];
+    if r.get("truth").is_some() {
+        l.push(row(
+            "detected seeds, true cover",
+            &r["truth_at_detected_seeds"],
+        ));
+        l.push(row("true seeds, true cover (truth)", &r["truth"]));
+    }
+    l.push(String::new());
+    l.push(format!(
+        "Seed detector: precision {}%, recall {}% within {} cell. Growth mean absolute error per sub-patch and capture: {}. Captures rejected: {}.",
+        r["seed_detector"]["precision"], r["seed_detector"]["recall"], r["seed_detector"]["tolerance_cells"],
+        r.get("growth_mean_abs_error").map_or("n/a".into(), |v| v.to_string()), r["rejected_captures"]
+    ));
+    l.push(String::new());
+    l.join("\n")
+}
+
+/// Histograms of growth scores per distance r (one row per r), drawn with OpenCV.
+fn plot(seeds: &[(usize, f64)], path: &Path) -> anyhow::Result<()> {
+    use opencv::core::{Point, Rect, Scalar};
+    use opencv::imgproc;
+    let (w, rowh, bins) = (640, 90, 20usize);
+    let rs = 5usize;
+    let mut img = Mat::new_rows_cols_with_default(
+        (rowh * rs + 40) as i32,
+        w,
+        opencv::core::CV_8UC3,
+        Scalar::all(255.0),
+    )?;
+    let hmax = seeds.iter().map(|s| s.1).fold(1e-6, f64::max);
+    for r in 0..rs {
+        let mut hist = vec![0usize; bins];
+        for &(rr, h) in seeds {
+            if rr == r {
+                hist[((h / hmax * bins as f64) as usize).min(bins - 1)] += 1;
+            }
+        }
+        let top = hist.iter().copied().max().unwrap_or(1).max(1);
+        let y0 = (r * rowh + rowh - 10) as i32;
+        for (b, n) in hist.iter().enumerate() {
+            let bh = (n * (rowh - 25) / top) as i32;
+            let x = 60 + (b as i32) * ((w - 80) / bins as i32);
+            imgproc::rectangle(
+                &mut img,
+                Rect::new(x, y0 - bh, (w - 80) / bins as i32 - 2, bh),
+                Scalar::new(60.0, 140.0, 60.0, 0.0),
+                -1,
+                imgproc::LINE_8,
+                0,
+            )?;
+        }
+        imgproc::put_text(
+            &mut img,
+            &format!("r={r}"),
+            Point::new(5, y0 - 20),
+            imgproc::FONT_HERSHEY_SIMPLEX,
+            0.5,
+            Scalar::all(0.0),
+            1,
+            imgproc::LINE_AA,
+            false,
+        )?;
+    }
+    imgproc::put_text(
+        &mut img,
+        &format!("growth score 0 .. {hmax:.2} (MOG2), seeds per bin"),
+        Point::new(60, (rowh * rs + 25) as i32),
+        imgproc::FONT_HERSHEY_SIMPLEX,
+        0.5,
+        Scalar::all(0.0),
+        1,
+        imgproc::LINE_AA,
+        false,
+    )?;
+    camera::write_image(path, &img)?;
+    Ok(())
+}
