@@ -5,6 +5,7 @@ Zenoh client decodes what the daemons publish from docs/protocol.md alone."""
 
 import json
 import socket
+import sqlite3
 import time
 from pathlib import Path
 
@@ -130,6 +131,9 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         assert queried == set(after), (len(queried), len(after))
         res = run.score()
         assert res["decisions"] == expected and res["top1"] >= 80, res
+        db = sqlite3.connect(run.robot_dir(run.seeder) / "seeder.sqlite")
+        assert db.execute("SELECT COUNT(*) FROM growth").fetchone()[0] >= 4  # growth series reach the database
+        db.close()
     finally:
         if listener is not None:
             listener.close()
@@ -151,7 +155,9 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
             continue  # the garbage sent above
         if m["model"] == model:  # not the foreign-model announcement sent above
             kinds.setdefault(m["kind"], m)
-    assert {"announce", "codes", "decision"} <= set(kinds), set(kinds)
+    assert {"announce", "codes", "decision", "growth"} <= set(kinds), set(kinds)
+    g = kinds["growth"]
+    assert len(g["shares"]) == small_farm.rows * small_farm.cols * 25 and all(0 <= x <= 1 for x in g["shares"])
     a = kinds["announce"]
     assert a["grower"] in run.growers and a["rafts"] and 0 < a["rafts"][0]["score"] <= 1
     c = kinds["codes"]["codes"][0]

@@ -105,6 +105,7 @@ class FarmRun:
     models: Path = ROOT / "models"
     profile: str = "release"
     settle_s: float = 3.0
+    growth: bool = True  # growers publish growth series (off when measuring matching bytes)
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     relay: Relay | None = None
 
@@ -137,6 +138,7 @@ class FarmRun:
             (d / "grower.toml").write_text(
                 f'bench = "{g}"\ncamera_dir = "{d / "camera"}"\ncalibration = "{d / "camera.json"}"\n'
                 f'models = "{self.models}"\nformat = "int8"\nthreads = 1\npoll_ms = 200\nannounce_every_s = 30\n'
+                f"publish_growth = {'true' if self.growth else 'false'}\n"
                 f"[bench_layout]\nrows = {bench['rows']}\ncols = {bench['cols']}\npitch_px = {pitch}\n" + net
             )
         d = self.robot_dir(self.seeder)
@@ -299,7 +301,8 @@ def demo(farm_dir: Path, out: Path, port: int = 17500, timeout: float = 240, pro
     farm = Farm.open(farm_dir)
     work = out / "robots"
     shutil.rmtree(work, ignore_errors=True)
-    run = FarmRun(farm, work, port, profile=profile)
+    # Matching traffic only: growth series (2.4 KB per raft and capture) are issue 6's.
+    run = FarmRun(farm, work, port, profile=profile, growth=False)
     run.layout()
     print(
         f"robots: {len(run.growers)} growers + seeder {run.seeder}, router {run.router_endpoint}; "

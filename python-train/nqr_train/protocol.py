@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import struct
 
-KINDS = {1: "announce", 2: "codes", 3: "request", 4: "decision"}
+KINDS = {1: "announce", 2: "codes", 3: "request", 4: "decision", 5: "growth"}
 FORMATS = {0: ("f32", 4), 1: ("f16", 2), 2: ("int8", 1)}
 
 
@@ -71,6 +71,9 @@ def decode(b: bytes) -> dict:
     elif kind == 3:
         out.update(format=FORMATS[fmt][0], seeder=r.str(), grower=r.str())
         out["wanted"] = [r.code_id() for _ in range(r.fmt("H"))]
+    elif kind == 5:
+        out.update(grower=r.str(), slot=r.fmt("B"), capture=r.fmt("I"), captured_ms=r.fmt("q"))
+        out["shares"] = [b / 255 for b in r.take(r.fmt("H"))]
     else:
         out.update(seeder=r.str(), raft=r.str(), seeded_ms=r.fmt("q"), decided_ms=r.fmt("q"))
         if r.fmt("B"):

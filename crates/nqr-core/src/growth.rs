@@ -15,6 +15,12 @@ use crate::{Error, RaftGrid, Result};
 
 /// Sub-patches per cell side (the paper's 5 x 5).
 pub const SUB: usize = 5;
+/// Pixels per cell of the normalized rafts growth is measured on (8 per sub-patch).
+pub const CELL_PX: u32 = 40;
+/// Excess-green threshold (2G - R - B, 8-bit) for plant pixels, and the opening that
+/// cleans each MOG2 mask: chosen on the simulated 10-grower farm seed 1002 (docs/results.md).
+pub const EXG_THRESHOLD: f64 = 10.0;
+pub const OPEN_PX: i32 = 3;
 
 fn cv(e: opencv::Error) -> Error {
     Error::Geometry(e.to_string())
@@ -137,6 +143,15 @@ impl GrowthTracker {
             open_px: 0,
             series: vec![],
         })
+    }
+
+    /// The tracker the farm runs: the first capture's plants by excess green, each later
+    /// mask opened (see the constants above), at [`CELL_PX`].
+    pub fn standard(grid: &RaftGrid) -> Result<Self> {
+        let mut t = Self::new(grid, CELL_PX as usize)?;
+        t.initial_exg = Some(EXG_THRESHOLD);
+        t.open_px = OPEN_PX;
+        Ok(t)
     }
 
     /// Add the next capture's normalized raft; its h(t), or None when rejected.

@@ -45,6 +45,7 @@ pub enum Kind {
     Codes = 2,
     Request = 3,
     Decision = 4,
+    Growth = 5,
 }
 
 impl Kind {
@@ -54,6 +55,7 @@ impl Kind {
             2 => Kind::Codes,
             3 => Kind::Request,
             4 => Kind::Decision,
+            5 => Kind::Growth,
             k => return Err(WireError::Kind(k)),
         })
     }
@@ -63,6 +65,7 @@ impl Kind {
             Kind::Codes => "codes",
             Kind::Request => "request",
             Kind::Decision => "decision",
+            Kind::Growth => "growth",
         }
     }
 }
@@ -152,12 +155,25 @@ pub struct Match {
     pub passes: u16,
 }
 
+/// A grow raft's growth h(t) at one capture: per cell, per 5 x 5 sub-patch, the share
+/// of the cumulative foreground mask, quantized to u8 (share x 255).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Growth {
+    pub grower: String,
+    pub slot: u8,
+    pub capture: u32,
+    pub captured_ms: i64,
+    /// cells x 25 values, cell-major, sub-patch (i, j) at i * 5 + j.
+    pub shares: Vec<u8>,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub enum Message {
     Announce(Announce),
     Codes(Codes),
     Request(Request),
     Decision(Decision),
+    Growth(Growth),
 }
 
 // ---- writing -------------------------------------------------------------------------
@@ -211,6 +227,7 @@ impl Message {
             Message::Codes(_) => Kind::Codes,
             Message::Request(_) => Kind::Request,
             Message::Decision(_) => Kind::Decision,
+            Message::Growth(_) => Kind::Growth,
         }
     }
 
@@ -253,6 +270,16 @@ impl Message {
                 for id in r.wanted.iter().take(65535) {
                     w.id(id);
                 }
+                w.0
+            }
+            Message::Growth(g) => {
+                let mut w = Writer::new(Kind::Growth, 0, model);
+                w.str(&g.grower);
+                w.u8(g.slot);
+                w.u32(g.capture);
+                w.i64(g.captured_ms);
+                w.u16(g.shares.len().min(65535) as u16);
+                w.0.extend_from_slice(&g.shares[..g.shares.len().min(65535)]);
                 w.0
             }
             Message::Decision(d) => {
@@ -417,6 +444,21 @@ pub fn decode(bytes: &[u8], model: &str) -> Result<Message, WireError> {
                 wanted,
             })
         }
+        Kind::Growth => {
+            let grower = r.str()?;
+            let slot = r.u8()?;
+            let capture = r.u32()?;
+            let captured_ms = r.i64()?;
+            let n = r.u16()? as usize;
+            let shares = r.take(n)?.to_vec();
+            Message::Growth(Growth {
+                grower,
+                slot,
+                capture,
+                captured_ms,
+                shares,
+            })
+        }
         Kind::Decision => {
             let seeder = r.str()?;
             let raft = r.str()?;
@@ -478,6 +520,10 @@ pub mod keys {
     pub fn request(grower: &str) -> String {
         format!("{PREFIX}/request/{grower}")
     }
+    /// A grower's growth series, one message per raft and capture.
+    pub fn growth(grower: &str) -> String {
+        format!("{PREFIX}/growth/{grower}")
+    }
     /// A seeder's decision about one of its rafts (put; the seeder's queryable too).
     pub fn decision(seeder: &str, raft: &str) -> String {
         format!(
@@ -488,6 +534,7 @@ pub mod keys {
     pub const ALL_ANNOUNCE: &str = "nqr/v1/announce/*";
     pub const ALL_CODES: &str = "nqr/v1/codes/*";
     pub const ALL_DECISIONS: &str = "nqr/v1/decision/**";
+    pub const ALL_GROWTH: &str = "nqr/v1/growth/*";
 }
 
 #[cfg(test)]
@@ -529,6 +576,13 @@ mod tests {
                     pass: 11,
                     floats: 128,
                 }],
+            }),
+            Message::Growth(Growth {
+                grower: "G007".into(),
+                slot: 4,
+                capture: 3,
+                captured_ms: 7,
+                shares: vec![0, 128, 255],
             }),
             Message::Decision(Decision {
                 seeder: "S00".into(),

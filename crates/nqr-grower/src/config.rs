@@ -40,6 +40,9 @@ pub struct GrowerConfig {
     /// Captures whose features stay in memory to answer late requests.
     #[serde(default = "default_keep_captures")]
     pub keep_captures: usize,
+    /// Measure each raft's growth over the captures and publish it (nqr/v1/growth/<bench>).
+    #[serde(default = "yes")]
+    pub publish_growth: bool,
     #[serde(default)]
     pub bench_layout: BenchLayout,
     #[serde(default)]
@@ -85,6 +88,9 @@ impl BenchLayout {
     }
 }
 
+fn yes() -> bool {
+    true
+}
 fn default_format() -> Quant {
     Quant::Int8
 }

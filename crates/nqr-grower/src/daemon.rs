@@ -15,7 +15,9 @@ use std::time::Duration;
 
 use anyhow::Context;
 use ndarray::Array2;
+use nqr_core::align;
 use nqr_core::camera::Lens;
+use nqr_core::growth::{self, GrowthTracker};
 use nqr_core::models::Manifest;
 use nqr_core::pipeline::{Pipeline, Side};
 use nqr_core::policy::Dim;
@@ -37,6 +39,7 @@ pub struct Stats {
     pub requests: u64,
     pub bad_requests: u64,
     pub codes_sent: u64,
+    pub growth_rejected: u64,
     /// Payload bytes put or replied (announcements, codes).
     pub bytes_sent: u64,
 }
@@ -49,6 +52,8 @@ struct Capture {
 struct State {
     pipeline: Pipeline,
     lens: Lens,
+    /// Growth of the raft in each slot over the captures (nqr_core::growth).
+    growth: BTreeMap<u8, GrowthTracker>,
     model: String,
     captures: BTreeMap<u32, Capture>,
     stats: Stats,
@@ -93,6 +98,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     let state = Arc::new(Mutex::new(State {
         pipeline,
         lens: Lens::new(&cal)?,
+        growth: BTreeMap::new(),
         model: manifest.model_version.clone(),
         captures: BTreeMap::new(),
         stats: Stats::default(),
@@ -219,21 +225,21 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                     next = next.max(capture + 1);
                     let msgs = {
                         let state = state.clone();
-                        let (layout, keep, bench, format) =
-                            (cfg.bench_layout.clone(), cfg.keep_captures, bench.clone(), cfg.format);
+                        let (layout, keep, bench, format, publish_growth) =
+                            (cfg.bench_layout.clone(), cfg.keep_captures, bench.clone(), cfg.format, cfg.publish_growth);
                         let path = path.clone();
                         tokio::task::spawn_blocking(move || {
-                            encode_capture(&state, &path, capture, &layout, keep, &bench, format)
+                            encode_capture(&state, &path, capture, &layout, keep, &bench, format, publish_growth)
                         })
                         .await
                         .context("capture task")?
                     };
                     match msgs {
-                        Ok(Some((announce, codes))) => {
-                            put(&session, &keys::announce(&bench), announce, &state).await;
-                            put(&session, &keys::codes(&bench), codes, &state).await;
+                        Ok(out) => {
+                            for (key, bytes) in out {
+                                put(&session, &key, bytes, &state).await;
+                            }
                         }
-                        Ok(None) => {}
                         Err(e) => {
                             state.lock().expect("grower state").stats.bad_captures += 1;
                             warn!("skipped capture: {e}");
@@ -263,6 +269,7 @@ async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>, state: &Arc<Mu
 }
 
 /// Align and encode one capture; the announcement and first-pass codes to send.
+#[allow(clippy::too_many_arguments)]
 fn encode_capture(
     state: &Arc<Mutex<State>>,
     path: &Path,
@@ -271,10 +278,18 @@ fn encode_capture(
     keep: usize,
     bench: &str,
     format: nqr_core::quant::Quant,
-) -> nqr_core::Result<Option<(Vec<u8>, Vec<u8>)>> {
+    publish_growth: bool,
+) -> nqr_core::Result<Vec<(String, Vec<u8>)>> {
     let mut guard = state.lock().expect("grower state");
     let s = &mut *guard;
-    let (rafts, times) = s.pipeline.process_file(path, &mut s.lens)?;
+    let img = nqr_core::camera::read_image(path)?;
+    let named = |e: nqr_core::Error| nqr_core::Error::Image {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let (rafts, times) = s.pipeline.process(&img, &mut s.lens).map_err(named)?;
+    let captured_ms = modified_ms(path);
+    let mut growth_msgs = vec![];
     s.stats.captures += 1;
     let mut infos = vec![];
     let mut features = BTreeMap::new();
@@ -314,6 +329,39 @@ fn encode_capture(
             code,
         ));
         features.insert(slot, r.features[0].clone());
+        // Growth of this slot's raft, capture after capture.
+        if let Some(h) = r.fit.homography.as_ref().filter(|_| publish_growth) {
+            let grid = s.pipeline.grid;
+            let raft = align::normalize(&img, &s.lens, h, &grid, growth::CELL_PX).map_err(named)?;
+            let tracker = match s.growth.entry(slot) {
+                std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::btree_map::Entry::Vacant(e) => {
+                    e.insert(GrowthTracker::standard(&grid)?)
+                }
+            };
+            match tracker.add(&raft)? {
+                Some(shares) => growth_msgs.push(
+                    Message::Growth(protocol::Growth {
+                        grower: bench.to_string(),
+                        slot,
+                        capture,
+                        captured_ms,
+                        shares: shares
+                            .iter()
+                            .map(|x| (x * 255.0).round().clamp(0.0, 255.0) as u8)
+                            .collect(),
+                    })
+                    .encode(&s.model),
+                ),
+                None => {
+                    s.stats.growth_rejected += 1;
+                    warn!(
+                        capture,
+                        slot, "growth: implausible mask (lighting change?), capture not counted"
+                    );
+                }
+            }
+        }
     }
     s.stats.rafts_announced += infos.len() as u64;
     info!(
@@ -326,7 +374,7 @@ fn encode_capture(
     let announce = Announce {
         grower: bench.to_string(),
         capture,
-        captured_ms: modified_ms(path),
+        captured_ms,
         rafts: infos,
     };
     let a = Message::Announce(announce.clone()).encode(&s.model);
@@ -341,5 +389,7 @@ fn encode_capture(
         let first = *s.captures.keys().next().expect("non-empty");
         s.captures.remove(&first);
     }
-    Ok(Some((a, c)))
+    let mut out = vec![(keys::announce(bench), a), (keys::codes(bench), c)];
+    out.extend(growth_msgs.into_iter().map(|g| (keys::growth(bench), g)));
+    Ok(out)
 }

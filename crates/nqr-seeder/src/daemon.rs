@@ -47,6 +47,8 @@ pub struct Stats {
     /// Payload bytes received (announcements, codes).
     pub bytes_received: u64,
     pub codes_received: u64,
+    /// Growth messages (one per grow raft and capture).
+    pub growth_received: u64,
     pub requests_sent: u64,
     pub bytes_sent: u64,
     pub timeouts: u64,
@@ -142,7 +144,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
     };
     let (tx, mut rx) = mpsc::channel::<Incoming>(4096);
     let mut tasks = vec![];
-    for key in [keys::ALL_ANNOUNCE, keys::ALL_CODES] {
+    for key in [keys::ALL_ANNOUNCE, keys::ALL_CODES, keys::ALL_GROWTH] {
         let sub = session
             .declare_subscriber(key)
             .await
@@ -471,6 +473,12 @@ impl Seeder {
                         ((c.grower.clone(), id.slot), id.capture, id.pass, id.floats),
                         code,
                     );
+                }
+            }
+            Ok(Message::Growth(g)) => {
+                self.stats.growth_received += 1;
+                if let Err(e) = self.store.add_growth(&g) {
+                    warn!("database: {e}");
                 }
             }
             Ok(Message::Decision(_) | Message::Request(_)) => {}

@@ -20,20 +20,16 @@ use nqr_core::align::{self, Aligner, Lenses, RaftFit};
 use nqr_core::camera;
 use nqr_core::dataset::Farm;
 use nqr_core::growth::{
-    GrowthTracker, SUB, excess_green_mask, seed_subpatch, subpatch_shares, turn_shares,
+    CELL_PX as GROWTH_CELL_PX, EXG_THRESHOLD, GrowthTracker, SUB, excess_green_mask, seed_subpatch,
+    subpatch_shares, turn_shares,
 };
 use nqr_core::models::{Manifest, Model};
 use nqr_core::{RaftGrid, runtime};
 use opencv::core::Mat;
 use serde_json::{Value, json};
 
-const GROWTH_CELL_PX: u32 = 40; // 8 px per sub-patch
 const SEED_THRESHOLD: f64 = 0.5;
 const SEED_TOL: f64 = 0.05; // cells, as in nqr-train eval
-/// Excess-green threshold (2G - R - B, 8-bit) for plant pixels; with the opening below,
-/// chosen on the 10-grower farm seed 1002 (docs/results.md) and reported on others.
-const EXG_THRESHOLD: f64 = 10.0;
-const OPEN_PX: i32 = 3;
 
 /// Does the fit read the raft the other way round from its labelled vertices?
 fn reversed(fit: &RaftFit, label: &[[f64; 2]]) -> bool {
@@ -319,10 +315,7 @@ pub fn analyse(
                 let entry = match trackers.entry(id.clone()) {
                     std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
                     std::collections::hash_map::Entry::Vacant(e) => {
-                        let mut t = GrowthTracker::new(&grid, GROWTH_CELL_PX as usize)?;
-                        t.initial_exg = Some(EXG_THRESHOLD);
-                        t.open_px = OPEN_PX;
-                        e.insert((t, vec![], None))
+                        e.insert((GrowthTracker::standard(&grid)?, vec![], None))
                     }
                 };
                 // The reading of the first capture holds for the series (same raft, same place).

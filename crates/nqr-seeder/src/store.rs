@@ -25,6 +25,9 @@ CREATE TABLE IF NOT EXISTS decisions (
     raft TEXT PRIMARY KEY, matched INTEGER NOT NULL, grower TEXT, slot INTEGER,
     capture INTEGER, turned INTEGER, distance REAL, margin REAL, passes INTEGER,
     reason TEXT, decided_ms INTEGER NOT NULL, ranking TEXT);
+CREATE TABLE IF NOT EXISTS growth (
+    grower TEXT NOT NULL, slot INTEGER NOT NULL, capture INTEGER NOT NULL,
+    captured_ms INTEGER NOT NULL, shares BLOB NOT NULL, PRIMARY KEY (grower, slot, capture));
 ";
 
 /// A seeding raft as stored: both readings' cell features, or why it was not aligned.
@@ -214,6 +217,24 @@ impl Store {
         rows.collect()
     }
 
+    /// One grow raft's growth at one capture (per cell and sub-patch, share x 255).
+    pub fn add_growth(&self, g: &nqr_core::protocol::Growth) -> Sql<()> {
+        self.db.execute(
+            "INSERT OR REPLACE INTO growth (grower, slot, capture, captured_ms, shares) VALUES (?1, ?2, ?3, ?4, ?5)",
+            params![g.grower, g.slot, g.capture, g.captured_ms, g.shares],
+        )?;
+        Ok(())
+    }
+
+    /// A grow raft's growth series, first capture first.
+    pub fn growth(&self, grower: &str, slot: u8) -> Sql<Vec<(u32, Vec<u8>)>> {
+        let mut st = self.db.prepare(
+            "SELECT capture, shares FROM growth WHERE grower = ?1 AND slot = ?2 ORDER BY capture",
+        )?;
+        let rows = st.query_map(params![grower, slot], |r| Ok((r.get(0)?, r.get(1)?)))?;
+        rows.collect()
+    }
+
     pub fn add_decision(&self, d: &DecisionRow) -> Sql<()> {
         let (g, s, c, t) = match &d.matched {
             Some((g, s, c, t)) => (Some(g.as_str()), Some(*s), Some(*c), Some(*t)),
@@ -331,6 +352,15 @@ mod tests {
         assert_eq!(seeding[0].features.as_ref().unwrap()[1][[2, 1]], 6.0);
         assert_eq!(s.candidates().unwrap()[0].capture, 1);
         assert_eq!(s.codes().unwrap()[0].2, vec![0.5, -0.5]);
+        s.add_growth(&nqr_core::protocol::Growth {
+            grower: "G001".into(),
+            slot: 3,
+            capture: 2,
+            captured_ms: 0,
+            shares: vec![1, 2],
+        })
+        .unwrap();
+        assert_eq!(s.growth("G001", 3).unwrap(), vec![(2, vec![1, 2])]);
         assert_eq!(
             s.decisions().unwrap()[0].matched,
             Some(("G001".into(), 3, 1, true))
