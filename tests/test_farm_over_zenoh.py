@@ -6,6 +6,7 @@ Zenoh client decodes what the daemons publish from docs/protocol.md alone."""
 import json
 import socket
 import sqlite3
+import subprocess
 import time
 from pathlib import Path
 
@@ -138,6 +139,14 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         if listener is not None:
             listener.close()
         codes = run.stop_all()
+    # The seed-growth report from the seeder's own database and decisions.
+    out = tmp_path / "growth"
+    subprocess.run(
+        [binary("nqr-seeder", PROFILE), "growth", "--seeder-config", run.robot_dir(run.seeder) / "seeder.toml",
+         "--out", out], check=True, capture_output=True,
+    )  # fmt: skip
+    g = json.loads((out / "growth.json").read_text())
+    assert g["links"] == "seeder decisions" and g["decisions_used"] >= expected // 2 and g["estimate"]["seeds"] > 100, g
     logs = "\n".join(p.read_text(errors="replace") for p in (tmp_path / "robots" / "logs").glob("*.log"))
     assert "panicked" not in logs
     assert "dropped a request" in (tmp_path / "robots" / "logs" / f"{run.growers[1]}.log").read_text()

@@ -134,6 +134,159 @@ fn read_truth(path: &Path) -> anyhow::Result<Truth> {
     Ok(Truth { ids, coverage })
 }
 
+/// The seeding raft of an image and its seeds (u, v) in the raft frame of that reading.
+fn detect_seeds(
+    aligner: &mut Aligner,
+    seeds_net: &mut Model,
+    seed_px: u32,
+    img: &Mat,
+    lens: &mut camera::Lens,
+    grid: &RaftGrid,
+) -> anyhow::Result<Option<(RaftFit, Vec<(f64, f64)>)>> {
+    let fits = aligner.align(img, lens, true)?;
+    let Some(fit) = fits.into_iter().find(|f| f.homography.is_some()) else {
+        return Ok(None);
+    };
+    let h = fit.homography.expect("accepted");
+    let raft = align::normalize(img, lens, &h, grid, seed_px)?;
+    let heat = seeds_net.run(align::to_input(&raft)?.view().into_dyn())?;
+    let heat = heat
+        .index_axis_move(ndarray::Axis(0), 0)
+        .into_dimensionality::<ndarray::Ix3>()?;
+    let px = f64::from(seed_px);
+    let seeds = align::decode(&heat.view(), 0, 1, SEED_THRESHOLD)
+        .iter()
+        .map(|p| ((p.x + 0.5) / px, (p.y + 0.5) / px))
+        .collect();
+    Ok(Some((fit, seeds)))
+}
+
+/// The same report from a running seeder: its database's decisions (matched, margin at
+/// least `min_margin`), the seeding images in its camera directory, and the growth
+/// series its growers published.
+pub fn analyse_seeder(
+    cfg: &crate::SeederConfig,
+    out: &Path,
+    min_margin: f32,
+) -> anyhow::Result<Value> {
+    let t0 = Instant::now();
+    let rt = runtime::init(cfg.onnxruntime.as_deref())?;
+    let manifest = Manifest::load(&cfg.models)?;
+    let entry = manifest.entry("matching_S_patches.onnx")?;
+    let grid = RaftGrid::new(
+        entry.meta_u64("grid_rows").unwrap_or(8) as usize,
+        entry.meta_u64("grid_cols").unwrap_or(12) as usize,
+    )?;
+    let mut aligner = Aligner::open(rt, &manifest, &grid, cfg.threads)?;
+    let mut seeds_net = Model::open(
+        rt,
+        &manifest,
+        "seeds.onnx",
+        "image",
+        "heatmaps",
+        cfg.threads,
+    )?;
+    let seed_px = manifest
+        .entry("seeds.onnx")?
+        .meta_u64("cell_px")
+        .unwrap_or(64) as u32;
+    let text = std::fs::read_to_string(&cfg.calibration)
+        .with_context(|| format!("{}", cfg.calibration.display()))?;
+    let cal: nqr_core::dataset::CameraCalibration = serde_json::from_str(&text)
+        .with_context(|| format!("{}: invalid JSON", cfg.calibration.display()))?;
+    let mut lens = camera::Lens::new(&cal)?;
+    let store = crate::store::Store::open(&cfg.database, &manifest.model_version)?;
+    let images: HashMap<String, String> = store
+        .seeding()?
+        .into_iter()
+        .map(|r| (r.raft, r.image))
+        .collect();
+    let decisions = store.decisions()?;
+    let (mut used, mut low_margin, mut no_growth) = (0, 0, 0);
+    let mut est = vec![];
+    let mut csv = String::from("seeding_raft,grow_raft,cell,i,j,r,growth_mog2\n");
+    for d in &decisions {
+        let Some((g, slot, _, turned)) = &d.matched else {
+            continue;
+        };
+        if !(d.margin >= min_margin) {
+            low_margin += 1;
+            continue;
+        }
+        let series: Vec<Vec<f32>> = store
+            .growth(g, *slot)?
+            .into_iter()
+            .map(|(_, b)| {
+                let h: Vec<f32> = b.iter().map(|x| f32::from(*x) / 255.0).collect();
+                // The grow raft as its grower read it is the seeding raft turned when `turned`.
+                if *turned { turn_shares(&h, &grid) } else { h }
+            })
+            .collect();
+        if series.is_empty() {
+            no_growth += 1;
+            continue;
+        }
+        let Some(image) = images.get(&d.raft) else {
+            continue;
+        };
+        let img = camera::read_image(&cfg.camera_dir.join(image))?;
+        let Some((_, seeds)) = detect_seeds(
+            &mut aligner,
+            &mut seeds_net,
+            seed_px,
+            &img,
+            &mut lens,
+            &grid,
+        )?
+        else {
+            continue;
+        };
+        used += 1;
+        let hbar = mean_over(&series);
+        for (u, v) in seeds {
+            if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
+                let k = cell * SUB * SUB + i * SUB + j;
+                est.push((r, hbar[k]));
+                csv += &format!("{},{g}/{slot},{cell},{i},{j},{r},{:.4}\n", d.raft, hbar[k]);
+            }
+        }
+    }
+    let e = stats(&est);
+    let res = json!({
+        "database": cfg.database, "links": "seeder decisions", "min_margin": min_margin,
+        "decisions": decisions.len(), "decisions_used": used, "low_margin_excluded": low_margin,
+        "without_growth": no_growth,
+        "center_mean_growth": e["center_mean_growth"], "edge_mean_growth": e["edge_mean_growth"],
+        "edge_seed_share": e["edge_seed_share"], "edge_growth_share": e["edge_growth_share"],
+        "estimate": e,
+        "seconds": {"total": t0.elapsed().as_secs_f64()},
+    });
+    std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
+    std::fs::write(out.join("seeds.csv"), csv)?;
+    std::fs::write(
+        out.join("growth.json"),
+        serde_json::to_string_pretty(&res)? + "\n",
+    )?;
+    let row = |s: &Value| {
+        format!(
+            "| {} | {} | {} | {} | {} |",
+            s["seeds"],
+            s["center_mean_growth"],
+            s["edge_mean_growth"],
+            s["edge_seed_share"],
+            s["edge_growth_share"]
+        )
+    };
+    let md = format!(
+        "Seeder database {}: {used} decisions used (margin >= {min_margin}; {low_margin} below, {no_growth} without growth yet)\n\n| seeds | centre (r <= 1) mean growth | edge (r > 1) mean growth | edge seed share | edge growth share |\n|---|---|---|---|---|\n{}\n",
+        cfg.database.display(),
+        row(&e)
+    );
+    std::fs::write(out.join("growth.md"), md)?;
+    plot(&est, &out.join("growth.png"))?;
+    Ok(res)
+}
+
 /// The four statistics of the paper's §IV-C from (r, growth score) per seed.
 fn stats(seeds: &[(usize, f64)]) -> Value {
     let (mut c, mut e) = (vec![], vec![]);
@@ -208,27 +361,16 @@ pub fn analyse(
         }
         let lens = lenses.get(&farm, &lab.robot)?;
         let img = camera::read_image(&farm.root.join(&lab.image))?;
-        let fits = aligner.align(&img, lens, true)?;
-        let Some(fit) = fits.into_iter().find(|f| f.homography.is_some()) else {
+        let Some((fit, seen)) =
+            detect_seeds(&mut aligner, &mut seeds_net, seed_px, &img, lens, &grid)?
+        else {
             continue;
         };
-        let h = fit.homography.expect("accepted");
-        let raft = align::normalize(&img, lens, &h, &grid, seed_px)?;
-        let heat = seeds_net.run(align::to_input(&raft)?.view().into_dyn())?;
-        let heat = heat
-            .index_axis_move(ndarray::Axis(0), 0)
-            .into_dimensionality::<ndarray::Ix3>()?;
         let rev = reversed(&fit, &lab.vertices);
         let (rows, cols) = (grid.rows as f64, grid.cols as f64);
-        let det: Vec<(f64, f64)> = align::decode(&heat.view(), 0, 1, SEED_THRESHOLD)
+        let det: Vec<(f64, f64)> = seen
             .iter()
-            .map(|p| {
-                let (u, v) = (
-                    (p.x + 0.5) / f64::from(seed_px),
-                    (p.y + 0.5) / f64::from(seed_px),
-                );
-                if rev { (cols - u, rows - v) } else { (u, v) }
-            })
+            .map(|&(u, v)| if rev { (cols - u, rows - v) } else { (u, v) })
             .collect();
         let truth: Vec<(f64, f64)> = lab.seeds.iter().map(|s| (s[2], s[3])).collect();
         // Greedy one-to-one within the tolerance, nearest pairs first.

@@ -70,8 +70,19 @@ enum Command {
     /// Seed position against growth (paper §IV-C) on a farm directory: JSON, CSV,
     /// markdown and a histogram plot in OUT; prints the markdown.
     Growth {
+        /// A farm directory (links: the simulator's truth)...
+        #[arg(
+            long,
+            conflicts_with = "seeder_config",
+            required_unless_present = "seeder_config"
+        )]
+        data: Option<PathBuf>,
+        /// ...or a seeder's configuration (links: its decisions, growth: its database).
         #[arg(long)]
-        data: PathBuf,
+        seeder_config: Option<PathBuf>,
+        /// With --seeder-config: leave out decisions with a smaller margin.
+        #[arg(long, default_value_t = 0.1)]
+        min_margin: f32,
         #[arg(long, default_value = "models")]
         models: PathBuf,
         #[arg(long)]
@@ -162,11 +173,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Growth {
             data,
+            seeder_config,
+            min_margin,
             models,
             out,
             limit,
         } => {
-            nqr_seeder::growth::analyse(&data, &models, &out, limit)?;
+            match (data, seeder_config) {
+                (Some(data), _) => {
+                    nqr_seeder::growth::analyse(&data, &models, &out, limit)?;
+                }
+                (None, Some(cfg)) => {
+                    nqr_seeder::growth::analyse_seeder(
+                        &SeederConfig::load(&cfg)?,
+                        &out,
+                        min_margin,
+                    )?;
+                }
+                (None, None) => anyhow::bail!("give --data or --seeder-config"),
+            }
             std::fs::read_to_string(out.join("growth.md"))?
         }
         Command::Align {
