@@ -134,6 +134,9 @@ fn read_truth(path: &Path) -> anyhow::Result<Truth> {
     Ok(Truth { ids, coverage })
 }
 
+/// Seed positions (u, v) in cells, raft frame.
+type Seeds = Vec<(f64, f64)>;
+
 /// The seeding raft of an image and its seeds (u, v) in the raft frame of that reading.
 fn detect_seeds(
     aligner: &mut Aligner,
@@ -142,7 +145,7 @@ fn detect_seeds(
     img: &Mat,
     lens: &mut camera::Lens,
     grid: &RaftGrid,
-) -> anyhow::Result<Option<(RaftFit, Vec<(f64, f64)>)>> {
+) -> anyhow::Result<Option<(RaftFit, Seeds)>> {
     let fits = aligner.align(img, lens, true)?;
     let Some(fit) = fits.into_iter().find(|f| f.homography.is_some()) else {
         return Ok(None);
@@ -209,7 +212,8 @@ pub fn analyse_seeder(
         let Some((g, slot, _, turned)) = &d.matched else {
             continue;
         };
-        if !(d.margin >= min_margin) {
+        // A NaN margin (never for a match) counts as low.
+        if d.margin.is_nan() || d.margin < min_margin {
             low_margin += 1;
             continue;
         }
