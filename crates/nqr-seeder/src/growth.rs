@@ -29,6 +29,8 @@ use opencv::core::Mat;
 use serde_json::{Value, json};
 
 const SEED_THRESHOLD: f64 = 0.5;
+/// At most this many seeds counted at one peak.
+const MAX_PER_PEAK: u32 = 8;
 const SEED_TOL: f64 = 0.05; // cells, as in nqr-train eval
 
 /// Does the fit read the raft the other way round from its labelled vertices?
@@ -157,9 +159,40 @@ fn detect_seeds(
         .index_axis_move(ndarray::Axis(0), 0)
         .into_dimensionality::<ndarray::Ix3>()?;
     let px = f64::from(seed_px);
-    let seeds = align::decode(&heat.view(), 0, 1, SEED_THRESHOLD)
+    let peaks = align::decode(&heat.view(), 0, 1, SEED_THRESHOLD);
+    // Seeds that land on one another (most in the hole) give one peak: count them by the
+    // peak's heat mass (3 x 3, probabilities) over the raft's typical single-seed mass.
+    let (h, w) = (heat.shape()[1] as i64, heat.shape()[2] as i64);
+    let mass: Vec<f64> = peaks
         .iter()
-        .map(|p| ((p.x + 0.5) / px, (p.y + 0.5) / px))
+        .map(|p| {
+            let (j, i) = (
+                ((p.x - 0.5) / 2.0).round() as i64,
+                ((p.y - 0.5) / 2.0).round() as i64,
+            );
+            let mut m = 0.0;
+            for y in (i - 1).max(0)..=(i + 1).min(h - 1) {
+                for x in (j - 1).max(0)..=(j + 1).min(w - 1) {
+                    m += 1.0 / (1.0 + (-f64::from(heat[[0, y as usize, x as usize]])).exp());
+                }
+            }
+            m
+        })
+        .collect();
+    let mut sorted = mass.clone();
+    sorted.sort_by(f64::total_cmp);
+    let single = sorted
+        .get(sorted.len() / 2)
+        .copied()
+        .unwrap_or(1.0)
+        .max(1e-6);
+    let seeds = peaks
+        .iter()
+        .zip(&mass)
+        .flat_map(|(p, m)| {
+            let n = (m / single).round().clamp(1.0, f64::from(MAX_PER_PEAK)) as usize;
+            std::iter::repeat_n(((p.x + 0.5) / px, (p.y + 0.5) / px), n)
+        })
         .collect();
     Ok(Some((fit, seeds)))
 }
