@@ -162,7 +162,8 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
             m = protocol.decode(b)
         except protocol.WireError:
             continue  # the garbage sent above
-        if m["model"] == model:  # not the foreign-model announcement sent above
+        # Not the foreign-model announcement sent above; a decision that matched.
+        if m["model"] == model and m.get("match", True) is not None:
             kinds.setdefault(m["kind"], m)
     assert {"announce", "codes", "decision", "growth"} <= set(kinds), set(kinds)
     g = kinds["growth"]
