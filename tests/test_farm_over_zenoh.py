@@ -174,3 +174,30 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
     assert c["pass"] == 0 and c["floats"] == 16 and abs(sum(x * x for x in c["code"]) - 1) < 0.05
     d = kinds["decision"]
     assert d["raft"].startswith("S00/") and d["match"]["passes"] >= 1
+
+
+def test_two_seeders_match_their_own_rafts_against_the_same_growers(tmp_path):
+    d = tmp_path / "farm"
+    farm.generate(config.preset("paper", growers=3, seeders=2, seed=78, captures=1), d, workers=1, progress=False)
+    f = Farm.open(d)
+    port = _free_port()
+    run = FarmRun(f, tmp_path / "robots", port, profile=PROFILE, settle_s=2.0, growth=False)
+    run.layout()
+    assert run.seeders == ["S00", "S01"]
+    expected = run.expected_queries()
+    run.start()
+    try:
+        time.sleep(2.0)
+        run.feed_seeding()
+        run.feed_growing(0)
+        # Seeding rafts with a grow raft on these benches; a raft seeded after every
+        # capture has no candidate in its germination window and rightly stays open.
+        _wait(lambda: run.score()["decisions"] >= expected, 180, "both seeders to decide")
+        for s in run.seeders:
+            mine = run.decisions(s)
+            assert mine and all(x["raft"].startswith(f"{s}/") for x in mine), s
+        res = run.score()
+        assert res["decisions"] == expected and res["top1"] >= 80, res
+    finally:
+        codes = run.stop_all()
+    assert all(c == 0 for c in codes.values()), codes

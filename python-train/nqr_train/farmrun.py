@@ -101,13 +101,18 @@ class FarmRun:
     work: Path
     port: int
     growers: list[str] = field(default_factory=list)
-    seeder: str = "S00"
+    seeders: list[str] = field(default_factory=list)  # default: every seeder of the farm
     models: Path = ROOT / "models"
     profile: str = "release"
     settle_s: float = 3.0
     growth: bool = True  # growers publish growth series (off when measuring matching bytes)
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     relay: Relay | None = None
+
+    @property
+    def seeder(self) -> str:
+        """The first seeder (the only one on most farms)."""
+        return self.seeders[0]
 
     @property
     def router_endpoint(self) -> str:
@@ -124,6 +129,8 @@ class FarmRun:
         """Directories and configs for the router, every grower and the seeder."""
         if not self.growers:
             self.growers = [r["name"] for r in self.farm.meta["robots"] if r["role"] == "grower"]
+        if not self.seeders:
+            self.seeders = [r["name"] for r in self.farm.meta["robots"] if r["role"] == "seeder"]
         bench = self.farm.meta["bench"]
         # What an installer measures once per bench design; the simulator's configuration says it.
         params = json.loads((self.farm.root / "truth" / "params.json").read_text())
@@ -141,11 +148,15 @@ class FarmRun:
                 f"publish_growth = {'true' if self.growth else 'false'}\n"
                 f"[bench_layout]\nrows = {bench['rows']}\ncols = {bench['cols']}\npitch_px = {pitch}\n" + net
             )
-        d = self.robot_dir(self.seeder)
+        for name in self.seeders:
+            self._layout_seeder(name, net)
+
+    def _layout_seeder(self, name: str, net: str) -> None:
+        d = self.robot_dir(name)
         (d / "camera").mkdir(parents=True, exist_ok=True)
-        shutil.copy(self.farm.root / "cameras" / f"{self.seeder}.json", d / "camera.json")
+        shutil.copy(self.farm.root / "cameras" / f"{name}.json", d / "camera.json")
         (d / "seeder.toml").write_text(
-            f'seeder = "{self.seeder}"\ncamera_dir = "{d / "camera"}"\ncalibration = "{d / "camera.json"}"\n'
+            f'seeder = "{name}"\ncamera_dir = "{d / "camera"}"\ncalibration = "{d / "camera.json"}"\n'
             f'models = "{self.models}"\ndatabase = "{d / "seeder.sqlite"}"\nstatus_file = "{d / "status.json"}"\n'
             f'format = "int8"\nthreads = 2\npoll_ms = 200\n'
             f"[policy]\nalpha = 0.2\npasses_16 = 10\npasses_128 = 10\ngermination_days = [3.0, 30.0]\n"
@@ -165,14 +176,16 @@ class FarmRun:
     def start_grower(self, g: str) -> None:
         self._start(g, [binary("nqr-grower", self.profile), "run", "--config", self.robot_dir(g) / "grower.toml"])
 
-    def start_seeder(self) -> None:
-        d = self.robot_dir(self.seeder)
-        self._start(self.seeder, [binary("nqr-seeder", self.profile), "run", "--config", d / "seeder.toml"])
+    def start_seeder(self, name: str | None = None) -> None:
+        name = name or self.seeder
+        d = self.robot_dir(name)
+        self._start(name, [binary("nqr-seeder", self.profile), "run", "--config", d / "seeder.toml"])
 
     def start(self) -> None:
         self.start_router()
         time.sleep(0.5)
-        self.start_seeder()
+        for name in self.seeders:
+            self.start_seeder(name)
         for g in self.growers:
             self.start_grower(g)
 
@@ -205,7 +218,7 @@ class FarmRun:
             return p.wait()
 
     def stop_all(self) -> dict[str, int | None]:
-        codes = {n: self.stop(n) for n in [g for g in self.growers if g in self.procs] + [self.seeder]}
+        codes = {n: self.stop(n) for n in [g for g in self.growers if g in self.procs] + self.seeders}
         codes["router"] = self.stop("router")
         if self.relay:
             self.relay.close()
@@ -223,9 +236,9 @@ class FarmRun:
         os.replace(tmp, dst_dir / src.name)
 
     def feed_seeding(self) -> int:
-        caps = [c for c in self.farm.meta["captures"] if c["robot"] == self.seeder]
+        caps = [c for c in self.farm.meta["captures"] if c["robot"] in self.seeders]
         for c in caps:
-            self._drop(self.farm.root / c["image"], self.robot_dir(self.seeder) / "camera", c["time"])
+            self._drop(self.farm.root / c["image"], self.robot_dir(c["robot"]) / "camera", c["time"])
         return len(caps)
 
     def feed_growing(self, capture: int = 0) -> int:
@@ -239,17 +252,21 @@ class FarmRun:
 
     # ---- watching and scoring ---------------------------------------------------------------
 
-    def status(self) -> dict:
-        """The running seeder's status file ({} until the current process has written one)."""
+    def status(self, name: str | None = None) -> dict:
+        """A running seeder's status file ({} until the current process has written one)."""
+        name = name or self.seeder
         try:
-            st = json.loads((self.robot_dir(self.seeder) / "status.json").read_text())
+            st = json.loads((self.robot_dir(name) / "status.json").read_text())
         except (OSError, json.JSONDecodeError):
             return {}
-        p = self.procs.get(self.seeder)
+        p = self.procs.get(name)
         return st if p is None or st.get("pid") == p.pid else {}
 
-    def decisions(self) -> list[dict]:
-        db = self.robot_dir(self.seeder) / "seeder.sqlite"
+    def decisions(self, name: str | None = None) -> list[dict]:
+        """One seeder's decisions, or (no name) every seeder's."""
+        if name is None:
+            return [d for s in self.seeders for d in self.decisions(s)]
+        db = self.robot_dir(name) / "seeder.sqlite"
         if not db.exists():
             return []
         con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
@@ -317,7 +334,7 @@ def demo(farm_dir: Path, out: Path, port: int = 17500, timeout: float = 240, pro
         expected = run.expected_queries()
         print(f"fed {n_seed} seeding images and {n_bench} bench images; {expected} seeding rafts to match")
         last = None
-        done_at = None
+        done_at = complete_at = None
         while time.time() - t0 < timeout:
             st = run.status()
             dec = st.get("decisions", 0)
@@ -329,9 +346,19 @@ def demo(farm_dir: Path, out: Path, port: int = 17500, timeout: float = 240, pro
             if line.split("s ", 1)[1] != last:
                 print(line, flush=True)
                 last = line.split("s ", 1)[1]
-            if dec >= expected and st.get("open", 1) == 0:
-                done_at = time.time()
+            dead = [n for n, p in run.procs.items() if p.poll() is not None]
+            if dead:
+                for n in dead:
+                    tail = (work / "logs" / f"{n}.log").read_text(errors="replace").strip().splitlines()[-3:]
+                    print(f"{n} exited with {run.procs[n].returncode}: " + " | ".join(tail))
                 break
+            # Every raft with a grow raft decided, and the others decided too ("no match")
+            # or left open for 10 s (seeded after every capture: nothing in their window).
+            if run.score()["decisions"] >= expected:
+                complete_at = complete_at or time.time()
+                if st.get("open", 1) == 0 or time.time() - complete_at > 10:
+                    done_at = time.time() if st.get("open", 1) == 0 else complete_at
+                    break
             time.sleep(1.0)
         seconds = (done_at or time.time()) - t0
     finally:
