@@ -66,6 +66,13 @@ pub struct CameraCalibration {
 }
 
 impl CameraCalibration {
+    /// Read and check a calibration file (errors name it).
+    pub fn load(path: &Path) -> Result<Self> {
+        let cal: CameraCalibration = read_json(path)?;
+        cal.validate(path)?;
+        Ok(cal)
+    }
+
     /// Reject calibrations OpenCV cannot use; `path` names the file in the error.
     pub fn validate(&self, path: &Path) -> Result<()> {
         let bad = |m: String| Err(Error::dataset(path, m));
@@ -219,10 +226,7 @@ impl Farm {
                     format!("no robot named {robot:?}"),
                 )
             })?;
-        let path = self.root.join(&r.camera);
-        let cal: CameraCalibration = read_json(&path)?;
-        cal.validate(&path)?;
-        Ok(cal)
+        CameraCalibration::load(&self.root.join(&r.camera))
     }
 
     /// Seeding labels, each checked against the grid.

@@ -70,6 +70,19 @@ impl Manifest {
         Ok(m)
     }
 
+    /// The raft grid the models were trained for (the patch models' metadata).
+    pub fn grid(&self) -> Result<crate::RaftGrid> {
+        let file = "matching_S_patches.onnx";
+        let e = self.entry(file)?;
+        match (e.meta_u64("grid_rows"), e.meta_u64("grid_cols")) {
+            (Some(r), Some(c)) => crate::RaftGrid::new(r as usize, c as usize),
+            _ => Err(Error::model(
+                self.dir.join(file),
+                "manifest gives no grid_rows / grid_cols",
+            )),
+        }
+    }
+
     pub fn entry(&self, file: &str) -> Result<&ModelEntry> {
         self.models
             .iter()

@@ -174,16 +174,7 @@ impl GrowerConfig {
                 message: format!("{} not found", manifest.display()),
             });
         }
-        let text = std::fs::read_to_string(&self.calibration).map_err(|e| Error::Io {
-            path: self.calibration.clone(),
-            source: e,
-        })?;
-        let cal: CameraCalibration = serde_json::from_str(&text).map_err(|e| Error::Json {
-            path: self.calibration.clone(),
-            message: e.to_string(),
-        })?;
-        cal.validate(&self.calibration)?;
-        Ok(cal)
+        CameraCalibration::load(&self.calibration)
     }
 }
 

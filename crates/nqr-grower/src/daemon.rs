@@ -23,7 +23,7 @@ use nqr_core::pipeline::{Pipeline, Side};
 use nqr_core::policy::Dim;
 use nqr_core::protocol::{self, Announce, CodeId, Codes, Kind, Message, RaftInfo, keys};
 use nqr_core::watch::{DirWatch, modified_ms};
-use nqr_core::{RaftGrid, link, runtime};
+use nqr_core::{link, runtime};
 use serde::Serialize;
 use tracing::{info, warn};
 
@@ -88,12 +88,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     let cal = cfg.check_files()?;
     let rt = runtime::init(cfg.onnxruntime.as_deref())?;
     let manifest = Manifest::load(&cfg.models)?;
-    let grid = RaftGrid::new(8, 12)?;
-    let grid = manifest
-        .entry("matching_G_patches.onnx")
-        .ok()
-        .and_then(|e| Some((e.meta_u64("grid_rows")?, e.meta_u64("grid_cols")?)))
-        .map_or(Ok(grid), |(r, c)| RaftGrid::new(r as usize, c as usize))?;
+    let grid = manifest.grid()?;
     let pipeline = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
     let state = Arc::new(Mutex::new(State {
         pipeline,

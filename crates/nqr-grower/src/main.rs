@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use nqr_grower::{GrowerConfig, Overrides};
 
 #[derive(Parser)]
@@ -13,41 +13,49 @@ struct Cli {
     command: Command,
 }
 
+/// Where the configuration is, and what the environment or flags replace in it.
+#[derive(Args)]
+struct ConfigArgs {
+    #[arg(
+        long,
+        env = "NQR_GROWER_CONFIG",
+        default_value = "/etc/nqr/grower.toml"
+    )]
+    config: PathBuf,
+    #[arg(long, env = "NQR_BENCH")]
+    bench: Option<String>,
+    #[arg(long, env = "NQR_CAMERA_DIR")]
+    camera_dir: Option<PathBuf>,
+    /// Router endpoints (comma-separated), replacing network.connect.
+    #[arg(long, env = "NQR_CONNECT", value_delimiter = ',')]
+    connect: Option<Vec<String>>,
+}
+
+impl ConfigArgs {
+    fn load(self) -> nqr_core::Result<GrowerConfig> {
+        let overrides = Overrides {
+            bench: self.bench,
+            camera_dir: self.camera_dir,
+            connect: self.connect,
+        };
+        GrowerConfig::load(&self.config, &overrides)
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Load and check the configuration, then print it as JSON.
     CheckConfig {
-        #[arg(
-            long,
-            env = "NQR_GROWER_CONFIG",
-            default_value = "/etc/nqr/grower.toml"
-        )]
-        config: PathBuf,
-        #[arg(long, env = "NQR_BENCH")]
-        bench: Option<String>,
-        #[arg(long, env = "NQR_CAMERA_DIR")]
-        camera_dir: Option<PathBuf>,
-        /// Router endpoints (comma-separated), replacing network.connect.
-        #[arg(long, env = "NQR_CONNECT", value_delimiter = ',')]
-        connect: Option<Vec<String>>,
+        #[command(flatten)]
+        config: ConfigArgs,
         /// Also check that the camera directory, models and calibration exist.
         #[arg(long)]
         files: bool,
     },
     /// Run the daemon until SIGTERM or Ctrl-C.
     Run {
-        #[arg(
-            long,
-            env = "NQR_GROWER_CONFIG",
-            default_value = "/etc/nqr/grower.toml"
-        )]
-        config: PathBuf,
-        #[arg(long, env = "NQR_BENCH")]
-        bench: Option<String>,
-        #[arg(long, env = "NQR_CAMERA_DIR")]
-        camera_dir: Option<PathBuf>,
-        #[arg(long, env = "NQR_CONNECT", value_delimiter = ',')]
-        connect: Option<Vec<String>>,
+        #[command(flatten)]
+        config: ConfigArgs,
     },
 }
 
@@ -63,38 +71,17 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::CheckConfig {
-            config,
-            bench,
-            camera_dir,
-            connect,
-            files,
-        } => {
-            let overrides = Overrides {
-                bench,
-                camera_dir,
-                connect,
-            };
-            let cfg = GrowerConfig::load(&config, &overrides)?;
+        Command::CheckConfig { config, files } => {
+            let cfg = config.load()?;
             if files {
                 cfg.check_files()?;
             }
             println!("{}", serde_json::to_string_pretty(&cfg)?);
             Ok(())
         }
-        Command::Run {
-            config,
-            bench,
-            camera_dir,
-            connect,
-        } => {
+        Command::Run { config } => {
             nqr_core::logging::init();
-            let overrides = Overrides {
-                bench,
-                camera_dir,
-                connect,
-            };
-            let cfg = GrowerConfig::load(&config, &overrides)?;
+            let cfg = config.load()?;
             let rt = tokio::runtime::Runtime::new()?;
             rt.block_on(async {
                 // Signal handlers first: a stop during start-up is honoured, not fatal.

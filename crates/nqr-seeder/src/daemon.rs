@@ -20,7 +20,7 @@ use nqr_core::pipeline::{Pipeline, Side};
 use nqr_core::policy::{Action, Decision as PolicyDecision, Dim, QueryPolicy};
 use nqr_core::protocol::{self, CodeId, Message, Request, keys};
 use nqr_core::watch::{DirWatch, modified_ms};
-use nqr_core::{RaftGrid, link, runtime};
+use nqr_core::{link, runtime};
 use serde::Serialize;
 use tokio::sync::mpsc;
 use tracing::{info, warn};
@@ -66,6 +66,26 @@ struct Round {
     deadline: Instant,
 }
 
+impl Round {
+    /// Wait for the pass a Request asks for; a final action (decide, no match) is returned.
+    fn follow(&mut self, action: Action, timeout: Duration) -> Option<Action> {
+        match action {
+            Action::Request {
+                pass,
+                dim,
+                candidates,
+            } => {
+                self.pass = pass;
+                self.dim = dim;
+                self.awaiting = candidates.into_iter().collect();
+                self.deadline = Instant::now() + timeout;
+                None
+            }
+            other => Some(other),
+        }
+    }
+}
+
 struct Query {
     raft: String,
     seeded_ms: i64,
@@ -102,18 +122,10 @@ struct Seeder {
 
 /// Run until `shutdown` completes; returns what was done.
 pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyhow::Result<Stats> {
-    let cal_text = std::fs::read_to_string(&cfg.calibration)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", cfg.calibration.display()))?;
-    let cal: nqr_core::dataset::CameraCalibration = serde_json::from_str(&cal_text)
-        .map_err(|e| anyhow::anyhow!("{}: invalid JSON: {e}", cfg.calibration.display()))?;
-    cal.validate(&cfg.calibration)?;
+    let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
     let rt = runtime::init(cfg.onnxruntime.as_deref())?;
     let manifest = Manifest::load(&cfg.models)?;
-    let entry = manifest.entry("matching_S_patches.onnx")?;
-    let grid = RaftGrid::new(
-        entry.meta_u64("grid_rows").unwrap_or(8) as usize,
-        entry.meta_u64("grid_cols").unwrap_or(12) as usize,
-    )?;
+    let grid = manifest.grid()?;
     let pipeline = Pipeline::open(rt, &manifest, &grid, Side::Seeding, cfg.threads)?;
     let store = Store::open(&cfg.database, &manifest.model_version)?;
     let mut s = Seeder {
@@ -365,9 +377,9 @@ impl Seeder {
         self.stats.queries = self.queries.len() as u64;
         self.stats.open = self.queries.iter().filter(|q| !q.decided).count() as u64;
         self.stats.candidates = self.candidates.len() as u64;
-        if let Ok(d) = self.store.decisions() {
-            self.stats.decisions = d.len() as u64;
-            self.stats.matched = d.iter().filter(|d| d.matched.is_some()).count() as u64;
+        if let Ok((all, matched)) = self.store.decision_counts() {
+            self.stats.decisions = all;
+            self.stats.matched = matched;
         }
     }
 
@@ -592,21 +604,9 @@ impl Seeder {
                         continue;
                     };
                     r.awaiting.remove(&i);
-                    if let Some(a) = r.policy.exclude(i) {
-                        match a {
-                            Action::Request {
-                                pass,
-                                dim,
-                                candidates,
-                            } => {
-                                r.pass = pass;
-                                r.dim = dim;
-                                r.awaiting = candidates.into_iter().collect();
-                                r.deadline = Instant::now()
-                                    + Duration::from_millis(self.cfg.policy.request_timeout_ms);
-                            }
-                            other => done.push((oi, other)),
-                        }
+                    let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
+                    if let Some(end) = r.policy.exclude(i).and_then(|a| r.follow(a, timeout)) {
+                        done.push((oi, end));
                     }
                 }
             }
@@ -684,21 +684,7 @@ impl Seeder {
     /// Act on a policy action; a final action (decide, no match) is returned.
     fn apply(&mut self, qi: usize, action: Action) -> Option<Action> {
         let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
-        let r = self.queries[qi].round.as_mut()?;
-        match action {
-            Action::Request {
-                pass,
-                dim,
-                candidates,
-            } => {
-                r.pass = pass;
-                r.dim = dim;
-                r.awaiting = candidates.into_iter().collect();
-                r.deadline = Instant::now() + timeout;
-                None
-            }
-            other => Some(other),
-        }
+        self.queries[qi].round.as_mut()?.follow(action, timeout)
     }
 
     /// Record a round's end; the grow raft it took, if it matched one.

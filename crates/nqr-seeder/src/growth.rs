@@ -208,11 +208,7 @@ pub fn analyse_seeder(
     let t0 = Instant::now();
     let rt = runtime::init(cfg.onnxruntime.as_deref())?;
     let manifest = Manifest::load(&cfg.models)?;
-    let entry = manifest.entry("matching_S_patches.onnx")?;
-    let grid = RaftGrid::new(
-        entry.meta_u64("grid_rows").unwrap_or(8) as usize,
-        entry.meta_u64("grid_cols").unwrap_or(12) as usize,
-    )?;
+    let grid = manifest.grid()?;
     let mut aligner = Aligner::open(rt, &manifest, &grid, cfg.threads)?;
     let mut seeds_net = Model::open(
         rt,
@@ -226,10 +222,7 @@ pub fn analyse_seeder(
         .entry("seeds.onnx")?
         .meta_u64("cell_px")
         .unwrap_or(64) as u32;
-    let text = std::fs::read_to_string(&cfg.calibration)
-        .with_context(|| format!("{}", cfg.calibration.display()))?;
-    let cal: nqr_core::dataset::CameraCalibration = serde_json::from_str(&text)
-        .with_context(|| format!("{}: invalid JSON", cfg.calibration.display()))?;
+    let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
     let mut lens = camera::Lens::new(&cal)?;
     let store = crate::store::Store::open(&cfg.database, &manifest.model_version)?;
     let images: HashMap<String, String> = store
@@ -509,7 +502,6 @@ pub fn analyse(
                         .1
                         .push(if rev { turn_shares(&exg, &grid) } else { exg });
                 }
-                let _ = rev;
             }
         }
         for (id, (tr, exg, rev)) in trackers {

@@ -261,6 +261,15 @@ impl Store {
         Ok(())
     }
 
+    /// Decisions made, and how many of them matched.
+    pub fn decision_counts(&self) -> Sql<(u64, u64)> {
+        self.db.query_row(
+            "SELECT COUNT(*), COALESCE(SUM(matched), 0) FROM decisions",
+            [],
+            |r| Ok((r.get::<_, i64>(0)? as u64, r.get::<_, i64>(1)? as u64)),
+        )
+    }
+
     pub fn decisions(&self) -> Sql<Vec<DecisionRow>> {
         let mut st = self.db.prepare(
             "SELECT raft, matched, grower, slot, capture, turned, distance, margin, passes, reason, decided_ms,
