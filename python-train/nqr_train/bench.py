@@ -7,6 +7,12 @@ as the Rust pipeline), per stage, median milliseconds over repeated runs on the 
 `ranking`: one seeding raft (two readings) ranked against N candidate codes over 10 passes at
 16 floats and 10 at 128 with faiss `IndexFlatL2`, the codes written to an .npz file the Rust
 benchmark reads, so both rank the same vectors.
+
+`a72`: the grower's Table III on a Cortex-A72 (Raspberry Pi 4) estimated from what was
+measured here (`scripts/bench-aarch64`): each stage's network FLOPs from the model manifest
+at an effective A72 throughput taken from public Pi 4 CNN benchmarks, plus the stage's
+remaining (non-network) time on this machine scaled by the A72-to-desktop slow-down the
+paper's own Table III shows for its non-network stages.
 """
 
 from __future__ import annotations
@@ -131,6 +137,65 @@ def ranking(path: Path, repeats: int = 10, threads: int = 1) -> dict:
             "best": int(order[0])}  # fmt: skip
 
 
+# Effective Cortex-A72 CNN throughput, 4 threads, GFLOP/s (FLOP = 2 x multiply-add): ncnn on
+# a Raspberry Pi 4, MobileNetV2 (0.60 GFLOP) in 72.6 ms -> 8.3; ResNet-18 (3.64 GFLOP) in
+# 176 ms -> 20.7. Small-channel networks like ours sit at the low end.
+A72_GFLOPS = (8.0, 20.0)
+# The paper's Table III, Cortex-A72 over i7-8700K, for the stages that are not networks:
+# undistort 3.0 / 0.6 s = 5x, patch extraction 2.6 / 0.2 s = 13x.
+A72_SLOWDOWN = (5.0, 13.0)
+PAPER_A72_S = {"undistort": 3.0, "bbox_nn": 9.9, "vertex_nn": 41.6, "patch_extraction": 2.6, "matching_nn": 6.0}
+STAGES = ["undistort", "bbox_nn", "vertex_nn", "patch_extraction", "matching_nn"]
+
+
+def stage_flops(manifest: dict, rafts: int) -> dict[str, float]:
+    """Network FLOPs of each Table III stage for one bench image of `rafts` rafts (first pass)."""
+    f = {m["file"]: m["flops_per_call"] for m in manifest["models"]}
+    return {
+        "undistort": 0.0,
+        "bbox_nn": f["box.onnx"],
+        "vertex_nn": rafts * f["vertex_G.onnx"],
+        "patch_extraction": 0.0,
+        "matching_nn": rafts * (f["matching_G_patches.onnx"] + f["matching_G_ens16.onnx"]),
+    }
+
+
+def a72(x86: dict, manifest: dict) -> dict:
+    """The A72 estimate from `nqr-grower encode` output measured on this machine (x86)."""
+    img = max(x86["images"], key=lambda i: sum(r["accepted"] for r in i["rafts"]))
+    rafts = sum(r["accepted"] for r in img["rafts"])
+    ms = img["median_ms"]
+    flops = stage_flops(manifest, rafts)
+    # This machine's ORT rate, from the one stage that is nothing but networks.
+    x86_gflops = flops["matching_nn"] / 1e6 / ms["matching_nn"]
+    out = {}
+    for s in STAGES:
+        nn_x86 = flops[s] / 1e6 / x86_gflops
+        rest = max(ms[s] - nn_x86, 0.0)
+        lo = flops[s] / 1e6 / A72_GFLOPS[1] + rest * A72_SLOWDOWN[0]
+        hi = flops[s] / 1e6 / A72_GFLOPS[0] + rest * A72_SLOWDOWN[1]
+        out[s] = {
+            "gflop": round(flops[s] / 1e9, 3),
+            "x86_ms": round(ms[s], 2),
+            "x86_other_ms": round(rest, 2),
+            "a72_ms": [round(lo, 1), round(hi, 1)],
+            "paper_a72_ms": PAPER_A72_S[s] * 1e3,
+        }
+    total = [round(sum(out[s]["a72_ms"][i] for s in STAGES), 1) for i in (0, 1)]
+    return {
+        "image": img["image"],
+        "rafts": rafts,
+        "x86_threads": x86["threads"],
+        "x86_ort_gflops": round(x86_gflops, 1),
+        "assumed_a72_gflops": list(A72_GFLOPS),
+        "assumed_a72_slowdown_other": list(A72_SLOWDOWN),
+        "stages": out,
+        "total_a72_ms": total,
+        "paper_total_a72_ms": 64000.0,
+        "speedup_over_paper": [round(64000.0 / total[1], 1), round(64000.0 / total[0], 1)],
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -146,8 +211,14 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--candidates", type=int, default=30000)
     r = sub.add_parser("ranking")
     r.add_argument("--codes", type=Path, required=True)
+    e = sub.add_parser("a72")
+    e.add_argument("--x86", type=Path, required=True, help="nqr-grower encode --repeat N output, on x86")
+    e.add_argument("--models", type=Path, default=Path("models"))
     args = p.parse_args(argv)
-    if args.cmd == "pipeline":
+    if args.cmd == "a72":
+        manifest = json.loads((args.models / "manifest.json").read_text())
+        print(json.dumps(a72(json.loads(args.x86.read_text()), manifest), indent=2))
+    elif args.cmd == "pipeline":
         print(json.dumps(pipeline(args.data, args.models, args.threads, args.repeats), indent=2))
     elif args.cmd == "codes":
         write_codes(args.out, args.candidates)

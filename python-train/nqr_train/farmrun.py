@@ -106,6 +106,9 @@ class FarmRun:
     profile: str = "release"
     settle_s: float = 3.0
     growth: bool = True  # growers publish growth series (off when measuring matching bytes)
+    # How to start a grower, before its arguments (default: this profile's nqr-grower);
+    # e.g. an aarch64 build under scripts/run-aarch64.
+    grower_command: list[str] = field(default_factory=list)
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     relay: Relay | None = None
 
@@ -174,7 +177,8 @@ class FarmRun:
             self.relay = Relay(self.port + 1, self.port)
 
     def start_grower(self, g: str) -> None:
-        self._start(g, [binary("nqr-grower", self.profile), "run", "--config", self.robot_dir(g) / "grower.toml"])
+        exe = self.grower_command or [binary("nqr-grower", self.profile)]
+        self._start(g, [*exe, "run", "--config", self.robot_dir(g) / "grower.toml"])
 
     def start_seeder(self, name: str | None = None) -> None:
         name = name or self.seeder

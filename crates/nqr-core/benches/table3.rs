@@ -2,7 +2,8 @@
 //! of the seeder pipeline on one seeding image, through `nqr_core::pipeline`.
 //!
 //! Needs a farm: `NQR_BENCH_FARM=DIR` (`scripts/bench` simulates one with full benches).
-//! ONNX Runtime runs with `NQR_BENCH_THREADS` intra-op threads (default 2).
+//! ONNX Runtime runs with `NQR_BENCH_THREADS` intra-op threads (default 2); the models are
+//! read from `NQR_BENCH_MODELS` (default: the repository's `models/`).
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -33,7 +34,10 @@ fn table3(c: &mut Criterion) {
         .ok()
         .and_then(|t| t.parse().ok())
         .unwrap_or(2);
-    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    // Built elsewhere (an aarch64 cross-build), the binary is told where the models are.
+    let models = std::env::var_os("NQR_BENCH_MODELS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models"));
     let farm = Farm::open(&farm_dir).expect("bench farm");
     let rt = nqr_core::runtime::init(None).expect("ONNX Runtime");
     let manifest = Manifest::load(&models).expect("models");

@@ -5,5 +5,6 @@
 
 pub mod config;
 pub mod daemon;
+pub mod encode;
 
 pub use config::{GrowerConfig, Overrides};

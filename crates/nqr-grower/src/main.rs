@@ -52,6 +52,24 @@ enum Command {
         #[arg(long)]
         files: bool,
     },
+    /// Align and encode capture images once, without the network, and print what the
+    /// daemon would send (JSON): rafts, slots, codes, and time per stage.
+    Encode {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Bench images (JPEG or PNG) taken by this robot's camera.
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+        /// Passes of codes per raft.
+        #[arg(long, default_value_t = 2)]
+        passes: u32,
+        /// Timed runs per image after a warm-up; the median per stage is reported.
+        #[arg(long, default_value_t = 0)]
+        repeat: usize,
+        /// ONNX Runtime threads per model, replacing the configuration's `threads`.
+        #[arg(long)]
+        threads: Option<usize>,
+    },
     /// Run the daemon until SIGTERM or Ctrl-C.
     Run {
         #[command(flatten)]
@@ -77,6 +95,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 cfg.check_files()?;
             }
             println!("{}", serde_json::to_string_pretty(&cfg)?);
+            Ok(())
+        }
+        Command::Encode {
+            config,
+            images,
+            passes,
+            repeat,
+            threads,
+        } => {
+            let mut cfg = config.load()?;
+            if let Some(t) = threads {
+                cfg.threads = t;
+            }
+            let report = nqr_grower::encode::encode(&cfg, &images, passes, repeat)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
             Ok(())
         }
         Command::Run { config } => {
