@@ -41,6 +41,7 @@ def test_unit_config_and_assets_agree(side):
     assert unit["ExecStart"][0].split()[0] == f"/usr/bin/{pkg}" and f"/usr/bin/{pkg}" in files
     cfg = tomllib.loads((ROOT / "deploy" / f"{side}.toml").read_text())
     assert f"{cfg['models']}/manifest.json" in files
+    assert cfg["onnxruntime"] == env["ORT_DYLIB_PATH"]  # the CLI, outside the unit, finds it too
     # The service user exists (sysusers) and owns the state and camera directories (tmpfiles).
     user = unit["User"][0]
     sysusers = (ROOT / "deploy" / "debian" / f"{pkg}.sysusers").read_text()
