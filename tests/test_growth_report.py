@@ -52,3 +52,23 @@ def test_growth_report_and_its_truth(tmp_path):
     assert abs(res["truth_center_mean_growth"] - np.mean(centre)) < 1e-3
     assert abs(res["truth_edge_mean_growth"] - np.mean(edge)) < 1e-3
     assert res["truth"]["seeds"] == len(centre) + len(edge)
+
+    # Per crop, at the detected seeds (seeds.csv): the report's MOG2 and true-cover means.
+    crops = json.loads((data / "truth" / "params.json").read_text())["raft_types"]
+    per: dict[str, dict[str, list]] = {}
+    for r in rows:
+        g = r["grow_raft"]
+        if g not in cover:
+            continue
+        cell = int(r["cell"])
+        t = cover[g][cell // f.cols, cell % f.cols, int(r["i"]), int(r["j"])]
+        side = "center" if int(r["r"]) <= 1 else "edge"
+        d = per.setdefault(crops[r["seeding_raft"]], {})
+        d.setdefault(f"truth_{side}", []).append(t)
+        d.setdefault(f"mog2_{side}", []).append(float(r["growth_mog2"]))
+    assert set(res["by_crop"]) == set(per)
+    for crop, d in per.items():
+        for k, v in d.items():
+            kind, side = k.split("_")
+            # seeds.csv rounds to 4 decimals
+            assert abs(res["by_crop"][crop][kind][f"{side}_mean_growth"] - np.mean(v)) < 2e-4, (crop, k)

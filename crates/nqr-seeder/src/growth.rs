@@ -524,6 +524,16 @@ pub fn analyse(
     // Link seeds to growth (the truth's correspondences) and score.
     let truth_path = farm.root.join("truth").join("growth.npz");
     let truth = read_truth(&truth_path).ok();
+    // The simulator's crop of each seeding raft, when it says (truth/params.json).
+    let crops: HashMap<String, String> =
+        std::fs::read_to_string(farm.root.join("truth").join("params.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .and_then(|v| serde_json::from_value(v["raft_types"].clone()).ok())
+            .unwrap_or_default();
+    // Per crop: (r, MOG2, excess green, true cover) at each detected seed.
+    let mut by_crop: std::collections::BTreeMap<String, Vec<(usize, f64, f64, f64)>> =
+        Default::default();
     let (mut est, mut est_exg, mut tru, mut tru_detected) = (vec![], vec![], vec![], vec![]);
     let (mut err_mog, mut err_exg, mut n_err) = (0.0, 0.0, 0usize);
     let mut csv = String::from("seeding_raft,grow_raft,cell,i,j,r,growth_mog2,growth_exg\n");
@@ -558,9 +568,18 @@ pub fn analyse(
                     tru.push((r, tbar[cell * SUB * SUB + i * SUB + j]));
                 }
             }
+            let crop = crops.get(&p.seeding);
             for &(u, v) in detected.get(&p.seeding).into_iter().flatten() {
                 if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
-                    tru_detected.push((r, tbar[cell * SUB * SUB + i * SUB + j]));
+                    let k = cell * SUB * SUB + i * SUB + j;
+                    tru_detected.push((r, tbar[k]));
+                    if let Some(c) = crop {
+                        let e = ebar.get(k).copied().unwrap_or(f64::NAN);
+                        by_crop
+                            .entry(c.clone())
+                            .or_default()
+                            .push((r, hbar[k], e, tbar[k]));
+                    }
                 }
             }
             for (t_, (m, e)) in cov.iter().zip(series.iter().zip(exg)) {
@@ -620,6 +639,20 @@ pub fn analyse(
         res["truth_center_mean_growth"] = t["center_mean_growth"].clone();
         res["truth_edge_mean_growth"] = t["edge_mean_growth"].clone();
         res["truth_at_detected_seeds"] = td;
+        // Where the measurement goes wrong: per crop, MOG2 and excess green against the
+        // true cover at the same (detected) seeds.
+        let pick = |v: &[(usize, f64, f64, f64)], f: fn(&(usize, f64, f64, f64)) -> f64| {
+            stats(&v.iter().map(|x| (x.0, f(x))).collect::<Vec<_>>())
+        };
+        res["by_crop"] = by_crop
+            .iter()
+            .map(|(c, v)| {
+                (c.clone(), json!({
+                    "mog2": pick(v, |x| x.1), "excess_green": pick(v, |x| x.2), "truth": pick(v, |x| x.3),
+                }))
+            })
+            .collect::<serde_json::Map<_, _>>()
+            .into();
         res["growth_mean_abs_error"] = json!({
             "mog2": (err_mog / n_err.max(1) as f64 * 1e4).round() / 1e4,
             "excess_green": (err_exg / n_err.max(1) as f64 * 1e4).round() / 1e4,
@@ -669,6 +702,27 @@ fn markdown(r: &Value) -> String {
         r.get("growth_mean_abs_error").map_or("n/a".into(), |v| v.to_string()), r["rejected_captures"]
     ));
     l.push(String::new());
+    if let Some(crops) = r
+        .get("by_crop")
+        .and_then(Value::as_object)
+        .filter(|c| !c.is_empty())
+    {
+        l.push("Per crop, at the detected seeds (mean growth, centre / edge):".into());
+        l.push(String::new());
+        l.push("| crop | seeds | MOG2 | excess green | true cover |".into());
+        l.push("|---|---|---|---|---|".into());
+        for (c, v) in crops {
+            let ce = |s: &Value| format!("{} / {}", s["center_mean_growth"], s["edge_mean_growth"]);
+            l.push(format!(
+                "| {c} | {} | {} | {} | {} |",
+                v["truth"]["seeds"],
+                ce(&v["mog2"]),
+                ce(&v["excess_green"]),
+                ce(&v["truth"])
+            ));
+        }
+        l.push(String::new());
+    }
     l.join("\n")
 }
 
