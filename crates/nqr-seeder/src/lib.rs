@@ -37,7 +37,7 @@ pub fn normalize_labelled(
     for dir in ["seeding", "growing"] {
         std::fs::create_dir_all(out.join(dir)).map_err(|e| nqr_core::Error::Io {
             path: out.join(dir),
-            source: e,
+            error: e,
         })?;
     }
     for lab in farm.seeding_labels()? {
