@@ -8,13 +8,13 @@ NQR_AARCH64=require (scripts/test sets it after building), when a missing build 
 import json
 import os
 import shutil
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from test_farm_over_zenoh import _free_port
 
 from nqr_train.dataset import Farm
 from nqr_train.farmrun import ROOT, FarmRun, binary
@@ -95,24 +95,11 @@ def test_aarch64_grower_gives_the_x86_codes(a64_grower, small_farm, tmp_path):
     )
 
 
-def _free_port_pair() -> int:
-    for _ in range(50):
-        with socket.socket() as a, socket.socket() as b:
-            a.bind(("127.0.0.1", 0))
-            port = a.getsockname()[1]
-            try:
-                b.bind(("127.0.0.1", port + 1))
-                return port
-            except OSError:
-                continue
-    raise RuntimeError("no free port pair")
-
-
 def test_aarch64_grower_matches_with_an_x86_seeder(a64_grower, small_farm, tmp_path):
     run = FarmRun(
         small_farm,
         tmp_path / "robots",
-        _free_port_pair(),
+        _free_port(),
         profile=PROFILE,
         settle_s=2.0,
         growers=[_busiest(small_farm)],
