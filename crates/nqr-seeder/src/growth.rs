@@ -32,6 +32,32 @@ const SEED_THRESHOLD: f64 = 0.5;
 /// At most this many seeds counted at one peak.
 const MAX_PER_PEAK: u32 = 8;
 const SEED_TOL: f64 = 0.05; // cells, as in nqr-train eval
+/// Also reported: half a sub-patch (what the growth statistic resolves) and a whole one.
+const LOOSER_TOL: [f64; 2] = [0.1, 0.2];
+
+/// Detections matched one-to-one to true seeds within `tol` cells, nearest pairs first.
+fn match_seeds(det: &[(f64, f64)], truth: &[(f64, f64)], tol: f64) -> usize {
+    let mut pairs: Vec<(f64, usize, usize)> = vec![];
+    for (i, d) in det.iter().enumerate() {
+        for (j, t) in truth.iter().enumerate() {
+            let dist = ((d.0 - t.0).powi(2) + (d.1 - t.1).powi(2)).sqrt();
+            if dist <= tol {
+                pairs.push((dist, i, j));
+            }
+        }
+    }
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut ud, mut ut) = (vec![false; det.len()], vec![false; truth.len()]);
+    let mut hits = 0;
+    for (_, i, j) in pairs {
+        if !ud[i] && !ut[j] {
+            ud[i] = true;
+            ut[j] = true;
+            hits += 1;
+        }
+    }
+    hits
+}
 
 /// Does the fit read the raft the other way round from its labelled vertices?
 fn reversed(fit: &RaftFit, label: &[[f64; 2]]) -> bool {
@@ -382,6 +408,7 @@ pub fn analyse(
     let wanted: std::collections::HashSet<&str> =
         seeding_labels.iter().map(|l| l.raft.as_str()).collect();
     let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
+    let mut looser = [0usize; LOOSER_TOL.len()];
     let mut detected: HashMap<String, Vec<(f64, f64)>> = HashMap::new();
     let mut true_seeds: HashMap<String, Vec<(f64, f64)>> = HashMap::new();
     let t_seeds = Instant::now();
@@ -403,25 +430,9 @@ pub fn analyse(
             .map(|&(u, v)| if rev { (cols - u, rows - v) } else { (u, v) })
             .collect();
         let truth: Vec<(f64, f64)> = lab.seeds.iter().map(|s| (s[2], s[3])).collect();
-        // Greedy one-to-one within the tolerance, nearest pairs first.
-        let mut pairs: Vec<(f64, usize, usize)> = vec![];
-        for (i, d) in det.iter().enumerate() {
-            for (j, t) in truth.iter().enumerate() {
-                let dist = ((d.0 - t.0).powi(2) + (d.1 - t.1).powi(2)).sqrt();
-                if dist <= SEED_TOL {
-                    pairs.push((dist, i, j));
-                }
-            }
-        }
-        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let (mut ud, mut ut) = (vec![false; det.len()], vec![false; truth.len()]);
-        let mut hits = 0;
-        for (_, i, j) in pairs {
-            if !ud[i] && !ut[j] {
-                ud[i] = true;
-                ut[j] = true;
-                hits += 1;
-            }
+        let hits = match_seeds(&det, &truth, SEED_TOL);
+        for (k, tol) in LOOSER_TOL.iter().enumerate() {
+            looser[k] += match_seeds(&det, &truth, *tol);
         }
         tp += hits;
         fp += det.len() - hits;
@@ -626,6 +637,11 @@ pub fn analyse(
             "precision": (1000.0 * tp as f64 / (tp + fp).max(1) as f64).round() / 10.0,
             "recall": (1000.0 * tp as f64 / (tp + fn_).max(1) as f64).round() / 10.0,
             "tolerance_cells": SEED_TOL, "threshold": SEED_THRESHOLD, "true_seeds": tp + fn_,
+            "looser": LOOSER_TOL.iter().zip(looser).map(|(t, h)| json!({
+                "tolerance_cells": t,
+                "precision": (1000.0 * h as f64 / (tp + fp).max(1) as f64).round() / 10.0,
+                "recall": (1000.0 * h as f64 / (tp + fn_).max(1) as f64).round() / 10.0,
+            })).collect::<Vec<_>>(),
         },
         "rejected_captures": measured.values().map(|m| m.2).sum::<u32>(),
         "wrong_links": degraded,
@@ -701,6 +717,21 @@ fn markdown(r: &Value) -> String {
         r["seed_detector"]["precision"], r["seed_detector"]["recall"], r["seed_detector"]["tolerance_cells"],
         r.get("growth_mean_abs_error").map_or("n/a".into(), |v| v.to_string()), r["rejected_captures"]
     ));
+    if let Some(loose) = r["seed_detector"]["looser"].as_array() {
+        let parts: Vec<String> = loose
+            .iter()
+            .map(|x| {
+                format!(
+                    "{} / {}% within {} cell",
+                    x["precision"], x["recall"], x["tolerance_cells"]
+                )
+            })
+            .collect();
+        l.push(format!(
+            "Seed detector precision / recall at looser tolerances: {}.",
+            parts.join(", ")
+        ));
+    }
     l.push(String::new());
     if let Some(crops) = r
         .get("by_crop")
