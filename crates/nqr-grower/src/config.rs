@@ -74,6 +74,15 @@ impl Default for BenchLayout {
     }
 }
 
+/// The centroid of a fitted raft's grid vertices, in raw image pixels.
+pub fn raft_centre(fit: &nqr_core::align::RaftFit) -> [f64; 2] {
+    let n = fit.vertices.len().max(1) as f64;
+    [
+        fit.vertices.iter().map(|p| p.x).sum::<f64>() / n,
+        fit.vertices.iter().map(|p| p.y).sum::<f64>() / n,
+    ]
+}
+
 impl BenchLayout {
     /// The slot of a raft centred at `c` in a `width` x `height` image.
     pub fn slot(&self, c: [f64; 2], width: i32, height: i32) -> u8 {
@@ -85,6 +94,11 @@ impl BenchLayout {
             x.round().clamp(0.0, f64::from(n) - 1.0) as u32
         };
         (pick(c[1], 1, self.rows) * self.cols + pick(c[0], 0, self.cols)).min(255) as u8
+    }
+
+    /// The slot of a fitted raft (the one nearest its [`raft_centre`]).
+    pub fn raft_slot(&self, fit: &nqr_core::align::RaftFit, width: i32, height: i32) -> u8 {
+        self.slot(raft_centre(fit), width, height)
     }
 }
 

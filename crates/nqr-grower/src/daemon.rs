@@ -295,11 +295,7 @@ fn encode_capture(
             info!(capture, reason = r.fit.reason, "raft rejected");
             continue;
         }
-        let n = r.fit.vertices.len() as f64;
-        let c = [
-            r.fit.vertices.iter().map(|p| p.x).sum::<f64>() / n,
-            r.fit.vertices.iter().map(|p| p.y).sum::<f64>() / n,
-        ];
+        let c = crate::config::raft_centre(&r.fit);
         let slot = layout.slot(c, s.lens.width, s.lens.height);
         if features.contains_key(&slot) {
             warn!(

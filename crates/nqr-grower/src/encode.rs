@@ -123,14 +123,9 @@ fn encode_one(
     }
     let mut reports = vec![];
     for r in &rafts {
-        let slot = r.accepted().then(|| {
-            let n = r.fit.vertices.len() as f64;
-            let c = [
-                r.fit.vertices.iter().map(|p| p.x).sum::<f64>() / n,
-                r.fit.vertices.iter().map(|p| p.y).sum::<f64>() / n,
-            ];
-            cfg.bench_layout.slot(c, lens.width, lens.height)
-        });
+        let slot = r
+            .accepted()
+            .then(|| cfg.bench_layout.raft_slot(&r.fit, lens.width, lens.height));
         let mut codes16 = vec![];
         let mut codes128 = vec![];
         for pass in 0..passes {

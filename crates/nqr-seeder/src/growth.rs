@@ -757,6 +757,21 @@ fn markdown(r: &Value) -> String {
     l.join("\n")
 }
 
+/// Black text on the report's plot.
+fn label(img: &mut Mat, text: &str, at: opencv::core::Point) -> opencv::Result<()> {
+    opencv::imgproc::put_text(
+        img,
+        text,
+        at,
+        opencv::imgproc::FONT_HERSHEY_SIMPLEX,
+        0.5,
+        opencv::core::Scalar::all(0.0),
+        1,
+        opencv::imgproc::LINE_AA,
+        false,
+    )
+}
+
 /// Histograms of growth scores per distance r (one row per r), drawn with OpenCV.
 fn plot(seeds: &[(usize, f64)], path: &Path) -> anyhow::Result<()> {
     use opencv::core::{Point, Rect, Scalar};
@@ -791,28 +806,12 @@ fn plot(seeds: &[(usize, f64)], path: &Path) -> anyhow::Result<()> {
                 0,
             )?;
         }
-        imgproc::put_text(
-            &mut img,
-            &format!("r={r}"),
-            Point::new(5, y0 - 20),
-            imgproc::FONT_HERSHEY_SIMPLEX,
-            0.5,
-            Scalar::all(0.0),
-            1,
-            imgproc::LINE_AA,
-            false,
-        )?;
+        label(&mut img, &format!("r={r}"), Point::new(5, y0 - 20))?;
     }
-    imgproc::put_text(
+    label(
         &mut img,
         &format!("growth score 0 .. {hmax:.2} (MOG2), seeds per bin"),
         Point::new(60, (rowh * rs + 25) as i32),
-        imgproc::FONT_HERSHEY_SIMPLEX,
-        0.5,
-        Scalar::all(0.0),
-        1,
-        imgproc::LINE_AA,
-        false,
     )?;
     camera::write_image(path, &img)?;
     Ok(())
