@@ -32,6 +32,7 @@ models:
     lr: 0.003
   seeds:  # seed detector on normalized seeding rafts at 64 px per cell
     widths: [16, 32, 64]
+    density: true  # a seeds-per-pixel channel that counts seeds landed on one another
     cell_px: 64
     window: 128
     per_raft: 4
@@ -39,6 +40,16 @@ models:
     steps: 1500
     batch: 16
     lr: 0.003
+  plants:  # plant-pixel network on grow rafts normalized at 40 px per cell (growth measurement)
+    data:  # whole capture series (ages 10-15 days) with plant masks, not the shared farms' first two captures
+      - {preset: paper, growers: 40, seed: 13, captures: 6, set: ["plant_masks=true"]}
+    width: 16
+    context: true
+    cell_px: 40
+    captures: 6
+    steps: 4000
+    batch: 16
+    lr: 0.02  # 0.003 underfits: sub-patch cover 0.05 too low on green crops (docs/models.md)
   matching:  # Φ_S and Φ_G on ground-truth-aligned rafts (docs/models.md)
     captures: 2
     steps: 1500

@@ -392,6 +392,21 @@ def pool_policy(parts: list[list[dict]]) -> list[dict]:
 # ---- seeds ----------------------------------------------------------------------------------------------
 
 
+def seeds_per_peak(out: np.ndarray, rc: np.ndarray, max_per_peak: int = 8) -> np.ndarray:
+    """Seeds each peak stands for, from the density channel (3) when the detector has one:
+    the density within 2 output pixels that is nearer to this peak than to any other
+    (as nqr-seeder growth counts them); 1 each without it."""
+    if out.shape[0] <= 3 or len(rc) == 0:
+        return np.ones(len(rc), int)
+    h, w = out.shape[1:]
+    ys, xs = np.mgrid[0:h, 0:w]
+    d = (ys[None] - rc[:, 0, None, None]) ** 2 + (xs[None] - rc[:, 1, None, None]) ** 2
+    owner = np.argmin(d, axis=0)  # ties to the first peak
+    near = d.min(axis=0) <= 8  # within the 5 x 5 window around its peak
+    counts = np.bincount(owner[near], weights=np.maximum(out[3][near], 0), minlength=len(rc))
+    return np.clip(np.round(counts), 1, max_per_peak).astype(int)
+
+
 def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float = 0.5) -> dict:
     """Seed detector precision / recall on ground-truth normalized seeding rafts (one-to-one matching)."""
     net = models.keypoint("seeds")
@@ -405,7 +420,8 @@ def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float =
         H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)
         raft = align.normalize(farm.image(lab["image"]), lens, H, farm.rows, farm.cols, px)
         out = net(raft[None].astype(np.float32))[0]
-        det = align.decode(out, 0, 1, threshold)[0][:, :2]
+        det, rc = align.decode(out, 0, 1, threshold)
+        det = np.repeat(det[:, :2], seeds_per_peak(out, rc), axis=0)
         true = np.array([s[2:] for s in lab["seeds"]], np.float64).reshape(-1, 2) * px - 0.5
         if len(det) and len(true):
             d = np.linalg.norm(det[:, None] - true[None], axis=2)

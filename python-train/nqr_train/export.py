@@ -4,6 +4,9 @@ parity test vectors (docs/models.md is the contract).
 Keypoint networks (`box`, `vertex_S`, `vertex_G`, `seeds`): `<name>.onnx`, image
 [B, H, W, 3] float32 BGR 0..255 -> `heatmaps` [B, C, H/2, W/2] (H, W multiples of 8).
 
+Plant-pixel network: `plants.onnx`, a normalized grow raft [B, H, W, 3] -> `plant`
+logits [B, 1, H/2, W/2] (growth measurement, nqr_core::growth).
+
 Matching networks, per side (S = seeding, G = growing):
 - `matching_<side>_patches.onnx`: the raft's normalized image -> the feature of every
   cell (standardization and cell cutting are inside the graph, so a robot runs it
@@ -27,6 +30,8 @@ from torch import nn
 from . import align, locations
 from .models.keypoints import STRIDE, KeypointNet
 from .models.matching import Side
+from .models.plants import STRIDE as PLANT_STRIDE
+from .models.plants import PlantNet
 
 MODEL_VERSION = "nqr-0.2"
 OPSET = 18
@@ -182,7 +187,8 @@ def export_keypoints(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
     """One keypoint model's ONNX file; returns (manifest entry, test vectors, parity relative error)."""
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
     kind, conf = ck["kind"], ck["conf"]
-    net = KeypointNet(tuple(conf["widths"]), conf["heatmaps"])
+    density = bool(conf.get("density", False))
+    net = KeypointNet(tuple(conf["widths"]), conf["heatmaps"], density)
     net.load_state_dict(ck["state"])
     model = KeypointModel(net).eval()
     w, h = keypoint_input_size(kind, conf, conf["rows"], conf["cols"])
@@ -190,6 +196,8 @@ def export_keypoints(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
     tw, th = (128, 128) if kind == "seeds" else (w, h)  # a window keeps the seed test vector small
     image = torch.from_numpy(rng.integers(0, 256, (1, th, tw, 3)).astype(np.float32))
     inp, outp = KEYPOINT_DOCS[kind]
+    if density:
+        outp += f", {conf['heatmaps'] + 2} seeds per output pixel (the sum around a peak counts its seeds)"
     meta = {
         "model_version": MODEL_VERSION, "kind": kind, "stride": STRIDE, "opset": OPSET,
         "grid_rows": conf["rows"], "grid_cols": conf["cols"], "border": conf["border"],
@@ -197,7 +205,7 @@ def export_keypoints(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
         "input": f"image [B, H, W, 3] float32 BGR 0..255, H and W multiples of 8: {inp}",
         "output": f"heatmaps [B, C, H/2, W/2] float32: {outp}",
         "normalization": "inside the graph, per image and channel: (x - mean) / (std + 1)",
-        **{k: conf[k] for k in ("box_scale", "crop_ppc", "cell_px") if k in conf},
+        **{k: conf[k] for k in ("box_scale", "crop_ppc", "cell_px", "density") if k in conf},
     }  # fmt: skip
     name = f"{kind}.onnx"
     _export(model, image, out / name, "image", "heatmaps", meta, spatial=True)
@@ -211,6 +219,38 @@ def export_keypoints(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
     flops = count_flops(model, torch.zeros(1, h, w, 3))
     entry = {"file": name, "flops_per_call": flops, "input_size": [w, h], **meta}
     return entry, {f"{kind}_image": image.numpy(), f"{kind}_heatmaps": ref}, rel
+
+
+def export_plants(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
+    """The plant-pixel network's ONNX file; returns (manifest entry, test vectors, parity relative error)."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    conf = ck["conf"]
+    net = PlantNet(int(conf["width"]), bool(conf.get("context", True)))
+    net.load_state_dict(ck["state"])
+    net.eval()
+    px, rows, cols = int(conf["cell_px"]), int(conf["rows"]), int(conf["cols"])
+    rng = np.random.default_rng(2)
+    image = torch.from_numpy(rng.integers(0, 256, (1, 2 * px, 2 * px, 3)).astype(np.float32))
+    meta = {
+        "model_version": MODEL_VERSION, "kind": "plants", "stride": PLANT_STRIDE, "opset": OPSET,
+        "grid_rows": rows, "grid_cols": cols, "cell_px": px, "width": int(conf["width"]),
+        "context": bool(conf.get("context", True)),
+        "input": f"raft [B, H, W, 3] float32 BGR 0..255, H and W even: normalized grow raft at {px} px per cell",
+        "output": "plant [B, 1, H/2, W/2] float32: plant-pixel logit (a sigmoid gives the probability)",
+        "normalization": "inside the graph: x / 255 - 0.5 (no per-image standardization: colour is the cue)",
+    }  # fmt: skip
+    _export(net, image, out / "plants.onnx", "raft", "plant", meta, spatial=True)
+    with torch.no_grad():
+        ref = net(image).numpy()
+    s = ort.InferenceSession(str(out / "plants.onnx"), _ort_options(), providers=["CPUExecutionProvider"])
+    got = s.run(["plant"], {"raft": image.numpy()})[0]
+    rel = float(np.abs(got - ref).max() / max(1.0, np.abs(ref).max()))
+    if rel > 1e-4:
+        raise AssertionError(f"plants.onnx: ONNX Runtime differs from PyTorch by {rel:.2e} of the output scale")
+    w, h = cols * px, rows * px
+    entry = {"file": "plants.onnx", "flops_per_call": count_flops(net, torch.zeros(1, h, w, 3)),
+             "input_size": [w, h], **meta}  # fmt: skip
+    return entry, {"plants_raft": image.numpy(), "plants_plant": ref}, rel
 
 
 def grower_flops(entries: list[dict], rafts: int = 10, passes: tuple[int, int] = (10, 10)) -> dict:
@@ -241,6 +281,11 @@ def export(checkpoints: Path, out: Path, provenance: dict | None = None) -> dict
             entries.append(e)
             kp_vectors.update(v)
             parity[f"{kind}_relative"] = rel
+    if (checkpoints / "plants.pt").exists():
+        e, v, rel = export_plants(checkpoints / "plants.pt", out)
+        entries.append(e)
+        kp_vectors.update(v)
+        parity["plants_relative"] = rel
     if kp_vectors:
         np.savez_compressed(out / "testvectors" / "keypoints.npz", **kp_vectors)
     if (checkpoints / "matching.pt").exists():
@@ -248,7 +293,7 @@ def export(checkpoints: Path, out: Path, provenance: dict | None = None) -> dict
         entries += e
         parity.update(p)
     if not entries:
-        raise FileNotFoundError(f"{checkpoints}: no box/vertex_S/vertex_G/seeds/matching .pt checkpoints")
+        raise FileNotFoundError(f"{checkpoints}: no box/vertex_S/vertex_G/seeds/plants/matching .pt checkpoints")
     for e in entries:
         e["sha256"] = sha256(out / e["file"])
     budget = grower_flops(entries)

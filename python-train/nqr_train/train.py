@@ -6,7 +6,7 @@ The YAML file has three parts (see `python-train/configs/full.yaml`):
   `seed`, `captures`) generated under `--farms` if missing, or a `path` to a farm
   directory (a real farm's export, docs/dataset.md);
 - `models`: one entry per network (`box`, `vertex_S`, `vertex_G`, `seeds`,
-  `matching`) with its architecture and training settings; absent entries are skipped;
+  `plants`, `matching`) with its architecture and training settings; absent entries are skipped;
 - `seed`: the seed of every random stream, so a run is reproducible.
 
 Each network is written as `DIR/<name>.pt` (weights + configuration) with its loss
@@ -15,6 +15,7 @@ log `DIR/<name>.log.json`; `DIR/train.json` records times and data.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shlex
 import sys
@@ -38,7 +39,10 @@ HEADS = {"box": align.BOX_HEATMAPS, "vertex_S": 1, "vertex_G": 1, "seeds": 1}
 def farm_path(spec: dict, farms: Path) -> Path:
     if "path" in spec:
         return Path(spec["path"])
-    return farms / f"{spec['preset']}-g{spec['growers']}-s{spec['seed']}-c{spec.get('captures', 6)}"
+    name = f"{spec['preset']}-g{spec['growers']}-s{spec['seed']}-c{spec.get('captures', 6)}"
+    if spec.get("set"):  # other settings, another farm
+        name += "-" + hashlib.sha1("\n".join(sorted(spec["set"])).encode()).hexdigest()[:8]
+    return farms / name
 
 
 def ensure_farm(spec: dict, farms: Path, progress: bool) -> Path:
@@ -65,11 +69,10 @@ def load_config(path: Path) -> dict:
         raise DatasetError(f"{path}: invalid YAML ({e})") from None
     if not isinstance(cfg, dict) or "models" not in cfg or "data" not in cfg:
         raise DatasetError(f"{path}: expected keys 'data' and 'models'")
-    unknown = set(cfg["models"]) - set(KEYPOINT_MODELS) - {"matching", "ablation"}
+    known = [*KEYPOINT_MODELS, "plants", "matching", "ablation"]
+    unknown = set(cfg["models"]) - set(known)
     if unknown:
-        raise DatasetError(
-            f"{path}: unknown model(s) {sorted(unknown)}; known: {[*KEYPOINT_MODELS, 'matching', 'ablation']}"
-        )
+        raise DatasetError(f"{path}: unknown model(s) {sorted(unknown)}; known: {known}")
     return cfg
 
 
@@ -100,13 +103,36 @@ def train_keypoint_model(name: str, m: dict, dirs: list[Path], rows: int, cols: 
                                   int(m.get("per_raft", 4)), int(m.get("max_rafts", 300)), seed, progress)  # fmt: skip
         counts, flips = len(samples), True
     prep = time.time() - t0
-    net = KeypointNet(tuple(m["widths"]), heatmaps)
-    draw = tk.drawer(samples, conf.batch, conf.sigma, flips)
+    density = bool(m.get("density", False))
+    net = KeypointNet(tuple(m["widths"]), heatmaps, density)
+    draw = tk.drawer(samples, conf.batch, conf.sigma, flips, density)
     net, seconds = tk.train_net(net, draw, conf, name, log=out / f"{name}.log.json")
     settings = {k: v for k, v in m.items() if k not in ("steps", "batch", "lr")}
     torch.save({"kind": name, "conf": {**settings, "heatmaps": heatmaps, "rows": rows,
                 "cols": cols, "border": border}, "state": net.state_dict()}, out / f"{name}.pt")  # fmt: skip
     return {"samples": counts, "prepare_seconds": round(prep, 1), "train_seconds": round(seconds, 1)}
+
+
+def train_plant_model(m: dict, dirs: list[Path], rows: int, cols: int, seed: int, out: Path, farms: Path,
+                      progress: bool) -> dict:  # fmt: skip
+    """The plant network; `m["data"]` (farm specs, as `data.train`) replaces the shared
+    training farms: growth wants whole capture series, the other networks do not."""
+    from . import train_plants
+
+    t0 = time.time()
+    if "data" in m:
+        dirs = [ensure_farm(spec, farms, progress) for spec in m["data"]]
+    cell_px = int(m.get("cell_px", 40))
+    samples = train_plants.plant_samples(dirs, cell_px, int(m.get("captures", 6)), progress)
+    prep = time.time() - t0
+    width, context = int(m.get("width", 16)), bool(m.get("context", True))
+    net, seconds = train_plants.train(samples, width, context, cell_px, int(m.get("steps", 1500)),
+                                      int(m.get("batch", 16)), float(m.get("lr", 3e-3)), seed,
+                                      log=out / "plants.log.json")  # fmt: skip
+    torch.save({"kind": "plants", "conf": {"width": width, "context": context,
+                "cell_px": cell_px, "rows": rows, "cols": cols},
+                "state": net.state_dict()}, out / "plants.pt")  # fmt: skip
+    return {"samples": len(samples), "prepare_seconds": round(prep, 1), "train_seconds": round(seconds, 1)}
 
 
 def train_matching_model(m: dict, dirs: list[Path], seed: int, out: Path) -> dict:
@@ -174,6 +200,8 @@ def main(
             report["models"][name] = train_matching_model(m, dirs, seed, out)
         elif name == "ablation":
             report["models"][name] = train_ablation_heads(m, dirs, seed, out)
+        elif name == "plants":
+            report["models"][name] = train_plant_model(m, dirs, rows, cols, seed, out, farms, progress)
         else:
             report["models"][name] = train_keypoint_model(name, m, dirs, rows, cols, border, seed, out, progress)
         (out / "train.json").write_text(json.dumps(report, indent=2) + "\n")

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from . import align
 from .dataset import Farm
-from .models.keypoints import KeypointNet, focal_loss
+from .models.keypoints import KeypointNet, density_loss, density_target, focal_loss
 from .train_matching import one_cycle
 
 
@@ -137,10 +137,12 @@ def _flip(s: Sample, rng: np.random.Generator) -> Sample:
     return Sample(np.ascontiguousarray(img), pts)
 
 
-def _batch(samples: list[Sample], sigma: float):
+def _batch(samples: list[Sample], sigma: float, density: bool = False):
     h, w = samples[0].image.shape[0] // 2, samples[0].image.shape[1] // 2
     targets = [align.render_targets((h, w), s.channels, sigma) for s in samples]
     t = [torch.from_numpy(np.stack([tg[k] for tg in targets])) for k in range(3)]
+    if density:
+        t.append(torch.from_numpy(np.stack([density_target((h, w), s.channels[0]) for s in samples])))
     return torch.from_numpy(np.stack([s.image for s in samples])), t
 
 
@@ -177,11 +179,14 @@ def train_net(
         m = mask[:, None]
         l_off = ((out[:, nh : nh + 2] - off).abs() * m).sum() / m.sum().clamp(min=1)
         loss = l_heat + l_off
+        if net.density:
+            l_den = density_loss(out[:, nh + 2], t[3])
+            loss = loss + l_den
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
-        history.append((step, l_heat.item(), l_off.item()))
+        history.append((step, l_heat.item(), l_off.item(), *([l_den.item()] if net.density else [])))
         if step % 25 == 0:
             bar.set_postfix(heat=f"{l_heat.item():.3f}", off=f"{l_off.item():.3f}")
     seconds = time.time() - t0
@@ -190,7 +195,8 @@ def train_net(
     return net.eval(), seconds
 
 
-def drawer(samples: list[Sample] | dict[str, list[Sample]], batch: int, sigma: float, flips: bool):
+def drawer(samples: list[Sample] | dict[str, list[Sample]], batch: int, sigma: float, flips: bool,
+           density: bool = False):  # fmt: skip
     """A batch sampler over one list of same-size samples, or over several lists (one kind per batch)."""
     groups = list(samples.values()) if isinstance(samples, dict) else [samples]
     groups = [g for g in groups if g]
@@ -200,6 +206,6 @@ def drawer(samples: list[Sample] | dict[str, list[Sample]], batch: int, sigma: f
         picked = [g[int(i)] for i in rng.integers(len(g), size=batch)]
         if flips:
             picked = [_flip(s, rng) for s in picked]
-        return _batch(picked, sigma)
+        return _batch(picked, sigma, density)
 
     return draw

@@ -17,10 +17,12 @@ def test_smoke_config_trains_exports_and_evaluates(tmp_path, capsys):
         == 0
     )
     rep = json.loads((out / "train.json").read_text())
-    assert set(rep["models"]) == {"box", "vertex_S", "vertex_G", "seeds", "matching", "ablation"}
+    assert set(rep["models"]) == {"box", "vertex_S", "vertex_G", "seeds", "plants", "matching", "ablation"}
     assert main(["export", "--checkpoints", str(out), "--out", str(models)]) == 0
     manifest = json.loads((models / "manifest.json").read_text())
-    assert len(manifest["models"]) == 10 and manifest["grower_flops_per_bench"] > 0
+    assert len(manifest["models"]) == 11 and manifest["grower_flops_per_bench"] > 0
+    seeds = next(m for m in manifest["models"] if m["file"] == "seeds.onnx")
+    assert seeds["density"] is True and "seeds per output pixel" in seeds["output"]
     assert manifest["training"]["data_specs"][0]["seed"] == 7  # provenance travels with the models
     farm = next(farms.iterdir())
     res_path = tmp_path / "eval.json"

@@ -10,6 +10,7 @@ like the matching networks, so exposure and white balance drift do not matter.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as nnf
@@ -24,12 +25,15 @@ def conv_bn(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class KeypointNet(nn.Module):
-    """image [B x H x W x 3] float BGR 0..255 (H, W multiples of 8) -> [B x heatmaps+2 x H/2 x W/2]."""
+    """image [B x H x W x 3] float BGR 0..255 (H, W multiples of 8) -> [B x heatmaps+2(+1) x H/2 x W/2]."""
 
-    def __init__(self, widths: tuple[int, int, int], heatmaps: int):
+    def __init__(self, widths: tuple[int, int, int], heatmaps: int, density: bool = False):
         super().__init__()
         a, b, c = widths
         self.heatmaps = heatmaps
+        # The seed detector's last channel: seeds per output pixel, so that the sum
+        # around a peak counts the seeds that landed on one another.
+        self.density = density
         self.stem = conv_bn(3, a, 2)  # 1/2
         self.down1 = Block(a, b, 2)  # 1/4
         self.down2 = Block(b, c, 2)  # 1/8: context of a few cells
@@ -37,9 +41,12 @@ class KeypointNet(nn.Module):
         self.up1 = conv_bn(b, b)
         self.lat0 = nn.Conv2d(b, a, 1)
         self.up0 = conv_bn(a, a)
-        self.head = nn.Conv2d(a, heatmaps + 2, 1)
+        self.head = nn.Conv2d(a, heatmaps + 2 + int(density), 1)
         with torch.no_grad():  # start heatmaps near the background prior (focal-loss practice)
             self.head.bias[:heatmaps] = -4.0
+            if density:  # and the density at zero, so its loss does not swamp the heatmap's early on
+                self.head.weight[-1].zero_()
+                self.head.bias[-1] = 0.0
 
     def forward(self, x):
         x = x.permute(0, 3, 1, 2)
@@ -61,3 +68,27 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, b
     pos_loss = -((1 - p) ** alpha) * torch.log(p) * pos
     neg_loss = -((1 - target) ** beta) * (p**alpha) * torch.log(1 - p) * ~pos
     return (pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp(min=1)
+
+
+def density_target(shape: tuple[int, int], pts: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """Seeds per output pixel: each keypoint (output pixels) spreads a Gaussian of sum 1."""
+    h, w = shape
+    out = np.zeros((h, w), np.float32)
+    r = int(np.ceil(3 * sigma))
+    for x, y in np.asarray(pts, np.float64).reshape(-1, 2):
+        j, i = int(round(x)), int(round(y))
+        ys, xs = np.mgrid[i - r : i + r + 1, j - r : j + r + 1]
+        g = np.exp(-((xs - x) ** 2 + (ys - y) ** 2) / (2 * sigma**2))
+        g /= g.sum()
+        keep = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
+        np.add.at(out, (ys[keep], xs[keep]), g[keep].astype(np.float32))
+    return out
+
+
+def density_loss(pred: torch.Tensor, target: torch.Tensor, weight: float = 20.0) -> torch.Tensor:
+    """L1 between 3 x 3 sums (what a peak's count is read from), per output pixel.
+
+    The weight puts it on the heatmap loss's scale: per seed instead (~400 pixels each)
+    it was 60x the focal loss and the detector's recall fell to 29%."""
+    box = lambda t: nnf.avg_pool2d(t[:, None], 3, 1, 1) * 9.0  # noqa: E731
+    return weight * (box(pred) - box(target)).abs().mean()

@@ -131,6 +131,9 @@ class FarmConfig:
     # Texture resolution used for rendering (pixels per cell in raft space).
     render_seed_ppc: int = 64
     render_grow_ppc: int = 32
+    # Also write every grow raft's plant mask (truth/plant_masks/, docs/dataset.md):
+    # per-pixel labels for the plant-pixel network.
+    plant_masks: bool = False
 
     extra: dict = field(default_factory=dict)
 

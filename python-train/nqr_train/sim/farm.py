@@ -220,6 +220,9 @@ def _background(X: np.ndarray, Y: np.ndarray, rgb, stripes: float) -> np.ndarray
     return (pattern[..., None] * np.array(rgb, np.float32)[None, None, :]).astype(np.float32)
 
 
+MASK_CELL_PX = 40  # plant masks: the raft frame at the growth measurement's resolution
+
+
 def _write(path: Path, bgr: np.ndarray, quality: int) -> None:
     ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
@@ -323,6 +326,14 @@ def render_grower(cfg: FarmConfig, p: Plan, g: int, out: Path | None) -> dict:
             tex, mask = rafts.render(cfg, ident, ppc, look, rng, age=age, moisture_fresh=fr, jostle=jos)
             layers.append((tex, pose, ppc))
             cov.append(rafts.subpatch_coverage(cfg, ppc, mask))
+            if cfg.plant_masks and out is not None:
+                name = f"truth/plant_masks/{grower_name(g)}/{k:04d}-{r.slot}.png"
+                path = out / name
+                path.parent.mkdir(parents=True, exist_ok=True)
+                ok, buf = cv2.imencode(".png", rafts.normalized_mask(cfg, ppc, mask, MASK_CELL_PX))
+                if not ok:
+                    raise RuntimeError(f"{path}: PNG encoding failed")
+                path.write_bytes(buf.tobytes())
         img = comp.compose(cfg, layers)
         vig = vignette(cam.width, cam.height, cfg.vignetting, rng)
         bgr = _finish(cfg, img, _lighting(cfg, month, rng, grower=True), vig, rng)

@@ -289,5 +289,15 @@ def subpatch_coverage(cfg: FarmConfig, ppc: int, mask: np.ndarray) -> np.ndarray
     return cov.reshape(cfg.rows, n, cfg.cols, n).transpose(0, 2, 1, 3)
 
 
+def normalized_mask(cfg: FarmConfig, ppc: int, mask: np.ndarray, cell_px: int) -> np.ndarray:
+    """Plant share per pixel of the normalized raft at `cell_px` px per cell, uint8 0..255
+    (the texture's grid, cell corners at -0.5 and cell_px - 0.5 as in docs/dataset.md)."""
+    b = int(round(cfg.border * ppc))
+    grid = mask[b : b + cfg.rows * ppc, b : b + cfg.cols * ppc].astype(np.float32)
+    interp = cv2.INTER_AREA if cell_px < ppc else cv2.INTER_LINEAR
+    m = cv2.resize(grid, (cfg.cols * cell_px, cfg.rows * cell_px), interpolation=interp)
+    return np.round(np.clip(m, 0, 1) * 255).astype(np.uint8)
+
+
 def plant_type(index: int) -> PlantType:
     return PLANT_TYPES[index % len(PLANT_TYPES)]
