@@ -29,6 +29,11 @@ def test_growth_report_and_its_truth(tmp_path):
               "truth_center_mean_growth", "truth_edge_mean_growth"):  # fmt: skip
         assert isinstance(res[k], float), k
     assert res["estimate"]["seeds"] > 100 and res["seed_detector"]["precision"] > 90
+    # The committed models have the plant network: MOG2 is gated by it, and its own
+    # figure is reported beside MOG2 and excess green.
+    assert res["measure"] == "MOG2 gated by plant pixels (plants.onnx or excess green)"
+    assert res["plant_net"]["seeds"] == res["estimate"]["seeds"]
+    assert 0 < res["growth_mean_abs_error"]["plant_net"] < 1
     rows = list(csv.DictReader((out / "seeds.csv").open()))
     assert len(rows) == res["estimate"]["seeds"]
     assert (out / "growth.png").stat().st_size > 1000 and "| true seeds" in (out / "growth.md").read_text()
@@ -66,9 +71,11 @@ def test_growth_report_and_its_truth(tmp_path):
         d = per.setdefault(crops[r["seeding_raft"]], {})
         d.setdefault(f"truth_{side}", []).append(t)
         d.setdefault(f"mog2_{side}", []).append(float(r["growth_mog2"]))
+        d.setdefault(f"plant-net_{side}", []).append(float(r["growth_plant_net"]))
     assert set(res["by_crop"]) == set(per)
     for crop, d in per.items():
         for k, v in d.items():
             kind, side = k.split("_")
+            kind = kind.replace("-", "_")
             # seeds.csv rounds to 4 decimals
             assert abs(res["by_crop"][crop][kind][f"{side}_mean_growth"] - np.mean(v)) < 2e-4, (crop, k)

@@ -6,12 +6,20 @@
 //!
 //! A capture whose mask covers an implausible share of the raft (a lighting jump
 //! marks everything foreground) is not accumulated; it is counted instead.
+//!
+//! With the plant-pixel network (`plants.onnx`, [`PlantNet`]) the tracker keeps only
+//! MOG2 foreground that is plant (the network's mask or excess green), and takes the
+//! first capture's plants from that mask: MOG2 alone also marks soil that dried or
+//! shifted, and learns the plants already there at the first capture as background
+//! (docs/results.md, issue 6).
 
 use opencv::core::{self, Mat, Ptr};
 use opencv::prelude::*;
 use opencv::video;
 
-use crate::{Error, RaftGrid, Result};
+use crate::models::{Manifest, Model};
+use crate::runtime::Runtime;
+use crate::{Error, RaftGrid, Result, align};
 
 /// Sub-patches per cell side (the paper's 5 x 5).
 pub const SUB: usize = 5;
@@ -103,6 +111,121 @@ pub fn excess_green_mask(img: &Mat, threshold: f64) -> Result<Mat> {
     Ok(out)
 }
 
+/// The plant-pixel network: which pixels of a normalized grow raft are plant.
+pub struct PlantNet {
+    model: Model,
+}
+
+/// A raft's plant pixels by [`PlantNet`].
+pub struct Plants {
+    /// 255 where the plant probability exceeds 1/2 or excess green is over
+    /// [`EXG_THRESHOLD`], at the raft's resolution.
+    pub mask: Mat,
+    /// Mean plant probability of each sub-patch (cell-major, as [`subpatch_shares`]).
+    pub shares: Vec<f32>,
+}
+
+impl PlantNet {
+    pub const FILE: &'static str = "plants.onnx";
+
+    /// `plants.onnx` of the manifest; it must work at [`CELL_PX`] px per cell.
+    pub fn open(rt: &Runtime, manifest: &Manifest, threads: usize) -> Result<Self> {
+        let px = manifest.entry(Self::FILE)?.meta_u64("cell_px");
+        if px != Some(u64::from(CELL_PX)) {
+            return Err(Error::model(
+                manifest.dir.join(Self::FILE),
+                format!("cell_px {px:?}, growth is measured at {CELL_PX}"),
+            ));
+        }
+        let model = Model::open(rt, manifest, Self::FILE, "raft", "plant", threads)?;
+        Ok(Self { model })
+    }
+
+    /// The network when the manifest lists it; without it growth falls back to MOG2 with
+    /// the first capture's plants by excess green (models exported before it existed).
+    pub fn open_if_listed(
+        rt: &Runtime,
+        manifest: &Manifest,
+        threads: usize,
+    ) -> Result<Option<Self>> {
+        if manifest.entry(Self::FILE).is_err() {
+            tracing::warn!(
+                "{}: no {}; growth by MOG2 and excess green only",
+                manifest.dir.display(),
+                Self::FILE
+            );
+            return Ok(None);
+        }
+        Self::open(rt, manifest, threads).map(Some)
+    }
+
+    /// The plant pixels of a normalized raft (8-bit BGR at [`CELL_PX`]).
+    pub fn segment(&mut self, raft: &Mat, grid: &RaftGrid) -> Result<Plants> {
+        let (rows, cols) = (grid.rows, grid.cols);
+        let px = CELL_PX as usize;
+        if raft.rows() as usize != rows * px || raft.cols() as usize != cols * px {
+            return Err(Error::Geometry(format!(
+                "raft {}x{} is not {rows}x{cols} cells at {px} px",
+                raft.cols(),
+                raft.rows()
+            )));
+        }
+        let out = self.model.run(align::to_input(raft)?.view().into_dyn())?;
+        let (h, w) = (rows * px / 2, cols * px / 2);
+        if out.shape() != [1, 1, h, w] {
+            return Err(Error::model(
+                &self.model.file,
+                format!("expected output [1, 1, {h}, {w}], got {:?}", out.shape()),
+            ));
+        }
+        let logits = out.as_slice().ok_or_else(|| {
+            Error::model(&self.model.file, "output is not contiguous".to_string())
+        })?;
+        let half = px / 2;
+        let mut sum = vec![0f32; rows * cols * SUB * SUB];
+        let mut small = vec![0u8; h * w];
+        for y in 0..h {
+            let (r, i) = (y / half, (y % half) * SUB / half);
+            for x in 0..w {
+                let (c, j) = (x / half, (x % half) * SUB / half);
+                let z = logits[y * w + x];
+                sum[(r * cols + c) * SUB * SUB + i * SUB + j] += 1.0 / (1.0 + (-z).exp());
+                small[y * w + x] = if z > 0.0 { 255 } else { 0 };
+            }
+        }
+        let per = (half * half / (SUB * SUB)) as f32;
+        let small = Mat::new_rows_cols_with_data(h as i32, w as i32, &small)
+            .map_err(cv)?
+            .try_clone()
+            .map_err(cv)?;
+        let mut mask = Mat::default();
+        opencv::imgproc::resize(
+            &small,
+            &mut mask,
+            core::Size::new(raft.cols(), raft.rows()),
+            0.0,
+            0.0,
+            opencv::imgproc::INTER_NEAREST,
+        )
+        .map_err(cv)?;
+        // Or excess green: on the simulated farms it marks no soil (0.000 on red-leaf
+        // lettuce rafts) and catches the dark, shaded leaf parts of green crops that the
+        // network misses (docs/results.md, issue 6).
+        let mut either = Mat::default();
+        core::bitwise_or(
+            &mask,
+            &excess_green_mask(raft, EXG_THRESHOLD)?,
+            &mut either,
+            &core::no_array(),
+        )
+        .map_err(cv)?;
+        Ok(Plants {
+            mask: either,
+            shares: sum.into_iter().map(|s| s / per).collect(),
+        })
+    }
+}
+
 /// One grow raft's growth over its captures.
 pub struct GrowthTracker {
     mog: Ptr<video::BackgroundSubtractorMOG2>,
@@ -154,17 +277,19 @@ impl GrowthTracker {
         Ok(t)
     }
 
-    /// Add the next capture's normalized raft; its h(t), or None when rejected.
-    pub fn add(&mut self, raft: &Mat) -> Result<Option<Vec<f32>>> {
+    /// Add the next capture's normalized raft, with its plant mask when a [`PlantNet`]
+    /// gave one; its h(t), or None when rejected.
+    pub fn add(&mut self, raft: &Mat, plants: Option<&Mat>) -> Result<Option<Vec<f32>>> {
         let mut fg = Mat::default();
         video::BackgroundSubtractorMOG2Trait::apply(&mut self.mog, raft, &mut fg, -1.0)
             .map_err(cv)?;
         let Some(cum) = &mut self.cumulative else {
             // The first capture is the background (MOG2 marks all of it foreground): the
             // plants already there are found by colour, or taken as none.
-            let first = match self.initial_exg {
-                Some(t) => excess_green_mask(raft, t)?,
-                None => Mat::zeros(raft.rows(), raft.cols(), core::CV_8U)
+            let first = match (plants, self.initial_exg) {
+                (Some(p), _) => p.try_clone().map_err(cv)?,
+                (None, Some(t)) => excess_green_mask(raft, t)?,
+                (None, None) => Mat::zeros(raft.rows(), raft.cols(), core::CV_8U)
                     .map_err(cv)?
                     .to_mat()
                     .map_err(cv)?,
@@ -201,8 +326,12 @@ impl GrowthTracker {
             .map_err(cv)?;
             fg = opened;
         }
-        if let Some(t) = self.gate_exg {
-            let green = excess_green_mask(raft, t)?;
+        let green = match (plants, self.gate_exg) {
+            (Some(p), _) => Some(p.try_clone().map_err(cv)?),
+            (None, Some(t)) => Some(excess_green_mask(raft, t)?),
+            (None, None) => None,
+        };
+        if let Some(green) = green {
             let mut gated = Mat::default();
             core::bitwise_and(&fg, &green, &mut gated, &core::no_array()).map_err(cv)?;
             fg = gated;
@@ -259,17 +388,23 @@ mod tests {
         )
         .unwrap();
         for _ in 0..3 {
-            assert!(g.add(&soil).unwrap().unwrap().iter().all(|x| *x == 0.0));
+            assert!(
+                g.add(&soil, None)
+                    .unwrap()
+                    .unwrap()
+                    .iter()
+                    .all(|x| *x == 0.0)
+            );
         }
         let mut plant = soil.clone();
         let mut leaf = Mat::roi_mut(&mut plant, Rect::new(8, 8, 4, 4)).unwrap();
         leaf.set_to(&Scalar::new(40.0, 200.0, 40.0, 0.0), &core::no_array())
             .unwrap();
-        let h = g.add(&plant).unwrap().unwrap();
+        let h = g.add(&plant, None).unwrap().unwrap();
         assert_eq!(h[12], 1.0, "{h:?}"); // the centre sub-patch (2, 2)
         let bright =
             Mat::new_rows_cols_with_default(20, 20, core::CV_8UC3, Scalar::all(250.0)).unwrap();
-        assert!(g.add(&bright).unwrap().is_none());
+        assert!(g.add(&bright, None).unwrap().is_none());
         assert_eq!(g.rejected, 1);
         let exg = excess_green_mask(&plant, 20.0).unwrap();
         assert_eq!(core::count_non_zero(&exg).unwrap(), 16);

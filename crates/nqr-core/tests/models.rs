@@ -61,6 +61,11 @@ fn models_reproduce_the_python_test_vectors_and_bad_files_are_refused() {
         assert!(rel < 1e-4, "{file}: {rel:e}");
     }
 
+    let mut plants = Model::open(rt, &manifest, "plants.onnx", "raft", "plant", 1).unwrap();
+    let y = plants.run(array(&mut kp, "plants_raft").view()).unwrap();
+    let rel = relative(&y, &array(&mut kp, "plants_plant"));
+    assert!(rel < 1e-4, "plants.onnx: {rel:e}");
+
     let mut mv = npz(&dir, "matching.npz");
     let loc: ndarray::Array1<i64> = mv.by_name("pass0_locations.npy").unwrap();
     let rust_loc: Vec<i64> = locations::pass_locations(0, 96, 22, locations::PROTOCOL_SEED)

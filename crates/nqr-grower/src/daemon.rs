@@ -17,7 +17,7 @@ use anyhow::Context;
 use ndarray::Array2;
 use nqr_core::align;
 use nqr_core::camera::Lens;
-use nqr_core::growth::{self, GrowthTracker};
+use nqr_core::growth::{self, GrowthTracker, PlantNet};
 use nqr_core::models::Manifest;
 use nqr_core::pipeline::{Pipeline, Side};
 use nqr_core::policy::Dim;
@@ -54,6 +54,8 @@ struct State {
     lens: Lens,
     /// Growth of the raft in each slot over the captures (nqr_core::growth).
     growth: BTreeMap<u8, GrowthTracker>,
+    /// Plant pixels for growth (None: models without plants.onnx).
+    plants: Option<PlantNet>,
     model: String,
     captures: BTreeMap<u32, Capture>,
     stats: Stats,
@@ -94,6 +96,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         pipeline,
         lens: Lens::new(&cal)?,
         growth: BTreeMap::new(),
+        plants: PlantNet::open_if_listed(rt, &manifest, cfg.threads)?,
         model: manifest.model_version.clone(),
         captures: BTreeMap::new(),
         stats: Stats::default(),
@@ -324,13 +327,17 @@ fn encode_capture(
         if let Some(h) = r.fit.homography.as_ref().filter(|_| publish_growth) {
             let grid = s.pipeline.grid;
             let raft = align::normalize(&img, &s.lens, h, &grid, growth::CELL_PX).map_err(named)?;
+            let plants = match s.plants.as_mut() {
+                Some(n) => Some(n.segment(&raft, &grid)?),
+                None => None,
+            };
             let tracker = match s.growth.entry(slot) {
                 std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
                 std::collections::btree_map::Entry::Vacant(e) => {
                     e.insert(GrowthTracker::standard(&grid)?)
                 }
             };
-            match tracker.add(&raft)? {
+            match tracker.add(&raft, plants.as_ref().map(|p| &p.mask))? {
                 Some(shares) => growth_msgs.push(
                     Message::Growth(protocol::Growth {
                         grower: bench.to_string(),

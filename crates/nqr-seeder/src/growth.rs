@@ -20,8 +20,8 @@ use nqr_core::align::{self, Aligner, Lenses, RaftFit};
 use nqr_core::camera;
 use nqr_core::dataset::Farm;
 use nqr_core::growth::{
-    CELL_PX as GROWTH_CELL_PX, EXG_THRESHOLD, GrowthTracker, SUB, excess_green_mask, seed_subpatch,
-    subpatch_shares, turn_shares,
+    CELL_PX as GROWTH_CELL_PX, EXG_THRESHOLD, GrowthTracker, PlantNet, SUB, excess_green_mask,
+    seed_subpatch, subpatch_shares, turn_shares,
 };
 use nqr_core::models::{Manifest, Model};
 use nqr_core::{RaftGrid, runtime};
@@ -115,10 +115,23 @@ fn npz_member(path: &Path, name: &str) -> anyhow::Result<(String, Vec<usize>, Ve
     Ok((descr, shape, b[start + hl..].to_vec()))
 }
 
-/// A grow raft's h(t) by MOG2 and by excess green (raft frame), and captures rejected.
-type Measured = (Vec<Vec<f32>>, Vec<Vec<f32>>, u32);
-/// A grow raft being measured: tracker, excess-green series, read the other way round.
-type Tracked = (GrowthTracker, Vec<Vec<f32>>, Option<bool>);
+/// A grow raft's h(t) by each measure (raft frame), and captures rejected.
+struct Measured {
+    /// MOG2, gated by the plant network when the models have one.
+    mog2: Vec<Vec<f32>>,
+    excess_green: Vec<Vec<f32>>,
+    /// The plant network's mean probability per sub-patch (empty without one).
+    plant_net: Vec<Vec<f32>>,
+    rejected: u32,
+}
+
+/// A grow raft being measured, and whether it is read the other way round.
+struct Tracked {
+    tracker: GrowthTracker,
+    excess_green: Vec<Vec<f32>>,
+    plant_net: Vec<Vec<f32>>,
+    reversed: Option<bool>,
+}
 
 struct Truth {
     ids: HashMap<String, usize>,
@@ -186,41 +199,78 @@ fn detect_seeds(
         .into_dimensionality::<ndarray::Ix3>()?;
     let px = f64::from(seed_px);
     let peaks = align::decode(&heat.view(), 0, 1, SEED_THRESHOLD);
-    // Seeds that land on one another (most in the hole) give one peak: count them by the
-    // peak's heat mass (3 x 3, probabilities) over the raft's typical single-seed mass.
-    let (h, w) = (heat.shape()[1] as i64, heat.shape()[2] as i64);
-    let mass: Vec<f64> = peaks
-        .iter()
-        .map(|p| {
-            let (j, i) = (
-                ((p.x - 0.5) / 2.0).round() as i64,
-                ((p.y - 0.5) / 2.0).round() as i64,
-            );
-            let mut m = 0.0;
-            for y in (i - 1).max(0)..=(i + 1).min(h - 1) {
-                for x in (j - 1).max(0)..=(j + 1).min(w - 1) {
-                    m += 1.0 / (1.0 + (-f64::from(heat[[0, y as usize, x as usize]])).exp());
-                }
-            }
-            m
-        })
-        .collect();
-    let mut sorted = mass.clone();
-    sorted.sort_by(f64::total_cmp);
-    let single = sorted
-        .get(sorted.len() / 2)
-        .copied()
-        .unwrap_or(1.0)
-        .max(1e-6);
     let seeds = peaks
         .iter()
-        .zip(&mass)
-        .flat_map(|(p, m)| {
-            let n = (m / single).round().clamp(1.0, f64::from(MAX_PER_PEAK)) as usize;
-            std::iter::repeat_n(((p.x + 0.5) / px, (p.y + 0.5) / px), n)
-        })
+        .zip(seeds_per_peak(&heat.view(), &peaks))
+        .flat_map(|(p, n)| std::iter::repeat_n(((p.x + 0.5) / px, (p.y + 0.5) / px), n))
         .collect();
     Ok(Some((fit, seeds)))
+}
+
+/// How many seeds each peak stands for: seeds that land on one another (most in the
+/// hole) give one peak. With a density channel (channel 3: seeds per output pixel) a
+/// peak counts the density of the pixels within 2 that are nearer to it than to any
+/// other peak; without one, its 3 x 3 heat mass over the raft's median peak mass.
+fn seeds_per_peak(heat: &ndarray::ArrayView3<'_, f32>, peaks: &[align::Peak]) -> Vec<usize> {
+    let (c, h, w) = (
+        heat.shape()[0],
+        heat.shape()[1] as i64,
+        heat.shape()[2] as i64,
+    );
+    let at: Vec<(i64, i64)> = peaks
+        .iter()
+        .map(|p| {
+            (
+                ((p.x - 0.5) / 2.0).round() as i64,
+                ((p.y - 0.5) / 2.0).round() as i64,
+            )
+        })
+        .collect();
+    let around = |(j, i): (i64, i64), r: i64| {
+        ((i - r).max(0)..=(i + r).min(h - 1))
+            .flat_map(move |y| ((j - r).max(0)..=(j + r).min(w - 1)).map(move |x| (x, y)))
+    };
+    let counts: Vec<f64> = if c > 3 {
+        let d2 = |(x, y): (i64, i64), (j, i): (i64, i64)| (x - j).pow(2) + (y - i).pow(2);
+        at.iter()
+            .enumerate()
+            .map(|(n, &p)| {
+                around(p, 2)
+                    .filter(|&q| {
+                        // Nearest peak, ties to the first: every pixel counts once.
+                        let d = d2(q, p);
+                        !at.iter()
+                            .enumerate()
+                            .any(|(m, &o)| m != n && (d2(q, o) < d || (d2(q, o) == d && m < n)))
+                    })
+                    .map(|(x, y)| f64::from(heat[[3, y as usize, x as usize]].max(0.0)))
+                    .sum()
+            })
+            .collect()
+    } else {
+        let mass: Vec<f64> = at
+            .iter()
+            .map(|&p| {
+                around(p, 1)
+                    .map(|(x, y)| {
+                        1.0 / (1.0 + (-f64::from(heat[[0, y as usize, x as usize]])).exp())
+                    })
+                    .sum()
+            })
+            .collect();
+        let mut sorted = mass.clone();
+        sorted.sort_by(f64::total_cmp);
+        let single = sorted
+            .get(sorted.len() / 2)
+            .copied()
+            .unwrap_or(1.0)
+            .max(1e-6);
+        mass.iter().map(|m| m / single).collect()
+    };
+    counts
+        .iter()
+        .map(|n| n.round().clamp(1.0, f64::from(MAX_PER_PEAK)) as usize)
+        .collect()
 }
 
 /// The same report from a running seeder: its database's decisions (matched, margin at
@@ -343,6 +393,153 @@ pub fn analyse_seeder(
     Ok(res)
 }
 
+/// `f` over `items` on `workers` threads, each with its own state from `init` (models,
+/// a lens cache); results in item order. The first error stops the run.
+fn parallel<T: Sync, S, R: Send>(
+    items: &[T],
+    workers: usize,
+    what: &str,
+    init: impl Fn() -> anyhow::Result<S> + Sync,
+    f: impl Fn(&mut S, &T) -> anyhow::Result<R> + Sync,
+) -> anyhow::Result<Vec<R>> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let (next, failed) = (AtomicUsize::new(0), AtomicBool::new(false));
+    let step = (items.len() / 10).max(1);
+    let done: Vec<Vec<(usize, R)>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..workers.min(items.len()).max(1))
+            .map(|_| {
+                scope.spawn(|| -> anyhow::Result<Vec<(usize, R)>> {
+                    let mut state = init()?;
+                    let mut out = vec![];
+                    loop {
+                        let k = next.fetch_add(1, Ordering::Relaxed);
+                        if k >= items.len() || failed.load(Ordering::Relaxed) {
+                            return Ok(out);
+                        }
+                        if k % step == 0 {
+                            eprintln!("growth: {what} {k}/{}", items.len());
+                        }
+                        match f(&mut state, &items[k]) {
+                            Ok(r) => out.push((k, r)),
+                            Err(e) => {
+                                failed.store(true, Ordering::Relaxed);
+                                return Err(e);
+                            }
+                        }
+                    }
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("growth worker panicked"))
+            .collect::<anyhow::Result<Vec<_>>>()
+    })?;
+    let mut all: Vec<(usize, R)> = done.into_iter().flatten().collect();
+    all.sort_by_key(|(k, _)| *k);
+    Ok(all.into_iter().map(|(_, r)| r).collect())
+}
+
+/// One bench's capture series: every raft's growth, tracked by its centre in the first capture.
+fn measure_bench(
+    aligner: &mut Aligner,
+    mut plant_net: Option<&mut PlantNet>,
+    lenses: &mut Lenses,
+    farm: &Farm,
+    grid: &RaftGrid,
+    g: &str,
+    caps: &[nqr_core::dataset::GrowingLabel],
+) -> anyhow::Result<Vec<(String, Measured)>> {
+    let Some(first) = caps.first() else {
+        return Ok(vec![]);
+    };
+    let slots: Vec<(String, Point2<f64>, Vec<[f64; 2]>)> = first
+        .rafts
+        .iter()
+        .map(|r| {
+            let c = centre(
+                &r.corners
+                    .iter()
+                    .map(|p| Point2::new(p[0], p[1]))
+                    .collect::<Vec<_>>(),
+            );
+            (format!("{g}/{}", r.slot), c, r.vertices.clone())
+        })
+        .collect();
+    let mut trackers: HashMap<String, Tracked> = HashMap::new();
+    for lab in caps {
+        let lens = lenses.get(farm, &lab.robot)?;
+        let img = camera::read_image(&farm.root.join(&lab.image))?;
+        for fit in aligner.align(&img, lens, false)? {
+            let Some(h) = fit.homography else { continue };
+            let c = centre(&fit.corners);
+            let Some((id, _, verts)) = slots
+                .iter()
+                .filter(|(_, sc, _)| (sc - c).norm() < 60.0)
+                .min_by(|a, b| (a.1 - c).norm().total_cmp(&(b.1 - c).norm()))
+            else {
+                continue;
+            };
+            let raft: Mat = align::normalize(&img, lens, &h, grid, GROWTH_CELL_PX)?;
+            let entry = match trackers.entry(id.clone()) {
+                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::hash_map::Entry::Vacant(e) => e.insert(Tracked {
+                    tracker: GrowthTracker::standard(grid)?,
+                    excess_green: vec![],
+                    plant_net: vec![],
+                    reversed: None,
+                }),
+            };
+            // The reading of the first capture holds for the series (same raft, same place).
+            let rev = *entry.reversed.get_or_insert_with(|| reversed(&fit, verts));
+            let turn = |h: Vec<f32>| if rev { turn_shares(&h, grid) } else { h };
+            let plants = match plant_net.as_deref_mut() {
+                Some(n) => Some(n.segment(&raft, grid)?),
+                None => None,
+            };
+            if entry
+                .tracker
+                .add(&raft, plants.as_ref().map(|p| &p.mask))?
+                .is_some()
+            {
+                let exg = subpatch_shares(
+                    &excess_green_mask(&raft, EXG_THRESHOLD)?,
+                    grid,
+                    GROWTH_CELL_PX as usize,
+                )?;
+                entry.excess_green.push(turn(exg));
+                if let Some(p) = plants {
+                    entry.plant_net.push(turn(p.shares));
+                }
+            }
+        }
+    }
+    Ok(trackers
+        .into_iter()
+        .map(|(id, t)| {
+            let mog2 = t
+                .tracker
+                .series
+                .iter()
+                .map(|s| {
+                    if t.reversed == Some(true) {
+                        turn_shares(s, grid)
+                    } else {
+                        s.clone()
+                    }
+                })
+                .collect();
+            let m = Measured {
+                mog2,
+                excess_green: t.excess_green,
+                plant_net: t.plant_net,
+                rejected: t.tracker.rejected,
+            };
+            (id, m)
+        })
+        .collect())
+}
+
 /// The four statistics of the paper's §IV-C from (r, growth score) per seed.
 fn stats(seeds: &[(usize, f64)]) -> Value {
     let (mut c, mut e) = (vec![], vec![]);
@@ -384,19 +581,22 @@ pub fn analyse(
     models: &Path,
     out: &Path,
     limit: Option<usize>,
+    workers: usize,
 ) -> anyhow::Result<Value> {
     let t0 = Instant::now();
     let farm = Farm::open(data)?;
     let grid: RaftGrid = farm.grid();
     let rt = runtime::init(None)?;
     let manifest = Manifest::load(models)?;
-    let mut aligner = Aligner::open(rt, &manifest, &grid, 2)?;
-    let mut seeds_net = Model::open(rt, &manifest, "seeds.onnx", "image", "heatmaps", 2)?;
+    let workers = workers.max(1);
+    // Each worker runs its own models; ONNX Runtime threads share the cores among them.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = (cores / workers).max(1);
+    let has_plants = PlantNet::open_if_listed(rt, &manifest, 1)?.is_some();
     let seed_px = manifest
         .entry("seeds.onnx")?
         .meta_u64("cell_px")
         .unwrap_or(64) as u32;
-    let mut lenses = Lenses::default();
     std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
     let corr = farm.correspondence()?;
 
@@ -407,29 +607,41 @@ pub fn analyse(
     }
     let wanted: std::collections::HashSet<&str> =
         seeding_labels.iter().map(|l| l.raft.as_str()).collect();
+    let t_seeds = Instant::now();
+    let found = parallel(
+        &seeding_labels,
+        workers,
+        "seeding rafts",
+        || {
+            Ok((
+                Aligner::open(rt, &manifest, &grid, threads)?,
+                Model::open(rt, &manifest, "seeds.onnx", "image", "heatmaps", threads)?,
+                Lenses::default(),
+            ))
+        },
+        |(aligner, seeds_net, lenses), lab| {
+            let lens = lenses.get(&farm, &lab.robot)?;
+            let img = camera::read_image(&farm.root.join(&lab.image))?;
+            let Some((fit, seen)) = detect_seeds(aligner, seeds_net, seed_px, &img, lens, &grid)?
+            else {
+                return Ok(None);
+            };
+            let rev = reversed(&fit, &lab.vertices);
+            let (rows, cols) = (grid.rows as f64, grid.cols as f64);
+            let det: Vec<(f64, f64)> = seen
+                .iter()
+                .map(|&(u, v)| if rev { (cols - u, rows - v) } else { (u, v) })
+                .collect();
+            let truth: Vec<(f64, f64)> = lab.seeds.iter().map(|s| (s[2], s[3])).collect();
+            Ok(Some((det, truth)))
+        },
+    )?;
     let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
     let mut looser = [0usize; LOOSER_TOL.len()];
     let mut detected: HashMap<String, Vec<(f64, f64)>> = HashMap::new();
     let mut true_seeds: HashMap<String, Vec<(f64, f64)>> = HashMap::new();
-    let t_seeds = Instant::now();
-    for (n, lab) in seeding_labels.iter().enumerate() {
-        if n % 50 == 0 {
-            eprintln!("growth: seeding rafts {n}/{}", seeding_labels.len());
-        }
-        let lens = lenses.get(&farm, &lab.robot)?;
-        let img = camera::read_image(&farm.root.join(&lab.image))?;
-        let Some((fit, seen)) =
-            detect_seeds(&mut aligner, &mut seeds_net, seed_px, &img, lens, &grid)?
-        else {
-            continue;
-        };
-        let rev = reversed(&fit, &lab.vertices);
-        let (rows, cols) = (grid.rows as f64, grid.cols as f64);
-        let det: Vec<(f64, f64)> = seen
-            .iter()
-            .map(|&(u, v)| if rev { (cols - u, rows - v) } else { (u, v) })
-            .collect();
-        let truth: Vec<(f64, f64)> = lab.seeds.iter().map(|s| (s[2], s[3])).collect();
+    for (lab, f) in seeding_labels.iter().zip(found) {
+        let Some((det, truth)) = f else { continue };
         let hits = match_seeds(&det, &truth, SEED_TOL);
         for (k, tol) in LOOSER_TOL.iter().enumerate() {
             looser[k] += match_seeds(&det, &truth, *tol);
@@ -457,79 +669,37 @@ pub fn analyse(
             labels_by_grower.entry(l.robot.clone()).or_default().push(l);
         }
     }
-    // grow raft id -> (MOG2 series, excess-green series), in the raft frame.
-    let mut measured: HashMap<String, Measured> = HashMap::new();
+    let benches: Vec<(&str, Vec<nqr_core::dataset::GrowingLabel>)> = growers
+        .iter()
+        .map(|g| {
+            let mut caps = labels_by_grower.remove(*g).unwrap_or_default();
+            caps.sort_by_key(|l| l.capture);
+            (*g, caps)
+        })
+        .collect();
     let t_growth = Instant::now();
-    let mut images = 0;
-    for (k, g) in growers.iter().enumerate() {
-        eprintln!("growth: benches {k}/{}", growers.len());
-        let mut caps = labels_by_grower.remove(*g).unwrap_or_default();
-        caps.sort_by_key(|l| l.capture);
-        let Some(first) = caps.first() else { continue };
-        let slots: Vec<(String, Point2<f64>, Vec<[f64; 2]>)> = first
-            .rafts
-            .iter()
-            .map(|r| {
-                let c = centre(
-                    &r.corners
-                        .iter()
-                        .map(|p| Point2::new(p[0], p[1]))
-                        .collect::<Vec<_>>(),
-                );
-                (format!("{g}/{}", r.slot), c, r.vertices.clone())
-            })
-            .collect();
-        let mut trackers: HashMap<String, Tracked> = HashMap::new();
-        for lab in &caps {
-            let lens = lenses.get(&farm, &lab.robot)?;
-            let img = camera::read_image(&farm.root.join(&lab.image))?;
-            images += 1;
-            for fit in aligner.align(&img, lens, false)? {
-                let Some(h) = fit.homography else { continue };
-                let c = centre(&fit.corners);
-                let Some((id, _, verts)) = slots
-                    .iter()
-                    .filter(|(_, sc, _)| (sc - c).norm() < 60.0)
-                    .min_by(|a, b| (a.1 - c).norm().total_cmp(&(b.1 - c).norm()))
-                else {
-                    continue;
-                };
-                let raft: Mat = align::normalize(&img, lens, &h, &grid, GROWTH_CELL_PX)?;
-                let entry = match trackers.entry(id.clone()) {
-                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                    std::collections::hash_map::Entry::Vacant(e) => {
-                        e.insert((GrowthTracker::standard(&grid)?, vec![], None))
-                    }
-                };
-                // The reading of the first capture holds for the series (same raft, same place).
-                let rev = *entry.2.get_or_insert_with(|| reversed(&fit, verts));
-                if entry.0.add(&raft)?.is_some() {
-                    let exg = subpatch_shares(
-                        &excess_green_mask(&raft, EXG_THRESHOLD)?,
-                        &grid,
-                        GROWTH_CELL_PX as usize,
-                    )?;
-                    entry
-                        .1
-                        .push(if rev { turn_shares(&exg, &grid) } else { exg });
-                }
-            }
-        }
-        for (id, (tr, exg, rev)) in trackers {
-            let series: Vec<Vec<f32>> = tr
-                .series
-                .iter()
-                .map(|s| {
-                    if rev == Some(true) {
-                        turn_shares(s, &grid)
-                    } else {
-                        s.clone()
-                    }
-                })
-                .collect();
-            measured.insert(id, (series, exg, tr.rejected));
-        }
-    }
+    let per_bench = parallel(
+        &benches,
+        workers,
+        "benches",
+        || {
+            Ok((
+                Aligner::open(rt, &manifest, &grid, threads)?,
+                if has_plants {
+                    Some(PlantNet::open(rt, &manifest, threads)?)
+                } else {
+                    None
+                },
+                Lenses::default(),
+            ))
+        },
+        |(aligner, plant_net, lenses), (g, caps)| {
+            measure_bench(aligner, plant_net.as_mut(), lenses, &farm, &grid, g, caps)
+        },
+    )?;
+    // grow raft id -> its series, in the raft frame.
+    let measured: HashMap<String, Measured> = per_bench.into_iter().flatten().collect();
+    let images: usize = benches.iter().map(|b| b.1.len()).sum();
     let seconds_growth = t_growth.elapsed().as_secs_f64();
 
     // Link seeds to growth (the truth's correspondences) and score.
@@ -542,30 +712,42 @@ pub fn analyse(
             .and_then(|t| serde_json::from_str::<Value>(&t).ok())
             .and_then(|v| serde_json::from_value(v["raft_types"].clone()).ok())
             .unwrap_or_default();
-    // Per crop: (r, MOG2, excess green, true cover) at each detected seed.
-    let mut by_crop: std::collections::BTreeMap<String, Vec<(usize, f64, f64, f64)>> =
+    // Per crop: (r, [MOG2, excess green, plant network, true cover]) at each detected seed.
+    let mut by_crop: std::collections::BTreeMap<String, Vec<(usize, [f64; 4])>> =
         Default::default();
-    let (mut est, mut est_exg, mut tru, mut tru_detected) = (vec![], vec![], vec![], vec![]);
-    let (mut err_mog, mut err_exg, mut n_err) = (0.0, 0.0, 0usize);
-    let mut csv = String::from("seeding_raft,grow_raft,cell,i,j,r,growth_mog2,growth_exg\n");
+    let (mut est, mut est_exg, mut est_net, mut tru, mut tru_detected) =
+        (vec![], vec![], vec![], vec![], vec![]);
+    // Absolute error sums per sub-patch and capture: MOG2, excess green, plant network.
+    let (mut err, mut n_err, mut n_err_net) = ([0.0f64; 3], 0usize, 0usize);
+    let mut csv =
+        String::from("seeding_raft,grow_raft,cell,i,j,r,growth_mog2,growth_exg,growth_plant_net\n");
     let mut links: Vec<(String, String)> = vec![];
     for p in &pairs_wanted {
         let gid = format!("{}/{}", p.grower, p.slot);
         links.push((p.seeding.clone(), gid.clone()));
-        let Some((series, exg, _)) = measured.get(&gid) else {
+        let Some(m) = measured.get(&gid) else {
             continue;
         };
-        let (hbar, ebar) = (mean_over(series), mean_over(exg));
+        let (hbar, ebar, nbar) = (
+            mean_over(&m.mog2),
+            mean_over(&m.excess_green),
+            mean_over(&m.plant_net),
+        );
+        let at = |v: &[f64], k: usize| v.get(k).copied().unwrap_or(f64::NAN);
         for &(u, v) in detected.get(&p.seeding).into_iter().flatten() {
             if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
                 let k = cell * SUB * SUB + i * SUB + j;
                 est.push((r, hbar[k]));
-                est_exg.push((r, ebar.get(k).copied().unwrap_or(f64::NAN)));
+                est_exg.push((r, at(&ebar, k)));
+                if !nbar.is_empty() {
+                    est_net.push((r, nbar[k]));
+                }
                 csv += &format!(
-                    "{},{gid},{cell},{i},{j},{r},{:.4},{:.4}\n",
+                    "{},{gid},{cell},{i},{j},{r},{:.4},{:.4},{:.4}\n",
                     p.seeding,
                     hbar[k],
-                    ebar.get(k).copied().unwrap_or(f64::NAN)
+                    at(&ebar, k),
+                    at(&nbar, k)
                 );
             }
         }
@@ -585,19 +767,24 @@ pub fn analyse(
                     let k = cell * SUB * SUB + i * SUB + j;
                     tru_detected.push((r, tbar[k]));
                     if let Some(c) = crop {
-                        let e = ebar.get(k).copied().unwrap_or(f64::NAN);
                         by_crop
                             .entry(c.clone())
                             .or_default()
-                            .push((r, hbar[k], e, tbar[k]));
+                            .push((r, [hbar[k], at(&ebar, k), at(&nbar, k), tbar[k]]));
                     }
                 }
             }
-            for (t_, (m, e)) in cov.iter().zip(series.iter().zip(exg)) {
+            for (t_, (h, e)) in cov.iter().zip(m.mog2.iter().zip(&m.excess_green)) {
                 for k in 0..t_.len() {
-                    err_mog += f64::from((m[k] - t_[k]).abs());
-                    err_exg += f64::from((e[k] - t_[k]).abs());
+                    err[0] += f64::from((h[k] - t_[k]).abs());
+                    err[1] += f64::from((e[k] - t_[k]).abs());
                     n_err += 1;
+                }
+            }
+            for (t_, q) in cov.iter().zip(&m.plant_net) {
+                for k in 0..t_.len() {
+                    err[2] += f64::from((q[k] - t_[k]).abs());
+                    n_err_net += 1;
                 }
             }
         }
@@ -612,10 +799,10 @@ pub fn analyse(
         }
         let mut s = vec![];
         for ((seeding, _), gid) in links.iter().zip(&targets) {
-            let Some((series, _, _)) = measured.get(gid) else {
+            let Some(m) = measured.get(gid) else {
                 continue;
             };
-            let hbar = mean_over(series);
+            let hbar = mean_over(&m.mog2);
             for &(u, v) in detected.get(seeding).into_iter().flatten() {
                 if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
                     s.push((r, hbar[cell * SUB * SUB + i * SUB + j]));
@@ -633,6 +820,8 @@ pub fn analyse(
         "edge_seed_share": e["edge_seed_share"], "edge_growth_share": e["edge_growth_share"],
         "estimate": e,
         "excess_green": stats(&est_exg),
+        "plant_net": if est_net.is_empty() { Value::Null } else { stats(&est_net) },
+        "measure": if has_plants { "MOG2 gated by plant pixels (plants.onnx or excess green)" } else { "MOG2, first capture by excess green" },
         "seed_detector": {
             "precision": (1000.0 * tp as f64 / (tp + fp).max(1) as f64).round() / 10.0,
             "recall": (1000.0 * tp as f64 / (tp + fn_).max(1) as f64).round() / 10.0,
@@ -643,7 +832,7 @@ pub fn analyse(
                 "recall": (1000.0 * h as f64 / (tp + fn_).max(1) as f64).round() / 10.0,
             })).collect::<Vec<_>>(),
         },
-        "rejected_captures": measured.values().map(|m| m.2).sum::<u32>(),
+        "rejected_captures": measured.values().map(|m| m.rejected).sum::<u32>(),
         "wrong_links": degraded,
         "links": "simulator truth",
         "seconds": {"seeds": seconds_seeds, "growth": seconds_growth, "total": t0.elapsed().as_secs_f64()},
@@ -657,21 +846,27 @@ pub fn analyse(
         res["truth_at_detected_seeds"] = td;
         // Where the measurement goes wrong: per crop, MOG2 and excess green against the
         // true cover at the same (detected) seeds.
-        let pick = |v: &[(usize, f64, f64, f64)], f: fn(&(usize, f64, f64, f64)) -> f64| {
-            stats(&v.iter().map(|x| (x.0, f(x))).collect::<Vec<_>>())
+        let pick = |v: &[(usize, [f64; 4])], k: usize| {
+            stats(&v.iter().map(|x| (x.0, x.1[k])).collect::<Vec<_>>())
         };
         res["by_crop"] = by_crop
             .iter()
             .map(|(c, v)| {
-                (c.clone(), json!({
-                    "mog2": pick(v, |x| x.1), "excess_green": pick(v, |x| x.2), "truth": pick(v, |x| x.3),
-                }))
+                (
+                    c.clone(),
+                    json!({
+                        "mog2": pick(v, 0), "excess_green": pick(v, 1), "plant_net": pick(v, 2),
+                        "truth": pick(v, 3),
+                    }),
+                )
             })
             .collect::<serde_json::Map<_, _>>()
             .into();
+        let r4 = |e: f64, n: usize| (e / n.max(1) as f64 * 1e4).round() / 1e4;
         res["growth_mean_abs_error"] = json!({
-            "mog2": (err_mog / n_err.max(1) as f64 * 1e4).round() / 1e4,
-            "excess_green": (err_exg / n_err.max(1) as f64 * 1e4).round() / 1e4,
+            "mog2": r4(err[0], n_err),
+            "excess_green": r4(err[1], n_err),
+            "plant_net": if n_err_net > 0 { json!(r4(err[2], n_err_net)) } else { Value::Null },
             "subpatch_captures": n_err,
         });
     }
@@ -697,13 +892,16 @@ fn markdown(r: &Value) -> String {
         )
     };
     let mut l = vec![
-        format!("Farm {}: {} seeding rafts, {} grow rafts, {} bench images", r["data"].as_str().unwrap_or("?"), r["seeding_rafts"], r["grow_rafts"], r["bench_images"]),
+        format!("Farm {}: {} seeding rafts, {} grow rafts, {} bench images; growth by {}", r["data"].as_str().unwrap_or("?"), r["seeding_rafts"], r["grow_rafts"], r["bench_images"], r["measure"].as_str().unwrap_or("MOG2")),
         String::new(),
         "| seeds, growth | seeds | centre (r <= 1) mean growth | edge (r > 1) mean growth | edge seed share | edge growth share |".into(),
         "|---|---|---|---|---|---|".into(),
-        row("detected seeds, MOG2 growth", &r["estimate"]),
+        row("detected seeds, MOG2 growth (the estimate)", &r["estimate"]),
         row("detected seeds, excess-green growth", &r["excess_green"]),
     ];
+    if !r["plant_net"].is_null() {
+        l.push(row("detected seeds, plant-network growth", &r["plant_net"]));
+    }
     if r.get("truth").is_some() {
         l.push(row(
             "detected seeds, true cover",
@@ -740,15 +938,16 @@ fn markdown(r: &Value) -> String {
     {
         l.push("Per crop, at the detected seeds (mean growth, centre / edge):".into());
         l.push(String::new());
-        l.push("| crop | seeds | MOG2 | excess green | true cover |".into());
-        l.push("|---|---|---|---|---|".into());
+        l.push("| crop | seeds | MOG2 | excess green | plant network | true cover |".into());
+        l.push("|---|---|---|---|---|---|".into());
         for (c, v) in crops {
             let ce = |s: &Value| format!("{} / {}", s["center_mean_growth"], s["edge_mean_growth"]);
             l.push(format!(
-                "| {c} | {} | {} | {} | {} |",
+                "| {c} | {} | {} | {} | {} | {} |",
                 v["truth"]["seeds"],
                 ce(&v["mog2"]),
                 ce(&v["excess_green"]),
+                ce(&v["plant_net"]),
                 ce(&v["truth"])
             ));
         }
@@ -815,4 +1014,37 @@ fn plot(seeds: &[(usize, f64)], path: &Path) -> anyhow::Result<()> {
     )?;
     camera::write_image(path, &img)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nqr_core::align::Peak;
+
+    fn peak_at(j: usize, i: usize) -> Peak {
+        // Output pixel (row i, col j) -> input pixels, as align::decode gives them.
+        Peak {
+            x: j as f64 * 2.0 + 0.5,
+            y: i as f64 * 2.0 + 0.5,
+            score: 0.9,
+        }
+    }
+
+    #[test]
+    fn a_peak_counts_the_density_nearest_to_it() {
+        let mut heat = ndarray::Array3::<f32>::zeros((4, 12, 12));
+        // Three seeds on one another at (3, 3), one alone at (8, 8); a pixel between
+        // the two peaks' windows belongs to the nearer one.
+        heat[[3, 3, 3]] = 2.0;
+        heat[[3, 3, 4]] = 0.6;
+        heat[[3, 4, 4]] = 0.4;
+        heat[[3, 8, 8]] = 0.7;
+        heat[[3, 7, 7]] = 0.3;
+        heat[[3, 5, 5]] = -0.5; // negative density is no seed
+        let peaks = [peak_at(3, 3), peak_at(8, 8)];
+        assert_eq!(seeds_per_peak(&heat.view(), &peaks), vec![3, 1]);
+        // Without a density channel every peak of a typical mass is one seed.
+        let three = heat.slice(ndarray::s![..3, .., ..]).to_owned();
+        assert_eq!(seeds_per_peak(&three.view(), &peaks), vec![1, 1]);
+    }
 }

@@ -90,6 +90,9 @@ enum Command {
         /// Only the first N seeding rafts (and the benches their grow rafts are on).
         #[arg(long)]
         limit: Option<usize>,
+        /// Images analysed at once (default: one per core), each worker with its own models.
+        #[arg(long)]
+        workers: Option<usize>,
     },
     /// Align a farm's images with the exported networks and print every raft found as JSON.
     Align {
@@ -178,10 +181,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             models,
             out,
             limit,
+            workers,
         } => {
             match (data, seeder_config) {
                 (Some(data), _) => {
-                    nqr_seeder::growth::analyse(&data, &models, &out, limit)?;
+                    let workers = workers.unwrap_or_else(|| {
+                        std::thread::available_parallelism().map_or(1, |n| n.get())
+                    });
+                    nqr_seeder::growth::analyse(&data, &models, &out, limit, workers)?;
                 }
                 (None, Some(cfg)) => {
                     nqr_seeder::growth::analyse_seeder(
