@@ -399,10 +399,17 @@ def seeds_per_peak(out: np.ndarray, rc: np.ndarray, max_per_peak: int = 8) -> np
     if out.shape[0] <= 3 or len(rc) == 0:
         return np.ones(len(rc), int)
     h, w = out.shape[1:]
-    ys, xs = np.mgrid[0:h, 0:w]
-    d = (ys[None] - rc[:, 0, None, None]) ** 2 + (xs[None] - rc[:, 1, None, None]) ** 2
-    owner = np.argmin(d, axis=0)  # ties to the first peak
-    near = d.min(axis=0) <= 8  # within the 5 x 5 window around its peak
+    # Nearest peak of every pixel within 2 of one (a nearer peak is always within 2 too).
+    best = np.full((h, w), np.inf)
+    owner = np.full((h, w), -1)
+    for n, (i, j) in enumerate(np.asarray(rc, int)):
+        i0, i1, j0, j1 = max(i - 2, 0), min(i + 3, h), max(j - 2, 0), min(j + 3, w)
+        ys, xs = np.mgrid[i0:i1, j0:j1]
+        d = (ys - i) ** 2 + (xs - j) ** 2
+        nearer = d < best[i0:i1, j0:j1]  # strict: ties stay with the first peak
+        best[i0:i1, j0:j1][nearer] = d[nearer]
+        owner[i0:i1, j0:j1][nearer] = n
+    near = owner >= 0
     counts = np.bincount(owner[near], weights=np.maximum(out[3][near], 0), minlength=len(rc))
     return np.clip(np.round(counts), 1, max_per_peak).astype(int)
 

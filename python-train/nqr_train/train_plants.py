@@ -155,19 +155,3 @@ def train(samples: list[PlantSample], width: int, context: bool, cell_px: int, s
     if log:
         log.write_text(json.dumps({"seconds": seconds, "history": history}) + "\n")
     return net.eval(), seconds
-
-
-@torch.no_grad()
-def evaluate(net: PlantNet, samples: list[PlantSample], cell_px: int) -> dict:
-    """Mean absolute error of the sub-patch cover, by the network and by excess green."""
-    err_net, err_exg, n = 0.0, 0.0, 0
-    for s in samples:
-        pred = sub_patch_cover(net(torch.from_numpy(s.raft[None].astype(np.float32))), cell_px)[0].numpy()
-        b, g, r = (s.raft[..., k].astype(np.float32) for k in range(3))
-        exg = (2 * g - r - b > 10).astype(np.float32)
-        sp = cell_px // SUB
-        exg_cov = exg.reshape(s.cover.shape[0], sp, s.cover.shape[1], sp).mean((1, 3))
-        err_net += float(np.abs(pred - s.cover).sum())
-        err_exg += float(np.abs(exg_cov - s.cover).sum())
-        n += s.cover.size
-    return {"plant_net_mae": round(err_net / n, 4), "excess_green_mae": round(err_exg / n, 4), "rafts": len(samples)}
