@@ -123,6 +123,8 @@ pub struct Plants {
     pub mask: Mat,
     /// Mean plant probability of each sub-patch (cell-major, as [`subpatch_shares`]).
     pub shares: Vec<f32>,
+    /// The excess-green part of `mask` alone, for reports that compare the two.
+    pub excess_green: Mat,
 }
 
 impl PlantNet {
@@ -148,15 +150,23 @@ impl PlantNet {
         manifest: &Manifest,
         threads: usize,
     ) -> Result<Option<Self>> {
-        if manifest.entry(Self::FILE).is_err() {
+        if !Self::listed(manifest) {
+            return Ok(None);
+        }
+        Self::open(rt, manifest, threads).map(Some)
+    }
+
+    /// Does the manifest list the network? Warns when it does not.
+    pub fn listed(manifest: &Manifest) -> bool {
+        let listed = manifest.entry(Self::FILE).is_ok();
+        if !listed {
             tracing::warn!(
                 "{}: no {}; growth by MOG2 and excess green only",
                 manifest.dir.display(),
                 Self::FILE
             );
-            return Ok(None);
         }
-        Self::open(rt, manifest, threads).map(Some)
+        listed
     }
 
     /// The plant pixels of a normalized raft (8-bit BGR at [`CELL_PX`]).
@@ -211,17 +221,13 @@ impl PlantNet {
         // Or excess green: on the simulated farms it marks no soil (0.000 on red-leaf
         // lettuce rafts) and catches the dark, shaded leaf parts of green crops that the
         // network misses (docs/results.md, issue 6).
+        let green = excess_green_mask(raft, EXG_THRESHOLD)?;
         let mut either = Mat::default();
-        core::bitwise_or(
-            &mask,
-            &excess_green_mask(raft, EXG_THRESHOLD)?,
-            &mut either,
-            &core::no_array(),
-        )
-        .map_err(cv)?;
+        core::bitwise_or(&mask, &green, &mut either, &core::no_array()).map_err(cv)?;
         Ok(Plants {
             mask: either,
             shares: sum.into_iter().map(|s| s / per).collect(),
+            excess_green: green,
         })
     }
 }
@@ -239,9 +245,6 @@ pub struct GrowthTracker {
     /// Plant pixels of the first capture by excess green above this (None: the first
     /// capture counts as bare soil, as MOG2 alone would have it).
     pub initial_exg: Option<f64>,
-    /// Keep only foreground that is also plant-coloured (excess green above this):
-    /// misregistration between captures and soil drying change soil pixels too.
-    pub gate_exg: Option<f64>,
     /// Morphological opening of each mask with a square this wide (0: none): removes
     /// the thin foreground that misregistration between captures leaves along walls.
     pub open_px: i32,
@@ -262,7 +265,6 @@ impl GrowthTracker {
             max_new_share: 0.6,
             rejected: 0,
             initial_exg: None,
-            gate_exg: None,
             open_px: 0,
             series: vec![],
         })
@@ -326,14 +328,9 @@ impl GrowthTracker {
             .map_err(cv)?;
             fg = opened;
         }
-        let green = match (plants, self.gate_exg) {
-            (Some(p), _) => Some(p.try_clone().map_err(cv)?),
-            (None, Some(t)) => Some(excess_green_mask(raft, t)?),
-            (None, None) => None,
-        };
-        if let Some(green) = green {
+        if let Some(p) = plants {
             let mut gated = Mat::default();
-            core::bitwise_and(&fg, &green, &mut gated, &core::no_array()).map_err(cv)?;
+            core::bitwise_and(&fg, p, &mut gated, &core::no_array()).map_err(cv)?;
             fg = gated;
         }
         let mut merged = Mat::default();

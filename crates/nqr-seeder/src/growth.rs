@@ -502,11 +502,15 @@ fn measure_bench(
                 .add(&raft, plants.as_ref().map(|p| &p.mask))?
                 .is_some()
             {
-                let exg = subpatch_shares(
-                    &excess_green_mask(&raft, EXG_THRESHOLD)?,
-                    grid,
-                    GROWTH_CELL_PX as usize,
-                )?;
+                let computed;
+                let green = match &plants {
+                    Some(p) => &p.excess_green,
+                    None => {
+                        computed = excess_green_mask(&raft, EXG_THRESHOLD)?;
+                        &computed
+                    }
+                };
+                let exg = subpatch_shares(green, grid, GROWTH_CELL_PX as usize)?;
                 entry.excess_green.push(turn(exg));
                 if let Some(p) = plants {
                     entry.plant_net.push(turn(p.shares));
@@ -592,7 +596,7 @@ pub fn analyse(
     // Each worker runs its own models; ONNX Runtime threads share the cores among them.
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = (cores / workers).max(1);
-    let has_plants = PlantNet::open_if_listed(rt, &manifest, 1)?.is_some();
+    let has_plants = PlantNet::listed(&manifest);
     let seed_px = manifest
         .entry("seeds.onnx")?
         .meta_u64("cell_px")
