@@ -392,14 +392,10 @@ def pool_policy(parts: list[list[dict]]) -> list[dict]:
 # ---- seeds ----------------------------------------------------------------------------------------------
 
 
-def seeds_per_peak(out: np.ndarray, rc: np.ndarray, max_per_peak: int = 8) -> np.ndarray:
-    """Seeds each peak stands for, from the density channel (3) when the detector has one:
-    the density within 2 output pixels that is nearer to this peak than to any other
-    (as nqr-seeder growth counts them); 1 each without it."""
-    if out.shape[0] <= 3 or len(rc) == 0:
-        return np.ones(len(rc), int)
-    h, w = out.shape[1:]
-    # Nearest peak of every pixel within 2 of one (a nearer peak is always within 2 too).
+def _owners(rc: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The peak each output pixel within 2 of one belongs to (the nearest; ties to the
+    first peak), -1 elsewhere. A nearer peak is always within 2 too."""
+    h, w = shape
     best = np.full((h, w), np.inf)
     owner = np.full((h, w), -1)
     for n, (i, j) in enumerate(np.asarray(rc, int)):
@@ -409,9 +405,56 @@ def seeds_per_peak(out: np.ndarray, rc: np.ndarray, max_per_peak: int = 8) -> np
         nearer = d < best[i0:i1, j0:j1]  # strict: ties stay with the first peak
         best[i0:i1, j0:j1][nearer] = d[nearer]
         owner[i0:i1, j0:j1][nearer] = n
+    return owner
+
+
+def seeds_per_peak(out: np.ndarray, rc: np.ndarray, max_per_peak: int = 8) -> np.ndarray:
+    """Seeds each peak stands for, from the density channel (3) when the detector has one:
+    the density of the pixels the peak owns (`_owners`), as nqr-seeder growth counts
+    them; 1 each without it."""
+    if out.shape[0] <= 3 or len(rc) == 0:
+        return np.ones(len(rc), int)
+    owner = _owners(rc, out.shape[1:])
     near = owner >= 0
     counts = np.bincount(owner[near], weights=np.maximum(out[3][near], 0), minlength=len(rc))
     return np.clip(np.round(counts), 1, max_per_peak).astype(int)
+
+
+def seed_points(out: np.ndarray, threshold: float = 0.5, iters: int = 10) -> np.ndarray:
+    """The seed detector's output [C x h x w] -> seeds [N x 2] (x, y), input pixels.
+
+    A peak standing for k > 1 seeds (`seeds_per_peak`) gives k points: weighted k-means
+    of the density over the pixels it owns, started at the peak and its k - 1 heaviest
+    other pixels. Seeds piled in the hole spread over ~2 px each way; k copies of the
+    peak put the outer ones past the match tolerance. Same rule as nqr-seeder's
+    `seed_points`."""
+    det, rc = align.decode(out, 0, 1, threshold)
+    det = det[:, :2]
+    counts = seeds_per_peak(out, rc)
+    if (counts <= 1).all():
+        return det
+    owner = _owners(rc, out.shape[1:])
+    pts_out = []
+    for n, k in enumerate(counts):
+        if k <= 1:
+            pts_out.append(det[n : n + 1])
+            continue
+        ys, xs = np.nonzero(owner == n)
+        wgt = np.maximum(out[3][ys, xs], 0.0).astype(np.float64) + 1e-6
+        pts = align.to_input(np.stack([xs, ys], 1).astype(np.float64))
+        others = (ys != rc[n, 0]) | (xs != rc[n, 1])
+        order = np.nonzero(others)[0][np.argsort(-wgt[others], kind="stable")]
+        picked = pts[order[: k - 1]]
+        # a peak at the border may own fewer pixels than it has seeds: the rest stay on it
+        centres = np.vstack([det[n], picked, np.repeat(det[n : n + 1], k - 1 - len(picked), 0)])
+        for _ in range(iters):
+            near = np.linalg.norm(pts[:, None] - centres[None], axis=2).argmin(1)  # ties: first centre
+            for q in range(len(centres)):
+                sel = near == q
+                if sel.any():
+                    centres[q] = (pts[sel] * wgt[sel, None]).sum(0) / wgt[sel].sum()
+        pts_out.append(centres)
+    return np.vstack(pts_out)
 
 
 def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float = 0.5) -> dict:
@@ -427,8 +470,7 @@ def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float =
         H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)
         raft = align.normalize(farm.image(lab["image"]), lens, H, farm.rows, farm.cols, px)
         out = net(raft[None].astype(np.float32))[0]
-        det, rc = align.decode(out, 0, 1, threshold)
-        det = np.repeat(det[:, :2], seeds_per_peak(out, rc), axis=0)
+        det = seed_points(out, threshold)
         true = np.array([s[2:] for s in lab["seeds"]], np.float64).reshape(-1, 2) * px - 0.5
         if len(det) and len(true):
             d = np.linalg.norm(det[:, None] - true[None], axis=2)

@@ -198,60 +198,67 @@ fn detect_seeds(
         .index_axis_move(ndarray::Axis(0), 0)
         .into_dimensionality::<ndarray::Ix3>()?;
     let px = f64::from(seed_px);
-    let peaks = align::decode(&heat.view(), 0, 1, SEED_THRESHOLD);
-    let seeds = peaks
-        .iter()
-        .zip(seeds_per_peak(&heat.view(), &peaks))
-        .flat_map(|(p, n)| std::iter::repeat_n(((p.x + 0.5) / px, (p.y + 0.5) / px), n))
+    let seeds = seed_points(&heat.view(), SEED_THRESHOLD)
+        .into_iter()
+        .map(|(x, y)| ((x + 0.5) / px, (y + 0.5) / px))
         .collect();
     Ok(Some((fit, seeds)))
 }
 
+/// The output pixels (x, y) each peak owns: those within 2 that are nearer to it than
+/// to any other peak (ties to the first), in row-major order.
+fn owned_pixels(h: i64, w: i64, at: &[(i64, i64)]) -> Vec<Vec<(i64, i64)>> {
+    let d2 = |(x, y): (i64, i64), (j, i): (i64, i64)| (x - j).pow(2) + (y - i).pow(2);
+    at.iter()
+        .enumerate()
+        .map(|(n, &(j, i))| {
+            ((i - 2).max(0)..=(i + 2).min(h - 1))
+                .flat_map(|y| ((j - 2).max(0)..=(j + 2).min(w - 1)).map(move |x| (x, y)))
+                .filter(|&q| {
+                    let d = d2(q, (j, i));
+                    !at.iter()
+                        .enumerate()
+                        .any(|(m, &o)| m != n && (d2(q, o) < d || (d2(q, o) == d && m < n)))
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// The output pixel (col, row) of a peak.
+fn output_pixel(p: &align::Peak) -> (i64, i64) {
+    (
+        ((p.x - 0.5) / 2.0).round() as i64,
+        ((p.y - 0.5) / 2.0).round() as i64,
+    )
+}
+
 /// How many seeds each peak stands for: seeds that land on one another (most in the
 /// hole) give one peak. With a density channel (channel 3: seeds per output pixel) a
-/// peak counts the density of the pixels within 2 that are nearer to it than to any
-/// other peak; without one, its 3 x 3 heat mass over the raft's median peak mass.
+/// peak counts the density of the pixels it owns (`owned_pixels`); without one, its
+/// 3 x 3 heat mass over the raft's median peak mass.
 fn seeds_per_peak(heat: &ndarray::ArrayView3<'_, f32>, peaks: &[align::Peak]) -> Vec<usize> {
     let (c, h, w) = (
         heat.shape()[0],
         heat.shape()[1] as i64,
         heat.shape()[2] as i64,
     );
-    let at: Vec<(i64, i64)> = peaks
-        .iter()
-        .map(|p| {
-            (
-                ((p.x - 0.5) / 2.0).round() as i64,
-                ((p.y - 0.5) / 2.0).round() as i64,
-            )
-        })
-        .collect();
-    let around = |(j, i): (i64, i64), r: i64| {
-        ((i - r).max(0)..=(i + r).min(h - 1))
-            .flat_map(move |y| ((j - r).max(0)..=(j + r).min(w - 1)).map(move |x| (x, y)))
-    };
+    let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
     let counts: Vec<f64> = if c > 3 {
-        let d2 = |(x, y): (i64, i64), (j, i): (i64, i64)| (x - j).pow(2) + (y - i).pow(2);
-        at.iter()
-            .enumerate()
-            .map(|(n, &p)| {
-                around(p, 2)
-                    .filter(|&q| {
-                        // Nearest peak, ties to the first: every pixel counts once.
-                        let d = d2(q, p);
-                        !at.iter()
-                            .enumerate()
-                            .any(|(m, &o)| m != n && (d2(q, o) < d || (d2(q, o) == d && m < n)))
-                    })
-                    .map(|(x, y)| f64::from(heat[[3, y as usize, x as usize]].max(0.0)))
+        owned_pixels(h, w, &at)
+            .iter()
+            .map(|px| {
+                px.iter()
+                    .map(|&(x, y)| f64::from(heat[[3, y as usize, x as usize]].max(0.0)))
                     .sum()
             })
             .collect()
     } else {
         let mass: Vec<f64> = at
             .iter()
-            .map(|&p| {
-                around(p, 1)
+            .map(|&(j, i)| {
+                ((i - 1).max(0)..=(i + 1).min(h - 1))
+                    .flat_map(|y| ((j - 1).max(0)..=(j + 1).min(w - 1)).map(move |x| (x, y)))
                     .map(|(x, y)| {
                         1.0 / (1.0 + (-f64::from(heat[[0, y as usize, x as usize]])).exp())
                     })
@@ -271,6 +278,69 @@ fn seeds_per_peak(heat: &ndarray::ArrayView3<'_, f32>, peaks: &[align::Peak]) ->
         .iter()
         .map(|n| n.round().clamp(1.0, f64::from(MAX_PER_PEAK)) as usize)
         .collect()
+}
+
+/// The seed detector's output `[C, h, w]` -> seeds (x, y) in input pixels.
+///
+/// A peak standing for k > 1 seeds gives k points: weighted k-means of the density
+/// over the pixels it owns, started at the peak and its k - 1 heaviest other pixels.
+/// Seeds piled in the hole spread ~2 px each way, and k copies of the peak would put
+/// the outer ones past the match tolerance. `nqr_train.evaluate.seed_points` is the
+/// same rule.
+fn seed_points(heat: &ndarray::ArrayView3<'_, f32>, threshold: f64) -> Vec<(f64, f64)> {
+    const ITERATIONS: usize = 10;
+    let peaks = align::decode(heat, 0, 1, threshold);
+    let counts = seeds_per_peak(heat, &peaks);
+    let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
+    let owned = if counts.iter().any(|&k| k > 1) {
+        owned_pixels(heat.shape()[1] as i64, heat.shape()[2] as i64, &at)
+    } else {
+        Vec::new()
+    };
+    let mut out = Vec::with_capacity(counts.iter().sum());
+    for (n, (p, &k)) in peaks.iter().zip(&counts).enumerate() {
+        if k <= 1 {
+            out.push((p.x, p.y));
+            continue;
+        }
+        let pts: Vec<(f64, f64, f64)> = owned[n]
+            .iter()
+            .map(|&(x, y)| {
+                let d = f64::from(heat[[3, y as usize, x as usize]].max(0.0)) + 1e-6;
+                (x as f64 * 2.0 + 0.5, y as f64 * 2.0 + 0.5, d)
+            })
+            .collect();
+        let mut others: Vec<usize> = (0..pts.len()).filter(|&q| owned[n][q] != at[n]).collect();
+        others.sort_by(|&a, &b| pts[b].2.total_cmp(&pts[a].2)); // stable: ties in row order
+        // A peak at the border may own fewer pixels than it has seeds: the rest stay on it.
+        let mut centres: Vec<(f64, f64)> = std::iter::once((p.x, p.y))
+            .chain(others.iter().take(k - 1).map(|&q| (pts[q].0, pts[q].1)))
+            .collect();
+        centres.resize(k, (p.x, p.y));
+        for _ in 0..ITERATIONS {
+            let mut sums = vec![(0.0, 0.0, 0.0); k];
+            for &(x, y, d) in &pts {
+                let mut best = 0;
+                let mut best_d = f64::INFINITY;
+                for (q, &(cx, cy)) in centres.iter().enumerate() {
+                    let e = (x - cx).powi(2) + (y - cy).powi(2);
+                    if e < best_d {
+                        (best, best_d) = (q, e);
+                    }
+                }
+                sums[best].0 += x * d;
+                sums[best].1 += y * d;
+                sums[best].2 += d;
+            }
+            for (c, s) in centres.iter_mut().zip(&sums) {
+                if s.2 > 0.0 {
+                    *c = (s.0 / s.2, s.1 / s.2);
+                }
+            }
+        }
+        out.extend(centres);
+    }
+    out
 }
 
 /// The same report from a running seeder: its database's decisions (matched, margin at
@@ -1050,5 +1120,28 @@ mod tests {
         // Without a density channel every peak of a typical mass is one seed.
         let three = heat.slice(ndarray::s![..3, .., ..]).to_owned();
         assert_eq!(seeds_per_peak(&three.view(), &peaks), vec![1, 1]);
+    }
+
+    #[test]
+    fn a_pile_spreads_over_its_density() {
+        // One peak at output (3, 3) whose density says three seeds: on it, two pixels
+        // right and two down; a lone peak at (9, 9) stays where it is.
+        let mut heat = ndarray::Array3::<f32>::zeros((4, 12, 12));
+        heat[[0, 3, 3]] = 4.0;
+        heat[[0, 9, 9]] = 4.0;
+        heat[[1, 9, 9]] = 0.25; // sub-pixel offset of the lone peak
+        heat[[3, 3, 3]] = 1.0;
+        heat[[3, 3, 5]] = 1.0;
+        heat[[3, 5, 3]] = 1.0;
+        heat[[3, 9, 9]] = 0.9;
+        let pts = seed_points(&heat.view(), 0.5);
+        let want = [(6.5, 6.5), (10.5, 6.5), (6.5, 10.5), (19.0, 18.5)];
+        assert_eq!(pts.len(), want.len(), "{pts:?}");
+        for (p, w) in pts.iter().zip(want) {
+            assert!(
+                (p.0 - w.0).abs() < 1e-3 && (p.1 - w.1).abs() < 1e-3,
+                "{pts:?}"
+            );
+        }
     }
 }
