@@ -31,13 +31,13 @@ models:
     batch: 16
     lr: 0.003
   seeds:  # seed detector on normalized seeding rafts at 64 px per cell
-    widths: [16, 32, 64]
+    widths: [32, 32, 64]  # 16 at full detail missed more dark seeds in the hole (docs/results.md)
     density: true  # a seeds-per-pixel channel that counts seeds landed on one another
     cell_px: 64
     window: 128
-    per_raft: 4
-    max_rafts: 300
-    steps: 1500
+    per_raft: 8
+    max_rafts: 500
+    steps: 8000  # recall on dark seeds was still rising at 4500
     batch: 16
     lr: 0.003
   plants:  # plant-pixel network on grow rafts normalized at 40 px per cell (growth measurement)

@@ -86,9 +86,11 @@ def density_target(shape: tuple[int, int], pts: np.ndarray, sigma: float = 1.0) 
 
 
 def density_loss(pred: torch.Tensor, target: torch.Tensor, weight: float = 20.0) -> torch.Tensor:
-    """L1 between 3 x 3 sums (what a peak's count is read from), per output pixel.
+    """Squared error between 3 x 3 sums (what a peak's count is read from), per output pixel.
 
-    The weight puts it on the heatmap loss's scale: per seed instead (~400 pixels each)
-    it was 60x the focal loss and the detector's recall fell to 29%."""
+    Squared, so that an ambiguous blob predicts its mean count (L1 gave the median,
+    and fewer counted seeds). The weight puts it on the heatmap loss's scale: per
+    seed instead (~400 pixels each) it was 60x the focal loss and the detector's
+    recall fell to 29%."""
     box = lambda t: nnf.avg_pool2d(t[:, None], 3, 1, 1) * 9.0  # noqa: E731
-    return weight * (box(pred) - box(target)).abs().mean()
+    return weight * (box(pred) - box(target)).pow(2).mean()
