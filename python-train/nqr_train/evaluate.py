@@ -43,6 +43,7 @@ from .dataset import DatasetError, Farm
 
 BOX_TOL = 0.25  # cells: a raft is detected when each corner lies this close
 VERTEX_TOL = 0.1  # cells: a vertex is found when it lies this close
+SEED_THRESHOLD = 0.4  # seed peaks; as nqr-seeder growth (chosen on farms 1002 and 1003)
 SEED_TOL = 0.05  # cells: a seed is found when a detection lies this close (3.2 px at 64 px per cell)
 PASSES = 10
 POLICY_DIMS = [16] * 10 + [128] * 10
@@ -420,7 +421,7 @@ def seeds_per_peak(out: np.ndarray, rc: np.ndarray, max_per_peak: int = 8) -> np
     return np.clip(np.round(counts), 1, max_per_peak).astype(int)
 
 
-def seed_points(out: np.ndarray, threshold: float = 0.5, iters: int = 10) -> np.ndarray:
+def seed_points(out: np.ndarray, threshold: float = SEED_THRESHOLD, iters: int = 10) -> np.ndarray:
     """The seed detector's output [C x h x w] -> seeds [N x 2] (x, y), input pixels.
 
     A peak standing for k > 1 seeds (`seeds_per_peak`) gives k points: weighted k-means
@@ -457,7 +458,7 @@ def seed_points(out: np.ndarray, threshold: float = 0.5, iters: int = 10) -> np.
     return np.vstack(pts_out)
 
 
-def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float = 0.5) -> dict:
+def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float = SEED_THRESHOLD) -> dict:
     """Seed detector precision / recall on ground-truth normalized seeding rafts (one-to-one matching)."""
     net = models.keypoint("seeds")
     px = int(models.conf("seeds").get("cell_px", 64))

@@ -28,7 +28,8 @@ use nqr_core::{RaftGrid, runtime};
 use opencv::core::Mat;
 use serde_json::{Value, json};
 
-const SEED_THRESHOLD: f64 = 0.5;
+/// Chosen on farms 1002 and 1003: against 0.5, recall +0.5 / +1.7, precision -0.5 / -1.1.
+const SEED_THRESHOLD: f64 = 0.4;
 /// At most this many seeds counted at one peak.
 const MAX_PER_PEAK: u32 = 8;
 const SEED_TOL: f64 = 0.05; // cells, as in nqr-train eval
