@@ -300,6 +300,11 @@ fn seed_points(heat: &ndarray::ArrayView3<'_, f32>, threshold: f64) -> Vec<(f64,
     };
     let mut out = Vec::with_capacity(counts.iter().sum());
     for (n, (p, &k)) in peaks.iter().zip(&counts).enumerate() {
+        if heat.shape()[0] <= 3 {
+            // No density channel to spread over: k copies of the peak.
+            out.extend(std::iter::repeat_n((p.x, p.y), k));
+            continue;
+        }
         if k <= 1 {
             out.push((p.x, p.y));
             continue;
@@ -1121,6 +1126,26 @@ mod tests {
         // Without a density channel every peak of a typical mass is one seed.
         let three = heat.slice(ndarray::s![..3, .., ..]).to_owned();
         assert_eq!(seeds_per_peak(&three.view(), &peaks), vec![1, 1]);
+    }
+
+    #[test]
+    fn without_a_density_channel_a_heavy_peak_repeats() {
+        // A 3-channel model: the peak at (3, 3) has about twice the median heat mass,
+        // so it counts 2, and both points stay on it (nothing to spread over).
+        let mut heat = ndarray::Array3::<f32>::zeros((3, 16, 16));
+        for i in 2..=4 {
+            for j in 2..=4 {
+                heat[[0, i, j]] = 3.0;
+            }
+        }
+        heat[[0, 3, 3]] = 4.0;
+        for (i, j) in [(8, 8), (8, 13), (13, 8)] {
+            heat[[0, i, j]] = 4.0;
+        }
+        let pts = seed_points(&heat.view(), 0.5);
+        assert_eq!(pts.len(), 5, "{pts:?}");
+        assert_eq!(pts[0], (6.5, 6.5));
+        assert_eq!(pts[1], (6.5, 6.5));
     }
 
     #[test]
