@@ -415,7 +415,10 @@ def seeds_per_peak(out: np.ndarray, rc: np.ndarray, max_per_peak: int = 8) -> np
     them; 1 each without it."""
     if out.shape[0] <= 3 or len(rc) == 0:
         return np.ones(len(rc), int)
-    owner = _owners(rc, out.shape[1:])
+    return _count(out, rc, _owners(rc, out.shape[1:]), max_per_peak)
+
+
+def _count(out: np.ndarray, rc: np.ndarray, owner: np.ndarray, max_per_peak: int = 8) -> np.ndarray:
     near = owner >= 0
     counts = np.bincount(owner[near], weights=np.maximum(out[3][near], 0), minlength=len(rc))
     return np.clip(np.round(counts), 1, max_per_peak).astype(int)
@@ -431,10 +434,10 @@ def seed_points(out: np.ndarray, threshold: float = SEED_THRESHOLD, iters: int =
     `seed_points`."""
     det, rc = align.decode(out, 0, 1, threshold)
     det = det[:, :2]
-    counts = seeds_per_peak(out, rc)
-    if (counts <= 1).all():
+    if out.shape[0] <= 3 or len(rc) == 0:  # one point per peak (`seeds_per_peak`)
         return det
     owner = _owners(rc, out.shape[1:])
+    counts = _count(out, rc, owner)
     pts_out = []
     for n, k in enumerate(counts):
         if k <= 1:

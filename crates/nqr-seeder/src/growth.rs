@@ -237,16 +237,35 @@ fn output_pixel(p: &align::Peak) -> (i64, i64) {
 /// How many seeds each peak stands for: seeds that land on one another (most in the
 /// hole) give one peak. With a density channel (channel 3: seeds per output pixel) a
 /// peak counts the density of the pixels it owns (`owned_pixels`); without one, its
-/// 3 x 3 heat mass over the raft's median peak mass.
+/// 3 x 3 heat mass over the raft's median peak mass. (`seed_points` calls the parts;
+/// this whole is what the tests pin to Python's `seeds_per_peak`.)
+#[cfg(test)]
 fn seeds_per_peak(heat: &ndarray::ArrayView3<'_, f32>, peaks: &[align::Peak]) -> Vec<usize> {
-    let (c, h, w) = (
-        heat.shape()[0],
-        heat.shape()[1] as i64,
-        heat.shape()[2] as i64,
-    );
     let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
-    let counts: Vec<f64> = if c > 3 {
-        owned_pixels(h, w, &at)
+    count_seeds(heat, &at, &owned_if_density(heat, &at))
+}
+
+/// `owned_pixels` when the output has a density channel, else nothing.
+fn owned_if_density(
+    heat: &ndarray::ArrayView3<'_, f32>,
+    at: &[(i64, i64)],
+) -> Vec<Vec<(i64, i64)>> {
+    if heat.shape()[0] > 3 {
+        owned_pixels(heat.shape()[1] as i64, heat.shape()[2] as i64, at)
+    } else {
+        Vec::new()
+    }
+}
+
+/// `seeds_per_peak` for peaks at output pixels `at`, given `owned_if_density`.
+fn count_seeds(
+    heat: &ndarray::ArrayView3<'_, f32>,
+    at: &[(i64, i64)],
+    owned: &[Vec<(i64, i64)>],
+) -> Vec<usize> {
+    let (h, w) = (heat.shape()[1] as i64, heat.shape()[2] as i64);
+    let counts: Vec<f64> = if heat.shape()[0] > 3 {
+        owned
             .iter()
             .map(|px| {
                 px.iter()
@@ -291,16 +310,12 @@ fn seeds_per_peak(heat: &ndarray::ArrayView3<'_, f32>, peaks: &[align::Peak]) ->
 fn seed_points(heat: &ndarray::ArrayView3<'_, f32>, threshold: f64) -> Vec<(f64, f64)> {
     const ITERATIONS: usize = 10;
     let peaks = align::decode(heat, 0, 1, threshold);
-    let counts = seeds_per_peak(heat, &peaks);
     let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
-    let owned = if counts.iter().any(|&k| k > 1) {
-        owned_pixels(heat.shape()[1] as i64, heat.shape()[2] as i64, &at)
-    } else {
-        Vec::new()
-    };
+    let owned = owned_if_density(heat, &at);
+    let counts = count_seeds(heat, &at, &owned);
     let mut out = Vec::with_capacity(counts.iter().sum());
     for (n, (p, &k)) in peaks.iter().zip(&counts).enumerate() {
-        if heat.shape()[0] <= 3 {
+        if owned.is_empty() {
             // No density channel to spread over: k copies of the peak.
             out.extend(std::iter::repeat_n((p.x, p.y), k));
             continue;
