@@ -40,6 +40,15 @@ models:
     steps: 8000  # recall on dark seeds was still rising at 4500
     batch: 16
     lr: 0.003
+  seed_count:  # a second look at each candidate seed peak: how many seeds (0-4) it stands for
+    detector: models/seeds.onnx  # the detector whose peaks it counts, when the run trains no seeds.pt
+    candidate_threshold: 0.25  # below the detector's 0.4: a count of 0 drops a false peak
+    width: 16
+    max_rafts: 500
+    keep_single: 0.3  # share of one-seed peaks kept (they weigh 1 / 0.3)
+    steps: 6000
+    batch: 128
+    lr: 0.003
   plants:  # plant-pixel network on grow rafts normalized at 40 px per cell (growth measurement)
     data:  # whole capture series (ages 10-15 days) with plant masks, not the shared farms' first two captures
       - {preset: paper, growers: 40, seed: 13, captures: 6, set: ["plant_masks=true"]}

@@ -81,7 +81,7 @@ def _export(args: argparse.Namespace) -> int:
     train_json = args.checkpoints / "train.json"
     if train_json.exists():
         provenance["training"] = json.loads(train_json.read_text())
-    m = export.export(args.checkpoints, args.out, provenance=provenance)
+    m = export.export(args.checkpoints, args.out, provenance=provenance, merge=args.merge)
     for e in m["models"]:
         print(f"{e['file']}: {e['flops_per_call'] / 1e6:.1f} MFLOP per call, sha256 {e['sha256'][:12]}")
     print(f"grower FLOPs per bench image: {m['grower_flops_per_bench'] / 1e9:.2f} G")
@@ -166,6 +166,8 @@ def parser() -> argparse.ArgumentParser:
     e = sub.add_parser("export", help="export trained networks to ONNX with manifest and test vectors")
     e.add_argument("--checkpoints", type=Path, required=True, help="directory of <model>.pt (from train)")
     e.add_argument("--out", type=Path, required=True, help="output directory (e.g. models/)")
+    e.add_argument("--merge", action="store_true",
+                   help="keep the models of --out's manifest that --checkpoints has no checkpoint for")  # fmt: skip
     e.set_defaults(func=_export)
     return p
 

@@ -40,10 +40,10 @@ from tqdm import tqdm
 
 from . import align, locations
 from .dataset import DatasetError, Farm
+from .seeds import counted_seed_points, seed_points
 
 BOX_TOL = 0.25  # cells: a raft is detected when each corner lies this close
 VERTEX_TOL = 0.1  # cells: a vertex is found when it lies this close
-SEED_THRESHOLD = 0.4  # seed peaks; as nqr-seeder growth (chosen on farms 1002 and 1003)
 SEED_TOL = 0.05  # cells: a seed is found when a detection lies this close (3.2 px at 64 px per cell)
 PASSES = 10
 POLICY_DIMS = [16] * 10 + [128] * 10
@@ -81,6 +81,13 @@ class Models:
     def keypoint(self, kind: str):
         s = self.session(f"{kind}.onnx")
         return lambda x: s.run(["heatmaps"], {"image": np.ascontiguousarray(x, np.float32)})[0]
+
+    def counter(self):
+        """The seed counter (crops [N x 24 x 24 x 5] -> count logits), or None when the models have none."""
+        if "seed_count.onnx" not in self.entries:
+            return None
+        s = self.session("seed_count.onnx")
+        return lambda x: s.run(["counts"], {"crops": np.ascontiguousarray(x, np.float32)})[0]
 
     def conf(self, kind: str) -> dict:
         return self.entries[f"{kind}.onnx"]
@@ -393,77 +400,11 @@ def pool_policy(parts: list[list[dict]]) -> list[dict]:
 # ---- seeds ----------------------------------------------------------------------------------------------
 
 
-def _owners(rc: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """The peak each output pixel within 2 of one belongs to (the nearest; ties to the
-    first peak), -1 elsewhere. A nearer peak is always within 2 too."""
-    h, w = shape
-    best = np.full((h, w), np.inf)
-    owner = np.full((h, w), -1)
-    for n, (i, j) in enumerate(np.asarray(rc, int)):
-        i0, i1, j0, j1 = max(i - 2, 0), min(i + 3, h), max(j - 2, 0), min(j + 3, w)
-        ys, xs = np.mgrid[i0:i1, j0:j1]
-        d = (ys - i) ** 2 + (xs - j) ** 2
-        nearer = d < best[i0:i1, j0:j1]  # strict: ties stay with the first peak
-        best[i0:i1, j0:j1][nearer] = d[nearer]
-        owner[i0:i1, j0:j1][nearer] = n
-    return owner
-
-
-def seeds_per_peak(out: np.ndarray, rc: np.ndarray, max_per_peak: int = 8) -> np.ndarray:
-    """Seeds each peak stands for, from the density channel (3) when the detector has one:
-    the density of the pixels the peak owns (`_owners`), as nqr-seeder growth counts
-    them; 1 each without it."""
-    if out.shape[0] <= 3 or len(rc) == 0:
-        return np.ones(len(rc), int)
-    return _count(out, rc, _owners(rc, out.shape[1:]), max_per_peak)
-
-
-def _count(out: np.ndarray, rc: np.ndarray, owner: np.ndarray, max_per_peak: int = 8) -> np.ndarray:
-    near = owner >= 0
-    counts = np.bincount(owner[near], weights=np.maximum(out[3][near], 0), minlength=len(rc))
-    return np.clip(np.round(counts), 1, max_per_peak).astype(int)
-
-
-def seed_points(out: np.ndarray, threshold: float = SEED_THRESHOLD, iters: int = 10) -> np.ndarray:
-    """The seed detector's output [C x h x w] -> seeds [N x 2] (x, y), input pixels.
-
-    A peak standing for k > 1 seeds (`seeds_per_peak`) gives k points: weighted k-means
-    of the density over the pixels it owns, started at the peak and its k - 1 heaviest
-    other pixels. Seeds piled in the hole spread over ~2 px each way; k copies of the
-    peak put the outer ones past the match tolerance. Same rule as nqr-seeder's
-    `seed_points`."""
-    det, rc = align.decode(out, 0, 1, threshold)
-    det = det[:, :2]
-    if out.shape[0] <= 3 or len(rc) == 0:  # one point per peak (`seeds_per_peak`)
-        return det
-    owner = _owners(rc, out.shape[1:])
-    counts = _count(out, rc, owner)
-    pts_out = []
-    for n, k in enumerate(counts):
-        if k <= 1:
-            pts_out.append(det[n : n + 1])
-            continue
-        ys, xs = np.nonzero(owner == n)
-        wgt = np.maximum(out[3][ys, xs], 0.0).astype(np.float64) + 1e-6
-        pts = align.to_input(np.stack([xs, ys], 1).astype(np.float64))
-        others = (ys != rc[n, 0]) | (xs != rc[n, 1])
-        order = np.nonzero(others)[0][np.argsort(-wgt[others], kind="stable")]
-        picked = pts[order[: k - 1]]
-        # a peak at the border may own fewer pixels than it has seeds: the rest stay on it
-        centres = np.vstack([det[n], picked, np.repeat(det[n : n + 1], k - 1 - len(picked), 0)])
-        for _ in range(iters):
-            near = np.linalg.norm(pts[:, None] - centres[None], axis=2).argmin(1)  # ties: first centre
-            for q in range(len(centres)):
-                sel = near == q
-                if sel.any():
-                    centres[q] = (pts[sel] * wgt[sel, None]).sum(0) / wgt[sel].sum()
-        pts_out.append(centres)
-    return np.vstack(pts_out)
-
-
-def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float = SEED_THRESHOLD) -> dict:
-    """Seed detector precision / recall on ground-truth normalized seeding rafts (one-to-one matching)."""
+def seed_metrics(farm: Farm, models: Models, limit: int = 60, counter: bool = True) -> dict:
+    """Seed detector precision / recall on ground-truth normalized seeding rafts (one-to-one
+    matching), peaks counted by the seed counter when the models have one and `counter`."""
     net = models.keypoint("seeds")
+    count = models.counter() if counter else None
     px = int(models.conf("seeds").get("cell_px", 64))
     tol = SEED_TOL * px
     tp = fp = fn = 0
@@ -474,7 +415,10 @@ def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float =
         H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)
         raft = align.normalize(farm.image(lab["image"]), lens, H, farm.rows, farm.cols, px)
         out = net(raft[None].astype(np.float32))[0]
-        det = seed_points(out, threshold)
+        if count:
+            det = counted_seed_points(out, raft, count, models.conf("seed_count")["candidate_threshold"])
+        else:
+            det = seed_points(out)
         true = np.array([s[2:] for s in lab["seeds"]], np.float64).reshape(-1, 2) * px - 0.5
         if len(det) and len(true):
             d = np.linalg.norm(det[:, None] - true[None], axis=2)
@@ -489,7 +433,7 @@ def seed_metrics(farm: Farm, models: Models, limit: int = 60, threshold: float =
     return {
         "rafts": min(limit, len(farm.seeding_labels())), "seeds": tp + fn, "tolerance_px": tol,
         "precision": round(100 * tp / max(tp + fp, 1), 1), "recall": round(100 * tp / max(tp + fn, 1), 1),
-        "mean_error_px": round(float(np.mean(errs)), 2) if errs else None,
+        "mean_error_px": round(float(np.mean(errs)), 2) if errs else None, "counter": count is not None,
     }  # fmt: skip
 
 
@@ -614,7 +558,8 @@ def markdown(res: dict) -> str:
         s = res["seeds"]
         lines += [
             f"Seed detector: precision {s['precision']}%, recall {s['recall']}% within {s['tolerance_px']} px "
-            f"({s['seeds']} seeds, {s['rafts']} rafts, ground-truth normalized at 64 px per cell)",
+            f"({s['seeds']} seeds, {s['rafts']} rafts, ground-truth normalized at 64 px per cell; "
+            f"peaks counted by {'the seed counter' if s.get('counter') else 'the density'})",
             "",
         ]
     return "\n".join(lines)

@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from . import align, locations
-from .models.keypoints import STRIDE, KeypointNet
+from .models.keypoints import STRIDE, KeypointNet, SeedCounter
 from .models.matching import Side
 from .models.plants import STRIDE as PLANT_STRIDE
 from .models.plants import PlantNet
@@ -253,6 +253,39 @@ def export_plants(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
     return entry, {"plants_raft": image.numpy(), "plants_plant": ref}, rel
 
 
+def export_seed_count(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
+    """The seed counter's ONNX file; returns (manifest entry, test vectors, parity relative error)."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    conf = ck["conf"]
+    net = SeedCounter(int(conf["width"]), int(conf["max_count"]))
+    net.load_state_dict(ck["state"])
+    net.eval()
+    c = int(conf["crop"])
+    rng = np.random.default_rng(3)
+    crops = np.concatenate([rng.integers(0, 256, (3, c, c, 3)), rng.uniform(0, 1, (3, c, c, 2))], -1)
+    crops = torch.from_numpy(crops.astype(np.float32))
+    meta = {
+        "model_version": MODEL_VERSION, "kind": "seed_count", "opset": OPSET,
+        "grid_rows": conf["rows"], "grid_cols": conf["cols"], "cell_px": conf["cell_px"],
+        "crop": c, "max_count": int(conf["max_count"]), "width": int(conf["width"]),
+        "candidate_threshold": float(conf["candidate_threshold"]),
+        "input": f"crops [N, {c}, {c}, 5] float32 around candidate seed peaks (nqr_train.seeds.crops): "
+                 "BGR 0..255, the seed detector's seed probability and density",
+        "output": f"counts [N, {int(conf['max_count']) + 1}] float32: logits of 0..{conf['max_count']} seeds",
+        "normalization": "inside the graph, BGR per crop and channel: (x - mean) / (std + 1)",
+    }  # fmt: skip
+    _export(net, crops, out / "seed_count.onnx", "crops", "counts", meta)
+    with torch.no_grad():
+        ref = net(crops).numpy()
+    s = ort.InferenceSession(str(out / "seed_count.onnx"), _ort_options(), providers=["CPUExecutionProvider"])
+    got = s.run(["counts"], {"crops": crops.numpy()})[0]
+    rel = float(np.abs(got - ref).max() / max(1.0, np.abs(ref).max()))
+    if rel > 1e-4:
+        raise AssertionError(f"seed_count.onnx: ONNX Runtime differs from PyTorch by {rel:.2e} of the output scale")
+    entry = {"file": "seed_count.onnx", "flops_per_call": count_flops(net, crops[:1]), "input_size": [c, c], **meta}
+    return entry, {"seed_count_crops": crops.numpy(), "seed_count_counts": ref}, rel
+
+
 def grower_flops(entries: list[dict], rafts: int = 10, passes: tuple[int, int] = (10, 10)) -> dict:
     """FLOPs a grower spends on one bench image: box, and per raft vertices, every cell, 20 passes."""
     f = {e["file"]: e["flops_per_call"] for e in entries}
@@ -266,10 +299,13 @@ def grower_flops(entries: list[dict], rafts: int = 10, passes: tuple[int, int] =
     return {"rafts": rafts, "passes": list(passes), "parts": parts, "total": sum(parts.values())}
 
 
-def export(checkpoints: Path, out: Path, provenance: dict | None = None) -> dict:
+def export(checkpoints: Path, out: Path, provenance: dict | None = None, merge: bool = False) -> dict:
     """Export every checkpoint in `checkpoints` (<model>.pt from `nqr-train train`) to `out`.
 
     Writes the ONNX files, `testvectors/*.npz` and `manifest.json`; returns the manifest.
+    With `merge`, the models of `out`'s manifest that `checkpoints` has no checkpoint for
+    stay, with their test vectors and provenance, and this export's provenance is
+    added to the manifest's `updates` (retraining one network of a shipped set).
     """
     checkpoints, out = Path(checkpoints), Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -281,21 +317,40 @@ def export(checkpoints: Path, out: Path, provenance: dict | None = None) -> dict
             entries.append(e)
             kp_vectors.update(v)
             parity[f"{kind}_relative"] = rel
+    if (checkpoints / "seed_count.pt").exists():
+        e, v, rel = export_seed_count(checkpoints / "seed_count.pt", out)
+        entries.append(e)
+        kp_vectors.update(v)
+        parity["seed_count_relative"] = rel
     if (checkpoints / "plants.pt").exists():
         e, v, rel = export_plants(checkpoints / "plants.pt", out)
         entries.append(e)
         kp_vectors.update(v)
         parity["plants_relative"] = rel
+    old = _old_manifest(out) if merge else None
+    kp_path = out / "testvectors" / "keypoints.npz"
+    if old and kp_path.exists():  # the kept models' vectors stay
+        with np.load(kp_path) as z:
+            kp_vectors = {**{k: z[k] for k in z.files}, **kp_vectors}
     if kp_vectors:
-        np.savez_compressed(out / "testvectors" / "keypoints.npz", **kp_vectors)
+        np.savez_compressed(kp_path, **kp_vectors)
     if (checkpoints / "matching.pt").exists():
         e, p = export_matching(checkpoints / "matching.pt", out)
         entries += e
         parity.update(p)
     if not entries:
-        raise FileNotFoundError(f"{checkpoints}: no box/vertex_S/vertex_G/seeds/plants/matching .pt checkpoints")
+        raise FileNotFoundError(
+            f"{checkpoints}: no box/vertex_S/vertex_G/seeds/seed_count/plants/matching .pt checkpoints"
+        )
     for e in entries:
         e["sha256"] = sha256(out / e["file"])
+    if old:
+        new = {e["file"] for e in entries}
+        entries = [e for e in old["models"] if e["file"] not in new] + entries
+        parity = {**old.get("parity", {}), **parity}
+        update = {"files": sorted(new), **(provenance or {})}
+        provenance = {k: old[k] for k in ("checkpoints", "training") if k in old}
+        provenance["updates"] = [*old.get("updates", []), update]
     budget = grower_flops(entries)
     manifest = {
         "model_version": MODEL_VERSION,
@@ -308,6 +363,16 @@ def export(checkpoints: Path, out: Path, provenance: dict | None = None) -> dict
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def _old_manifest(out: Path) -> dict | None:
+    path = out / "manifest.json"
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not a manifest ({e}); export without --merge") from None
 
 
 def _ort_options() -> ort.SessionOptions:

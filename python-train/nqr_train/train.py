@@ -6,7 +6,9 @@ The YAML file has three parts (see `python-train/configs/full.yaml`):
   `seed`, `captures`) generated under `--farms` if missing, or a `path` to a farm
   directory (a real farm's export, docs/dataset.md);
 - `models`: one entry per network (`box`, `vertex_S`, `vertex_G`, `seeds`,
-  `plants`, `matching`) with its architecture and training settings; absent entries are skipped;
+  `seed_count`, `plants`, `matching`) with its architecture and training settings;
+  absent entries are skipped (`seed_count` reads the `seeds` of the same run, or the
+  ONNX detector its `detector` names);
 - `seed`: the seed of every random stream, so a run is reproducible.
 
 Each network is written as `DIR/<name>.pt` (weights + configuration) with its loss
@@ -22,6 +24,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 import yaml
 from tqdm import tqdm
@@ -69,7 +72,7 @@ def load_config(path: Path) -> dict:
         raise DatasetError(f"{path}: invalid YAML ({e})") from None
     if not isinstance(cfg, dict) or "models" not in cfg or "data" not in cfg:
         raise DatasetError(f"{path}: expected keys 'data' and 'models'")
-    known = [*KEYPOINT_MODELS, "plants", "matching", "ablation"]
+    known = [*KEYPOINT_MODELS, "seed_count", "plants", "matching", "ablation"]
     unknown = set(cfg["models"]) - set(known)
     if unknown:
         raise DatasetError(f"{path}: unknown model(s) {sorted(unknown)}; known: {known}")
@@ -133,6 +136,28 @@ def train_plant_model(m: dict, dirs: list[Path], rows: int, cols: int, seed: int
                 "cell_px": cell_px, "rows": rows, "cols": cols},
                 "state": net.state_dict()}, out / "plants.pt")  # fmt: skip
     return {"samples": len(samples), "prepare_seconds": round(prep, 1), "train_seconds": round(seconds, 1)}
+
+
+def train_seed_count_model(m: dict, dirs: list[Path], rows: int, cols: int, seed: int, out: Path,
+                           progress: bool) -> dict:  # fmt: skip
+    """The seed counter, on the peaks of the run's seed detector (or of m["detector"], an ONNX file)."""
+    from . import seeds, train_seedcount
+
+    t0 = time.time()
+    cell_px, threshold = int(m.get("cell_px", 64)), float(m.get("candidate_threshold", 0.25))
+    keep_single = float(m.get("keep_single", 0.3))
+    detect = train_seedcount.detector(out, m.get("detector"))
+    x, y, w = train_seedcount.count_samples(dirs, detect, cell_px, int(m.get("max_rafts", 500)), threshold,
+                                            keep_single, seed, progress)  # fmt: skip
+    prep = time.time() - t0
+    width = int(m.get("width", 16))
+    net, seconds = train_seedcount.train(x, y, w, width, int(m.get("steps", 4000)), int(m.get("batch", 128)),
+                                         float(m.get("lr", 3e-3)), seed, log=out / "seed_count.log.json")  # fmt: skip
+    conf = {"width": width, "max_count": seeds.MAX_COUNT, "crop": seeds.CROP, "cell_px": cell_px,
+            "candidate_threshold": threshold, "rows": rows, "cols": cols}  # fmt: skip
+    torch.save({"kind": "seed_count", "conf": conf, "state": net.state_dict()}, out / "seed_count.pt")
+    return {"samples": int(len(y)), "per_count": [int(c) for c in np.bincount(y, minlength=seeds.MAX_COUNT + 1)],
+            "prepare_seconds": round(prep, 1), "train_seconds": round(seconds, 1)}  # fmt: skip
 
 
 def train_matching_model(m: dict, dirs: list[Path], seed: int, out: Path) -> dict:
@@ -200,6 +225,8 @@ def main(
             report["models"][name] = train_matching_model(m, dirs, seed, out)
         elif name == "ablation":
             report["models"][name] = train_ablation_heads(m, dirs, seed, out)
+        elif name == "seed_count":
+            report["models"][name] = train_seed_count_model(m, dirs, rows, cols, seed, out, progress)
         elif name == "plants":
             report["models"][name] = train_plant_model(m, dirs, rows, cols, seed, out, farms, progress)
         else:

@@ -1,9 +1,10 @@
-"""Seeds per detector peak from the density channel: the same rule as nqr-seeder's
-`seeds_per_peak` and `seed_points` (crates/nqr-seeder/src/growth.rs has the same cases)."""
+"""Seeds per detector peak, from the density channel or the seed counter: the same rules
+as nqr-seeder's (crates/nqr-seeder/src/seeds.rs has the same cases)."""
 
 import numpy as np
 
-from nqr_train.evaluate import seed_points, seeds_per_peak
+from nqr_train import align
+from nqr_train.seeds import CROP, counted_seed_points, crops, owners, place, seed_points, seeds_per_peak
 
 
 def test_a_peak_counts_the_density_nearest_to_it():
@@ -33,3 +34,47 @@ def test_a_pile_spreads_over_its_density():
     pts = seed_points(out, 0.5)
     want = [(6.5, 6.5), (10.5, 6.5), (6.5, 10.5), (19.0, 18.5)]
     np.testing.assert_allclose(pts, want, atol=1e-3)
+
+
+def test_a_crop_is_centred_on_its_peak_and_repeats_the_edge():
+    # The case of nqr-seeder's `a_crop_is_centred_on_its_peak_and_repeats_the_edge`:
+    # image channels hold row, column and 7; seed logit 0; density 100 * row + column.
+    h, w = 20, 30
+    ys, xs = np.mgrid[0:h, 0:w]
+    image = np.stack([ys, xs, np.full_like(ys, 7)], -1).astype(np.float32)
+    out = np.zeros((4, h // 2, w // 2), np.float32)
+    i, j = np.mgrid[0 : h // 2, 0 : w // 2]
+    out[3] = 100 * i + j
+    x = crops(image, out, np.array([[0, 1], [9, 14]]))  # (row, col)
+    assert x.shape == (2, CROP, CROP, 5)
+    assert x[0, 0, 0, 0] == 0 and x[0, 11, 9, 0] == 0 and x[0, 11, 9, 1] == 0
+    assert x[0, 23, 23, 0] == 12 and x[0, 23, 23, 1] == 14 and x[0, 5, 5, 2] == 7
+    assert x[0, 10, 10, 3] == 0 and x[0, 11, 9, 3] == 0.5 and x[0, 23, 23, 4] == 607
+    assert x[1, 0, 0, 0] == 7 and x[1, 0, 0, 4] == 308
+    assert x[1, 23, 23, 0] == 19 and x[1, 23, 23, 1] == 29 and x[1, 23, 23, 4] == 0
+    assert x[1, 12, 12, 4] == 914
+
+
+def test_a_peak_counted_zero_gives_no_seed():
+    out = np.zeros((4, 12, 12), np.float32)
+    out[3, 3, 3] = out[3, 3, 5] = 1.0
+    rc = np.array([[3, 3], [9, 9], [2, 9]])
+    det = align.to_input(rc[:, ::-1].astype(np.float64))
+    pts = place(out, det, rc, owners(rc, (12, 12)), np.array([2, 0, 1]))
+    np.testing.assert_allclose(pts, [(6.5, 6.5), (10.5, 6.5), (18.5, 4.5)], atol=1e-3)
+
+
+def test_counted_points_take_the_counter_s_most_likely_count():
+    out = np.full((4, 12, 12), -9.0, np.float32)
+    out[1:] = 0.0  # offsets, density
+    out[0, 3, 3] = out[0, 9, 9] = 1.0  # two candidates at 0.25
+    raft = np.zeros((24, 24, 3), np.uint8)
+    seen = []
+
+    def counter(x):
+        seen.append(x.shape)
+        return np.array([[0.0, 1.0, 1.0, 0, 0], [2.0, 0, 0, 0, 0]])  # ties to the smaller; then 0
+
+    pts = counted_seed_points(out, raft, counter, 0.25)
+    assert seen == [(2, CROP, CROP, 5)]
+    np.testing.assert_allclose(pts, [(6.5, 6.5)])

@@ -61,6 +61,13 @@ fn models_reproduce_the_python_test_vectors_and_bad_files_are_refused() {
         assert!(rel < 1e-4, "{file}: {rel:e}");
     }
 
+    let mut counter = Model::open(rt, &manifest, "seed_count.onnx", "crops", "counts", 1).unwrap();
+    let y = counter
+        .run(array(&mut kp, "seed_count_crops").view())
+        .unwrap();
+    let rel = relative(&y, &array(&mut kp, "seed_count_counts"));
+    assert!(rel < 1e-4, "seed_count.onnx: {rel:e}");
+
     let mut plants = Model::open(rt, &manifest, "plants.onnx", "raft", "plant", 1).unwrap();
     let y = plants.run(array(&mut kp, "plants_raft").view()).unwrap();
     let rel = relative(&y, &array(&mut kp, "plants_plant"));

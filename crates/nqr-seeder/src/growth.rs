@@ -23,15 +23,13 @@ use nqr_core::growth::{
     CELL_PX as GROWTH_CELL_PX, EXG_THRESHOLD, GrowthTracker, PlantNet, SUB, excess_green_mask,
     seed_subpatch, subpatch_shares, turn_shares,
 };
-use nqr_core::models::{Manifest, Model};
+use nqr_core::models::Manifest;
 use nqr_core::{RaftGrid, runtime};
 use opencv::core::Mat;
 use serde_json::{Value, json};
 
-/// Chosen on farms 1002 and 1003: against 0.5, recall +0.5 / +1.7, precision -0.5 / -1.1.
-const SEED_THRESHOLD: f64 = 0.4;
-/// At most this many seeds counted at one peak.
-const MAX_PER_PEAK: u32 = 8;
+use crate::seeds::SeedDetector;
+
 const SEED_TOL: f64 = 0.05; // cells, as in nqr-train eval
 /// Also reported: half a sub-patch (what the growth statistic resolves) and a whole one.
 const LOOSER_TOL: [f64; 2] = [0.1, 0.2];
@@ -176,194 +174,6 @@ fn read_truth(path: &Path) -> anyhow::Result<Truth> {
     Ok(Truth { ids, coverage })
 }
 
-/// Seed positions (u, v) in cells, raft frame.
-type Seeds = Vec<(f64, f64)>;
-
-/// The seeding raft of an image and its seeds (u, v) in the raft frame of that reading.
-fn detect_seeds(
-    aligner: &mut Aligner,
-    seeds_net: &mut Model,
-    seed_px: u32,
-    img: &Mat,
-    lens: &mut camera::Lens,
-    grid: &RaftGrid,
-) -> anyhow::Result<Option<(RaftFit, Seeds)>> {
-    let fits = aligner.align(img, lens, true)?;
-    let Some(fit) = fits.into_iter().find(|f| f.homography.is_some()) else {
-        return Ok(None);
-    };
-    let h = fit.homography.expect("accepted");
-    let raft = align::normalize(img, lens, &h, grid, seed_px)?;
-    let heat = seeds_net.run(align::to_input(&raft)?.view().into_dyn())?;
-    let heat = heat
-        .index_axis_move(ndarray::Axis(0), 0)
-        .into_dimensionality::<ndarray::Ix3>()?;
-    let px = f64::from(seed_px);
-    let seeds = seed_points(&heat.view(), SEED_THRESHOLD)
-        .into_iter()
-        .map(|(x, y)| ((x + 0.5) / px, (y + 0.5) / px))
-        .collect();
-    Ok(Some((fit, seeds)))
-}
-
-/// The output pixels (x, y) each peak owns: those within 2 that are nearer to it than
-/// to any other peak (ties to the first), in row-major order.
-fn owned_pixels(h: i64, w: i64, at: &[(i64, i64)]) -> Vec<Vec<(i64, i64)>> {
-    let d2 = |(x, y): (i64, i64), (j, i): (i64, i64)| (x - j).pow(2) + (y - i).pow(2);
-    at.iter()
-        .enumerate()
-        .map(|(n, &(j, i))| {
-            ((i - 2).max(0)..=(i + 2).min(h - 1))
-                .flat_map(|y| ((j - 2).max(0)..=(j + 2).min(w - 1)).map(move |x| (x, y)))
-                .filter(|&q| {
-                    let d = d2(q, (j, i));
-                    !at.iter()
-                        .enumerate()
-                        .any(|(m, &o)| m != n && (d2(q, o) < d || (d2(q, o) == d && m < n)))
-                })
-                .collect()
-        })
-        .collect()
-}
-
-/// The output pixel (col, row) of a peak.
-fn output_pixel(p: &align::Peak) -> (i64, i64) {
-    (
-        ((p.x - 0.5) / 2.0).round() as i64,
-        ((p.y - 0.5) / 2.0).round() as i64,
-    )
-}
-
-/// How many seeds each peak stands for: seeds that land on one another (most in the
-/// hole) give one peak. With a density channel (channel 3: seeds per output pixel) a
-/// peak counts the density of the pixels it owns (`owned_pixels`); without one, its
-/// 3 x 3 heat mass over the raft's median peak mass. (`seed_points` calls the parts;
-/// this whole is what the tests pin to Python's `seeds_per_peak`.)
-#[cfg(test)]
-fn seeds_per_peak(heat: &ndarray::ArrayView3<'_, f32>, peaks: &[align::Peak]) -> Vec<usize> {
-    let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
-    count_seeds(heat, &at, &owned_if_density(heat, &at))
-}
-
-/// `owned_pixels` when the output has a density channel, else nothing.
-fn owned_if_density(
-    heat: &ndarray::ArrayView3<'_, f32>,
-    at: &[(i64, i64)],
-) -> Vec<Vec<(i64, i64)>> {
-    if heat.shape()[0] > 3 {
-        owned_pixels(heat.shape()[1] as i64, heat.shape()[2] as i64, at)
-    } else {
-        Vec::new()
-    }
-}
-
-/// `seeds_per_peak` for peaks at output pixels `at`, given `owned_if_density`.
-fn count_seeds(
-    heat: &ndarray::ArrayView3<'_, f32>,
-    at: &[(i64, i64)],
-    owned: &[Vec<(i64, i64)>],
-) -> Vec<usize> {
-    let (h, w) = (heat.shape()[1] as i64, heat.shape()[2] as i64);
-    let counts: Vec<f64> = if heat.shape()[0] > 3 {
-        owned
-            .iter()
-            .map(|px| {
-                px.iter()
-                    .map(|&(x, y)| f64::from(heat[[3, y as usize, x as usize]].max(0.0)))
-                    .sum()
-            })
-            .collect()
-    } else {
-        let mass: Vec<f64> = at
-            .iter()
-            .map(|&(j, i)| {
-                ((i - 1).max(0)..=(i + 1).min(h - 1))
-                    .flat_map(|y| ((j - 1).max(0)..=(j + 1).min(w - 1)).map(move |x| (x, y)))
-                    .map(|(x, y)| {
-                        1.0 / (1.0 + (-f64::from(heat[[0, y as usize, x as usize]])).exp())
-                    })
-                    .sum()
-            })
-            .collect();
-        let mut sorted = mass.clone();
-        sorted.sort_by(f64::total_cmp);
-        let single = sorted
-            .get(sorted.len() / 2)
-            .copied()
-            .unwrap_or(1.0)
-            .max(1e-6);
-        mass.iter().map(|m| m / single).collect()
-    };
-    counts
-        .iter()
-        .map(|n| n.round().clamp(1.0, f64::from(MAX_PER_PEAK)) as usize)
-        .collect()
-}
-
-/// The seed detector's output `[C, h, w]` -> seeds (x, y) in input pixels.
-///
-/// A peak standing for k > 1 seeds gives k points: weighted k-means of the density
-/// over the pixels it owns, started at the peak and its k - 1 heaviest other pixels.
-/// Seeds piled in the hole spread ~2 px each way, and k copies of the peak would put
-/// the outer ones past the match tolerance. `nqr_train.evaluate.seed_points` is the
-/// same rule.
-fn seed_points(heat: &ndarray::ArrayView3<'_, f32>, threshold: f64) -> Vec<(f64, f64)> {
-    const ITERATIONS: usize = 10;
-    let peaks = align::decode(heat, 0, 1, threshold);
-    let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
-    let owned = owned_if_density(heat, &at);
-    let counts = count_seeds(heat, &at, &owned);
-    let mut out = Vec::with_capacity(counts.iter().sum());
-    for (n, (p, &k)) in peaks.iter().zip(&counts).enumerate() {
-        if owned.is_empty() {
-            // No density channel to spread over: k copies of the peak.
-            out.extend(std::iter::repeat_n((p.x, p.y), k));
-            continue;
-        }
-        if k <= 1 {
-            out.push((p.x, p.y));
-            continue;
-        }
-        let pts: Vec<(f64, f64, f64)> = owned[n]
-            .iter()
-            .map(|&(x, y)| {
-                let d = f64::from(heat[[3, y as usize, x as usize]].max(0.0)) + 1e-6;
-                (x as f64 * 2.0 + 0.5, y as f64 * 2.0 + 0.5, d)
-            })
-            .collect();
-        let mut others: Vec<usize> = (0..pts.len()).filter(|&q| owned[n][q] != at[n]).collect();
-        others.sort_by(|&a, &b| pts[b].2.total_cmp(&pts[a].2)); // stable: ties in row order
-        // A peak at the border may own fewer pixels than it has seeds: the rest stay on it.
-        let mut centres: Vec<(f64, f64)> = std::iter::once((p.x, p.y))
-            .chain(others.iter().take(k - 1).map(|&q| (pts[q].0, pts[q].1)))
-            .collect();
-        centres.resize(k, (p.x, p.y));
-        for _ in 0..ITERATIONS {
-            let mut sums = vec![(0.0, 0.0, 0.0); k];
-            for &(x, y, d) in &pts {
-                let mut best = 0;
-                let mut best_d = f64::INFINITY;
-                for (q, &(cx, cy)) in centres.iter().enumerate() {
-                    let e = (x - cx).powi(2) + (y - cy).powi(2);
-                    if e < best_d {
-                        (best, best_d) = (q, e);
-                    }
-                }
-                sums[best].0 += x * d;
-                sums[best].1 += y * d;
-                sums[best].2 += d;
-            }
-            for (c, s) in centres.iter_mut().zip(&sums) {
-                if s.2 > 0.0 {
-                    *c = (s.0 / s.2, s.1 / s.2);
-                }
-            }
-        }
-        out.extend(centres);
-    }
-    out
-}
-
 /// The same report from a running seeder: its database's decisions (matched, margin at
 /// least `min_margin`), the seeding images in its camera directory, and the growth
 /// series its growers published.
@@ -377,18 +187,7 @@ pub fn analyse_seeder(
     let manifest = Manifest::load(&cfg.models)?;
     let grid = manifest.grid()?;
     let mut aligner = Aligner::open(rt, &manifest, &grid, cfg.threads)?;
-    let mut seeds_net = Model::open(
-        rt,
-        &manifest,
-        "seeds.onnx",
-        "image",
-        "heatmaps",
-        cfg.threads,
-    )?;
-    let seed_px = manifest
-        .entry("seeds.onnx")?
-        .meta_u64("cell_px")
-        .unwrap_or(64) as u32;
+    let mut detector = SeedDetector::open(rt, &manifest, cfg.threads)?;
     let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
     let mut lens = camera::Lens::new(&cal)?;
     let store = crate::store::Store::open(&cfg.database, &manifest.model_version)?;
@@ -427,15 +226,7 @@ pub fn analyse_seeder(
             continue;
         };
         let img = camera::read_image(&cfg.camera_dir.join(image))?;
-        let Some((_, seeds)) = detect_seeds(
-            &mut aligner,
-            &mut seeds_net,
-            seed_px,
-            &img,
-            &mut lens,
-            &grid,
-        )?
-        else {
+        let Some((_, seeds)) = detector.detect(&mut aligner, &img, &mut lens, &grid)? else {
             continue;
         };
         used += 1;
@@ -688,10 +479,7 @@ pub fn analyse(
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = (cores / workers).max(1);
     let has_plants = PlantNet::listed(&manifest);
-    let seed_px = manifest
-        .entry("seeds.onnx")?
-        .meta_u64("cell_px")
-        .unwrap_or(64) as u32;
+    let counter_threshold = SeedDetector::counter_threshold(&manifest)?;
     std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
     let corr = farm.correspondence()?;
 
@@ -710,15 +498,14 @@ pub fn analyse(
         || {
             Ok((
                 Aligner::open(rt, &manifest, &grid, threads)?,
-                Model::open(rt, &manifest, "seeds.onnx", "image", "heatmaps", threads)?,
+                SeedDetector::open(rt, &manifest, threads)?,
                 Lenses::default(),
             ))
         },
-        |(aligner, seeds_net, lenses), lab| {
+        |(aligner, detector, lenses), lab| {
             let lens = lenses.get(&farm, &lab.robot)?;
             let img = camera::read_image(&farm.root.join(&lab.image))?;
-            let Some((fit, seen)) = detect_seeds(aligner, seeds_net, seed_px, &img, lens, &grid)?
-            else {
+            let Some((fit, seen)) = detector.detect(aligner, &img, lens, &grid)? else {
                 return Ok(None);
             };
             let rev = reversed(&fit, &lab.vertices);
@@ -920,7 +707,9 @@ pub fn analyse(
         "seed_detector": {
             "precision": (1000.0 * tp as f64 / (tp + fp).max(1) as f64).round() / 10.0,
             "recall": (1000.0 * tp as f64 / (tp + fn_).max(1) as f64).round() / 10.0,
-            "tolerance_cells": SEED_TOL, "threshold": SEED_THRESHOLD, "true_seeds": tp + fn_,
+            "tolerance_cells": SEED_TOL, "true_seeds": tp + fn_,
+            "counter": counter_threshold.is_some(),
+            "threshold": counter_threshold.unwrap_or(crate::seeds::SEED_THRESHOLD),
             "looser": LOOSER_TOL.iter().zip(looser).map(|(t, h)| json!({
                 "tolerance_cells": t,
                 "precision": (1000.0 * h as f64 / (tp + fp).max(1) as f64).round() / 10.0,
@@ -1109,80 +898,4 @@ fn plot(seeds: &[(usize, f64)], path: &Path) -> anyhow::Result<()> {
     )?;
     camera::write_image(path, &img)?;
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use nqr_core::align::Peak;
-
-    fn peak_at(j: usize, i: usize) -> Peak {
-        // Output pixel (row i, col j) -> input pixels, as align::decode gives them.
-        Peak {
-            x: j as f64 * 2.0 + 0.5,
-            y: i as f64 * 2.0 + 0.5,
-            score: 0.9,
-        }
-    }
-
-    #[test]
-    fn a_peak_counts_the_density_nearest_to_it() {
-        let mut heat = ndarray::Array3::<f32>::zeros((4, 12, 12));
-        // Three seeds on one another at (3, 3), one alone at (8, 8); a pixel between
-        // the two peaks' windows belongs to the nearer one.
-        heat[[3, 3, 3]] = 2.0;
-        heat[[3, 3, 4]] = 0.6;
-        heat[[3, 4, 4]] = 0.4;
-        heat[[3, 8, 8]] = 0.7;
-        heat[[3, 7, 7]] = 0.3;
-        heat[[3, 5, 5]] = -0.5; // negative density is no seed
-        let peaks = [peak_at(3, 3), peak_at(8, 8)];
-        assert_eq!(seeds_per_peak(&heat.view(), &peaks), vec![3, 1]);
-        // Without a density channel every peak of a typical mass is one seed.
-        let three = heat.slice(ndarray::s![..3, .., ..]).to_owned();
-        assert_eq!(seeds_per_peak(&three.view(), &peaks), vec![1, 1]);
-    }
-
-    #[test]
-    fn without_a_density_channel_a_heavy_peak_repeats() {
-        // A 3-channel model: the peak at (3, 3) has about twice the median heat mass,
-        // so it counts 2, and both points stay on it (nothing to spread over).
-        let mut heat = ndarray::Array3::<f32>::zeros((3, 16, 16));
-        for i in 2..=4 {
-            for j in 2..=4 {
-                heat[[0, i, j]] = 3.0;
-            }
-        }
-        heat[[0, 3, 3]] = 4.0;
-        for (i, j) in [(8, 8), (8, 13), (13, 8)] {
-            heat[[0, i, j]] = 4.0;
-        }
-        let pts = seed_points(&heat.view(), 0.5);
-        assert_eq!(pts.len(), 5, "{pts:?}");
-        assert_eq!(pts[0], (6.5, 6.5));
-        assert_eq!(pts[1], (6.5, 6.5));
-    }
-
-    #[test]
-    fn a_pile_spreads_over_its_density() {
-        // One peak at output (3, 3) whose density says three seeds: on it, two pixels
-        // right and two down; a lone peak at (9, 9) stays where it is.
-        let mut heat = ndarray::Array3::<f32>::zeros((4, 12, 12));
-        heat[[0, 3, 3]] = 4.0;
-        heat[[0, 9, 9]] = 4.0;
-        heat[[1, 9, 9]] = 0.25; // sub-pixel offset of the lone peak
-        heat[[3, 3, 3]] = 1.0;
-        heat[[3, 3, 5]] = 1.0;
-        heat[[3, 5, 3]] = 1.0;
-        heat[[3, 9, 9]] = 0.9;
-        let pts = seed_points(&heat.view(), 0.5);
-        let want = [(6.5, 6.5), (10.5, 6.5), (6.5, 10.5), (19.0, 18.5)];
-        assert_eq!(pts.len(), want.len(), "{pts:?}");
-        for (p, w) in pts.iter().zip(want) {
-            assert!(
-                (p.0 - w.0).abs() < 1e-3 && (p.1 - w.1).abs() < 1e-3,
-                "{pts:?}"
-            );
-        }
-    }
 }

@@ -8,6 +8,7 @@ pub mod config;
 pub mod daemon;
 pub mod eval;
 pub mod growth;
+pub mod seeds;
 pub mod store;
 
 pub use config::SeederConfig;

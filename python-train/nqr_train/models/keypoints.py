@@ -94,3 +94,32 @@ def density_loss(pred: torch.Tensor, target: torch.Tensor, weight: float = 20.0)
     recall fell to 29%."""
     box = lambda t: nnf.avg_pool2d(t[:, None], 3, 1, 1) * 9.0  # noqa: E731
     return weight * (box(pred) - box(target)).pow(2).mean()
+
+
+class SeedCounter(nn.Module):
+    """The seed counter: crops [N x 24 x 24 x 5] float (BGR 0..255, then the detector's seed
+    probability and density, nqr_train.seeds.crops) -> logits [N x max_count + 1] of how
+    many seeds the candidate peak at the crop's centre stands for.
+
+    A second look at each peak, with a loss on exactly that question: the detector's
+    density, trained per pixel, undercounts seeds piled in the hole."""
+
+    def __init__(self, width: int = 16, max_count: int = 4):
+        super().__init__()
+        w = width
+        self.width, self.max_count = width, max_count
+        self.body = nn.Sequential(
+            conv_bn(5, w),
+            conv_bn(w, 2 * w, 2),
+            conv_bn(2 * w, 2 * w),
+            conv_bn(2 * w, 4 * w, 2),
+            conv_bn(4 * w, 4 * w, 2),
+        )  # 24 -> 3
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(4 * w * 9, 64), nn.ReLU(), nn.Linear(64, max_count + 1))
+
+    def forward(self, x):
+        x = x.permute(0, 3, 1, 2)
+        image, maps = x[:, :3], x[:, 3:]
+        mean = image.mean((2, 3), keepdim=True)
+        std = image.std((2, 3), keepdim=True) + 1.0
+        return self.head(self.body(torch.cat([(image - mean) / std, maps], 1).contiguous()))
