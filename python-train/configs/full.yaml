@@ -41,12 +41,17 @@ models:
     batch: 16
     lr: 0.003
   seed_count:  # a second look at each candidate seed peak: how many seeds (0-4) it stands for
+    data:  # the shared farms and two more (seeding images are what it needs: one bench capture)
+      - {preset: paper, growers: 100, seed: 11, captures: 2}
+      - {preset: paper, growers: 100, seed: 12, captures: 2}
+      - {preset: paper, growers: 100, seed: 14, captures: 1}
+      - {preset: paper, growers: 100, seed: 15, captures: 1}
     detector: models/seeds.onnx  # the detector whose peaks it counts, when the run trains no seeds.pt
     candidate_threshold: 0.25  # below the detector's 0.4: a count of 0 drops a false peak
     width: 16
     max_rafts: 500
     keep_single: 0.3  # share of one-seed peaks kept (they weigh 1 / 0.3)
-    steps: 6000
+    steps: 18000  # 6000 on the first two farms: recall 0.6 / 0.4 lower on farms 1003 / 1002
     batch: 128
     lr: 0.003
   plants:  # plant-pixel network on grow rafts normalized at 40 px per cell (growth measurement)

@@ -305,7 +305,8 @@ def export(checkpoints: Path, out: Path, provenance: dict | None = None, merge: 
     Writes the ONNX files, `testvectors/*.npz` and `manifest.json`; returns the manifest.
     With `merge`, the models of `out`'s manifest that `checkpoints` has no checkpoint for
     stay, with their test vectors and provenance, and this export's provenance is
-    added to the manifest's `updates` (retraining one network of a shipped set).
+    added to the manifest's `updates` (retraining one network of a shipped set), in
+    place of earlier updates of the same files.
     """
     checkpoints, out = Path(checkpoints), Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -350,7 +351,8 @@ def export(checkpoints: Path, out: Path, provenance: dict | None = None, merge: 
         parity = {**old.get("parity", {}), **parity}
         update = {"files": sorted(new), **(provenance or {})}
         provenance = {k: old[k] for k in ("checkpoints", "training") if k in old}
-        provenance["updates"] = [*old.get("updates", []), update]
+        # an earlier update whose files this one replaces is history no longer shipped
+        provenance["updates"] = [u for u in old.get("updates", []) if not set(u["files"]) <= new] + [update]
     budget = grower_flops(entries)
     manifest = {
         "model_version": MODEL_VERSION,

@@ -138,12 +138,15 @@ def train_plant_model(m: dict, dirs: list[Path], rows: int, cols: int, seed: int
     return {"samples": len(samples), "prepare_seconds": round(prep, 1), "train_seconds": round(seconds, 1)}
 
 
-def train_seed_count_model(m: dict, dirs: list[Path], rows: int, cols: int, seed: int, out: Path,
+def train_seed_count_model(m: dict, dirs: list[Path], rows: int, cols: int, seed: int, out: Path, farms: Path,
                            progress: bool) -> dict:  # fmt: skip
-    """The seed counter, on the peaks of the run's seed detector (or of m["detector"], an ONNX file)."""
+    """The seed counter, on the peaks of the run's seed detector (or of m["detector"], an ONNX file);
+    `m["data"]` (farm specs, as `data.train`) replaces the shared training farms."""
     from . import seeds, train_seedcount
 
     t0 = time.time()
+    if "data" in m:
+        dirs = [ensure_farm(spec, farms, progress) for spec in m["data"]]
     cell_px, threshold = int(m.get("cell_px", 64)), float(m.get("candidate_threshold", 0.25))
     keep_single = float(m.get("keep_single", 0.3))
     detect = train_seedcount.detector(out, m.get("detector"))
@@ -226,7 +229,7 @@ def main(
         elif name == "ablation":
             report["models"][name] = train_ablation_heads(m, dirs, seed, out)
         elif name == "seed_count":
-            report["models"][name] = train_seed_count_model(m, dirs, rows, cols, seed, out, progress)
+            report["models"][name] = train_seed_count_model(m, dirs, rows, cols, seed, out, farms, progress)
         elif name == "plants":
             report["models"][name] = train_plant_model(m, dirs, rows, cols, seed, out, farms, progress)
         else:

@@ -50,7 +50,8 @@ def test_export_merge_replaces_one_model_and_keeps_the_rest(tmp_path, capsys):
     cfg = tmp_path / "two.yaml"
     cfg.write_text((CONFIGS / "smoke.yaml").read_text().split("  vertex_S:")[0]
                    + "  seeds: {widths: [8, 8, 16], density: true, max_rafts: 2, per_raft: 1, steps: 2, batch: 2}\n"
-                   + "  seed_count: {width: 4, max_rafts: 1, candidate_threshold: 0.001, steps: 2, batch: 4}\n")  # fmt: skip
+                   + "  seed_count: {width: 4, max_rafts: 1, candidate_threshold: 0.001, steps: 2, batch: 4}\n"
+                   )  # fmt: skip
     assert main(["train", "--config", str(cfg), "--out", str(out), "--farms", str(farms), "--quiet"]) == 0
     (tmp_path / "part").mkdir()
     (tmp_path / "part" / "seed_count.pt").write_bytes((out / "seed_count.pt").read_bytes())
@@ -64,6 +65,9 @@ def test_export_merge_replaces_one_model_and_keeps_the_rest(tmp_path, capsys):
         m["file"]: m["sha256"] for m in before["models"]
     }
     assert after["updates"][0]["files"] == ["seed_count.onnx"] and after["training"] == before["training"]
+    assert main(["export", "--checkpoints", str(tmp_path / "part"), "--out", str(models), "--merge"]) == 0
+    again = json.loads((models / "manifest.json").read_text())
+    assert len(again["updates"]) == 1  # the same file again replaces its earlier update
     with np.load(models / "testvectors" / "keypoints.npz") as z:
         assert {"box_image", "seeds_heatmaps", "seed_count_counts"} <= set(z.files)
 
