@@ -102,6 +102,19 @@ def _export(
     onnx.save(model, str(path))
 
 
+def _parity(module: nn.Module, x: torch.Tensor, path: Path, in_name: str, out_name: str) -> tuple[np.ndarray, float]:
+    """PyTorch's output on `x` and ONNX Runtime's largest difference from it, relative to
+    its largest magnitude (at least 1); fails the export beyond 1e-4."""
+    with torch.no_grad():
+        ref = module(x).numpy()
+    s = ort.InferenceSession(str(path), _ort_options(), providers=["CPUExecutionProvider"])
+    got = s.run([out_name], {in_name: x.numpy()})[0]
+    rel = float(np.abs(got - ref).max() / max(1.0, np.abs(ref).max()))
+    if rel > 1e-4:
+        raise AssertionError(f"{path.name}: ONNX Runtime differs from PyTorch by {rel:.2e} of the output scale")
+    return ref, rel
+
+
 def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -209,13 +222,7 @@ def export_keypoints(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
     }  # fmt: skip
     name = f"{kind}.onnx"
     _export(model, image, out / name, "image", "heatmaps", meta, spatial=True)
-    with torch.no_grad():
-        ref = model(image).numpy()
-    s = ort.InferenceSession(str(out / name), _ort_options(), providers=["CPUExecutionProvider"])
-    got = s.run(["heatmaps"], {"image": image.numpy()})[0]
-    rel = float(np.abs(got - ref).max() / max(1.0, np.abs(ref).max()))
-    if rel > 1e-4:
-        raise AssertionError(f"{name}: ONNX Runtime differs from PyTorch by {rel:.2e} of the output scale")
+    ref, rel = _parity(model, image, out / name, "image", "heatmaps")
     flops = count_flops(model, torch.zeros(1, h, w, 3))
     entry = {"file": name, "flops_per_call": flops, "input_size": [w, h], **meta}
     return entry, {f"{kind}_image": image.numpy(), f"{kind}_heatmaps": ref}, rel
@@ -240,13 +247,7 @@ def export_plants(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
         "normalization": "inside the graph: x / 255 - 0.5 (no per-image standardization: colour is the cue)",
     }  # fmt: skip
     _export(net, image, out / "plants.onnx", "raft", "plant", meta, spatial=True)
-    with torch.no_grad():
-        ref = net(image).numpy()
-    s = ort.InferenceSession(str(out / "plants.onnx"), _ort_options(), providers=["CPUExecutionProvider"])
-    got = s.run(["plant"], {"raft": image.numpy()})[0]
-    rel = float(np.abs(got - ref).max() / max(1.0, np.abs(ref).max()))
-    if rel > 1e-4:
-        raise AssertionError(f"plants.onnx: ONNX Runtime differs from PyTorch by {rel:.2e} of the output scale")
+    ref, rel = _parity(net, image, out / "plants.onnx", "raft", "plant")
     w, h = cols * px, rows * px
     entry = {"file": "plants.onnx", "flops_per_call": count_flops(net, torch.zeros(1, h, w, 3)),
              "input_size": [w, h], **meta}  # fmt: skip
@@ -275,13 +276,7 @@ def export_seed_count(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
         "normalization": "inside the graph, BGR per crop and channel: (x - mean) / (std + 1)",
     }  # fmt: skip
     _export(net, crops, out / "seed_count.onnx", "crops", "counts", meta)
-    with torch.no_grad():
-        ref = net(crops).numpy()
-    s = ort.InferenceSession(str(out / "seed_count.onnx"), _ort_options(), providers=["CPUExecutionProvider"])
-    got = s.run(["counts"], {"crops": crops.numpy()})[0]
-    rel = float(np.abs(got - ref).max() / max(1.0, np.abs(ref).max()))
-    if rel > 1e-4:
-        raise AssertionError(f"seed_count.onnx: ONNX Runtime differs from PyTorch by {rel:.2e} of the output scale")
+    ref, rel = _parity(net, crops, out / "seed_count.onnx", "crops", "counts")
     entry = {"file": "seed_count.onnx", "flops_per_call": count_flops(net, crops[:1]), "input_size": [c, c], **meta}
     return entry, {"seed_count_crops": crops.numpy(), "seed_count_counts": ref}, rel
 
