@@ -101,6 +101,21 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _seed_bias(args: argparse.Namespace) -> int:
+    from . import operating_point
+
+    res = operating_point.main(args.data, args.models, args.rafts, args.write, progress=not args.quiet)
+    print("| pile bias | precision | recall |\n|---|---|---|")
+    for r in res["table"]:
+        print(f"| {r['pile_bias']:.2f} | {r['precision']:.2f} | {r['recall']:.2f} |")
+    c = res["chosen"]
+    where = f"written to {args.models / 'manifest.json'}" if args.write else "not written (--write writes it)"
+    print(f"chosen: pile_bias {c['pile_bias']} (precision {c['precision']}, recall {c['recall']}); {where}")
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nqr-train", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -163,6 +178,17 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_eval)
 
+    sb = sub.add_parser(
+        "seed-bias", help="choose the seed counter's pile bias (recall against precision) on labelled farms"
+    )
+    sb.add_argument("--data", type=Path, nargs="+", required=True, help="farm(s) apart from the reported ones")
+    sb.add_argument("--models", type=Path, default=Path("models"), help="exported models (manifest.json)")
+    sb.add_argument("--rafts", type=int, default=60, help="seeding rafts per farm")
+    sb.add_argument("--write", action="store_true", help="write the chosen bias into the models' manifest.json")
+    sb.add_argument("--json", type=Path, default=None, help="the whole table as JSON")
+    sb.add_argument("--quiet", action="store_true")
+    sb.set_defaults(func=_seed_bias)
+
     e = sub.add_parser("export", help="export trained networks to ONNX with manifest and test vectors")
     e.add_argument("--checkpoints", type=Path, required=True, help="directory of <model>.pt (from train)")
     e.add_argument("--out", type=Path, required=True, help="output directory (e.g. models/)")
@@ -175,7 +201,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     args.argv = list(argv) if argv is not None else sys.argv[1:]
-    for name in ("growers", "seeders", "workers", "captures", "steps"):
+    for name in ("growers", "seeders", "workers", "captures", "steps", "rafts"):
         v = getattr(args, name, None)
         if v is not None and v < 1:
             print(f"nqr-train: --{name} must be at least 1 (got {v})", file=sys.stderr)

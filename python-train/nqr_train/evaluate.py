@@ -400,6 +400,21 @@ def pool_policy(parts: list[list[dict]]) -> list[dict]:
 # ---- seeds ----------------------------------------------------------------------------------------------
 
 
+def true_seeds(label: dict, px: int) -> np.ndarray:
+    """A seeding label's seeds [N x 2] (x, y) in the pixels of a raft normalized at `px` per cell."""
+    return np.array([s[2:] for s in label["seeds"]], np.float64).reshape(-1, 2) * px - 0.5
+
+
+def match_seeds(det: np.ndarray, true: np.ndarray, tol: float) -> np.ndarray:
+    """One-to-one matching of detected to true seeds (pixels): the distances of the pairs within
+    `tol` (most pairs within tol, then the closest)."""
+    if not len(det) or not len(true):
+        return np.zeros(0)
+    d = np.linalg.norm(np.asarray(det)[:, None] - true[None], axis=2)
+    i, j = linear_sum_assignment(np.where(d <= tol, d, 1e6))
+    return d[i, j][d[i, j] <= tol]
+
+
 def seed_metrics(farm: Farm, models: Models, limit: int = 60, counter: bool = True) -> dict:
     """Seed detector precision / recall on ground-truth normalized seeding rafts (one-to-one
     matching), peaks counted by the seed counter when the models have one and `counter`."""
@@ -416,20 +431,16 @@ def seed_metrics(farm: Farm, models: Models, limit: int = 60, counter: bool = Tr
         raft = align.normalize(farm.image(lab["image"]), lens, H, farm.rows, farm.cols, px)
         out = net(raft[None].astype(np.float32))[0]
         if count:
-            det = counted_seed_points(out, raft, count, models.conf("seed_count")["candidate_threshold"])
+            sc = models.conf("seed_count")
+            det = counted_seed_points(out, raft, count, sc["candidate_threshold"], sc.get("pile_bias", 0.0))
         else:
             det = seed_points(out)
-        true = np.array([s[2:] for s in lab["seeds"]], np.float64).reshape(-1, 2) * px - 0.5
-        if len(det) and len(true):
-            d = np.linalg.norm(det[:, None] - true[None], axis=2)
-            i, j = linear_sum_assignment(np.where(d <= tol, d, 1e6))  # most pairs within tol, then closest
-            hit = d[i, j] <= tol
-            tp += int(hit.sum())
-            errs += d[i, j][hit].tolist()
-        else:
-            hit = np.zeros(0, bool)
-        fp += len(det) - int(hit.sum())
-        fn += len(true) - int(hit.sum())
+        true = true_seeds(lab, px)
+        hit = match_seeds(det, true, tol)
+        tp += len(hit)
+        errs += hit.tolist()
+        fp += len(det) - len(hit)
+        fn += len(true) - len(hit)
     return {
         "rafts": min(limit, len(farm.seeding_labels())), "seeds": tp + fn, "tolerance_px": tol,
         "precision": round(100 * tp / max(tp + fp, 1), 1), "recall": round(100 * tp / max(tp + fn, 1), 1),

@@ -269,7 +269,7 @@ def export_seed_count(checkpoint: Path, out: Path) -> tuple[dict, dict, float]:
         "model_version": MODEL_VERSION, "kind": "seed_count", "opset": OPSET,
         "grid_rows": conf["rows"], "grid_cols": conf["cols"], "cell_px": conf["cell_px"],
         "crop": c, "max_count": int(conf["max_count"]), "width": int(conf["width"]),
-        "candidate_threshold": float(conf["candidate_threshold"]),
+        "candidate_threshold": float(conf["candidate_threshold"]), "pile_bias": float(conf.get("pile_bias", 0.0)),
         "input": f"crops [N, {c}, {c}, 5] float32 around candidate seed peaks (nqr_train.seeds.crops): "
                  "BGR 0..255, the seed detector's seed probability and density",
         "output": f"counts [N, {int(conf['max_count']) + 1}] float32: logits of 0..{conf['max_count']} seeds",

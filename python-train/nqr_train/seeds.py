@@ -131,15 +131,27 @@ def true_counts(owner: np.ndarray, true_px: np.ndarray, peaks: int) -> np.ndarra
     return np.minimum(np.bincount(own[own >= 0], minlength=peaks), MAX_COUNT)
 
 
+def most_likely(logits: np.ndarray, pile_bias: float = 0.0) -> np.ndarray:
+    """Each peak's count from the counter's logits [N x MAX_COUNT + 1]: the most likely,
+    ties to the smaller, after adding `pile_bias` to the logits of 2 seeds and more.
+
+    The plain argmax gets most peaks right but undercounts piles far more often than it
+    overcounts single seeds (docs/results.md), so recall lags precision; a positive bias
+    is the counter's operating point, chosen on farms apart from the evaluation ones."""
+    z = np.array(logits, np.float64, copy=True).reshape(len(logits), -1)
+    z[:, 2:] += pile_bias
+    return z.argmax(1)
+
+
 def counted_seed_points(out: np.ndarray, raft: np.ndarray, counter: Callable[[np.ndarray], np.ndarray],
-                        threshold: float, iters: int = 10) -> np.ndarray:  # fmt: skip
+                        threshold: float, pile_bias: float = 0.0, iters: int = 10) -> np.ndarray:  # fmt: skip
     """Seeds [N x 2] (x, y, input pixels) of a normalized seeding raft from the detector's
     output, every candidate peak (at `threshold`, the counter's) counted by `counter`
-    (crops -> logits [N x MAX_COUNT + 1], the most likely count, ties to the smaller).
-    Same rule as nqr-seeder's `counted_seed_points`."""
+    (crops -> logits [N x MAX_COUNT + 1], `most_likely` with `pile_bias`).
+    Same rule as nqr-seeder's `SeedDetector::points`."""
     det, rc = align.decode(out, 0, 1, threshold)
     det = det[:, :2]
     if len(rc) == 0:
         return det
-    counts = np.asarray(counter(crops(raft, out, rc))).argmax(1)
+    counts = most_likely(np.asarray(counter(crops(raft, out, rc))), pile_bias)
     return place(out, det, rc, owners(rc, out.shape[1:]), counts, iters)

@@ -157,7 +157,8 @@ def train_seed_count_model(m: dict, dirs: list[Path], rows: int, cols: int, seed
     net, seconds = train_seedcount.train(x, y, w, width, int(m.get("steps", 4000)), int(m.get("batch", 128)),
                                          float(m.get("lr", 3e-3)), seed, log=out / "seed_count.log.json")  # fmt: skip
     conf = {"width": width, "max_count": seeds.MAX_COUNT, "crop": seeds.CROP, "cell_px": cell_px,
-            "candidate_threshold": threshold, "rows": rows, "cols": cols}  # fmt: skip
+            "candidate_threshold": threshold, "pile_bias": float(m.get("pile_bias", 0.0)), "rows": rows,
+            "cols": cols}  # fmt: skip
     torch.save({"kind": "seed_count", "conf": conf, "state": net.state_dict()}, out / "seed_count.pt")
     return {"samples": int(len(y)), "per_count": [int(c) for c in np.bincount(y, minlength=seeds.MAX_COUNT + 1)],
             "prepare_seconds": round(prep, 1), "train_seconds": round(seconds, 1)}  # fmt: skip

@@ -1,10 +1,26 @@
 """Seeds per detector peak, from the density channel or the seed counter: the same rules
 as nqr-seeder's (crates/nqr-seeder/src/seeds.rs has the same cases)."""
 
+import json
+import shutil
+from pathlib import Path
+
 import numpy as np
 
-from nqr_train import align
-from nqr_train.seeds import CROP, counted_seed_points, crops, owners, place, seed_points, seeds_per_peak
+from nqr_train import align, operating_point
+from nqr_train.cli import main
+from nqr_train.seeds import (
+    CROP,
+    counted_seed_points,
+    crops,
+    most_likely,
+    owners,
+    place,
+    seed_points,
+    seeds_per_peak,
+)
+
+MODELS = Path(__file__).resolve().parents[2] / "models"
 
 
 def test_a_peak_counts_the_density_nearest_to_it():
@@ -78,3 +94,32 @@ def test_counted_points_take_the_counter_s_most_likely_count():
     pts = counted_seed_points(out, raft, counter, 0.25)
     assert seen == [(2, CROP, CROP, 5)]
     np.testing.assert_allclose(pts, [(6.5, 6.5)])
+
+
+def test_the_pile_bias_favours_counts_of_two_and_more():
+    # the same case as most_likely's test in nqr-seeder's seeds.rs
+    logits = np.array([[0.1, 2.0, 2.0, 0.0, 0.0], [3.0, 1.0, 0.0, 0.0, 0.0]], np.float32)
+    assert most_likely(logits).tolist() == [1, 0]
+    assert most_likely(logits, 0.5).tolist() == [2, 0]
+    assert most_likely(logits, -3.0).tolist() == [1, 0]
+
+
+def test_seed_bias_picks_the_best_balance_and_writes_it_once(small_farm, tmp_path):
+    models = tmp_path / "models"
+    models.mkdir()
+    for f in ("manifest.json", "seeds.onnx", "seed_count.onnx"):
+        shutil.copy(MODELS / f, models / f)
+    res_path = tmp_path / "bias.json"
+    args = ["seed-bias", "--data", str(small_farm), "--models", str(models), "--rafts", "2", "--quiet"]
+    assert main([*args, "--write", "--json", str(res_path)]) == 0
+    res = json.loads(res_path.read_text())
+    assert [r["pile_bias"] for r in res["table"]] == list(operating_point.BIASES)
+    assert res["table"][0]["seeds"] > 100
+    best = max(min(r["precision"], r["recall"]) for r in res["table"])
+    assert min(res["chosen"]["precision"], res["chosen"]["recall"]) == best
+    assert main([*args, "--write"]) == 0  # a second choice replaces the first
+    manifest = json.loads((models / "manifest.json").read_text())
+    counter = next(e for e in manifest["models"] if e["file"] == "seed_count.onnx")
+    assert counter["pile_bias"] == res["chosen"]["pile_bias"]
+    assert sum("operating_point" in u for u in manifest["updates"]) == 1
+    assert main([*args[:5], "--rafts", "0"]) == 2  # --rafts must be at least 1

@@ -480,6 +480,10 @@ pub fn analyse(
     let threads = (cores / workers).max(1);
     let has_plants = PlantNet::listed(&manifest);
     let counter_threshold = SeedDetector::counter_threshold(&manifest)?;
+    let pile_bias = match counter_threshold {
+        Some(_) => Some(SeedDetector::pile_bias(&manifest)?),
+        None => None,
+    };
     std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
     let corr = farm.correspondence()?;
 
@@ -710,6 +714,7 @@ pub fn analyse(
             "tolerance_cells": SEED_TOL, "true_seeds": tp + fn_,
             "counter": counter_threshold.is_some(),
             "threshold": counter_threshold.unwrap_or(crate::seeds::SEED_THRESHOLD),
+            "pile_bias": pile_bias,
             "looser": LOOSER_TOL.iter().zip(looser).map(|(t, h)| json!({
                 "tolerance_cells": t,
                 "precision": (1000.0 * h as f64 / (tp + fp).max(1) as f64).round() / 10.0,

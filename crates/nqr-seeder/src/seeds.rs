@@ -30,7 +30,8 @@ pub type Seeds = Vec<(f64, f64)>;
 /// The seed detector, with the seed counter when the models have one.
 pub struct SeedDetector {
     net: Model,
-    counter: Option<(Model, f64)>,
+    /// The counter, its candidate threshold and its pile bias (`most_likely`).
+    counter: Option<(Model, f64, f32)>,
     /// Pixels per cell of the normalized seeding raft the detector reads.
     pub cell_px: u32,
 }
@@ -50,6 +51,7 @@ impl SeedDetector {
             Some(t) => Some((
                 Model::open(rt, manifest, COUNTER_FILE, "crops", "counts", threads)?,
                 t,
+                Self::pile_bias(manifest)?,
             )),
             None => None,
         };
@@ -75,6 +77,21 @@ impl SeedDetector {
         }
     }
 
+    /// The seed counter's pile bias (0 when the manifest gives none): added to the logits
+    /// of two seeds and more before the most likely count is taken.
+    pub fn pile_bias(manifest: &Manifest) -> anyhow::Result<f32> {
+        let Some(v) = manifest.entry(COUNTER_FILE)?.meta.get("pile_bias") else {
+            return Ok(0.0);
+        };
+        match v.as_f64() {
+            Some(b) if b.is_finite() && b.abs() <= 10.0 => Ok(b as f32),
+            _ => anyhow::bail!(
+                "{}: {COUNTER_FILE} has a pile_bias of {v}; it must be a number in -10..10",
+                manifest.dir.join("manifest.json").display()
+            ),
+        }
+    }
+
     /// Seeds (x, y, input pixels) of a normalized seeding raft.
     pub fn points(&mut self, raft: &Mat) -> anyhow::Result<Vec<(f64, f64)>> {
         let input = align::to_input(raft)?;
@@ -82,7 +99,7 @@ impl SeedDetector {
         let heat = heat
             .index_axis_move(Axis(0), 0)
             .into_dimensionality::<ndarray::Ix3>()?;
-        let Some((counter, threshold)) = &mut self.counter else {
+        let Some((counter, threshold, pile_bias)) = &mut self.counter else {
             return Ok(seed_points(&heat.view(), SEED_THRESHOLD));
         };
         let image = input.index_axis(Axis(0), 0);
@@ -97,7 +114,10 @@ impl SeedDetector {
         }
         let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
         let logits = counter.run(crops(&image, &heat.view(), &at).view().into_dyn())?;
-        let counts = most_likely(&logits.into_dimensionality::<ndarray::Ix2>()?.view());
+        let counts = most_likely(
+            &logits.into_dimensionality::<ndarray::Ix2>()?.view(),
+            *pile_bias,
+        );
         let owned = owned_pixels(heat.shape()[1] as i64, heat.shape()[2] as i64, &at);
         Ok(place(&heat.view(), &peaks, &at, &owned, &counts))
     }
@@ -126,17 +146,21 @@ impl SeedDetector {
     }
 }
 
-/// Each row's most likely count (ties to the smaller).
-fn most_likely(logits: &ndarray::ArrayView2<'_, f32>) -> Vec<usize> {
+/// Each row's most likely count (ties to the smaller), `pile_bias` added to the logits of
+/// two seeds and more: the counter undercounts piles more often than it overcounts single
+/// seeds. `nqr_train.seeds.most_likely` is the same.
+fn most_likely(logits: &ndarray::ArrayView2<'_, f32>, pile_bias: f32) -> Vec<usize> {
     logits
         .rows()
         .into_iter()
         .map(|r| {
             r.iter()
                 .enumerate()
+                .map(|(k, &v)| if k >= 2 { v + pile_bias } else { v })
+                .enumerate()
                 .fold(
                     (0, f32::NEG_INFINITY),
-                    |b, (k, &v)| if v > b.1 { (k, v) } else { b },
+                    |b, (k, v)| if v > b.1 { (k, v) } else { b },
                 )
                 .0
         })
@@ -448,6 +472,32 @@ mod tests {
         assert_eq!(x[[1, 12, 12, 4]], 100.0 * 9.0 + 14.0);
     }
 
+    fn counter_manifest(extra: serde_json::Value) -> Manifest {
+        let mut entry =
+            serde_json::json!({"file": COUNTER_FILE, "sha256": "", "flops_per_call": 1});
+        entry
+            .as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        serde_json::from_value(serde_json::json!({"model_version": "nqr-0.2", "models": [entry]}))
+            .unwrap()
+    }
+
+    #[test]
+    fn the_pile_bias_comes_from_the_manifest_and_is_checked() {
+        let m = |v| counter_manifest(serde_json::json!({"pile_bias": v}));
+        assert_eq!(
+            SeedDetector::pile_bias(&m(serde_json::json!(0.75))).unwrap(),
+            0.75
+        );
+        let none = counter_manifest(serde_json::json!({}));
+        assert_eq!(SeedDetector::pile_bias(&none).unwrap(), 0.0);
+        for bad in [serde_json::json!("high"), serde_json::json!(50.0)] {
+            let e = SeedDetector::pile_bias(&m(bad)).unwrap_err().to_string();
+            assert!(e.contains("pile_bias"), "{e}");
+        }
+    }
+
     #[test]
     fn a_peak_counted_zero_gives_no_seed() {
         let mut heat = ndarray::Array3::<f32>::zeros((4, 12, 12));
@@ -466,6 +516,8 @@ mod tests {
             );
         }
         let logits = ndarray::array![[0.1f32, 2.0, 2.0, 0.0, 0.0], [3.0, 1.0, 0.0, 0.0, 0.0]];
-        assert_eq!(most_likely(&logits.view()), vec![1, 0]);
+        assert_eq!(most_likely(&logits.view(), 0.0), vec![1, 0]);
+        assert_eq!(most_likely(&logits.view(), 0.5), vec![2, 0]);
+        assert_eq!(most_likely(&logits.view(), -3.0), vec![1, 0]);
     }
 }
