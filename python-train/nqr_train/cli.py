@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import tempfile
 from pathlib import Path
@@ -104,7 +105,8 @@ def _eval(args: argparse.Namespace) -> int:
 def _seed_bias(args: argparse.Namespace) -> int:
     from . import operating_point
 
-    res = operating_point.main(args.data, args.models, args.rafts, args.write, progress=not args.quiet)
+    res = operating_point.main(args.data, args.models, args.rafts, args.write, progress=not args.quiet,
+                               command=shlex.join(["nqr-train", *args.argv]))  # fmt: skip
     print("| pile bias | precision | recall |\n|---|---|---|")
     for r in res["table"]:
         print(f"| {r['pile_bias']:.2f} | {r['precision']:.2f} | {r['recall']:.2f} |")

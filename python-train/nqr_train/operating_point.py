@@ -64,14 +64,23 @@ def choose(table: list[dict]) -> dict:
     return max(table, key=lambda r: (min(r["precision"], r["recall"]), -r["pile_bias"]))
 
 
-def main(data: list[Path], models_dir: Path, limit: int = 60, write: bool = False, progress: bool = True) -> dict:
+def _farm(d: Path) -> dict:
+    """What a farm is, for the record: its simulator summary's preset, seed and size when it has one."""
+    summary = Path(d) / "summary.json"
+    keep = ("preset", "seed", "growers")
+    s = json.loads(summary.read_text()) if summary.exists() else {}
+    return {"path": str(d), **{k: s[k] for k in keep if k in s}}
+
+
+def main(data: list[Path], models_dir: Path, limit: int = 60, write: bool = False, progress: bool = True,
+         command: str | None = None) -> dict:  # fmt: skip
     models = Models(models_dir)
     px = int(models.conf("seeds").get("cell_px", 64))
     rafts = [r for d in data for r in counted_peaks(Farm.open(Path(d)), models, limit, progress)]
     table = [scores(rafts, b, SEED_TOL * px) for b in BIASES]
     best = choose(table)
-    res = {"farms": [str(d) for d in data], "rafts_per_farm": limit, "tolerance_px": SEED_TOL * px,
-           "table": table, "chosen": best}  # fmt: skip
+    res = {"command": command, "farms": [_farm(d) for d in data], "rafts_per_farm": limit,
+           "tolerance_px": SEED_TOL * px, "table": table, "chosen": best}  # fmt: skip
     if write:
         path = Path(models_dir) / "manifest.json"
         manifest = json.loads(path.read_text())
