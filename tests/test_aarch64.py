@@ -117,13 +117,15 @@ def test_aarch64_grower_matches_with_an_x86_seeder(a64_grower, small_farm, tmp_p
         while run.status().get("queries", 0) < expected and time.time() < deadline:
             time.sleep(0.5)
         run.feed_growing(0)
-        deadline = time.time() + 300
+        # The emulated grower is slow, and slower still on a loaded 2-core machine: one of
+        # six decisions was still missing at 300 s once (CI of f2eb5b1).
+        deadline = time.time() + 600
         while run.status().get("decisions", 0) < expected and time.time() < deadline:
             for name, p in run.procs.items():
                 assert p.poll() is None, f"{name} exited: see {run.work / 'logs' / (name + '.log')}"
             time.sleep(1.0)
         res = run.score()
-        assert res["decisions"] == expected and res["top1"] >= 80, res
+        assert res["decisions"] == expected and res["top1"] >= 80, (res, run.status())
         print(f"aarch64 grower, x86 seeder: {res}")
     finally:
         codes = run.stop_all()
