@@ -400,6 +400,16 @@ def pool_policy(parts: list[list[dict]]) -> list[dict]:
 # ---- seeds ----------------------------------------------------------------------------------------------
 
 
+def seeding_rafts(farm: Farm, px: int, limit: int | None = None):
+    """(label, raft) of the farm's first `limit` seeding images, each raft normalized
+    through its labelled grid at `px` pixels per cell."""
+    lenses = {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
+    for lab in farm.seeding_labels()[:limit]:
+        lens = lenses[lab["robot"]]
+        H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)
+        yield lab, align.normalize(farm.image(lab["image"]), lens, H, farm.rows, farm.cols, px)
+
+
 def true_seeds(label: dict, px: int) -> np.ndarray:
     """A seeding label's seeds [N x 2] (x, y) in the pixels of a raft normalized at `px` per cell."""
     return np.array([s[2:] for s in label["seeds"]], np.float64).reshape(-1, 2) * px - 0.5
@@ -424,11 +434,7 @@ def seed_metrics(farm: Farm, models: Models, limit: int = 60, counter: bool = Tr
     tol = SEED_TOL * px
     tp = fp = fn = 0
     errs = []
-    lenses = {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
-    for lab in farm.seeding_labels()[:limit]:
-        lens = lenses[lab["robot"]]
-        H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)
-        raft = align.normalize(farm.image(lab["image"]), lens, H, farm.rows, farm.cols, px)
+    for lab, raft in seeding_rafts(farm, px, limit):
         out = net(raft[None].astype(np.float32))[0]
         if count:
             sc = models.conf("seed_count")

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from . import align, seeds
+from . import seeds
 from .dataset import DatasetError, Farm
-from .evaluate import SEED_TOL, Models, match_seeds, true_seeds
+from .evaluate import SEED_TOL, Models, match_seeds, seeding_rafts, true_seeds
 
 BIASES = tuple(round(0.25 * k, 2) for k in range(13))  # 0 .. 3
 
@@ -33,17 +33,12 @@ def counted_peaks(farm: Farm, models: Models, limit: int, progress: bool = True)
         raise DatasetError(f"{models.root / 'manifest.json'}: no seed_count.onnx to choose a pile bias for")
     px = int(models.conf("seeds").get("cell_px", 64))
     threshold = float(models.conf("seed_count")["candidate_threshold"])
-    lenses = {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
     rafts = []
-    for lab in tqdm(farm.seeding_labels()[:limit], desc=f"seed peaks {farm.root.name}", disable=not progress,
-                    mininterval=5):  # fmt: skip
-        lens = lenses[lab["robot"]]
-        H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)
-        raft = align.normalize(farm.image(lab["image"]), lens, H, farm.rows, farm.cols, px)
+    for lab, raft in tqdm(seeding_rafts(farm, px, limit), total=min(limit, len(farm.seeding_labels())),
+                          desc=f"seed peaks {farm.root.name}", disable=not progress, mininterval=5):  # fmt: skip
         out = net(raft[None].astype(np.float32))[0]
-        det, rc = align.decode(out, 0, 1, threshold)
-        logits = np.asarray(count(seeds.crops(raft, out, rc))) if len(rc) else np.zeros((0, seeds.MAX_COUNT + 1))
-        rafts.append({"out": out, "det": det[:, :2], "rc": rc, "logits": logits, "true": true_seeds(lab, px)})
+        det, rc, logits = seeds.candidates(out, raft, count, threshold)
+        rafts.append({"out": out, "det": det, "rc": rc, "logits": logits, "true": true_seeds(lab, px)})
     return rafts
 
 
@@ -51,8 +46,7 @@ def scores(rafts: list[dict], bias: float, tol: float) -> dict:
     """Precision and recall (%) of the counted seeds at `bias`."""
     tp = fp = fn = 0
     for r in rafts:
-        counts = seeds.most_likely(r["logits"], bias)
-        det = seeds.place(r["out"], r["det"], r["rc"], seeds.owners(r["rc"], r["out"].shape[1:]), counts)
+        det = seeds.counted_points(r["out"], r["det"], r["rc"], r["logits"], bias)
         hits = len(match_seeds(det, r["true"], tol))
         tp, fp, fn = tp + hits, fp + len(det) - hits, fn + len(r["true"]) - hits
     return {"pile_bias": bias, "precision": round(100 * tp / max(tp + fp, 1), 2),

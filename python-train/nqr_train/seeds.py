@@ -143,15 +143,28 @@ def most_likely(logits: np.ndarray, pile_bias: float = 0.0) -> np.ndarray:
     return z.argmax(1)
 
 
+def candidates(out: np.ndarray, raft: np.ndarray, counter: Callable[[np.ndarray], np.ndarray],
+               threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The counter's candidate peaks (at `threshold`): points [N x 2] (x, y, input pixels),
+    output pixels [N x 2] (row, col) and the counter's logits [N x MAX_COUNT + 1]."""
+    det, rc = align.decode(out, 0, 1, threshold)
+    if len(rc) == 0:
+        return det[:, :2], rc, np.zeros((0, MAX_COUNT + 1))
+    return det[:, :2], rc, np.asarray(counter(crops(raft, out, rc)))
+
+
+def counted_points(out: np.ndarray, det: np.ndarray, rc: np.ndarray, logits: np.ndarray, pile_bias: float = 0.0,
+                   iters: int = 10) -> np.ndarray:  # fmt: skip
+    """Seeds [N x 2] (x, y, input pixels) of `candidates`, each counted by `most_likely`."""
+    if len(rc) == 0:
+        return det
+    return place(out, det, rc, owners(rc, out.shape[1:]), most_likely(logits, pile_bias), iters)
+
+
 def counted_seed_points(out: np.ndarray, raft: np.ndarray, counter: Callable[[np.ndarray], np.ndarray],
                         threshold: float, pile_bias: float = 0.0, iters: int = 10) -> np.ndarray:  # fmt: skip
     """Seeds [N x 2] (x, y, input pixels) of a normalized seeding raft from the detector's
     output, every candidate peak (at `threshold`, the counter's) counted by `counter`
     (crops -> logits [N x MAX_COUNT + 1], `most_likely` with `pile_bias`).
     Same rule as nqr-seeder's `SeedDetector::points`."""
-    det, rc = align.decode(out, 0, 1, threshold)
-    det = det[:, :2]
-    if len(rc) == 0:
-        return det
-    counts = most_likely(np.asarray(counter(crops(raft, out, rc))), pile_bias)
-    return place(out, det, rc, owners(rc, out.shape[1:]), counts, iters)
+    return counted_points(out, *candidates(out, raft, counter, threshold), pile_bias, iters)

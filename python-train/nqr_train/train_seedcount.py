@@ -22,8 +22,8 @@ from tqdm import tqdm
 
 from . import align, seeds
 from .dataset import DatasetError, Farm
+from .evaluate import seeding_rafts, true_seeds
 from .models.keypoints import KeypointNet, SeedCounter
-from .train_keypoints import _lenses
 from .train_matching import one_cycle
 
 
@@ -59,20 +59,15 @@ def count_samples(dirs: list[Path], detect, cell_px: int, max_rafts: int, thresh
     xs, ys, ws = [], [], []
     for d in dirs:
         farm = Farm.open(d)
-        lenses = _lenses(farm)
-        for lab in tqdm(farm.seeding_labels()[:max_rafts], desc=f"count samples {Path(d).name}",
-                        disable=not progress, mininterval=5):  # fmt: skip
-            lens = lenses[lab["robot"]]
-            H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)
-            raft = align.normalize(farm.image(lab["image"]), lens, H, farm.rows, farm.cols, cell_px)
+        for lab, raft in tqdm(seeding_rafts(farm, cell_px, max_rafts), total=min(max_rafts, len(farm.seeding_labels())),
+                              desc=f"count samples {Path(d).name}", disable=not progress, mininterval=5):  # fmt: skip
             out = detect(raft[None])[0]
             if out.shape[0] <= 3:
                 raise DatasetError("the seed counter reads the detector's density channel: train seeds with density")
             _, rc = align.decode(out, 0, 1, threshold)
             if len(rc) == 0:
                 continue
-            true = np.array([s[2:] for s in lab["seeds"]], np.float64).reshape(-1, 2) * cell_px - 0.5
-            labels = seeds.true_counts(seeds.owners(rc, out.shape[1:]), true, len(rc))
+            labels = seeds.true_counts(seeds.owners(rc, out.shape[1:]), true_seeds(lab, cell_px), len(rc))
             keep = (labels != 1) | (rng.random(len(rc)) < keep_single)
             xs.append(seeds.crops(raft, out, rc[keep]).astype(np.float16))
             ys.append(labels[keep])
