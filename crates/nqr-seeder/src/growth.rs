@@ -480,10 +480,9 @@ pub fn analyse(
     let threads = (cores / workers).max(1);
     let has_plants = PlantNet::listed(&manifest);
     let counter_threshold = SeedDetector::counter_threshold(&manifest)?;
-    let pile_bias = match counter_threshold {
-        Some(_) => Some(SeedDetector::pile_bias(&manifest)?),
-        None => None,
-    };
+    let pile_bias = counter_threshold
+        .map(|_| SeedDetector::pile_bias(&manifest))
+        .transpose()?;
     std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
     let corr = farm.correspondence()?;
 

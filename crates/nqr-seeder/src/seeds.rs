@@ -156,8 +156,7 @@ fn most_likely(logits: &ndarray::ArrayView2<'_, f32>, pile_bias: f32) -> Vec<usi
         .map(|r| {
             r.iter()
                 .enumerate()
-                .map(|(k, &v)| if k >= 2 { v + pile_bias } else { v })
-                .enumerate()
+                .map(|(k, &v)| (k, if k >= 2 { v + pile_bias } else { v }))
                 .fold(
                     (0, f32::NEG_INFINITY),
                     |b, (k, v)| if v > b.1 { (k, v) } else { b },
