@@ -90,11 +90,13 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
     listener = None
     try:
         listener = _listener(port, seen)
-        time.sleep(2.0)
+        # The seeder writes its status once it has subscribed; a put before that is lost.
+        _wait(lambda: run.status(), 60, "the seeder to start")
         run.feed_seeding()
         # Hostile input first: garbage, a wrong model version, a request for another grower.
         _publish(port, "nqr/v1/announce/G999", b"\x00garbage")
         _publish(port, "nqr/v1/announce/G998", b"NQR\x01\x01\x00\x00\x00\x07nqr-9.9\x04G998\x00\x00\x00\x00" + bytes(9))
+        # Counted between seeding rafts, while the seeder works through them.
         _wait(lambda: run.status().get("bad_messages", 0) >= 2, 30, "the seeder to drop two bad messages")
         assert _publish(port, f"nqr/v1/request/{run.growers[1]}", b"NQR\x01\x03junk", query=True) == 0
 

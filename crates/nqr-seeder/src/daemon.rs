@@ -7,9 +7,9 @@
 //! a peer sends can stop the loop: malformed or foreign payloads are dropped and
 //! counted, growers that vanish time out of a pass.
 
-use std::collections::{BTreeSet, HashMap, HashSet};
+use std::collections::{BTreeSet, HashMap, HashSet, VecDeque};
 use std::future::Future;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use ndarray::Array2;
@@ -204,6 +204,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
     let mut status = tokio::time::interval(Duration::from_secs(1));
     let mut catchup = tokio::time::interval(Duration::from_secs(30));
     catchup.tick().await;
+    let mut backlog: VecDeque<PathBuf> = VecDeque::new();
     loop {
         tokio::select! {
             _ = &mut shutdown => break,
@@ -213,8 +214,15 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
             },
             _ = poll.tick() => {
                 match watch.poll() {
-                    Ok(files) => for f in files { s.on_seeding_image(&f); },
+                    Ok(files) => backlog.extend(files),
                     Err(e) => warn!("{e}"),
+                }
+            }
+            // One seeding image per turn, so payloads and the status file are served
+            // between the rafts of a backlog (a debug build takes seconds per raft).
+            _ = std::future::ready(()), if !backlog.is_empty() => {
+                if let Some(f) = backlog.pop_front() {
+                    s.on_seeding_image(&f);
                 }
             }
             _ = tick.tick() => {
