@@ -77,13 +77,15 @@ class Lens:
 
 def warp_from_raw(img: np.ndarray, lens: Lens, H_dst_to_undist: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Sample the raw image at lens(H @ p) for every pixel p of a (width, height) output."""
-    w, h = size
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    p = np.stack([xs.ravel(), ys.ravel(), np.ones(w * h)], 0)
-    q = H_dst_to_undist @ p
-    und = (q[:2] / q[2]).T
-    raw = lens.distort_points(und).astype(np.float32).reshape(h, w, 2)
-    return cv2.remap(img, raw[..., 0], raw[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mx, my = raw_maps(lens, H_dst_to_undist, size)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def raw_maps(lens: Lens, H_dst_to_undist: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Raw-image x and y maps (float32) of lens(H @ p): OpenCV's undistortion maps with
+    H^-1 K as the new camera take p to K^-1 H p and apply the lens (as nqr_core's Lens::raw_maps)."""
+    new_k = np.linalg.inv(np.asarray(H_dst_to_undist, np.float64)) @ lens.K
+    return cv2.initUndistortRectifyMap(lens.K, lens.dist, None, new_k, tuple(size), cv2.CV_32FC1)
 
 
 # ---- raft geometry ----------------------------------------------------------------------------------------

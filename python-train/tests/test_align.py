@@ -77,6 +77,17 @@ def test_lens_round_trip(farm):
     np.testing.assert_allclose(lens.distort_points(lens.undistort_points(raw)), raw, atol=1e-3)
 
 
+def test_warp_maps_are_the_lens_of_the_homography(farm):
+    lens = align.Lens.from_calibration(farm.camera(farm.growing_labels()[0]["robot"]))
+    H = np.array([[2.1, 0.3, 150.0], [-0.2, 1.9, 80.0], [1e-4, -2e-4, 1.0]])
+    mx, my = align.raw_maps(lens, H, (320, 200))
+    xy = np.array([[0, 0], [319, 0], [0, 199], [319, 199], [160, 100], [17, 133]], float)
+    q = H @ np.c_[xy, np.ones(len(xy))].T
+    want = lens.distort_points((q[:2] / q[2]).T)
+    got = np.stack([mx[xy[:, 1].astype(int), xy[:, 0].astype(int)], my[xy[:, 1].astype(int), xy[:, 0].astype(int)]], 1)
+    np.testing.assert_allclose(got, want, atol=1e-3)
+
+
 def test_ground_truth_normalization_agrees_with_per_cell_warping(farm):
     lab = farm.growing_labels()[0]
     lens = align.Lens.from_calibration(farm.camera(lab["robot"]))

@@ -21,6 +21,7 @@ fn cv(e: opencv::Error) -> Error {
 pub struct Lens {
     k: Mat,
     dist: Mat,
+    k_mat: Matrix3<f64>,
     k_inv: Matrix3<f64>,
     pub width: i32,
     pub height: i32,
@@ -41,6 +42,7 @@ impl Lens {
         Ok(Self {
             k,
             dist,
+            k_mat: km,
             k_inv,
             width: cal.width as i32,
             height: cal.height as i32,
@@ -121,6 +123,32 @@ impl Lens {
         Ok(out)
     }
 
+    /// Raw-image positions (x map, y map, CV_32FC1) of lens(H p) for every pixel p of a
+    /// `width` x `height` output. OpenCV's undistortion maps do this when their "new
+    /// camera" is H⁻¹K: they take p to K⁻¹H p and apply the lens, vectorized, instead of
+    /// projecting every pixel as a 3-D point (most of a warp's time before).
+    pub fn raw_maps(&self, h: &Matrix3<f64>, width: i32, height: i32) -> Result<(Mat, Mat)> {
+        let hinv = h
+            .try_inverse()
+            .ok_or_else(|| Error::Geometry("the warp's homography is singular".into()))?;
+        let ar = hinv * self.k_mat;
+        let rows: Vec<[f64; 3]> = ar.row_iter().map(|r| [r[0], r[1], r[2]]).collect();
+        let ar = Mat::from_slice_2d(&rows).map_err(cv)?;
+        let (mut mx, mut my) = (Mat::default(), Mat::default());
+        calib3d::init_undistort_rectify_map(
+            &self.k,
+            &self.dist,
+            &core::no_array(),
+            &ar,
+            Size::new(width, height),
+            core::CV_32FC1,
+            &mut mx,
+            &mut my,
+        )
+        .map_err(cv)?;
+        Ok((mx, my))
+    }
+
     /// Sample the raw image at lens(H p) for every pixel p of a `width` x `height` output.
     pub fn warp_from_raw(
         &self,
@@ -129,28 +157,7 @@ impl Lens {
         width: i32,
         height: i32,
     ) -> Result<Mat> {
-        let mut und = Vec::with_capacity((width * height) as usize);
-        for y in 0..height {
-            for x in 0..width {
-                let q = h * Vector3::new(f64::from(x), f64::from(y), 1.0);
-                und.push(Point2::new(q.x / q.z, q.y / q.z));
-            }
-        }
-        let raw = self.distort_points(&und)?;
-        let mut mx =
-            Mat::new_rows_cols_with_default(height, width, core::CV_32FC1, Scalar::all(0.0))
-                .map_err(cv)?;
-        let mut my = mx.try_clone().map_err(cv)?;
-        {
-            let (sx, sy) = (
-                mx.data_typed_mut::<f32>().map_err(cv)?,
-                my.data_typed_mut::<f32>().map_err(cv)?,
-            );
-            for (i, p) in raw.iter().enumerate() {
-                sx[i] = p.x as f32;
-                sy[i] = p.y as f32;
-            }
-        }
+        let (mx, my) = self.raw_maps(h, width, height)?;
         let mut out = Mat::default();
         imgproc::remap(
             img,
@@ -241,6 +248,38 @@ mod tests {
         for (a, b) in raw.iter().zip(&back) {
             assert!((a - b).norm() < 1e-3, "{a} vs {b}");
         }
+    }
+
+    #[test]
+    fn warp_maps_are_the_lens_of_the_homography() {
+        let l = lens();
+        let h = Matrix3::new(2.1, 0.3, 150.0, -0.2, 1.9, 80.0, 1e-4, -2e-4, 1.0);
+        let (w, ht) = (320, 200);
+        let (mx, my) = l.raw_maps(&h, w, ht).unwrap();
+        let (sx, sy) = (
+            mx.data_typed::<f32>().unwrap(),
+            my.data_typed::<f32>().unwrap(),
+        );
+        let mut worst = 0.0f64;
+        for (x, y) in [
+            (0, 0),
+            (319, 0),
+            (0, 199),
+            (319, 199),
+            (160, 100),
+            (17, 133),
+        ] {
+            let q = h * Vector3::new(f64::from(x), f64::from(y), 1.0);
+            let want = l
+                .distort_points(&[Point2::new(q.x / q.z, q.y / q.z)])
+                .unwrap()[0];
+            let i = (y * w + x) as usize;
+            let got = Point2::new(f64::from(sx[i]), f64::from(sy[i]));
+            worst = worst.max((got - want).norm());
+        }
+        assert!(worst < 1e-3, "{worst} px");
+        let singular = Matrix3::new(1.0, 2.0, 3.0, 2.0, 4.0, 6.0, 0.0, 0.0, 1.0);
+        assert!(l.raw_maps(&singular, 8, 8).is_err());
     }
 
     #[test]
