@@ -36,7 +36,11 @@ fn cv(e: opencv::Error) -> Error {
 
 /// Share of `mask` (8-bit, nonzero = set) in each sub-patch of each cell, cell-major:
 /// index = cell * 25 + i * 5 + j, sub-patch (i, j) = (row, column) within the cell.
-pub fn subpatch_shares(mask: &Mat, grid: &RaftGrid, cell_px: usize) -> Result<Vec<f32>> {
+pub fn subpatch_shares(
+    mask: &impl MatTraitConst,
+    grid: &RaftGrid,
+    cell_px: usize,
+) -> Result<Vec<f32>> {
     let (rows, cols) = (grid.rows, grid.cols);
     if mask.rows() as usize != rows * cell_px || mask.cols() as usize != cols * cell_px {
         return Err(Error::Geometry(format!(
@@ -45,18 +49,26 @@ pub fn subpatch_shares(mask: &Mat, grid: &RaftGrid, cell_px: usize) -> Result<Ve
             mask.rows()
         )));
     }
-    let m = mask.try_clone().map_err(cv)?;
-    let data = m.data_bytes().map_err(cv)?;
+    let copy;
+    let data = if mask.is_continuous() {
+        mask.data_bytes()
+    } else {
+        copy = mask.try_clone().map_err(cv)?;
+        copy.data_bytes()
+    }
+    .map_err(cv)?;
     let width = cols * cell_px;
     let mut set = vec![0u32; rows * cols * SUB * SUB];
     let mut count = vec![0u32; rows * cols * SUB * SUB];
-    for y in 0..rows * cell_px {
-        let (r, i) = (y / cell_px, (y % cell_px) * SUB / cell_px);
-        for x in 0..width {
-            let (c, j) = (x / cell_px, (x % cell_px) * SUB / cell_px);
-            let k = (r * cols + c) * SUB * SUB + i * SUB + j;
-            count[k] += 1;
-            set[k] += u32::from(data[y * width + x] != 0);
+    // The column's part of the index, once (this runs per cell, capture and measure).
+    let col_k: Vec<usize> = (0..width)
+        .map(|x| (x / cell_px) * SUB * SUB + (x % cell_px) * SUB / cell_px)
+        .collect();
+    for (y, row) in data.chunks_exact(width).enumerate() {
+        let base = (y / cell_px) * cols * SUB * SUB + (y % cell_px) * SUB / cell_px * SUB;
+        for (v, kx) in row.iter().zip(&col_k) {
+            count[base + kx] += 1;
+            set[base + kx] += u32::from(*v != 0);
         }
     }
     Ok(set
@@ -371,6 +383,13 @@ mod tests {
         assert_eq!(h.iter().filter(|x| **x > 0.0).count(), 1);
         let t = turn_shares(&h, &grid);
         assert_eq!(t[(6 - 1 - 1) * 25 + 24], 1.0);
+        // The same mask as a view into a wider image (rows not contiguous).
+        let mut wide = Mat::zeros(24, 40, core::CV_8U).unwrap().to_mat().unwrap();
+        let mut view = Mat::roi_mut(&mut wide, Rect::new(5, 2, 30, 20)).unwrap();
+        m.copy_to(&mut view).unwrap();
+        let view = Mat::roi(&wide, Rect::new(5, 2, 30, 20)).unwrap();
+        assert!(!view.is_continuous());
+        assert_eq!(subpatch_shares(&view, &grid, 10).unwrap(), h);
     }
 
     #[test]
