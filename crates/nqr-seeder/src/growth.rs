@@ -111,7 +111,8 @@ fn npz_member(path: &Path, name: &str) -> anyhow::Result<(String, Vec<usize>, Ve
         .split(',')
         .filter_map(|x| x.trim().parse().ok())
         .collect();
-    Ok((descr, shape, b[start + hl..].to_vec()))
+    b.drain(..start + hl); // the data, without a second copy of a large array
+    Ok((descr, shape, b))
 }
 
 /// A grow raft's h(t) by each measure (raft frame), and captures rejected.
@@ -160,16 +161,21 @@ fn read_truth(path: &Path) -> anyhow::Result<Truth> {
     let (d, shape, raw) = npz_member(path, "coverage")?;
     anyhow::ensure!(d == "<f2" && shape.len() == 6, "coverage: {d} {shape:?}");
     let per = shape[2] * shape[3] * shape[4] * shape[5];
-    let vals: Vec<f32> = raw
-        .chunks_exact(2)
-        .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-        .collect();
-    let coverage = (0..shape[0])
-        .map(|g| {
-            (0..shape[1])
-                .map(|t| vals[(g * shape[1] + t) * per..][..per].to_vec())
-                .collect()
-        })
+    anyhow::ensure!(
+        raw.len() == 2 * per * shape[0] * shape[1],
+        "coverage: {} bytes for shape {shape:?}",
+        raw.len()
+    );
+    // Straight from the f16 bytes into [raft][capture][sub-patch] (this array is the
+    // largest of a big farm's report: no flat f32 copy on the way).
+    let f16s = |c: &[u8]| -> Vec<f32> {
+        c.chunks_exact(2)
+            .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect()
+    };
+    let coverage = raw
+        .chunks_exact(2 * per * shape[1])
+        .map(|g| g.chunks_exact(2 * per).map(f16s).collect())
         .collect();
     Ok(Truth { ids, coverage })
 }
