@@ -104,11 +104,15 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         _wait(lambda: run.status().get("queries", 0) >= expected, 120, "seeding rafts encoded")
         run.stop(run.seeder, sig=9)
         run.start_seeder()
+        _wait(lambda: run.status(), 60, "the seeder to restart")
         # A corrupt capture first: the grower logs it, counts it and goes on.
         (run.robot_dir(run.growers[2]) / "camera" / "9999.jpg").write_bytes(b"\xff\xd8 not a picture")
         run.feed_growing(0)
-        # Half-way, restart one grower and the router; both must be caught up.
-        _wait(lambda: run.status().get("candidates", 0) >= 4, 90, "grow rafts announced")
+        # Once (nearly) every grow raft is announced, restart one grower and the router;
+        # both must be caught up. Not earlier: growth goes out with the announcement, and
+        # growth put while the router is down is lost (docs/protocol.md).
+        _wait(lambda: run.status().get("candidates", 0) >= expected - 2, 180, "grow rafts announced")
+        time.sleep(2.0)
         run.stop(run.growers[0])
         run.start_grower(run.growers[0])
         run.stop("router")
