@@ -75,6 +75,11 @@ class Lens:
         return cv2.remap(img, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+def lenses(farm) -> dict[str, Lens]:
+    """Every robot's lens of a dataset (nqr_train.dataset.Farm), by robot name."""
+    return {r["name"]: Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
+
+
 def warp_from_raw(img: np.ndarray, lens: Lens, H_dst_to_undist: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Sample the raw image at lens(H @ p) for every pixel p of a (width, height) output."""
     mx, my = raw_maps(lens, H_dst_to_undist, size)

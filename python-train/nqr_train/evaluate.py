@@ -153,7 +153,7 @@ def align_farm(farm: Farm, models: Models, conf: align.AlignConf, border: float,
     box = models.keypoint("box")
     geo = {s: align.CropGeometry(rows, cols, int(models.conf(f"vertex_{s}")["crop_ppc"])) for s in "SG"}
     vnet = {s: models.keypoint(f"vertex_{s}") for s in "SG"}
-    lenses = {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
+    lenses = align.lenses(farm)
     res = Aligned()
     t0 = time.time()
     items = [("S", lab, [lab]) for lab in farm.seeding_labels()]
@@ -403,7 +403,7 @@ def pool_policy(parts: list[list[dict]]) -> list[dict]:
 def seeding_rafts(farm: Farm, px: int, limit: int | None = None):
     """(label, raft) of the farm's first `limit` seeding images, each raft normalized
     through its labelled grid at `px` pixels per cell."""
-    lenses = {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
+    lenses = align.lenses(farm)
     for lab in farm.seeding_labels()[:limit]:
         lens = lenses[lab["robot"]]
         H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)

@@ -47,7 +47,7 @@ def load(data: Path, captures: int = 1, cell_px: int = CELL_PX, progress: bool =
         )  # fmt: skip
     farm = Farm.open(data)
     rows, cols = farm.rows, farm.cols
-    lenses = {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
+    lenses = align.lenses(farm)
 
     def cut(img, robot, vertices):
         H = align.raft_from_label_vertices(lenses[robot], np.array(vertices), rows, cols)

@@ -40,16 +40,12 @@ class Sample:
     channels: list[np.ndarray]  # keypoints per heatmap channel, output pixels
 
 
-def _lenses(farm: Farm) -> dict[str, align.Lens]:
-    return {r["name"]: align.Lens.from_calibration(farm.camera(r["name"])) for r in farm.meta["robots"]}
-
-
 def box_samples(dirs: list[Path], scale: int, progress: bool = True) -> dict[str, list[Sample]]:
     """Box-net samples per image kind ('growing' benches, 'seeding' single rafts)."""
     out: dict[str, list[Sample]] = {"growing": [], "seeding": []}
     for d in dirs:
         farm = Farm.open(d)
-        lenses = _lenses(farm)
+        lenses = align.lenses(farm)
         labels = [("growing", lab, lab["rafts"]) for lab in farm.growing_labels()]
         labels += [("seeding", lab, [lab]) for lab in farm.seeding_labels()]
         for kind, lab, rafts in tqdm(labels, desc=f"box samples {d.name}", disable=not progress, mininterval=5):
@@ -75,7 +71,7 @@ def vertex_samples(
     grid = align.grid_points(geo.rows, geo.cols)
     for d in dirs:
         farm = Farm.open(d)
-        lenses = _lenses(farm)
+        lenses = align.lenses(farm)
         if side == "S":
             items = [(lab, lab) for lab in farm.seeding_labels()]
         else:
@@ -105,7 +101,7 @@ def seed_samples(
     out = []
     for d in dirs:
         farm = Farm.open(d)
-        lenses = _lenses(farm)
+        lenses = align.lenses(farm)
         labels = farm.seeding_labels()[:max_rafts]
         for lab in tqdm(labels, desc=f"seed samples {d.name}", disable=not progress, mininterval=5):
             lens = lenses[lab["robot"]]

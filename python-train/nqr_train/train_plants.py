@@ -26,7 +26,6 @@ from tqdm import tqdm
 from . import align
 from .dataset import DatasetError, Farm
 from .models.plants import STRIDE, PlantNet
-from .train_keypoints import _lenses
 from .train_matching import one_cycle
 
 SUB = 5  # sub-patches per cell side
@@ -54,7 +53,7 @@ def plant_samples(dirs: list[Path], cell_px: int, max_captures: int, progress: b
     for d in dirs:
         farm = Farm.open(d)
         cover = cover_of(Path(d) / "truth" / "growth.npz")
-        lenses = _lenses(farm)
+        lenses = align.lenses(farm)
         labels = [lab for lab in farm.growing_labels() if lab["capture"] < max_captures]
         for lab in tqdm(labels, desc=f"plant samples {Path(d).name}", disable=not progress, mininterval=5):
             img, lens = farm.image(lab["image"]), lenses[lab["robot"]]
