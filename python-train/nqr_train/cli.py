@@ -97,9 +97,18 @@ def _eval(args: argparse.Namespace) -> int:
     if not modes or set(modes) - {"nn", "gt"}:
         print(f"nqr-train eval: --alignment takes nn, gt or nn,gt (got {args.alignment!r})", file=sys.stderr)
         return 2
-    evaluate.main(args.data, args.models, args.json, args.markdown, args.plot, modes, args.ablation,
-                  progress=not args.quiet)  # fmt: skip
-    return 0
+    # The default is read here, so that building the parser does not import evaluate (torch).
+    min_aligned = evaluate.MIN_ALIGNED if args.min_aligned is None else args.min_aligned
+    if not 0 <= min_aligned <= 1:
+        print(f"nqr-train eval: --min-aligned takes a share from 0 to 1 (got {min_aligned})", file=sys.stderr)
+        return 2
+    res = evaluate.main(args.data, args.models, args.json, args.markdown, args.plot, modes, args.ablation,
+                        progress=not args.quiet)  # fmt: skip
+    # After the files are written, so that a farm the models do not fit still leaves its figures.
+    problems = evaluate.misfits(res, min_aligned)
+    for line in problems:
+        print(f"nqr-train eval: {line}", file=sys.stderr)
+    return 1 if problems else 0
 
 
 def _seed_bias(args: argparse.Namespace) -> int:
@@ -178,6 +187,11 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--alignment", default="nn,gt", help="nn (networks), gt (labelled grid) or both")
     ev.add_argument("--ablation", type=Path, default=None, help="ablation.pt from train (Table II's P, F rows)")
     ev.add_argument("--quiet", action="store_true")
+    ev.add_argument(
+        "--min-aligned", type=float, default=None, metavar="SHARE",
+        help="fail (exit 1) when a side of a farm has fewer of its labelled rafts aligned by the networks "
+        "(default: MIN_ALIGNED of nqr_train/evaluate.py; 0 turns the check off)",
+    )  # fmt: skip
     ev.set_defaults(func=_eval)
 
     sb = sub.add_parser(

@@ -19,8 +19,10 @@ Rust side loads), so these are the deployed models' figures. For each farm:
   second-best candidate exceeds the best by alpha.
 
 A query whose seeding raft was not aligned, or whose true grow raft was not, is a
-miss (ranked last). Several farms (the 10-grower split) are scored each on its own
-and pooled.
+miss (ranked beyond every candidate). Several farms (the 10-grower split) are scored
+each on its own and pooled. A figure over an empty set (no queries, no rafts, fewer
+than two candidates for 1-vs-1) is None (JSON null, "n/a" in the tables), never 0 or
+100; `misfits` names the farms whose rafts the networks mostly failed to align.
 """
 
 from __future__ import annotations
@@ -52,6 +54,19 @@ POLICY_DIMS = [16] * 10 + [128] * 10
 ALPHA_SCALE = 0.15
 PAPER_ALPHAS = [float("inf"), 2.0, 1.0, 0.5, float("-inf")]
 CONTENTION = [0.3, 0.15]  # Table IV's extra rows: paper alpha = 2, passes asked only of candidates this close
+# Least share of a side's labelled rafts whose grid the networks fit and accept before the figures
+# mean anything. Must equal MIN_ALIGNED_SHARE in crates/nqr-core/src/health.rs (the Rust twin).
+MIN_ALIGNED = 0.8
+
+
+def pct(hits, n: int, nd: int = 1) -> float | None:
+    """100 * hits / n rounded to `nd` places; None over an empty set (a metric over nothing is no figure)."""
+    return None if n == 0 else round(100 * float(hits) / n, nd)
+
+
+def mean(x, nd: int, scale: float = 1.0) -> float | None:
+    """scale * mean(x) rounded to `nd` places; None over an empty set."""
+    return None if len(x) == 0 else round(scale * float(np.mean(x)), nd)
 
 
 class Models:
@@ -204,10 +219,10 @@ def alignment_summary(aligned: list[Aligned]) -> dict:
     out = {
         "box": {
             "rafts": len(box),
-            "detection_accuracy": round(100 * float(np.mean([b["detected"] for b in box])), 1),
-            "corner_accuracy": round(100 * float(np.mean([b["corners_within_tol"] for b in box])), 1),
+            "detection_accuracy": pct(sum(b["detected"] for b in box), len(box)),
+            "corner_accuracy": pct(sum(b["corners_within_tol"] for b in box), len(box)),
             "corner_rmse_px": round(float(np.sqrt(np.mean(corner**2))), 2) if len(corner) else None,
-            "corner_mean_px": round(float(corner.mean()), 2) if len(corner) else None,
+            "corner_mean_px": mean(corner, 2),
             "tolerance_cells": BOX_TOL,
         },
         "false_positive_rafts": sum(len(a.extra) for a in aligned),
@@ -219,11 +234,43 @@ def alignment_summary(aligned: list[Aligned]) -> dict:
         errs = [x["error_px"] for x in v if x["error_px"] is not None]
         out[name] = {
             "rafts": len(v),
-            "raw_accuracy": round(100 * sum(x["raw"] for x in v) / max(total, 1), 1),
-            "fitted_accuracy": round(100 * sum(x["fitted"] for x in v) / max(total, 1), 1),
-            "fitted_mean_error_px": round(float(np.mean(errs)), 2) if errs else None,
+            "raw_accuracy": pct(sum(x["raw"] for x in v), total),
+            "fitted_accuracy": pct(sum(x["fitted"] for x in v), total),
+            "fitted_mean_error_px": mean(errs, 2),
             "tolerance_cells": VERTEX_TOL,
         }
+    counts = [aligned_counts(a) for a in aligned]
+    for side in ("seeding", "growing"):
+        n, k = sum(c[side]["rafts"] for c in counts), sum(c[side]["aligned"] for c in counts)
+        out[side] = {"rafts": n, "aligned": k, "aligned_share": None if n == 0 else round(k / n, 4)}
+    return out
+
+
+def aligned_counts(a: Aligned) -> dict:
+    """Per side: labelled rafts, those whose grid was fitted and accepted, and their share (None over none)."""
+    out = {}
+    for side, rafts in (("seeding", a.seeding), ("growing", a.growing)):
+        n, k = len(rafts), sum(r is not None for r in rafts.values())
+        out[side] = {"rafts": n, "aligned": k, "aligned_share": None if n == 0 else round(k / n, 4)}
+    return out
+
+
+def misfits(res: dict, min_aligned: float = MIN_ALIGNED) -> list[str]:
+    """One line per farm and side whose networks' alignment leaves the figures meaningless: no
+    labelled rafts, or fewer than `min_aligned` of them aligned. Empty when the models fit, when
+    `min_aligned` is 0 (the check is off) or when nothing was aligned by the networks (gt only)."""
+    out = []
+    for f in res.get("alignment", {}).get("farms", []) if min_aligned > 0 else []:
+        for side in ("seeding", "growing"):
+            n, k = f[side]["rafts"], f[side]["aligned"]
+            if n == 0:
+                out.append(f"farm {f['data']}: no labelled {side} rafts (labels/{side}.jsonl): nothing to measure")
+            elif k / n < min_aligned:
+                out.append(
+                    f"farm {f['data']}: only {k} of {n} {side} rafts aligned ({100 * k / n:.1f}%, minimum "
+                    f"{100 * min_aligned:g}%): the models do not fit this farm's images; "
+                    'see docs/models.md, "When the models do not fit a farm"'
+                )
     return out
 
 
@@ -255,7 +302,8 @@ def problem_from(farm: Farm, aligned: Aligned | None) -> Problem:
     ids = sorted(grow)
     index = {g: i for i, g in enumerate(ids)}
     q = [s for s in sorted(seed) if s in truth and truth[s] in index]
-    return Problem([seed[s] for s in q], [grow[g] for g in ids] + list(extra), np.array([index[truth[s]] for s in q]))
+    match = np.array([index[truth[s]] for s in q], int)  # int even when empty: it indexes
+    return Problem([seed[s] for s in q], [grow[g] for g in ids] + list(extra), match)
 
 
 def _features(models: Models, side: str, rafts: list[np.ndarray | None], turned: bool = False) -> np.ndarray:
@@ -312,9 +360,17 @@ def pass_distances(f: Features, embed_s, embed_g, patches: int, c: int) -> np.nd
 
 
 def ranks(d: np.ndarray, match: np.ndarray) -> np.ndarray:
-    """Rank of the true match (0 = best) per query; ties count against it."""
-    true = d[np.arange(len(match)), match]
-    return (d <= true[:, None]).sum(1) - 1
+    """Rank of the true match (0 = best) per query [S] from distances [S x G]; ties count against it.
+
+    A miss is inf, beyond every candidate, so that no top-k counts it: a query whose true match
+    has no distance (either raft not aligned), or that has no candidates at all. Ranked last
+    among the candidates instead, it was a hit whenever there were k or fewer of them.
+    """
+    if d.shape[1] == 0:
+        return np.full(len(match), np.inf)
+    true = d[np.arange(len(match)), np.asarray(match, int)]
+    r = ((d <= true[:, None]).sum(1) - 1).astype(float)
+    return np.where(np.isfinite(true), r, np.inf)
 
 
 def retrieval(f: Features, embed_s, embed_g, patches: int, passes: int = PASSES) -> dict:
@@ -328,15 +384,22 @@ def retrieval(f: Features, embed_s, embed_g, patches: int, passes: int = PASSES)
 
 
 def pool(parts: list[dict]) -> dict:
-    """Pooled figures over farms: top-k, 1-vs-1, mean percentile."""
+    """Pooled figures over farms' ranks: top-k, 1-vs-1, mean percentile; None over no queries.
+
+    1-vs-1 and the percentile compare the true match with the wrong candidates, so they pool
+    only the queries of farms with two candidates or more (None when no farm has them). A farm
+    with no queries adds nothing.
+    """
     single = np.concatenate([p["single"] for p in parts])
     multi = np.concatenate([p["multi"] for p in parts])
-    n = np.concatenate([np.full(len(p["single"]), p["candidates"] - 1) for p in parts]).clip(min=1)
+    wrong = np.concatenate([np.full(len(p["single"]), p["candidates"] - 1) for p in parts])
+    some = wrong > 0
+    n = wrong[some]
     out = {"queries": int(len(single)), "candidates": [int(p["candidates"]) for p in parts]}
-    out["one_vs_one"] = round(100 * float(1 - np.mean(np.minimum(single, n) / n)), 1)
+    out["one_vs_one"] = mean(1 - np.minimum(single[some], n) / n, 1, 100)
     for name, r in (("single", single), ("multi", multi)):
-        out[name] = {f"top{k}": round(100 * float(np.mean(r < k)), 1) for k in (1, 3, 5)}
-    out["mean_percentile"] = round(100 * float(np.mean(np.minimum(multi, n) / n)), 2)
+        out[name] = {f"top{k}": pct(np.sum(r < k), len(r)) for k in (1, 3, 5)}
+    out["mean_percentile"] = mean(np.minimum(multi[some], n) / n, 2, 100)
     return out
 
 
@@ -377,7 +440,8 @@ def policy(f: Features, models: Models, settings: list[tuple[float, float | None
             done |= live & (delta >= alpha)
             if contention is not None:
                 asked = avg <= srt[:, :1] + contention
-        out.append({"alpha": alpha, "contention": contention, "passes": used, "floats": floats / max(G, 1),
+        per_raft = floats / G if G else np.full(S, np.nan)  # NaN: no candidates, nothing per grow raft
+        out.append({"alpha": alpha, "contention": contention, "passes": used, "floats": per_raft,
                     "rank": ranks(final, f.match)})  # fmt: skip
     return out
 
@@ -387,12 +451,12 @@ def pool_policy(parts: list[list[dict]]) -> list[dict]:
     for i, first in enumerate(parts[0]):
         ps = np.concatenate([p[i]["passes"] for p in parts])
         fl = np.concatenate([p[i]["floats"] for p in parts])
+        fl = fl[~np.isnan(fl)]  # queries of farms with no candidates send nothing per candidate
         rk = np.concatenate([p[i]["rank"] for p in parts])
         rows.append({
             "alpha": first["alpha"], "contention": first["contention"],
-            "mean_packets": round(float(ps.mean()), 2), "mean_dims": round(float(fl.mean()), 1),
-            "bytes_float32": round(float(fl.mean() * 4), 1),
-            "top1": round(100 * float(np.mean(rk < 1)), 1), "top3": round(100 * float(np.mean(rk < 3)), 1),
+            "mean_packets": mean(ps, 2), "mean_dims": mean(fl, 1), "bytes_float32": mean(fl, 1, 4),
+            "top1": pct(np.sum(rk < 1), len(rk)), "top3": pct(np.sum(rk < 3), len(rk)),
         })  # fmt: skip
     return rows
 
@@ -449,8 +513,8 @@ def seed_metrics(farm: Farm, models: Models, limit: int = 60, counter: bool = Tr
         fn += len(true) - len(hit)
     return {
         "rafts": min(limit, len(farm.seeding_labels())), "seeds": tp + fn, "tolerance_px": tol,
-        "precision": round(100 * tp / max(tp + fp, 1), 1), "recall": round(100 * tp / max(tp + fn, 1), 1),
-        "mean_error_px": round(float(np.mean(errs)), 2) if errs else None, "counter": count is not None,
+        "precision": pct(tp, tp + fp), "recall": pct(tp, tp + fn),
+        "mean_error_px": mean(errs, 2), "counter": count is not None,
     }  # fmt: skip
 
 
@@ -497,6 +561,8 @@ def evaluate(
         if aligned is not None:
             res["alignment"] = alignment_summary(aligned)
             res["alignment"]["seconds"] = round(sum(a.seconds for a in aligned), 1)
+            pairs = zip(data, aligned, strict=True)
+            res["alignment"]["farms"] = [{"data": str(d), **aligned_counts(a)} for d, a in pairs]  # for `misfits`
         feats = [features_for(models, problem_from(f, a), rows, cols)
                  for f, a in zip(farms, aligned or [None] * len(farms), strict=True)]  # fmt: skip
         table = {}
@@ -517,6 +583,11 @@ def _fmt_alpha(a: float) -> str:
     return "∞" if a == float("inf") else ("−∞" if a == float("-inf") else f"{a / ALPHA_SCALE:g} ({a:.3f})")
 
 
+def _na(x, unit: str = "") -> str:
+    """A figure for the tables: "n/a" for None (a metric over an empty set)."""
+    return "n/a" if x is None else f"{x}{unit}"
+
+
 def markdown(res: dict) -> str:
     lines = [f"Farms: {', '.join(res['data'])}; models: {res['models']} ({res['model_version']})", ""]
     if "alignment" in res:
@@ -526,15 +597,19 @@ def markdown(res: dict) -> str:
             "| alignment | rafts | accuracy % | error |",
             "|---|---|---|---|",
             f"| BBox NN: rafts found / all four corners within {b['tolerance_cells']} cell | {b['rafts']} | "
-            f"{b['detection_accuracy']} / {b['corner_accuracy']} | corner RMSE {b['corner_rmse_px']} px, "
-            f"mean {b['corner_mean_px']} px |",
+            f"{_na(b['detection_accuracy'])} / {_na(b['corner_accuracy'])} | "
+            f"corner RMSE {_na(b['corner_rmse_px'], ' px')}, mean {_na(b['corner_mean_px'], ' px')} |",
         ]
         for k, name in (("seeding_vertices", "Seeding Vertex NN"), ("growing_vertices", "Growing Vertex NN")):
             v = a[k]
             lines.append(
                 f"| {name} (within {v['tolerance_cells']} cell): raw peaks / fitted grid | {v['rafts']} | "
-                f"{v['raw_accuracy']} / {v['fitted_accuracy']} | mean {v['fitted_mean_error_px']} px |"
+                f"{_na(v['raw_accuracy'])} / {_na(v['fitted_accuracy'])} | "
+                f"mean {_na(v['fitted_mean_error_px'], ' px')} |"
             )
+        n = {side: (a[side]["aligned"], a[side]["rafts"]) for side in ("seeding", "growing")}
+        shares = [f"{side} {k} of {t} ({_na(pct(k, t), '%')})" for side, (k, t) in n.items()]
+        lines += ["", f"Aligned (grid fitted and accepted): {', '.join(shares)}"]
         lines += [
             "",
             f"False-positive rafts: {a['false_positive_rafts']}; rejected fits: {a['rejected'] or 'none'}",
@@ -556,8 +631,8 @@ def markdown(res: dict) -> str:
             p, f = key[1:].split("_F")
             s, m = r["single"], r["multi"]
             lines.append(
-                f"| {p} | {f} | {r['one_vs_one']} | {s['top1']} | {s['top3']} | {s['top5']} | "
-                f"{m['top1']} | {m['top3']} | {m['top5']} | {r['mean_percentile']} |"
+                f"| {p} | {f} | {_na(r['one_vs_one'])} | {_na(s['top1'])} | {_na(s['top3'])} | {_na(s['top5'])} | "
+                f"{_na(m['top1'])} | {_na(m['top3'])} | {_na(m['top5'])} | {_na(r['mean_percentile'])} |"
             )
         lines += ["", "Table IV (alpha: paper units (ours)):", ""]
         lines += [
@@ -567,14 +642,15 @@ def markdown(res: dict) -> str:
         for r in res[f"table4_{mode}"]:
             asked = "all" if r["contention"] is None else f"within {r['contention']}"
             lines.append(
-                f"| {_fmt_alpha(r['alpha'])} | {asked} | {r['mean_dims']} | {r['mean_packets']} | "
-                f"{r['bytes_float32']} | {r['top1']} | {r['top3']} |"
+                f"| {_fmt_alpha(r['alpha'])} | {asked} | {_na(r['mean_dims'])} | {_na(r['mean_packets'])} | "
+                f"{_na(r['bytes_float32'])} | {_na(r['top1'])} | {_na(r['top3'])} |"
             )
         lines.append("")
     if "seeds" in res:
         s = res["seeds"]
         lines += [
-            f"Seed detector: precision {s['precision']}%, recall {s['recall']}% within {s['tolerance_px']} px "
+            f"Seed detector: precision {_na(s['precision'], '%')}, recall {_na(s['recall'], '%')} "
+            f"within {s['tolerance_px']} px "
             f"({s['seeds']} seeds, {s['rafts']} rafts, ground-truth normalized at 64 px per cell; "
             f"peaks counted by {'the seed counter' if s.get('counter') else 'the density'})",
             "",
@@ -590,7 +666,7 @@ def plot(res: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     for mode, style in (("nn", "o-"), ("gt", "s--")):
-        rows = res.get(f"policy_sweep_{mode}")
+        rows = [r for r in res.get(f"policy_sweep_{mode}", []) if None not in (r["bytes_float32"], r["top1"])]
         if rows:
             ax.plot([r["bytes_float32"] for r in rows], [r["top1"] for r in rows], style,
                     label=f"top-1, {'network' if mode == 'nn' else 'ground-truth'} alignment")  # fmt: skip
@@ -604,6 +680,8 @@ def plot(res: dict, path: Path) -> None:
 
 
 def _jsonable(x):
+    if isinstance(x, float) and np.isnan(x):
+        return None  # no figure (was written "-inf" by the branch below)
     if isinstance(x, float) and not np.isfinite(x):
         return "inf" if x > 0 else "-inf"
     if isinstance(x, dict):

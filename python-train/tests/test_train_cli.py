@@ -31,8 +31,9 @@ def test_smoke_config_trains_exports_and_evaluates(tmp_path, capsys):
     assert manifest["training"]["data_specs"][0]["seed"] == 7  # provenance travels with the models
     farm = next(farms.iterdir())
     res_path = tmp_path / "eval.json"
+    # Smoke models (a few steps) align nothing: --min-aligned 0, or the honest check fails the plumbing test.
     assert main(["eval", "--data", str(farm), "--models", str(models), "--json", str(res_path),
-                 "--ablation", str(out / "ablation.pt"), "--quiet"]) == 0  # fmt: skip
+                 "--ablation", str(out / "ablation.pt"), "--min-aligned", "0", "--quiet"]) == 0  # fmt: skip
     res = json.loads(res_path.read_text())
     for key in ("alignment", "table2_nn", "table2_gt", "table4_nn", "table4_gt", "seeds"):
         assert key in res

@@ -15,6 +15,7 @@ pub mod ensemble;
 pub mod error;
 pub mod grid;
 pub mod growth;
+pub mod health;
 pub mod link;
 pub mod locations;
 pub mod logging;

@@ -42,3 +42,13 @@ pub fn terminated() -> impl std::future::Future<Output = ()> {
         tracing::info!("shutdown requested");
     }
 }
+
+/// Replace a daemon's status file with `status` as JSON (written aside, then renamed, so
+/// a reader never sees half a file); a failure is logged, never fatal.
+pub fn write_status<T: serde::Serialize>(path: &std::path::Path, status: &T) {
+    let tmp = path.with_extension("tmp");
+    let text = serde_json::to_string_pretty(status).unwrap_or_default();
+    if let Err(e) = std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, path)) {
+        tracing::warn!(file = %path.display(), "cannot write the status file: {e}");
+    }
+}

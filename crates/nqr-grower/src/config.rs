@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use nqr_core::config::{NetworkConfig, check_robot_name, load_toml};
 use nqr_core::dataset::CameraCalibration;
+use nqr_core::health::AlignmentAlarm;
 use nqr_core::quant::Quant;
 use nqr_core::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -43,6 +44,13 @@ pub struct GrowerConfig {
     /// Measure each raft's growth over the captures and publish it (nqr/v1/growth/<bench>).
     #[serde(default = "yes")]
     pub publish_growth: bool,
+    /// What the grower did and how its rafts align, as JSON, rewritten after every
+    /// capture (unset: not written).
+    #[serde(default)]
+    pub status_file: Option<PathBuf>,
+    /// When the grower says its models do not fit the bench's images.
+    #[serde(default)]
+    pub alignment: AlignmentAlarm,
     #[serde(default)]
     pub bench_layout: BenchLayout,
     #[serde(default)]
@@ -170,6 +178,7 @@ impl GrowerConfig {
                 message: "must be at least 1".into(),
             });
         }
+        self.alignment.validate()?;
         self.network.validate("network")
     }
 

@@ -18,6 +18,7 @@ use ndarray::Array2;
 use nqr_core::align;
 use nqr_core::camera::Lens;
 use nqr_core::growth::{self, GrowthTracker, PlantNet};
+use nqr_core::health::{AlignmentHealth, AlignmentReport, CaptureAlignment};
 use nqr_core::models::Manifest;
 use nqr_core::pipeline::{Pipeline, Side};
 use nqr_core::policy::Dim;
@@ -25,7 +26,7 @@ use nqr_core::protocol::{self, Announce, CodeId, Codes, Kind, Message, RaftInfo,
 use nqr_core::watch::{DirWatch, modified_ms};
 use nqr_core::{link, runtime};
 use serde::Serialize;
-use tracing::{info, warn};
+use tracing::{error, info, warn};
 
 use crate::GrowerConfig;
 
@@ -42,6 +43,8 @@ pub struct Stats {
     pub growth_rejected: u64,
     /// Payload bytes put or replied (announcements, codes).
     pub bytes_sent: u64,
+    /// How the last captures aligned; `alignment.problem` says when the models do not fit.
+    pub alignment: AlignmentReport,
 }
 
 struct Capture {
@@ -58,6 +61,7 @@ struct State {
     plants: Option<PlantNet>,
     model: String,
     captures: BTreeMap<u32, Capture>,
+    alignment: AlignmentHealth,
     stats: Stats,
 }
 
@@ -99,6 +103,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         plants: PlantNet::open_if_listed(rt, &manifest, cfg.threads)?,
         model: manifest.model_version.clone(),
         captures: BTreeMap::new(),
+        alignment: cfg.alignment.health(),
         stats: Stats::default(),
     }));
     tokio::pin!(shutdown);
@@ -107,6 +112,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         _ = &mut shutdown => return Ok(Stats::default()),
     };
     let bench = cfg.bench.clone();
+    write_status(&cfg, &state);
     info!(
         bench,
         model = manifest.model_version,
@@ -243,6 +249,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                             warn!("skipped capture: {e}");
                         }
                     }
+                    write_status(&cfg, &state);
                 }
             }
         }
@@ -250,12 +257,20 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     info!("grower stopping");
     serving.abort();
     answering.abort();
+    write_status(&cfg, &state);
     let stats = state.lock().expect("grower state").stats.clone();
     if let Err(e) = session.close().await {
         warn!("closing the session: {e}");
     }
     info!(?stats, "grower stopped");
     Ok(stats)
+}
+
+fn write_status(cfg: &GrowerConfig, state: &Arc<Mutex<State>>) {
+    if let Some(path) = &cfg.status_file {
+        let stats = state.lock().expect("grower state").stats.clone();
+        nqr_core::logging::write_status(path, &stats);
+    }
 }
 
 async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>, state: &Arc<Mutex<State>>) {
@@ -362,6 +377,28 @@ fn encode_capture(
         }
     }
     s.stats.rafts_announced += infos.len() as u64;
+    // Only fitted grids were announced above; here the bench as a whole is judged.
+    let seen = CaptureAlignment::from_scores(
+        &rafts
+            .iter()
+            .map(|r| r.accepted().then_some(r.fit.score))
+            .collect::<Vec<_>>(),
+    );
+    let turned_bad = s.alignment.add(seen);
+    s.stats.alignment = s.alignment.report();
+    if let Some(problem) = &s.stats.alignment.problem
+        && (turned_bad
+            || s.stats
+                .captures
+                .is_multiple_of(s.stats.alignment.captures.max(1) as u64))
+    {
+        error!(
+            capture,
+            found = seen.found,
+            fitted = seen.fitted,
+            "{problem}"
+        );
+    }
     info!(
         capture,
         file = %path.display(),

@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use nqr_core::config::{NetworkConfig, check_robot_name, load_toml};
+use nqr_core::health::AlignmentAlarm;
 use nqr_core::quant::Quant;
 use nqr_core::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -34,6 +35,9 @@ pub struct SeederConfig {
     pub status_file: Option<PathBuf>,
     #[serde(default)]
     pub policy: PolicyConfig,
+    /// When the seeder says its models do not fit the seeding images.
+    #[serde(default)]
+    pub alignment: AlignmentAlarm,
     #[serde(default)]
     pub network: NetworkConfig,
 }
@@ -121,6 +125,7 @@ impl SeederConfig {
 
     pub fn validate(&self) -> Result<()> {
         check_robot_name("seeder", &self.seeder)?;
+        self.alignment.validate()?;
         let p = &self.policy;
         let bad = |key: &str, message: String| {
             Err(Error::ConfigValue {

@@ -16,6 +16,7 @@ use nqr_core::align::{self, Lenses, RaftFit};
 use nqr_core::camera;
 use nqr_core::dataset::Farm;
 use nqr_core::ensemble::l2;
+use nqr_core::health::{self, pct};
 use nqr_core::models::Manifest;
 use nqr_core::pipeline::{EncodedRaft, Pipeline, Side, StageTimes};
 use nqr_core::policy::{Action, Dim, PolicyConfig, QueryPolicy};
@@ -80,6 +81,8 @@ fn cell_px(vertices: &[[f64; 2]], cols: usize) -> f64 {
 struct AlignScore {
     rafts: usize,
     detected: usize,
+    /// Paired with a fit whose grid was accepted.
+    fitted: usize,
     corners_ok: usize,
     corner_sq: Vec<f64>,
     vertices: usize,
@@ -99,6 +102,7 @@ impl AlignScore {
         self.vertices += vertices.len();
         let Some(f) = fit else { return };
         self.detected += 1;
+        self.fitted += usize::from(f.homography.is_some());
         let want =
             align::image_order(&[0, 1, 2, 3].map(|k| Point2::new(corners[k][0], corners[k][1])));
         let got = align::image_order(&f.corners);
@@ -121,13 +125,14 @@ impl AlignScore {
     }
 
     fn json(&self) -> Value {
-        let pct = |a: usize, b: usize| (1000.0 * a as f64 / b.max(1) as f64).round() / 10.0;
-        let rmse = (self.corner_sq.iter().sum::<f64>() / self.corner_sq.len().max(1) as f64).sqrt();
+        let rmse = health::mean(&self.corner_sq).map(|m| (m.sqrt() * 100.0).round() / 100.0);
         json!({
             "rafts": self.rafts,
+            "aligned": self.fitted,
+            "aligned_share": health::share(self.fitted, self.rafts),
             "detection_accuracy": pct(self.detected, self.rafts),
             "corner_accuracy": pct(self.corners_ok, self.rafts),
-            "corner_rmse_px": (rmse * 100.0).round() / 100.0,
+            "corner_rmse_px": rmse,
             "corner_tolerance_cells": BOX_TOL,
             "fitted_vertex_accuracy": pct(self.vertices_ok, self.vertices),
             "vertex_tolerance_cells": VERTEX_TOL,
@@ -143,18 +148,28 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The rank of each query's true candidate; a query without one (not aligned, or its
+/// grow raft not aligned) ranks past every candidate: a miss, even with no candidates.
 fn ranks(d: &[Vec<f32>], truth: &[Option<usize>]) -> Vec<usize> {
     d.iter()
         .zip(truth)
         .map(|(row, t)| match t {
             Some(t) if row[*t].is_finite() => row.iter().filter(|x| **x <= row[*t]).count() - 1,
-            _ => row.len().saturating_sub(1),
+            _ => row.len(),
         })
         .collect()
 }
 
-fn topk(r: &[usize], k: usize) -> f64 {
-    (1000.0 * r.iter().filter(|x| **x < k).count() as f64 / r.len().max(1) as f64).round() / 10.0
+/// Top-k accuracy in percent; None over no queries.
+fn topk(r: &[usize], k: usize) -> Option<f64> {
+    pct(r.iter().filter(|x| **x < k).count(), r.len())
+}
+
+/// Mean of `rank / (candidates - 1)` in percent (0: always first); None without queries
+/// or with fewer than two candidates, where a rank says nothing.
+fn mean_rank_share(r: &[usize], n_c: usize) -> Option<f64> {
+    let n = n_c.checked_sub(1).filter(|n| *n > 0)? as f64;
+    health::mean(&r.iter().map(|r| (*r as f64).min(n) / n).collect::<Vec<_>>()).map(|m| 100.0 * m)
 }
 
 /// Run the pipeline on `data` with the models in `models`; the figures as JSON.
@@ -381,19 +396,14 @@ fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<
             .zip(truth)
             .filter(|(a, t)| a.is_some() && a == t)
             .count();
-        let one_to_one_top1 = (1000.0 * right as f64 / n_q.max(1) as f64).round() / 10.0;
-        let n = (n_c.max(2) - 1) as f64;
-        let one_vs_one = 100.0
-            * (1.0
-                - single.iter().map(|r| (*r as f64).min(n) / n).sum::<f64>() / n_q.max(1) as f64);
-        let pct =
-            100.0 * multi.iter().map(|r| (*r as f64).min(n) / n).sum::<f64>() / n_q.max(1) as f64;
+        let one_vs_one = mean_rank_share(&single, n_c).map(|m| ((100.0 - m) * 10.0).round() / 10.0);
+        let percentile = mean_rank_share(&multi, n_c).map(|m| (m * 100.0).round() / 100.0);
         json!({
-            "one_vs_one": (one_vs_one * 10.0).round() / 10.0,
+            "one_vs_one": one_vs_one,
             "single": {"top1": topk(&single, 1), "top3": topk(&single, 3), "top5": topk(&single, 5)},
             "multi": {"top1": topk(&multi, 1), "top3": topk(&multi, 3), "top5": topk(&multi, 5)},
-            "mean_percentile": (pct * 100.0).round() / 100.0,
-            "one_to_one_top1": one_to_one_top1,
+            "mean_percentile": percentile,
+            "one_to_one_top1": pct(right, n_q),
         })
     };
     let table2 = json!({"F16": retrieval(Dim::F16), "F128": retrieval(Dim::F128)});
@@ -445,18 +455,43 @@ fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<
                 top3 += usize::from(pos.is_some_and(|p| p < 3));
             }
         }
-        let per = |x: f64| (x / n_q.max(1) as f64 * 100.0).round() / 100.0;
+        // Traffic per grow raft is over the queries that could ask anything.
+        let asked = if n_c == 0 { 0 } else { n_q };
+        let per = |x: f64| (asked > 0).then(|| (x / asked as f64 * 100.0).round() / 100.0);
         table4.push(json!({
             "alpha": if alpha.is_finite() { json!(alpha) } else { json!(if *alpha > 0.0 { "inf" } else { "-inf" }) },
             "contention": contention,
             "floats_per_candidate": per(floats),
             "bytes_per_grow_raft": per(floats * quant.bytes_per_float() as f64),
             "packets_per_grow_raft": per(packets),
-            "top1": topk(&vec![0; top1].into_iter().chain(vec![9; n_q - top1]).collect::<Vec<_>>(), 1),
-            "top3": topk(&vec![0; top3].into_iter().chain(vec![9; n_q - top3]).collect::<Vec<_>>(), 1),
+            "top1": pct(top1, n_q),
+            "top3": pct(top3, n_q),
         }));
     }
     json!({"table2": table2, "table4": table4})
+}
+
+/// An error when fewer than `min` of either side's labelled rafts were aligned.
+pub fn check_aligned(res: &Value, data: &Path, min: f64) -> anyhow::Result<()> {
+    let mut problems = vec![];
+    for side in ["seeding", "growing"] {
+        let a = &res["alignment"][side];
+        let n = |k: &str| a[k].as_u64().unwrap_or(0) as usize;
+        if let Err(e) = health::check_aligned(data, side, n("aligned"), n("rafts"), min) {
+            problems.push(e);
+        }
+    }
+    anyhow::ensure!(problems.is_empty(), "{}", problems.join("\n"));
+    Ok(())
+}
+
+/// A figure for a table: "n/a" where it is over an empty set.
+pub(crate) fn na(v: &Value) -> String {
+    if v.is_null() {
+        "n/a".into()
+    } else {
+        v.to_string()
+    }
 }
 
 /// The tables of an `eval` result, as `nqr-train eval --markdown` prints them.
@@ -471,17 +506,20 @@ pub fn markdown(res: &Value) -> String {
         res["aligned_queries"],
     )];
     l.push(String::new());
-    l.push("| alignment | rafts | found % | corners within 0.25 cell % | corner RMSE px | fitted vertices within 0.1 cell % |".into());
-    l.push("|---|---|---|---|---|---|".into());
+    l.push("| alignment | rafts | found % | aligned % | corners within 0.25 cell % | corner RMSE px | fitted vertices within 0.1 cell % |".into());
+    l.push("|---|---|---|---|---|---|---|".into());
     for side in ["seeding", "growing"] {
         let a = &res["alignment"][side];
         l.push(format!(
-            "| {side} | {} | {} | {} | {} | {} |",
-            a["rafts"],
-            a["detection_accuracy"],
-            a["corner_accuracy"],
-            a["corner_rmse_px"],
-            a["fitted_vertex_accuracy"]
+            "| {side} | {} | {} | {} | {} | {} | {} |",
+            na(&a["rafts"]),
+            na(&a["detection_accuracy"]),
+            a["aligned_share"]
+                .as_f64()
+                .map_or("n/a".into(), |x| format!("{:.1}", 100.0 * x)),
+            na(&a["corner_accuracy"]),
+            na(&a["corner_rmse_px"]),
+            na(&a["fitted_vertex_accuracy"]),
         ));
     }
     l.push(String::new());
@@ -498,14 +536,14 @@ pub fn markdown(res: &Value) -> String {
         l.push(format!(
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             &f[1..],
-            r["one_vs_one"],
-            s["top1"],
-            s["top3"],
-            s["top5"],
-            m["top1"],
-            m["top3"],
-            m["top5"],
-            r["one_to_one_top1"]
+            na(&r["one_vs_one"]),
+            na(&s["top1"]),
+            na(&s["top3"]),
+            na(&s["top5"]),
+            na(&m["top1"]),
+            na(&m["top3"]),
+            na(&m["top5"]),
+            na(&r["one_to_one_top1"]),
         ));
     }
     l.push(String::new());
@@ -527,11 +565,11 @@ pub fn markdown(res: &Value) -> String {
         };
         l.push(format!(
             "| {alpha} | {asked} | {} | {} | {} | {} | {} |",
-            r["floats_per_candidate"],
-            r["packets_per_grow_raft"],
-            r["bytes_per_grow_raft"],
-            r["top1"],
-            r["top3"]
+            na(&r["floats_per_candidate"]),
+            na(&r["packets_per_grow_raft"]),
+            na(&r["bytes_per_grow_raft"]),
+            na(&r["top1"]),
+            na(&r["top3"]),
         ));
     }
     l.push(String::new());
@@ -543,7 +581,9 @@ pub fn markdown(res: &Value) -> String {
         let d = &f["table4"][5];
         l.push(format!(
             "| {name} | {} | {} | {} |",
-            f["table2"]["F128"]["multi"]["top1"], d["bytes_per_grow_raft"], d["top1"]
+            na(&f["table2"]["F128"]["multi"]["top1"]),
+            na(&d["bytes_per_grow_raft"]),
+            na(&d["top1"])
         ));
     }
     l.push(String::new());

@@ -23,11 +23,13 @@ use nqr_core::growth::{
     CELL_PX as GROWTH_CELL_PX, EXG_THRESHOLD, GrowthTracker, PlantNet, SUB, excess_green_mask,
     seed_subpatch, subpatch_shares, turn_shares,
 };
+use nqr_core::health;
 use nqr_core::models::Manifest;
 use nqr_core::{RaftGrid, runtime};
 use opencv::core::Mat;
 use serde_json::{Value, json};
 
+use crate::eval::na;
 use crate::seeds::SeedDetector;
 
 const SEED_TOL: f64 = 0.05; // cells, as in nqr-train eval
@@ -438,21 +440,15 @@ fn stats(seeds: &[(usize, f64)]) -> Value {
     for &(r, h) in seeds {
         if r <= 1 { c.push(h) } else { e.push(h) }
     }
-    let mean = |v: &[f64]| {
-        if v.is_empty() {
-            f64::NAN
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
     let total: f64 = c.iter().chain(&e).sum();
     let r4 = |x: f64| (x * 1e4).round() / 1e4;
+    // Over no seeds every figure is null, not 0.
     json!({
         "seeds": seeds.len(),
-        "center_mean_growth": r4(mean(&c)),
-        "edge_mean_growth": r4(mean(&e)),
-        "edge_seed_share": r4(e.len() as f64 / seeds.len().max(1) as f64),
-        "edge_growth_share": r4(e.iter().sum::<f64>() / total.max(1e-12)),
+        "center_mean_growth": health::mean(&c).map(r4),
+        "edge_mean_growth": health::mean(&e).map(r4),
+        "edge_seed_share": health::share(e.len(), seeds.len()).map(r4),
+        "edge_growth_share": (!seeds.is_empty()).then(|| r4(e.iter().sum::<f64>() / total.max(1e-12))),
     })
 }
 
@@ -527,6 +523,7 @@ pub fn analyse(
             Ok(Some((det, truth)))
         },
     )?;
+    let seeding_aligned = found.iter().filter(|f| f.is_some()).count();
     let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
     let mut looser = [0usize; LOOSER_TOL.len()];
     let mut detected: HashMap<String, Vec<(f64, f64)>> = HashMap::new();
@@ -704,7 +701,16 @@ pub fn analyse(
         degraded.push(json!({"wrong_share": share, "center_mean_growth": st["center_mean_growth"], "edge_mean_growth": st["edge_mean_growth"]}));
     }
     let e = stats(&est);
+    let grow_aligned = pairs_wanted
+        .iter()
+        .filter(|p| measured.contains_key(&format!("{}/{}", p.grower, p.slot)))
+        .count();
+    let side = |aligned: usize, rafts: usize| json!({"rafts": rafts, "aligned": aligned, "aligned_share": health::share(aligned, rafts)});
     let mut res = json!({
+        "alignment": {
+            "seeding": side(seeding_aligned, seeding_labels.len()),
+            "growing": side(grow_aligned, pairs_wanted.len()),
+        },
         "data": data, "models": models,
         "seeding_rafts": seeding_labels.len(), "grow_rafts": measured.len(), "bench_images": images,
         "center_mean_growth": e["center_mean_growth"], "edge_mean_growth": e["edge_mean_growth"],
@@ -714,16 +720,16 @@ pub fn analyse(
         "plant_net": if est_net.is_empty() { Value::Null } else { stats(&est_net) },
         "measure": if has_plants { "MOG2 gated by plant pixels (plants.onnx or excess green)" } else { "MOG2, first capture by excess green" },
         "seed_detector": {
-            "precision": (1000.0 * tp as f64 / (tp + fp).max(1) as f64).round() / 10.0,
-            "recall": (1000.0 * tp as f64 / (tp + fn_).max(1) as f64).round() / 10.0,
+            "precision": health::pct(tp, tp + fp),
+            "recall": health::pct(tp, tp + fn_),
             "tolerance_cells": SEED_TOL, "true_seeds": tp + fn_,
             "counter": counter_threshold.is_some(),
             "threshold": counter_threshold.unwrap_or(crate::seeds::SEED_THRESHOLD),
             "pile_bias": pile_bias,
             "looser": LOOSER_TOL.iter().zip(looser).map(|(t, h)| json!({
                 "tolerance_cells": t,
-                "precision": (1000.0 * h as f64 / (tp + fp).max(1) as f64).round() / 10.0,
-                "recall": (1000.0 * h as f64 / (tp + fn_).max(1) as f64).round() / 10.0,
+                "precision": health::pct(h, tp + fp),
+                "recall": health::pct(h, tp + fn_),
             })).collect::<Vec<_>>(),
         },
         "rejected_captures": measured.values().map(|m| m.rejected).sum::<u32>(),
@@ -778,15 +784,15 @@ fn markdown(r: &Value) -> String {
     let row = |name: &str, s: &Value| {
         format!(
             "| {name} | {} | {} | {} | {} | {} |",
-            s["seeds"],
-            s["center_mean_growth"],
-            s["edge_mean_growth"],
-            s["edge_seed_share"],
-            s["edge_growth_share"]
+            na(&s["seeds"]),
+            na(&s["center_mean_growth"]),
+            na(&s["edge_mean_growth"]),
+            na(&s["edge_seed_share"]),
+            na(&s["edge_growth_share"])
         )
     };
     let mut l = vec![
-        format!("Farm {}: {} seeding rafts, {} grow rafts, {} bench images; growth by {}", r["data"].as_str().unwrap_or("?"), r["seeding_rafts"], r["grow_rafts"], r["bench_images"], r["measure"].as_str().unwrap_or("MOG2")),
+        format!("Farm {}: {} seeding rafts, {} grow rafts, {} bench images; growth by {}", r["data"].as_str().unwrap_or("?"), na(&r["seeding_rafts"]), na(&r["grow_rafts"]), na(&r["bench_images"]), r["measure"].as_str().unwrap_or("MOG2")),
         String::new(),
         "| seeds, growth | seeds | centre (r <= 1) mean growth | edge (r > 1) mean growth | edge seed share | edge growth share |".into(),
         "|---|---|---|---|---|---|".into(),
@@ -804,10 +810,28 @@ fn markdown(r: &Value) -> String {
         l.push(row("true seeds, true cover (truth)", &r["truth"]));
     }
     l.push(String::new());
+    let aligned = |side: &str| {
+        let a = &r["alignment"][side];
+        let share = a["aligned_share"]
+            .as_f64()
+            .map_or("n/a".into(), |x| format!("{:.1}%", 100.0 * x));
+        format!(
+            "{} of {} {side} rafts ({share})",
+            na(&a["aligned"]),
+            na(&a["rafts"])
+        )
+    };
+    if r.get("alignment").is_some() {
+        l.push(format!(
+            "Aligned: {}, {}.",
+            aligned("seeding"),
+            aligned("growing")
+        ));
+    }
     l.push(format!(
         "Seed detector: precision {}%, recall {}% within {} cell. Growth mean absolute error per sub-patch and capture: {}. Captures rejected: {}.",
-        r["seed_detector"]["precision"], r["seed_detector"]["recall"], r["seed_detector"]["tolerance_cells"],
-        r.get("growth_mean_abs_error").map_or("n/a".into(), |v| v.to_string()), r["rejected_captures"]
+        na(&r["seed_detector"]["precision"]), na(&r["seed_detector"]["recall"]), na(&r["seed_detector"]["tolerance_cells"]),
+        r.get("growth_mean_abs_error").map_or("n/a".into(), |v| v.to_string()), na(&r["rejected_captures"])
     ));
     if let Some(loose) = r["seed_detector"]["looser"].as_array() {
         let parts: Vec<String> = loose
@@ -815,7 +839,9 @@ fn markdown(r: &Value) -> String {
             .map(|x| {
                 format!(
                     "{} / {}% within {} cell",
-                    x["precision"], x["recall"], x["tolerance_cells"]
+                    na(&x["precision"]),
+                    na(&x["recall"]),
+                    na(&x["tolerance_cells"])
                 )
             })
             .collect();
@@ -835,10 +861,16 @@ fn markdown(r: &Value) -> String {
         l.push("| crop | seeds | MOG2 | excess green | plant network | true cover |".into());
         l.push("|---|---|---|---|---|---|".into());
         for (c, v) in crops {
-            let ce = |s: &Value| format!("{} / {}", s["center_mean_growth"], s["edge_mean_growth"]);
+            let ce = |s: &Value| {
+                format!(
+                    "{} / {}",
+                    na(&s["center_mean_growth"]),
+                    na(&s["edge_mean_growth"])
+                )
+            };
             l.push(format!(
                 "| {c} | {} | {} | {} | {} | {} |",
-                v["truth"]["seeds"],
+                na(&v["truth"]["seeds"]),
                 ce(&v["mog2"]),
                 ce(&v["excess_green"]),
                 ce(&v["plant_net"]),

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 use nqr_seeder::SeederConfig;
 
@@ -66,6 +67,10 @@ enum Command {
         /// Write the JSON here (`-`: to standard output, instead of the tables).
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Fail (exit 1, after writing the figures) when a smaller share of either
+        /// side's rafts is aligned; 0 turns the check off.
+        #[arg(long, default_value_t = nqr_core::health::MIN_ALIGNED_SHARE)]
+        min_aligned: f64,
     },
     /// Seed position against growth (paper §IV-C) on a farm directory: JSON, CSV,
     /// markdown and a histogram plot in OUT; prints the markdown.
@@ -93,6 +98,10 @@ enum Command {
         /// Images analysed at once (default: one per core), each worker with its own models.
         #[arg(long)]
         workers: Option<usize>,
+        /// With --data: fail (exit 1, after writing the report) when a smaller share of
+        /// either side's rafts is aligned; 0 turns the check off.
+        #[arg(long, default_value_t = nqr_core::health::MIN_ALIGNED_SHARE)]
+        min_aligned: f64,
     },
     /// Align a farm's images with the exported networks and print every raft found as JSON.
     Align {
@@ -162,17 +171,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let n = nqr_seeder::normalize_labelled(&data, &out, cell_px, captures)?;
             serde_json::to_string_pretty(&serde_json::json!({ "rafts": n, "out": out }))?
         }
-        Command::Eval { data, models, json } => {
+        Command::Eval {
+            data,
+            models,
+            json,
+            min_aligned,
+        } => {
             let res = nqr_seeder::eval::eval(&data, &models)?;
             let text = serde_json::to_string_pretty(&res)?;
-            match json {
+            let shown = match json {
                 Some(p) if p.as_os_str() == "-" => text,
                 Some(p) => {
-                    std::fs::write(&p, format!("{text}\n"))?;
+                    std::fs::write(&p, format!("{text}\n"))
+                        .with_context(|| format!("{}", p.display()))?;
                     nqr_seeder::eval::markdown(&res)
                 }
                 None => nqr_seeder::eval::markdown(&res),
-            }
+            };
+            println!("{shown}");
+            // The figures are out first: a failing farm is still looked at.
+            return nqr_seeder::eval::check_aligned(&res, &data, min_aligned);
         }
         Command::Growth {
             data,
@@ -182,13 +200,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             limit,
             workers,
+            min_aligned,
         } => {
             match (data, seeder_config) {
                 (Some(data), _) => {
                     let workers = workers.unwrap_or_else(|| {
                         std::thread::available_parallelism().map_or(1, |n| n.get())
                     });
-                    nqr_seeder::growth::analyse(&data, &models, &out, limit, workers)?;
+                    let res = nqr_seeder::growth::analyse(&data, &models, &out, limit, workers)?;
+                    println!("{}", std::fs::read_to_string(out.join("growth.md"))?);
+                    return nqr_seeder::eval::check_aligned(&res, &data, min_aligned);
                 }
                 (None, Some(cfg)) => {
                     nqr_seeder::growth::analyse_seeder(
