@@ -173,7 +173,12 @@ impl Lens {
     }
 }
 
-/// Read an 8-bit BGR image; a missing, truncated or non-image file is an error naming it.
+/// The largest image read (64 megapixels, 192 MB decoded): more than any camera here
+/// takes, less than a decompression bomb asks for.
+pub const MAX_IMAGE_PIXELS: usize = 64_000_000;
+
+/// Read an 8-bit BGR image; a missing, truncated, oversized or non-image file is an
+/// error naming it.
 pub fn read_image(path: &std::path::Path) -> Result<Mat> {
     let bad = |m: String| Error::Image {
         path: path.to_path_buf(),
@@ -182,6 +187,15 @@ pub fn read_image(path: &std::path::Path) -> Result<Mat> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     if bytes.is_empty() {
         return Err(bad("empty file, not a readable image".into()));
+    }
+    // The header's size first: a small file can claim a picture too large to decode.
+    let size = imagesize::blob_size(&bytes)
+        .map_err(|e| bad(format!("not a readable image (no image header: {e})")))?;
+    if size.width.saturating_mul(size.height) > MAX_IMAGE_PIXELS {
+        return Err(bad(format!(
+            "{}x{} pixels is larger than any camera image ({MAX_IMAGE_PIXELS} pixels at most); not decoded",
+            size.width, size.height
+        )));
     }
     let buf = Vector::<u8>::from_slice(&bytes);
     let img = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_COLOR)

@@ -168,12 +168,7 @@ mod tests {
 
 /// A robot name as used in dataset paths and network keys: 1-32 of [A-Za-z0-9_-].
 pub fn check_robot_name(key: &str, name: &str) -> Result<()> {
-    let ok = !name.is_empty()
-        && name.len() <= 32
-        && name
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-    if ok {
+    if crate::protocol::is_robot_name(name) {
         Ok(())
     } else {
         Err(Error::ConfigValue {

@@ -3,7 +3,10 @@
 //! Pure encoding and decoding, no networking: every message starts with the same
 //! 8-byte header, then the model version, then its body; integers and floats are
 //! little-endian, strings a u8 length and UTF-8. Decoding never panics: a short,
-//! long, unknown or mismatched message is a [`WireError`] the daemons log and count.
+//! long, unknown or mismatched message is a [`WireError`] the daemons log and count,
+//! and so is one whose fields are out of range (a name that is no robot name, a float
+//! that is not finite, a code size other than 16 or 128, a time outside 1970..3000,
+//! more codes than any robot sends): what is decoded can be trusted as far as its form.
 
 use crate::quant::Quant;
 
@@ -33,8 +36,91 @@ pub enum WireError {
     Long(usize),
     #[error("invalid UTF-8 in a name")]
     Utf8,
-    #[error("invalid value: {0}")]
-    Value(String),
+    /// A field out of range; `what` names the rule (also the daemons' counter).
+    #[error("invalid {what}: {message}")]
+    Invalid { what: &'static str, message: String },
+}
+
+impl WireError {
+    /// A short stable name for the daemons' counters of dropped messages.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            WireError::Magic => "magic",
+            WireError::Version(_) => "protocol_version",
+            WireError::Model { .. } => "model_version",
+            WireError::Kind(_) => "kind",
+            WireError::Unexpected { .. } => "unexpected_kind",
+            WireError::Format(_) => "format",
+            WireError::Short(_) => "short",
+            WireError::Long(_) => "long",
+            WireError::Utf8 => "utf8",
+            WireError::Invalid { what, .. } => what,
+        }
+    }
+}
+
+fn invalid(what: &'static str, message: String) -> WireError {
+    WireError::Invalid { what, message }
+}
+
+/// Codes or code ids in one message, at most: a grower answers at most this many, and a
+/// seeder asks for no more (the bound on what one message can make a robot hold).
+pub const MAX_CODES: usize = 4096;
+/// Code sizes on the wire: the policy's 16-d and 128-d codes.
+pub const CODE_FLOATS: [u16; 2] = [16, 128];
+/// Times on the wire are Unix milliseconds from 1970 to the year 3000.
+pub const MAX_TIME_MS: i64 = 32_503_680_000_000;
+
+/// A robot name as used in network keys and dataset paths: 1-32 of [A-Za-z0-9_-].
+pub fn is_robot_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 32
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+fn robot(name: String) -> Result<String, WireError> {
+    if is_robot_name(&name) {
+        Ok(name)
+    } else {
+        Err(invalid("name", format!("{name:?} is not a robot name")))
+    }
+}
+
+fn time(ms: i64) -> Result<i64, WireError> {
+    if (0..=MAX_TIME_MS).contains(&ms) {
+        Ok(ms)
+    } else {
+        Err(invalid(
+            "time",
+            format!("{ms} ms is not a time from 1970 to 3000"),
+        ))
+    }
+}
+
+fn finite(x: f32) -> Result<f32, WireError> {
+    if x.is_finite() {
+        Ok(x)
+    } else {
+        Err(invalid("float", format!("{x} is not finite")))
+    }
+}
+
+fn count(n: usize) -> Result<usize, WireError> {
+    if n <= MAX_CODES {
+        Ok(n)
+    } else {
+        Err(invalid("count", format!("{n} codes, at most {MAX_CODES}")))
+    }
+}
+
+fn code_id(id: CodeId) -> Result<CodeId, WireError> {
+    if CODE_FLOATS.contains(&id.floats) {
+        Ok(id)
+    } else {
+        Err(invalid("floats", format!("a code of {} floats", id.floats)))
+    }
 }
 
 /// Message kinds (header byte 4).
@@ -165,6 +251,20 @@ pub struct Growth {
     pub captured_ms: i64,
     /// cells x 25 values, cell-major, sub-patch (i, j) at i * 5 + j.
     pub shares: Vec<u8>,
+}
+
+impl Growth {
+    /// The shares must be a whole grid of `cells` cells (its 5 x 5 sub-patches each).
+    pub fn check_grid(&self, cells: usize) -> Result<(), WireError> {
+        if self.shares.len() == cells * 25 {
+            Ok(())
+        } else {
+            Err(invalid(
+                "shares",
+                format!("{} shares for a grid of {cells} cells", self.shares.len()),
+            ))
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -386,16 +486,25 @@ pub fn decode(bytes: &[u8], model: &str) -> Result<Message, WireError> {
     };
     let msg = match kind {
         Kind::Announce => {
-            let grower = r.str()?;
+            let grower = robot(r.str()?)?;
             let capture = r.u32()?;
-            let captured_ms = r.i64()?;
+            let captured_ms = time(r.i64()?)?;
             let n = r.u8()?;
             let mut rafts = Vec::with_capacity(n as usize);
             for _ in 0..n {
+                let slot = r.u8()?;
+                let score = finite(r.f32()?)?;
+                if !(0.0..=1.0).contains(&score) {
+                    return Err(invalid("float", format!("a fit score of {score}")));
+                }
+                let centre = [finite(r.f32()?)?, finite(r.f32()?)?];
+                if rafts.iter().any(|x: &RaftInfo| x.slot == slot) {
+                    return Err(invalid("slot", format!("slot {slot} announced twice")));
+                }
                 rafts.push(RaftInfo {
-                    slot: r.u8()?,
-                    score: r.f32()?,
-                    centre: [r.f32()?, r.f32()?],
+                    slot,
+                    score,
+                    centre,
                 });
             }
             Message::Announce(Announce {
@@ -407,18 +516,15 @@ pub fn decode(bytes: &[u8], model: &str) -> Result<Message, WireError> {
         }
         Kind::Codes => {
             let format = quant_from(format)?;
-            let grower = r.str()?;
-            let n = r.u16()?;
-            let mut codes = Vec::with_capacity(n.min(1024) as usize);
+            let grower = robot(r.str()?)?;
+            let n = count(r.u16()? as usize)?;
+            let mut codes = Vec::with_capacity(n);
             for _ in 0..n {
-                let id = r.id()?;
-                if id.floats == 0 || id.floats > 1024 {
-                    return Err(WireError::Value(format!("a code of {} floats", id.floats)));
-                }
+                let id = code_id(r.id()?)?;
                 let raw = r.take(id.floats as usize * format.bytes_per_float())?;
                 let v = format.decode(raw).expect("whole floats");
                 if !v.iter().all(|x| x.is_finite()) {
-                    return Err(WireError::Value("a code with a non-finite value".into()));
+                    return Err(invalid("float", "a code with a non-finite value".into()));
                 }
                 codes.push((id, v));
             }
@@ -430,12 +536,12 @@ pub fn decode(bytes: &[u8], model: &str) -> Result<Message, WireError> {
         }
         Kind::Request => {
             let format = quant_from(format)?;
-            let seeder = r.str()?;
-            let grower = r.str()?;
-            let n = r.u16()?;
-            let mut wanted = Vec::with_capacity(n.min(1024) as usize);
+            let seeder = robot(r.str()?)?;
+            let grower = robot(r.str()?)?;
+            let n = count(r.u16()? as usize)?;
+            let mut wanted = Vec::with_capacity(n);
             for _ in 0..n {
-                wanted.push(r.id()?);
+                wanted.push(code_id(r.id()?)?);
             }
             Message::Request(Request {
                 seeder,
@@ -445,10 +551,12 @@ pub fn decode(bytes: &[u8], model: &str) -> Result<Message, WireError> {
             })
         }
         Kind::Growth => {
-            let grower = r.str()?;
+            let grower = robot(r.str()?)?;
             let slot = r.u8()?;
             let capture = r.u32()?;
-            let captured_ms = r.i64()?;
+            let captured_ms = time(r.i64()?)?;
+            // The grid is the receiver's to check (it knows its models' grid):
+            // [`Growth::check_grid`].
             let n = r.u16()? as usize;
             let shares = r.take(n)?.to_vec();
             Message::Growth(Growth {
@@ -460,22 +568,32 @@ pub fn decode(bytes: &[u8], model: &str) -> Result<Message, WireError> {
             })
         }
         Kind::Decision => {
-            let seeder = r.str()?;
+            let seeder = robot(r.str()?)?;
             let raft = r.str()?;
-            let seeded_ms = r.i64()?;
-            let decided_ms = r.i64()?;
+            if raft.is_empty() || raft.chars().any(char::is_control) {
+                return Err(invalid("name", format!("raft name {raft:?}")));
+            }
+            let seeded_ms = time(r.i64()?)?;
+            let decided_ms = time(r.i64()?)?;
             let matched = match r.u8()? {
                 0 => None,
                 1 => Some(Match {
-                    grower: r.str()?,
+                    grower: robot(r.str()?)?,
                     slot: r.u8()?,
                     capture: r.u32()?,
-                    turned: r.u8()? != 0,
-                    distance: r.f32()?,
-                    margin: r.f32()?,
+                    turned: match r.u8()? {
+                        0 => false,
+                        1 => true,
+                        b => return Err(invalid("flag", format!("turned flag {b}"))),
+                    },
+                    distance: finite(r.f32()?)?,
+                    // One candidate left: an infinite margin is a real decision.
+                    margin: Some(r.f32()?)
+                        .filter(|m| !m.is_nan() && *m >= 0.0)
+                        .ok_or_else(|| invalid("float", "a NaN or negative margin".into()))?,
                     passes: r.u16()?,
                 }),
-                b => return Err(WireError::Value(format!("match flag {b}"))),
+                b => return Err(invalid("flag", format!("match flag {b}"))),
             };
             Message::Decision(Decision {
                 seeder,
@@ -561,9 +679,9 @@ mod tests {
                         slot: 4,
                         capture: 3,
                         pass: 0,
-                        floats: 2,
+                        floats: 16,
                     },
-                    vec![0.5, -1.0],
+                    [0.5, -1.0].into_iter().chain([0.0; 14]).collect(),
                 )],
             }),
             Message::Request(Request {
@@ -675,5 +793,246 @@ mod tests {
                 got: 2
             })
         );
+    }
+
+    #[test]
+    fn out_of_range_fields_are_refused_with_their_reason() {
+        let m = "m";
+        let reason = |msg: Message| decode(&msg.encode(m), m).unwrap_err().reason();
+        let Message::Announce(a) = samples()[0].clone() else {
+            unreachable!()
+        };
+        for name in ["**", "", "G/1", "a-name-longer-than-thirty-two-chars"] {
+            let bad = Announce {
+                grower: name.into(),
+                ..a.clone()
+            };
+            assert_eq!(reason(Message::Announce(bad)), "name", "{name:?}");
+        }
+        for ms in [i64::MIN, -1, MAX_TIME_MS + 1] {
+            let bad = Announce {
+                captured_ms: ms,
+                ..a.clone()
+            };
+            assert_eq!(reason(Message::Announce(bad)), "time");
+        }
+        let mut bad = a.clone();
+        bad.rafts[0].score = f32::NAN;
+        assert_eq!(reason(Message::Announce(bad)), "float");
+        let mut bad = a.clone();
+        bad.rafts[0].centre[1] = f32::INFINITY;
+        assert_eq!(reason(Message::Announce(bad)), "float");
+        let mut bad = a.clone();
+        bad.rafts.push(bad.rafts[0].clone());
+        assert_eq!(reason(Message::Announce(bad)), "slot");
+        let Message::Codes(c) = samples()[1].clone() else {
+            unreachable!()
+        };
+        let id = c.codes[0].0;
+        let two = Codes {
+            codes: vec![(CodeId { floats: 2, ..id }, vec![0.5, -1.0])],
+            ..c.clone()
+        };
+        assert_eq!(reason(Message::Codes(two)), "floats");
+        let mut big = c.clone();
+        big.format = Quant::F32;
+        big.codes = vec![(id, vec![0.5; 16]); MAX_CODES + 1];
+        assert_eq!(reason(Message::Codes(big.clone())), "count");
+        big.codes.truncate(MAX_CODES);
+        assert!(decode(&Message::Codes(big.clone()).encode(m), m).is_ok());
+        big.codes = vec![(id, vec![f32::NAN; 16])];
+        assert_eq!(reason(Message::Codes(big)), "float");
+        let Message::Decision(d) = samples()[4].clone() else {
+            unreachable!()
+        };
+        let mut bad = d.clone();
+        bad.matched.as_mut().unwrap().distance = f32::NAN;
+        assert_eq!(reason(Message::Decision(bad)), "float");
+        let mut one = d.clone();
+        one.matched.as_mut().unwrap().margin = f32::INFINITY;
+        assert!(decode(&Message::Decision(one).encode(m), m).is_ok());
+        let g = Growth {
+            grower: "G1".into(),
+            slot: 0,
+            capture: 0,
+            captured_ms: 0,
+            shares: vec![0; 96 * 25],
+        };
+        assert!(g.check_grid(96).is_ok());
+        assert_eq!(g.check_grid(72).unwrap_err().reason(), "shares");
+    }
+
+    mod props {
+        use super::super::*;
+        use proptest::prelude::*;
+
+        fn name() -> impl Strategy<Value = String> {
+            "[A-Za-z0-9_-]{1,32}"
+        }
+        fn ms() -> impl Strategy<Value = i64> {
+            0..=MAX_TIME_MS
+        }
+        fn id() -> impl Strategy<Value = CodeId> {
+            (
+                any::<u8>(),
+                any::<u32>(),
+                any::<u16>(),
+                prop::sample::select(&CODE_FLOATS[..]),
+            )
+                .prop_map(|(slot, capture, pass, floats)| CodeId {
+                    slot,
+                    capture,
+                    pass,
+                    floats,
+                })
+        }
+        fn quant() -> impl Strategy<Value = Quant> {
+            prop::sample::select(&Quant::ALL[..])
+        }
+
+        fn message() -> impl Strategy<Value = Message> {
+            let announce = (
+                name(),
+                any::<u32>(),
+                ms(),
+                prop::collection::btree_map(
+                    any::<u8>(),
+                    (0.0f32..=1.0, -1e6f32..1e6, -1e6f32..1e6),
+                    0..20,
+                ),
+            )
+                .prop_map(|(grower, capture, captured_ms, rafts)| {
+                    Message::Announce(Announce {
+                        grower,
+                        capture,
+                        captured_ms,
+                        rafts: rafts
+                            .into_iter()
+                            .map(|(slot, (score, x, y))| RaftInfo {
+                                slot,
+                                score,
+                                centre: [x, y],
+                            })
+                            .collect(),
+                    })
+                });
+            let codes = (
+                name(),
+                quant(),
+                prop::collection::vec((id(), -1.0f32..1.0), 0..6),
+            )
+                .prop_map(|(grower, format, codes)| {
+                    let codes = codes
+                        .into_iter()
+                        .map(|(id, x)| (id, vec![x; id.floats as usize]))
+                        .collect();
+                    Message::Codes(Codes {
+                        grower,
+                        format,
+                        codes,
+                    })
+                });
+            let request = (name(), name(), quant(), prop::collection::vec(id(), 0..40)).prop_map(
+                |(seeder, grower, format, wanted)| {
+                    Message::Request(Request {
+                        seeder,
+                        grower,
+                        format,
+                        wanted,
+                    })
+                },
+            );
+            let growth = (
+                name(),
+                any::<u8>(),
+                any::<u32>(),
+                ms(),
+                prop::collection::vec(any::<u8>(), 0..3000),
+            )
+                .prop_map(|(grower, slot, capture, captured_ms, shares)| {
+                    Message::Growth(Growth {
+                        grower,
+                        slot,
+                        capture,
+                        captured_ms,
+                        shares,
+                    })
+                });
+            let matched = (
+                name(),
+                any::<u8>(),
+                any::<u32>(),
+                any::<bool>(),
+                0.0f32..10.0,
+                prop_oneof![0.0f32..10.0, Just(f32::INFINITY)],
+                any::<u16>(),
+            )
+                .prop_map(
+                    |(grower, slot, capture, turned, distance, margin, passes)| Match {
+                        grower,
+                        slot,
+                        capture,
+                        turned,
+                        distance,
+                        margin,
+                        passes,
+                    },
+                );
+            let decision = (
+                name(),
+                "[A-Za-z0-9_/.-]{1,64}",
+                ms(),
+                ms(),
+                prop::option::of(matched),
+            )
+                .prop_map(|(seeder, raft, seeded_ms, decided_ms, matched)| {
+                    Message::Decision(Decision {
+                        seeder,
+                        raft,
+                        seeded_ms,
+                        matched,
+                        decided_ms,
+                    })
+                });
+            prop_oneof![announce, codes, request, growth, decision]
+        }
+
+        proptest! {
+            /// Every message of every kind comes back as sent (codes within their format's step).
+            #[test]
+            fn every_kind_round_trips(m in message(), model in "[a-z0-9.-]{0,20}") {
+                let back = decode(&m.encode(&model), &model).unwrap();
+                match (&m, &back) {
+                    (Message::Codes(a), Message::Codes(b)) => {
+                        prop_assert_eq!(&a.grower, &b.grower);
+                        prop_assert_eq!(a.codes.len(), b.codes.len());
+                        for ((ia, va), (ib, vb)) in a.codes.iter().zip(&b.codes) {
+                            prop_assert_eq!(ia, ib);
+                            for (x, y) in va.iter().zip(vb) {
+                                prop_assert!((x - y).abs() <= 0.01, "{} vs {}", x, y);
+                            }
+                        }
+                    }
+                    _ => prop_assert_eq!(&m, &back),
+                }
+            }
+
+            /// Any bytes at all: an error or a message, never a panic.
+            #[test]
+            fn arbitrary_bytes_never_panic(b in prop::collection::vec(any::<u8>(), 0..400)) {
+                let _ = decode(&b, "m");
+            }
+
+            /// A real message with one byte changed: still no panic, and what decodes is in range.
+            #[test]
+            fn mutated_messages_decode_in_range(m in message(), at in any::<prop::sample::Index>(), v in any::<u8>()) {
+                let mut b = m.encode("m");
+                let i = at.index(b.len());
+                b[i] = v;
+                if let Ok(Message::Announce(a)) = decode(&b, "m") {
+                    prop_assert!(is_robot_name(&a.grower) && (0..=MAX_TIME_MS).contains(&a.captured_ms));
+                }
+            }
+        }
     }
 }

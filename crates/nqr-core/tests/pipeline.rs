@@ -86,6 +86,18 @@ fn unusable_images_are_errors_naming_the_file() {
         "not a readable image",
     );
 
+    // A PNG whose header claims 30000 x 30000 pixels is refused before decoding.
+    let mut bomb = std::fs::read(&whole).unwrap();
+    bomb[16..20].copy_from_slice(&30000u32.to_be_bytes()); // IHDR width
+    bomb[20..24].copy_from_slice(&30000u32.to_be_bytes()); // IHDR height
+    let big = dir.path().join("bomb.png");
+    std::fs::write(&big, &bomb).unwrap();
+    image_error(
+        pipe.process_file(&big, &mut lens).unwrap_err(),
+        &big,
+        "30000x30000 pixels is larger than any camera image",
+    );
+
     let small = dir.path().join("small.png");
     write_image(&small, &grey(640, 360)).unwrap();
     image_error(

@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 use ndarray::Array2;
 use nqr_core::camera::Lens;
 use nqr_core::ensemble::l2;
+use nqr_core::health::{AlignmentHealth, AlignmentReport, CaptureAlignment};
 use nqr_core::models::Manifest;
 use nqr_core::pipeline::{Pipeline, Side};
 use nqr_core::policy::{Action, Decision as PolicyDecision, Dim, QueryPolicy};
@@ -23,7 +24,7 @@ use nqr_core::watch::{DirWatch, modified_ms};
 use nqr_core::{link, runtime};
 use serde::Serialize;
 use tokio::sync::mpsc;
-use tracing::{info, warn};
+use tracing::{error, info, warn};
 
 use crate::SeederConfig;
 use crate::store::{CandidateRow, DecisionRow, SeedingRow, Store};
@@ -44,6 +45,9 @@ pub struct Stats {
     pub candidates: u64,
     pub messages: u64,
     pub bad_messages: u64,
+    /// Messages dropped, by reason (`protocol::WireError::reason`, `key` for a payload
+    /// under another robot's key, `grid` for growth of another grid).
+    pub dropped: std::collections::BTreeMap<String, u64>,
     /// Payload bytes received (announcements, codes).
     pub bytes_received: u64,
     pub codes_received: u64,
@@ -52,6 +56,10 @@ pub struct Stats {
     pub requests_sent: u64,
     pub bytes_sent: u64,
     pub timeouts: u64,
+    /// The last failed database write, while decisions wait for the database (None: healthy).
+    pub database_error: Option<String>,
+    /// How the last seeding images aligned; `alignment.problem` says when the models do not fit.
+    pub alignment: AlignmentReport,
 }
 
 /// A grow raft: a grower's slot, at its earliest capture heard of.
@@ -98,8 +106,30 @@ struct Query {
 }
 
 enum Incoming {
-    Payload(Vec<u8>),
+    /// A sample's key expression and payload.
+    Payload(String, Vec<u8>),
     RequestDone(String),
+}
+
+impl Incoming {
+    fn of(sample: &zenoh::sample::Sample) -> Self {
+        Incoming::Payload(
+            sample.key_expr().as_str().to_string(),
+            sample.payload().to_bytes().to_vec(),
+        )
+    }
+}
+
+/// A grower may speak only under its own keys: a payload naming another grower than
+/// its key does is somebody pretending.
+fn key_fits(key: &str, msg: &Message) -> bool {
+    match msg {
+        Message::Announce(a) => key == keys::announce(&a.grower),
+        // First-pass codes are put; further passes are replies under the request key.
+        Message::Codes(c) => key == keys::codes(&c.grower) || key == keys::request(&c.grower),
+        Message::Growth(g) => key == keys::growth(&g.grower),
+        Message::Decision(_) | Message::Request(_) => false,
+    }
 }
 
 struct Seeder {
@@ -115,8 +145,11 @@ struct Seeder {
     in_flight: HashMap<String, Instant>,
     /// Grow rafts matched to one of this seeder's rafts: a grow raft has one origin.
     claimed: HashSet<Cand>,
-    /// Decisions to publish.
+    /// Decisions to publish (also in the database's outbox until sent).
     outbox: Vec<(String, Vec<u8>)>,
+    /// After a failed database write no decision is made until then.
+    db_retry_at: Option<Instant>,
+    alignment: AlignmentHealth,
     stats: Stats,
 }
 
@@ -140,6 +173,8 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         in_flight: HashMap::new(),
         claimed: HashSet::new(),
         outbox: vec![],
+        db_retry_at: None,
+        alignment: cfg.alignment.health(),
         stats: Stats {
             pid: std::process::id(),
             ..Default::default()
@@ -164,11 +199,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         let tx = tx.clone();
         tasks.push(tokio::spawn(async move {
             while let Ok(sample) = sub.recv_async().await {
-                if tx
-                    .send(Incoming::Payload(sample.payload().to_bytes().to_vec()))
-                    .await
-                    .is_err()
-                {
+                if tx.send(Incoming::of(&sample)).await.is_err() {
                     break;
                 }
             }
@@ -209,7 +240,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         tokio::select! {
             _ = &mut shutdown => break,
             Some(msg) = rx.recv() => match msg {
-                Incoming::Payload(b) => s.on_payload(&b),
+                Incoming::Payload(key, b) => s.on_payload(&key, &b),
                 Incoming::RequestDone(g) => { s.in_flight.remove(&g); }
             },
             _ = poll.tick() => {
@@ -233,9 +264,17 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
                     send_request(&session, &tx, grower, bytes, s.cfg.policy.request_timeout_ms);
                 }
                 for (key, bytes) in std::mem::take(&mut s.outbox) {
-                    s.stats.bytes_sent += bytes.len() as u64;
-                    if let Err(e) = session.put(&key, bytes).await {
-                        warn!("put {key}: {e}");
+                    match session.put(&key, bytes.clone()).await {
+                        Ok(()) => {
+                            s.stats.bytes_sent += bytes.len() as u64;
+                            if let Err(e) = s.store.sent(&key, &bytes) {
+                                warn!("database: {e} (the decision will be published again)");
+                            }
+                        }
+                        Err(e) => {
+                            warn!("put {key}: {e}; retried");
+                            s.outbox.push((key, bytes));
+                        }
                     }
                 }
             }
@@ -268,9 +307,7 @@ fn catch_up(session: &zenoh::Session, tx: &mpsc::Sender<Incoming>) {
         };
         while let Ok(r) = replies.recv_async().await {
             if let Ok(sample) = r.result() {
-                let _ = tx
-                    .send(Incoming::Payload(sample.payload().to_bytes().to_vec()))
-                    .await;
+                let _ = tx.send(Incoming::of(sample)).await;
             }
         }
     });
@@ -295,9 +332,7 @@ fn send_request(
             Ok(replies) => {
                 while let Ok(r) = replies.recv_async().await {
                     if let Ok(sample) = r.result() {
-                        let _ = tx
-                            .send(Incoming::Payload(sample.payload().to_bytes().to_vec()))
-                            .await;
+                        let _ = tx.send(Incoming::of(sample)).await;
                     }
                 }
             }
@@ -339,6 +374,13 @@ impl Seeder {
     fn reload(&mut self, watch: &mut DirWatch) -> anyhow::Result<()> {
         let rows = self.store.decisions()?;
         let decided: HashSet<String> = rows.iter().map(|d| d.raft.clone()).collect();
+        // A grow raft keeps its one origin across restarts.
+        self.claimed = rows
+            .iter()
+            .filter_map(|d| d.matched.as_ref().map(|(g, slot, _, _)| (g.clone(), *slot)))
+            .collect();
+        // Decisions stored but not published before a stop or crash.
+        self.outbox = self.store.outbox()?;
         let unmatched: HashSet<String> = rows
             .iter()
             .filter(|d| d.matched.is_none())
@@ -402,27 +444,36 @@ impl Seeder {
         let seeded_ms = modified_ms(path);
         self.stats.seeding_images += 1;
         let features = match self.pipeline.process_file(path, &mut self.lens) {
-            Ok((rafts, _)) => match rafts.into_iter().find(|r| r.accepted()) {
-                Some(r) => {
-                    let [a, b]: [Array2<f32>; 2] = match r.features.try_into() {
-                        Ok(f) => f,
-                        Err(_) => {
-                            warn!(raft, "expected two readings of the seeding raft");
-                            return;
-                        }
-                    };
-                    info!(
-                        raft,
-                        score = format!("{:.2}", r.fit.score),
-                        "seeding raft encoded"
-                    );
-                    Some([a, b])
+            Ok((rafts, _)) => {
+                let seen = CaptureAlignment::from_scores(
+                    &rafts
+                        .iter()
+                        .map(|r| r.accepted().then_some(r.fit.score))
+                        .collect::<Vec<_>>(),
+                );
+                self.note_alignment(seen);
+                match rafts.into_iter().find(|r| r.accepted()) {
+                    Some(r) => {
+                        let [a, b]: [Array2<f32>; 2] = match r.features.try_into() {
+                            Ok(f) => f,
+                            Err(_) => {
+                                warn!(raft, "expected two readings of the seeding raft");
+                                return;
+                            }
+                        };
+                        info!(
+                            raft,
+                            score = format!("{:.2}", r.fit.score),
+                            "seeding raft encoded"
+                        );
+                        Some([a, b])
+                    }
+                    None => {
+                        warn!(raft, file = %path.display(), "no raft could be aligned in the seeding image");
+                        None
+                    }
                 }
-                None => {
-                    warn!(raft, file = %path.display(), "no raft could be aligned in the seeding image");
-                    None
-                }
-            },
+            }
             Err(e) => {
                 self.stats.bad_images += 1;
                 warn!("skipped seeding image: {e}");
@@ -452,10 +503,27 @@ impl Seeder {
         self.refresh_counts();
     }
 
-    fn on_payload(&mut self, bytes: &[u8]) {
+    fn drop_message(&mut self, reason: &str, why: &dyn std::fmt::Display) {
+        self.stats.bad_messages += 1;
+        *self.stats.dropped.entry(reason.to_string()).or_default() += 1;
+        warn!("dropped a message: {why}");
+    }
+
+    fn on_payload(&mut self, key: &str, bytes: &[u8]) {
         self.stats.messages += 1;
         self.stats.bytes_received += bytes.len() as u64;
-        match protocol::decode(bytes, &self.model) {
+        let msg = match protocol::decode(bytes, &self.model) {
+            Ok(m) if !key_fits(key, &m) => {
+                let e = format!("a {:?} message under {key} names another robot", m.kind());
+                return self.drop_message("key", &e);
+            }
+            Ok(Message::Growth(g)) => match g.check_grid(self.pipeline.grid.cell_count()) {
+                Ok(()) => Ok(Message::Growth(g)),
+                Err(e) => return self.drop_message(e.reason(), &e),
+            },
+            other => other,
+        };
+        match msg {
             Ok(Message::Announce(a)) => {
                 for r in &a.rafts {
                     let c = CandidateRow {
@@ -502,15 +570,12 @@ impl Seeder {
                 }
             }
             Ok(Message::Decision(_) | Message::Request(_)) => {}
-            Err(e) => {
-                self.stats.bad_messages += 1;
-                warn!("dropped a message: {e}");
-            }
+            Err(e) => self.drop_message(e.reason(), &e),
         }
     }
 
     fn in_window(&self, q: &Query, c: &CandidateRow) -> bool {
-        let days = (c.captured_ms - q.seeded_ms) as f64 / DAY_MS;
+        let days = c.captured_ms.saturating_sub(q.seeded_ms) as f64 / DAY_MS;
         let [lo, hi] = self.cfg.policy.germination_days;
         (lo..=hi).contains(&days)
     }
@@ -518,6 +583,9 @@ impl Seeder {
     /// One tick: start rounds, feed them the codes that arrived, time them out, decide.
     /// Returns the requests to send, one per grower.
     fn step(&mut self) -> Vec<(String, Request)> {
+        if self.db_retry_at.is_some_and(|t| Instant::now() < t) {
+            return vec![]; // decisions wait for a database that can store them
+        }
         let settled = self.last_change.elapsed().as_secs_f64() >= self.cfg.policy.settle_s;
         let cfg = self.cfg.policy.core();
         let mut needs: HashMap<String, BTreeSet<CodeId>> = HashMap::new();
@@ -749,7 +817,6 @@ impl Seeder {
                     raft = q.raft,
                     reason, "no match; retried when other grow rafts appear"
                 );
-                q.tried_with = Some(n_in_window);
                 DecisionRow {
                     raft: q.raft.clone(),
                     matched: None,
@@ -763,32 +830,50 @@ impl Seeder {
             }
             Action::Request { .. } => return None,
         };
+        let key = keys::decision(&self.cfg.seeder, &row.raft);
+        let msg = decision_message(&self.cfg.seeder, &row, q.seeded_ms).encode(&self.model);
+        if let Err(e) = self.store.add_decision(&row, &key, &msg) {
+            // Not stored, so not decided: the query is tried again once the database
+            // takes writes, and nothing is published that a restart would not know.
+            error!(raft = row.raft, "database: {e}; decisions paused");
+            self.stats.database_error = Some(e.to_string());
+            self.db_retry_at = Some(Instant::now() + Duration::from_secs(10));
+            return None;
+        }
+        self.stats.database_error = None;
+        self.db_retry_at = None;
         q.decided = true;
+        if row.matched.is_none() {
+            q.tried_with = Some(n_in_window);
+        }
         let taken = row.matched.as_ref().map(|(g, s, _, _)| (g.clone(), *s));
         if let Some(t) = &taken {
             self.claimed.insert(t.clone());
         }
-        if let Err(e) = self.store.add_decision(&row) {
-            warn!(raft = row.raft, "database: {e}");
-        }
-        let msg = decision_message(&self.cfg.seeder, &row, q.seeded_ms).encode(&self.model);
-        self.outbox
-            .push((keys::decision(&self.cfg.seeder, &row.raft), msg));
+        self.outbox.push((key, msg));
         self.refresh_counts();
         taken
     }
 
-    fn write_status(&self) {
-        let Some(path) = &self.cfg.status_file else {
-            return;
-        };
-        let tmp = path.with_extension("tmp");
-        let text = serde_json::to_string_pretty(&self.stats).unwrap_or_default();
-        if std::fs::write(&tmp, text)
-            .and_then(|_| std::fs::rename(&tmp, path))
-            .is_err()
+    /// A seeding image's alignment into the alarm (nqr_core::health).
+    fn note_alignment(&mut self, seen: CaptureAlignment) {
+        let turned_bad = self.alignment.add(seen);
+        self.stats.alignment = self.alignment.report();
+        let a = &self.stats.alignment;
+        if let Some(problem) = &a.problem
+            && (turned_bad
+                || self
+                    .stats
+                    .seeding_images
+                    .is_multiple_of(a.captures.max(1) as u64))
         {
-            warn!(file = %path.display(), "cannot write the status file");
+            error!(found = seen.found, fitted = seen.fitted, "{problem}");
+        }
+    }
+
+    fn write_status(&self) {
+        if let Some(path) = &self.cfg.status_file {
+            nqr_core::logging::write_status(path, &self.stats);
         }
     }
 }

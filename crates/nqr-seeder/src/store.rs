@@ -25,6 +25,7 @@ CREATE TABLE IF NOT EXISTS decisions (
     raft TEXT PRIMARY KEY, matched INTEGER NOT NULL, grower TEXT, slot INTEGER,
     capture INTEGER, turned INTEGER, distance REAL, margin REAL, passes INTEGER,
     reason TEXT, decided_ms INTEGER NOT NULL, ranking TEXT);
+CREATE TABLE IF NOT EXISTS outbox (key TEXT PRIMARY KEY, payload BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS growth (
     grower TEXT NOT NULL, slot INTEGER NOT NULL, capture INTEGER NOT NULL,
     captured_ms INTEGER NOT NULL, shares BLOB NOT NULL, PRIMARY KEY (grower, slot, capture));
@@ -235,12 +236,16 @@ impl Store {
         rows.collect()
     }
 
-    pub fn add_decision(&self, d: &DecisionRow) -> Sql<()> {
+    /// A decision with the message that publishes it, in one transaction: nothing is
+    /// published that is not stored, and what is stored is published after a crash
+    /// ([`Store::outbox`]) until [`Store::sent`].
+    pub fn add_decision(&self, d: &DecisionRow, key: &str, message: &[u8]) -> Sql<()> {
         let (g, s, c, t) = match &d.matched {
             Some((g, s, c, t)) => (Some(g.as_str()), Some(*s), Some(*c), Some(*t)),
             None => (None, None, None, None),
         };
-        self.db.execute(
+        let tx = self.db.unchecked_transaction()?;
+        tx.execute(
             "INSERT OR REPLACE INTO decisions (raft, matched, grower, slot, capture, turned, distance, margin,
                  passes, reason, decided_ms, ranking) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
             params![
@@ -257,6 +262,28 @@ impl Store {
                 d.decided_ms,
                 serde_json::to_string(&d.ranking).unwrap_or_default()
             ],
+        )?;
+        tx.execute(
+            "INSERT OR REPLACE INTO outbox (key, payload) VALUES (?1, ?2)",
+            params![key, message],
+        )?;
+        tx.commit()
+    }
+
+    /// Decision messages stored but not yet published, oldest first.
+    pub fn outbox(&self) -> Sql<Vec<(String, Vec<u8>)>> {
+        let mut st = self
+            .db
+            .prepare("SELECT key, payload FROM outbox ORDER BY rowid")?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?;
+        rows.collect()
+    }
+
+    /// `message` was published under `key` (a newer message for the key stays).
+    pub fn sent(&self, key: &str, message: &[u8]) -> Sql<()> {
+        self.db.execute(
+            "DELETE FROM outbox WHERE key = ?1 AND payload = ?2",
+            params![key, message],
         )?;
         Ok(())
     }
@@ -344,16 +371,20 @@ mod tests {
                 floats: 2,
             };
             s.add_code("G001", &id, &[0.5, -0.5]).unwrap();
-            s.add_decision(&DecisionRow {
-                raft: "S00/000001".into(),
-                matched: Some(("G001".into(), 3, 1, true)),
-                distance: 0.2,
-                margin: 0.4,
-                passes: 2,
-                reason: String::new(),
-                decided_ms: 11,
-                ranking: vec![("G001".into(), 3, 0.2)],
-            })
+            s.add_decision(
+                &DecisionRow {
+                    raft: "S00/000001".into(),
+                    matched: Some(("G001".into(), 3, 1, true)),
+                    distance: 0.2,
+                    margin: 0.4,
+                    passes: 2,
+                    reason: String::new(),
+                    decided_ms: 11,
+                    ranking: vec![("G001".into(), 3, 0.2)],
+                },
+                "k/1",
+                b"one",
+            )
             .unwrap();
         }
         let s = Store::open(&path, "m1").unwrap();
@@ -374,6 +405,19 @@ mod tests {
             s.decisions().unwrap()[0].matched,
             Some(("G001".into(), 3, 1, true))
         );
+        // The decision's message waits in the outbox until it is sent.
+        assert_eq!(
+            s.outbox().unwrap(),
+            vec![("k/1".to_string(), b"one".to_vec())]
+        );
+        s.sent("k/1", b"other").unwrap();
+        assert_eq!(
+            s.outbox().unwrap().len(),
+            1,
+            "a different message is not this one"
+        );
+        s.sent("k/1", b"one").unwrap();
+        assert!(s.outbox().unwrap().is_empty());
         let e = Store::open(&path, "m2").err().unwrap().to_string();
         assert!(e.contains("made with models m1"), "{e}");
     }
