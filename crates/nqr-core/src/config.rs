@@ -39,6 +39,15 @@ pub struct NetworkConfig {
     /// Multicast discovery; off unless the farm network is known to carry it.
     #[serde(default)]
     pub multicast_scouting: bool,
+    /// Largest message Zenoh reassembles; anything larger is dropped by the transport
+    /// (zenoh's own default is 1 GiB, a memory bomb from any peer).
+    #[serde(default = "default_max_message_bytes")]
+    pub max_message_bytes: usize,
+}
+
+/// A reply of `protocol::MAX_CODES` 128-float codes in f32 is 2.1 MB: twice that.
+fn default_max_message_bytes() -> usize {
+    4 << 20
 }
 
 fn default_mode() -> String {
@@ -52,6 +61,7 @@ impl Default for NetworkConfig {
             connect: Vec::new(),
             listen: Vec::new(),
             multicast_scouting: false,
+            max_message_bytes: default_max_message_bytes(),
         }
     }
 }
@@ -82,6 +92,12 @@ impl NetworkConfig {
                         .into(),
             });
         }
+        if !(1 << 16..=1 << 30).contains(&self.max_message_bytes) {
+            return Err(Error::ConfigValue {
+                key: key("max_message_bytes"),
+                message: format!("{} is not between 64 KiB and 1 GiB", self.max_message_bytes),
+            });
+        }
         if self.mode != "client" && self.listen.is_empty() {
             return Err(Error::ConfigValue {
                 key: key("listen"),
@@ -97,8 +113,11 @@ pub fn check_endpoint(e: &str) -> Result<(), String> {
     let (proto, addr) = e
         .split_once('/')
         .ok_or_else(|| format!("{e:?}: expected proto/host:port"))?;
-    if !matches!(proto, "tcp" | "udp" | "tls" | "quic") {
-        return Err(format!("{e:?}: unknown protocol {proto:?}"));
+    // The daemons are built with Zenoh's TCP transport only: refuse what cannot connect.
+    if proto != "tcp" {
+        return Err(format!(
+            "{e:?}: protocol {proto:?}; these daemons speak tcp only"
+        ));
     }
     let (host, port) = addr
         .rsplit_once(':')
@@ -123,6 +142,25 @@ mod tests {
             ..Default::default()
         };
         n.validate("network").unwrap();
+    }
+
+    #[test]
+    fn endpoints_this_build_cannot_use_and_huge_messages_are_refused() {
+        for e in ["tls/10.0.0.2:7447", "quic/h:1", "udp/h:1"] {
+            let n = NetworkConfig {
+                connect: vec![e.into()],
+                ..Default::default()
+            };
+            let msg = n.validate("network").unwrap_err().to_string();
+            assert!(msg.contains("tcp only"), "{msg}");
+        }
+        let n = NetworkConfig {
+            connect: vec!["tcp/10.0.0.2:7447".into()],
+            max_message_bytes: 2 << 30,
+            ..Default::default()
+        };
+        let msg = n.validate("network").unwrap_err().to_string();
+        assert!(msg.contains("network.max_message_bytes"), "{msg}");
     }
 
     #[test]

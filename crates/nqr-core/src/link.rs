@@ -30,6 +30,11 @@ pub fn zenoh_config(net: &NetworkConfig) -> Result<zenoh::Config> {
             "false"
         },
     )?;
+    set(
+        &mut c,
+        "transport/link/rx/max_message_size",
+        &net.max_message_bytes.to_string(),
+    )?;
     // Start without the router and keep retrying it; never exit because it is away.
     set(&mut c, "connect/timeout_ms", "0")?;
     set(&mut c, "connect/exit_on_failure", "false")?;
@@ -64,5 +69,22 @@ pub async fn open_retrying(net: &NetworkConfig) -> Result<zenoh::Session> {
                 wait = (wait * 2).min(std::time::Duration::from_secs(5));
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_transport_refuses_messages_over_the_configured_size() {
+        let net = NetworkConfig {
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            ..Default::default()
+        };
+        let c = zenoh_config(&net).unwrap();
+        let got = c.get_json("transport/link/rx/max_message_size").unwrap();
+        assert_eq!(got, (4 << 20).to_string());
+        assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
     }
 }

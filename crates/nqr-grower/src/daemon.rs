@@ -155,7 +155,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                     let codes: Vec<(CodeId, Vec<f32>)> = req
                         .wanted
                         .iter()
-                        .take(4096)
+                        .take(protocol::MAX_CODES)
                         .filter_map(|id| s.code(id).map(|v| (*id, v)))
                         .collect();
                     s.stats.codes_sent += codes.len() as u64;

@@ -703,7 +703,8 @@ impl Seeder {
                     seeder: self.cfg.seeder.clone(),
                     grower,
                     format: self.cfg.format,
-                    wanted: wanted.into_iter().collect(),
+                    // More would be refused; the rest is asked on a later tick.
+                    wanted: wanted.into_iter().take(protocol::MAX_CODES).collect(),
                 },
             ));
         }

@@ -145,9 +145,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             nqr_core::logging::init();
             let net = nqr_core::config::NetworkConfig {
                 mode: "router".into(),
-                connect: vec![],
                 listen,
-                multicast_scouting: false,
+                ..Default::default()
             };
             net.validate("router")?;
             let rt = tokio::runtime::Runtime::new()?;
