@@ -3,6 +3,9 @@ configuration, the sysusers and tmpfiles entries and the package's assets (Cargo
 [package.metadata.deb]) name the same paths and user. scripts/package builds and checks the
 packages themselves."""
 
+import re
+import shutil
+import subprocess
 import tomllib
 from pathlib import Path
 
@@ -57,3 +60,20 @@ def test_unit_config_and_assets_agree(side):
     for key in ("database", "status_file"):
         if key in cfg:
             assert str(Path(cfg[key]).parent) in dirs, cfg[key]
+
+
+@pytest.mark.parametrize("side", ["grower", "seeder"])
+def test_units_are_hardened(side, tmp_path):
+    """systemd's own reading of the unit: exposure 2.5 or less (10 is an unconfined root
+    service; docs/deploy.md has the figure)."""
+    exe = shutil.which("systemd-analyze")
+    if exe is None:
+        pytest.skip("systemd-analyze is not installed")
+    unit = tmp_path / f"nqr-{side}.service"
+    shutil.copy(ROOT / "deploy" / "debian" / unit.name, unit)
+    out = subprocess.run(
+        [exe, "security", "--offline=true", "--root=/", str(unit)], capture_output=True, text=True, check=True
+    ).stdout
+    level = re.search(r"Overall exposure level for \S+: ([0-9.]+)", out)
+    assert level, out
+    assert float(level.group(1)) <= 2.5, out
