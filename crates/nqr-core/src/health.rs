@@ -167,7 +167,8 @@ impl AlignmentHealth {
             .filter_map(|c| c.mean_score.map(|s| s * c.fitted as f64))
             .collect();
         let n = self.recent.len();
-        let problem = if n == 0 {
+        // One empty frame at start-up is no alarm: judge from a few images on.
+        let problem = if n < self.window.min(3) {
             None
         } else if found == 0 {
             Some(format!(
@@ -245,9 +246,11 @@ mod tests {
         assert!(r.problem.as_deref().unwrap().contains("no raft found"));
         // Found but not fitted.
         let mut h = AlignmentHealth::new(2, 0.8);
+        assert!(!h.add(CaptureAlignment::from_scores(&[None, None, Some(0.5)])));
+        assert_eq!(h.report().problem, None, "one image is not judged");
         assert!(h.add(CaptureAlignment::from_scores(&[None, None, Some(0.5)])));
         let r = h.report();
-        assert!(r.problem.as_deref().unwrap().contains("1 of 3"));
+        assert!(r.problem.as_deref().unwrap().contains("2 of 6"));
         assert_eq!(r.mean_score, Some(0.5));
         // Good captures push the bad one out of the window.
         h.add(CaptureAlignment::from_scores(&[Some(0.9); 10]));

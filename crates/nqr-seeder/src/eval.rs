@@ -155,7 +155,7 @@ fn ranks(d: &[Vec<f32>], truth: &[Option<usize>]) -> Vec<usize> {
         .zip(truth)
         .map(|(row, t)| match t {
             Some(t) if row[*t].is_finite() => row.iter().filter(|x| **x <= row[*t]).count() - 1,
-            _ => row.len(),
+            _ => usize::MAX,
         })
         .collect()
 }
@@ -588,4 +588,33 @@ pub fn markdown(res: &Value) -> String {
     }
     l.push(String::new());
     l.join("\n")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_query_without_its_true_candidate_is_a_miss_however_few_candidates() {
+        // No candidates at all, and one candidate that is not the true one.
+        for row in [vec![], vec![0.1]] {
+            let r = ranks(std::slice::from_ref(&row), &[None]);
+            assert_eq!(topk(&r, 1), Some(0.0), "{row:?}");
+            assert_eq!(topk(&r, 5), Some(0.0), "{row:?}");
+        }
+        assert_eq!(topk(&ranks(&[vec![0.3, 0.1]], &[Some(1)]), 1), Some(100.0));
+    }
+
+    #[test]
+    fn figures_over_nothing_are_none() {
+        assert_eq!(topk(&[], 1), None);
+        assert_eq!(
+            mean_rank_share(&[0, 3], 1),
+            None,
+            "one candidate ranks nothing"
+        );
+        assert_eq!(mean_rank_share(&[], 10), None);
+        assert_eq!(mean_rank_share(&[usize::MAX], 3), Some(100.0));
+        assert_eq!(na(&Value::Null), "n/a");
+    }
 }
