@@ -142,3 +142,17 @@ def test_worker_pool_does_not_hang_after_the_parent_used_opencv_threads(tmp_path
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == "1"
+
+
+def test_a_farm_renders_the_same_after_another_farm_in_the_same_process():
+    """Robot numbers repeat across farms: a cached camera of another farm must not draw
+    this farm's images (they would disagree with their labels)."""
+    a = config.preset("easy", growers=1, captures=1, seed=3)
+    b = config.preset("easy", growers=1, captures=1, seed=5)
+    shot = farm.plan(b).shots[0]
+    farm._COMPOSERS.clear()
+    fresh = farm.render_seeding(b, farm.plan(b), shot, None)["bgr"]
+    farm._COMPOSERS.clear()
+    farm.render_seeding(a, farm.plan(a), farm.plan(a).shots[0], None)
+    after = farm.render_seeding(b, farm.plan(b), shot, None)["bgr"]
+    assert np.array_equal(fresh, after)

@@ -251,7 +251,10 @@ _COMPOSERS: dict = {}
 
 
 def _composer(key, cam: Camera, rgb, stripes) -> _Composer:
-    """Per-process cache: seeders' cameras are kept, growers' one at a time."""
+    """Per-process cache: seeders' cameras are kept, growers' one at a time. The key holds
+    the camera itself: robot numbers repeat across farms, and a forked worker inherits its
+    parent's cache (a stale camera drew images that disagreed with their labels)."""
+    key = (*key, cam.width, cam.height, *(a.tobytes() for a in (cam.K, cam.dist, cam.rvec, cam.tvec)), rgb, stripes)
     if key not in _COMPOSERS:
         if key[0] == "G":
             for k in [k for k in _COMPOSERS if k[0] == "G"]:
