@@ -862,6 +862,20 @@ mod tests {
         assert_eq!(g.check_grid(72).unwrap_err().reason(), "shares");
     }
 
+    /// The fuzzer's seed corpus (fuzz/corpus/decode, written from docs/protocol.md) is
+    /// one valid message of each kind, so the fuzzer starts inside the format.
+    #[test]
+    fn the_fuzz_seed_corpus_decodes() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../fuzz/corpus/decode");
+        let mut kinds = std::collections::BTreeSet::new();
+        for name in ["announce", "codes", "request", "decision", "no_match", "growth"] {
+            let b = std::fs::read(format!("{dir}/{name}")).unwrap();
+            let m = decode(&b, "nqr-0.2").unwrap_or_else(|e| panic!("{name}: {e}"));
+            kinds.insert(m.kind() as u8);
+        }
+        assert_eq!(kinds.len(), 5);
+    }
+
     mod props {
         use super::super::*;
         use proptest::prelude::*;
