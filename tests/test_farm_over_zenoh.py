@@ -207,3 +207,40 @@ def test_two_seeders_match_their_own_rafts_against_the_same_growers(tmp_path):
     finally:
         codes = run.stop_all()
     assert all(c == 0 for c in codes.values()), codes
+
+
+def test_growth_put_while_the_seeder_is_away_is_caught_up(tmp_path):
+    """Growers capture while no seeder listens; a seeder that starts later asks each grower
+    for the growth of the captures it announces and gets every message."""
+    d = tmp_path / "farm"
+    farm.generate(config.preset("easy", growers=2, captures=2, seed=11), d, workers=1, progress=False)
+    run = FarmRun(Farm.open(d), tmp_path / "robots", _free_port(), profile=PROFILE, settle_s=2.0)
+    run.layout()
+    run.start_router()
+    time.sleep(0.5)
+    for g in run.growers:
+        run.start_grower(g)
+    try:
+        _wait(lambda: all(run.status(g) for g in run.growers), 60, "the growers to start")
+        run.feed_growing(0)
+        run.feed_growing(1)
+        _wait(lambda: all(run.status(g).get("captures", 0) >= 2 for g in run.growers), 120, "both captures encoded")
+        made = sum(run.status(g)["growth_published"] for g in run.growers)
+        assert made >= 4, [run.status(g) for g in run.growers]
+        run.start_seeder()  # it subscribes only now: every growth put so far went unheard
+
+        def stored():
+            db = sqlite3.connect(run.robot_dir(run.seeder) / "seeder.sqlite")
+            try:
+                return db.execute("SELECT COUNT(*) FROM growth").fetchone()[0] >= made
+            except sqlite3.OperationalError:  # not created yet
+                return False
+            finally:
+                db.close()
+
+        _wait(stored, 90, f"{made} growth messages caught up")
+        # They came because it asked (the status is rewritten every second).
+        _wait(lambda: run.status().get("growth_asked", 0) >= 1, 10, "the seeder's asks in its status")
+    finally:
+        codes = run.stop_all()
+    assert all(c == 0 for c in codes.values()), codes

@@ -121,11 +121,9 @@ def _grower_after(farm_dir: Path, work: Path, captures: int = 2, timeout: float 
     (g,) = run.growers
     status = run.robot_dir(g) / "status.json"
     cfg = run.robot_dir(g) / "grower.toml"
-    # Top-level keys before FarmRun's tables; the last table it writes is [network].
-    cfg.write_text(
-        f"status_file = {json.dumps(str(status))}\n{cfg.read_text()}multicast_scouting = false\n"
-        "[alignment]\nmin_share = 0.8\nwindow = 2\n"
-    )
+    # FarmRun's config has the status file; the last table it writes is [network].
+    assert f"status_file = {json.dumps(str(status))}" in cfg.read_text()
+    cfg.write_text(f"{cfg.read_text()}multicast_scouting = false\n[alignment]\nmin_share = 0.8\nwindow = 2\n")
     images = sorted((farm_dir / "growing" / g).glob("*.jpg"))
     assert len(images) >= captures
     camera = run.robot_dir(g) / "camera"

@@ -147,7 +147,8 @@ class FarmRun:
             shutil.copy(self.farm.root / "cameras" / f"{g}.json", d / "camera.json")
             (d / "grower.toml").write_text(
                 f'bench = "{g}"\ncamera_dir = "{d / "camera"}"\ncalibration = "{d / "camera.json"}"\n'
-                f'models = "{self.models}"\nformat = "int8"\nthreads = 1\npoll_ms = 200\nannounce_every_s = 30\n'
+                f'models = "{self.models}"\nstatus_file = "{d / "status.json"}"\n'
+                f'format = "int8"\nthreads = 1\npoll_ms = 200\nannounce_every_s = 30\n'
                 f"publish_growth = {'true' if self.growth else 'false'}\n"
                 f"[bench_layout]\nrows = {bench['rows']}\ncols = {bench['cols']}\npitch_px = {pitch}\n" + net
             )
@@ -257,7 +258,7 @@ class FarmRun:
     # ---- watching and scoring ---------------------------------------------------------------
 
     def status(self, name: str | None = None) -> dict:
-        """A running seeder's status file ({} until the current process has written one)."""
+        """A running seeder's or grower's status file ({} until the current process has written one)."""
         name = name or self.seeder
         try:
             st = json.loads((self.robot_dir(name) / "status.json").read_text())

@@ -868,7 +868,9 @@ mod tests {
     fn the_fuzz_seed_corpus_decodes() {
         let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../fuzz/corpus/decode");
         let mut kinds = std::collections::BTreeSet::new();
-        for name in ["announce", "codes", "request", "decision", "no_match", "growth"] {
+        for name in [
+            "announce", "codes", "request", "decision", "no_match", "growth",
+        ] {
             let b = std::fs::read(format!("{dir}/{name}")).unwrap();
             let m = decode(&b, "nqr-0.2").unwrap_or_else(|e| panic!("{name}: {e}"));
             kinds.insert(m.kind() as u8);

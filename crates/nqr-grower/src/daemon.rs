@@ -33,6 +33,8 @@ use crate::GrowerConfig;
 /// What the daemon did, for its log and for tests.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Stats {
+    /// The process writing the status (a restarted grower has a new one).
+    pub pid: u32,
     pub captures: u64,
     pub bad_captures: u64,
     pub rafts_announced: u64,
@@ -41,6 +43,8 @@ pub struct Stats {
     pub bad_requests: u64,
     pub codes_sent: u64,
     pub growth_rejected: u64,
+    /// Growth messages made (one per raft and capture), put and kept for catch-up.
+    pub growth_published: u64,
     /// Payload bytes put or replied (announcements, codes).
     pub bytes_sent: u64,
     /// How the last captures aligned; `alignment.problem` says when the models do not fit.
@@ -50,6 +54,22 @@ pub struct Stats {
 struct Capture {
     announce: Announce,
     features: BTreeMap<u8, Array2<f32>>,
+    /// The Growth messages put with it, served again to a seeder that missed them.
+    growth: Vec<Vec<u8>>,
+}
+
+/// Growth kept for at most this many captures asked for in one query.
+const MAX_GROWTH_CAPTURES: usize = 64;
+
+/// The captures a growth query asks for (`?captures=3,5`); None: every capture kept.
+fn captures_asked(param: Option<&str>) -> Option<std::collections::BTreeSet<u32>> {
+    let p = param?;
+    Some(
+        p.split(',')
+            .filter_map(|c| c.trim().parse().ok())
+            .take(MAX_GROWTH_CAPTURES)
+            .collect(),
+    )
 }
 
 struct State {
@@ -104,7 +124,10 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         model: manifest.model_version.clone(),
         captures: BTreeMap::new(),
         alignment: cfg.alignment.health(),
-        stats: Stats::default(),
+        stats: Stats {
+            pid: std::process::id(),
+            ..Default::default()
+        },
     }));
     tokio::pin!(shutdown);
     let session = tokio::select! {
@@ -186,6 +209,9 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys::announce(&bench)))?;
     let answering = {
         let state = state.clone();
+        // Replies go under this grower's own key, not the query's wildcard: the seeder
+        // accepts an announcement only under the key of the grower it names.
+        let key = keys::announce(&bench);
         tokio::spawn(async move {
             while let Ok(query) = announcing.recv_async().await {
                 let replies: Vec<Vec<u8>> = {
@@ -196,7 +222,33 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                         .collect()
                 };
                 for r in replies {
-                    let _ = query.reply(query.key_expr().clone(), r).await;
+                    let _ = query.reply(&key, r).await;
+                }
+            }
+        })
+    };
+
+    // Growth again, for a seeder that was away or restarted when it was put.
+    let growth_q = session
+        .declare_queryable(keys::growth(&bench))
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys::growth(&bench)))?;
+    let growing = {
+        let state = state.clone();
+        let key = keys::growth(&bench);
+        tokio::spawn(async move {
+            while let Ok(query) = growth_q.recv_async().await {
+                let wanted = captures_asked(query.parameters().get("captures"));
+                let replies: Vec<Vec<u8>> = {
+                    let s = state.lock().expect("grower state");
+                    s.captures
+                        .iter()
+                        .filter(|(c, _)| wanted.as_ref().is_none_or(|w| w.contains(c)))
+                        .flat_map(|(_, c)| c.growth.iter().cloned())
+                        .collect()
+                };
+                for r in replies {
+                    let _ = query.reply(&key, r).await;
                 }
             }
         })
@@ -257,6 +309,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     info!("grower stopping");
     serving.abort();
     answering.abort();
+    growing.abort();
     write_status(&cfg, &state);
     let stats = state.lock().expect("grower state").stats.clone();
     if let Err(e) = session.close().await {
@@ -377,6 +430,7 @@ fn encode_capture(
         }
     }
     s.stats.rafts_announced += infos.len() as u64;
+    s.stats.growth_published += growth_msgs.len() as u64;
     // Only fitted grids were announced above; here the bench as a whole is judged.
     let seen = CaptureAlignment::from_scores(
         &rafts
@@ -419,7 +473,14 @@ fn encode_capture(
         codes,
     })
     .encode(&s.model);
-    s.captures.insert(capture, Capture { announce, features });
+    s.captures.insert(
+        capture,
+        Capture {
+            announce,
+            features,
+            growth: growth_msgs.clone(),
+        },
+    );
     while s.captures.len() > keep {
         let first = *s.captures.keys().next().expect("non-empty");
         s.captures.remove(&first);
@@ -427,4 +488,21 @@ fn encode_capture(
     let mut out = vec![(keys::announce(bench), a), (keys::codes(bench), c)];
     out.extend(growth_msgs.into_iter().map(|g| (keys::growth(bench), g)));
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_growth_query_names_its_captures_or_takes_all() {
+        assert_eq!(captures_asked(None), None);
+        let got = captures_asked(Some("3, 5,x,7")).unwrap();
+        assert_eq!(got.into_iter().collect::<Vec<_>>(), [3, 5, 7]);
+        let many: Vec<String> = (0..1000).map(|c| c.to_string()).collect();
+        assert_eq!(
+            captures_asked(Some(&many.join(","))).unwrap().len(),
+            MAX_GROWTH_CAPTURES
+        );
+    }
 }

@@ -24,12 +24,20 @@ use nqr_core::watch::{DirWatch, modified_ms};
 use nqr_core::{link, runtime};
 use serde::Serialize;
 use tokio::sync::mpsc;
+use zenoh::query::ConsolidationMode;
 use tracing::{error, info, warn};
 
 use crate::SeederConfig;
 use crate::store::{CandidateRow, DecisionRow, SeedingRow, Store};
 
 const DAY_MS: f64 = 86_400_000.0;
+/// Growth normally comes with its announcement; missing after this long, it is asked
+/// for, then again after 3 and 9 times as long (a grower that publishes no growth is
+/// asked three times per capture, then left alone).
+const GROWTH_GRACE: Duration = Duration::from_secs(10);
+const GROWTH_ASKS: u8 = 3;
+/// Captures awaiting growth, at most (beyond, the ones given up on are forgotten first).
+const MAX_GROWTH_WANTED: usize = 100_000;
 
 /// What the daemon did; also written to `status_file`.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -54,6 +62,10 @@ pub struct Stats {
     /// Growth messages (one per grow raft and capture).
     pub growth_received: u64,
     pub requests_sent: u64,
+    /// Growth asked of growers again (captures announced whose growth was not heard).
+    pub growth_asked: u64,
+    /// Captures whose growth never came after every ask.
+    pub growth_missing: u64,
     pub bytes_sent: u64,
     pub timeouts: u64,
     /// The last failed database write, while decisions wait for the database (None: healthy).
@@ -92,6 +104,12 @@ impl Round {
             other => Some(other),
         }
     }
+}
+
+struct GrowthWant {
+    slots: Vec<u8>,
+    next_ask: Instant,
+    asked: u8,
 }
 
 struct Query {
@@ -145,6 +163,8 @@ struct Seeder {
     in_flight: HashMap<String, Instant>,
     /// Grow rafts matched to one of this seeder's rafts: a grow raft has one origin.
     claimed: HashSet<Cand>,
+    /// Captures announced whose growth the database lacks: (grower, capture) -> want.
+    growth_wanted: std::collections::BTreeMap<(String, u32), GrowthWant>,
     /// Decisions to publish (also in the database's outbox until sent).
     outbox: Vec<(String, Vec<u8>)>,
     /// After a failed database write no decision is made until then.
@@ -173,6 +193,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         in_flight: HashMap::new(),
         claimed: HashSet::new(),
         outbox: vec![],
+        growth_wanted: Default::default(),
         db_retry_at: None,
         alignment: cfg.alignment.health(),
         stats: Stats {
@@ -263,6 +284,10 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
                     s.stats.requests_sent += 1;
                     send_request(&session, &tx, grower, bytes, s.cfg.policy.request_timeout_ms);
                 }
+                for (grower, captures) in s.growth_due() {
+                    s.stats.growth_asked += 1;
+                    ask_growth(&session, &tx, &grower, &captures, s.cfg.policy.request_timeout_ms);
+                }
                 for (key, bytes) in std::mem::take(&mut s.outbox) {
                     match session.put(&key, bytes.clone()).await {
                         Ok(()) => {
@@ -300,6 +325,7 @@ fn catch_up(session: &zenoh::Session, tx: &mpsc::Sender<Incoming>) {
     tokio::spawn(async move {
         let Ok(replies) = session
             .get(keys::ALL_ANNOUNCE)
+            .consolidation(ConsolidationMode::None) // every capture, not the latest per key
             .timeout(Duration::from_secs(3))
             .await
         else {
@@ -339,6 +365,36 @@ fn send_request(
             Err(e) => warn!("request to {grower}: {e}"),
         }
         let _ = tx.send(Incoming::RequestDone(grower)).await;
+    });
+}
+
+/// Ask a grower for the growth of some of its captures; replies come in as payloads.
+fn ask_growth(
+    session: &zenoh::Session,
+    tx: &mpsc::Sender<Incoming>,
+    grower: &str,
+    captures: &[u32],
+    timeout_ms: u64,
+) {
+    let list: Vec<String> = captures.iter().map(u32::to_string).collect();
+    let selector = format!("{}?captures={}", keys::growth(grower), list.join(","));
+    let (session, tx) = (session.clone(), tx.clone());
+    tokio::spawn(async move {
+        match session
+            .get(&selector)
+            .consolidation(ConsolidationMode::None) // one reply per raft and capture, same key
+            .timeout(Duration::from_millis(timeout_ms))
+            .await
+        {
+            Ok(replies) => {
+                while let Ok(r) = replies.recv_async().await {
+                    if let Ok(sample) = r.result() {
+                        let _ = tx.send(Incoming::of(sample)).await;
+                    }
+                }
+            }
+            Err(e) => warn!("asking {selector}: {e}"),
+        }
     });
 }
 
@@ -547,6 +603,7 @@ impl Seeder {
                     }
                 }
                 self.stats.candidates = self.candidates.len() as u64;
+                self.want_growth(&a);
             }
             Ok(Message::Codes(c)) => {
                 for (id, code) in c.codes {
@@ -572,6 +629,64 @@ impl Seeder {
             Ok(Message::Decision(_) | Message::Request(_)) => {}
             Err(e) => self.drop_message(e.reason(), &e),
         }
+    }
+
+    /// Note a capture whose growth should be in the database soon.
+    fn want_growth(&mut self, a: &protocol::Announce) {
+        let key = (a.grower.clone(), a.capture);
+        if a.rafts.is_empty() || self.growth_wanted.contains_key(&key) {
+            return;
+        }
+        if self.growth_wanted.len() >= MAX_GROWTH_WANTED {
+            self.growth_wanted.retain(|_, w| w.asked <= GROWTH_ASKS);
+            if self.growth_wanted.len() >= MAX_GROWTH_WANTED {
+                return;
+            }
+        }
+        self.growth_wanted.insert(
+            key,
+            GrowthWant {
+                slots: a.rafts.iter().map(|r| r.slot).collect(),
+                next_ask: Instant::now() + GROWTH_GRACE,
+                asked: 0,
+            },
+        );
+    }
+
+    /// Captures whose growth is due to be asked for again, by grower; complete ones
+    /// are forgotten.
+    fn growth_due(&mut self) -> Vec<(String, Vec<u32>)> {
+        let now = Instant::now();
+        let mut due: std::collections::BTreeMap<String, Vec<u32>> = Default::default();
+        let mut done = vec![];
+        for ((g, c), w) in self
+            .growth_wanted
+            .iter_mut()
+            .filter(|(_, w)| w.asked <= GROWTH_ASKS && w.next_ask <= now)
+        {
+            match self.store.growth_slots(g, *c) {
+                Ok(have) if w.slots.iter().all(|s| have.contains(s)) => {
+                    done.push((g.clone(), *c));
+                    continue;
+                }
+                Ok(_) => {}
+                Err(e) => {
+                    warn!("database: {e}");
+                    continue;
+                }
+            }
+            w.asked += 1;
+            if w.asked > GROWTH_ASKS {
+                self.stats.growth_missing += 1; // asked enough: kept only so it is not asked again
+                continue;
+            }
+            w.next_ask = now + GROWTH_GRACE * 3u32.pow(u32::from(w.asked));
+            due.entry(g.clone()).or_default().push(*c);
+        }
+        for k in done {
+            self.growth_wanted.remove(&k);
+        }
+        due.into_iter().collect()
     }
 
     fn in_window(&self, q: &Query, c: &CandidateRow) -> bool {

@@ -227,6 +227,15 @@ impl Store {
         Ok(())
     }
 
+    /// The slots of a grower's capture whose growth is stored.
+    pub fn growth_slots(&self, grower: &str, capture: u32) -> Sql<Vec<u8>> {
+        let mut st = self
+            .db
+            .prepare("SELECT slot FROM growth WHERE grower = ?1 AND capture = ?2 ORDER BY slot")?;
+        let rows = st.query_map(params![grower, capture], |r| r.get(0))?;
+        rows.collect()
+    }
+
     /// A grow raft's growth series, first capture first.
     pub fn growth(&self, grower: &str, slot: u8) -> Sql<Vec<(u32, Vec<u8>)>> {
         let mut st = self.db.prepare(
@@ -401,6 +410,8 @@ mod tests {
         })
         .unwrap();
         assert_eq!(s.growth("G001", 3).unwrap(), vec![(2, vec![1, 2])]);
+        assert_eq!(s.growth_slots("G001", 2).unwrap(), vec![3]);
+        assert!(s.growth_slots("G001", 1).unwrap().is_empty());
         assert_eq!(
             s.decisions().unwrap()[0].matched,
             Some(("G001".into(), 3, 1, true))
