@@ -17,6 +17,7 @@ use anyhow::Context;
 use ndarray::Array2;
 use nqr_core::align;
 use nqr_core::camera::Lens;
+use nqr_core::encode::Encoder;
 use nqr_core::growth::{self, GrowthTracker, PlantNet};
 use nqr_core::health::{AlignmentHealth, AlignmentReport, CaptureAlignment};
 use nqr_core::models::Manifest;
@@ -72,33 +73,48 @@ fn captures_asked(param: Option<&str>) -> Option<std::collections::BTreeSet<u32>
     )
 }
 
-struct State {
+/// What a capture's encode owns, locked for the whole capture: the alignment and
+/// matching networks, the camera and each slot's growth tracker.
+struct Encoding {
     pipeline: Pipeline,
     lens: Lens,
     /// Growth of the raft in each slot over the captures (nqr_core::growth).
     growth: BTreeMap<u8, GrowthTracker>,
     /// Plant pixels for growth (None: models without plants.onnx).
     plants: Option<PlantNet>,
+}
+
+/// What requests, announcements and the status read: locked only to copy in or out,
+/// so a reply never waits for a capture's inference.
+struct State {
     model: String,
     captures: BTreeMap<u32, Capture>,
     alignment: AlignmentHealth,
     stats: Stats,
 }
 
-impl State {
-    fn code(&mut self, id: &CodeId) -> Option<Vec<f32>> {
-        let dim = match id.floats {
-            16 => Dim::F16,
-            128 => Dim::F128,
-            _ => return None,
-        };
-        let f = self.captures.get(&id.capture)?.features.get(&id.slot)?;
-        self.pipeline
-            .encoder
-            .code(f, u32::from(id.pass), dim)
-            .map_err(|e| warn!("code {id:?}: {e}"))
-            .ok()
-    }
+/// The codes a request asks for, from the features kept (None: not kept, or a size
+/// other than 16 or 128), by the serving copy of the matching network.
+fn codes_for(
+    coder: &Mutex<Encoder>,
+    wanted: Vec<(CodeId, Option<Array2<f32>>)>,
+) -> Vec<(CodeId, Vec<f32>)> {
+    let mut coder = coder.lock().expect("grower coder");
+    wanted
+        .into_iter()
+        .filter_map(|(id, f)| {
+            let dim = match id.floats {
+                16 => Dim::F16,
+                128 => Dim::F128,
+                _ => return None,
+            };
+            coder
+                .code(&f?, u32::from(id.pass), dim)
+                .map_err(|e| warn!("code {id:?}: {e}"))
+                .ok()
+                .map(|v| (id, v))
+        })
+        .collect()
 }
 
 /// The capture number of a file: its numeric name (the dataset's `0007.jpg`), else `next`.
@@ -116,11 +132,20 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     let manifest = Manifest::load(&cfg.models)?;
     let grid = manifest.grid()?;
     let pipeline = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
-    let state = Arc::new(Mutex::new(State {
+    let encoding = Arc::new(Mutex::new(Encoding {
         pipeline,
         lens: Lens::new(&cal)?,
         growth: BTreeMap::new(),
         plants: PlantNet::open_if_listed(rt, &manifest, cfg.threads)?,
+    }));
+    // A second copy of the matching network answers requests while a capture encodes.
+    let coder = Arc::new(Mutex::new(Encoder::open(
+        rt,
+        &manifest,
+        Side::Growing.letter(),
+        1,
+    )?));
+    let state = Arc::new(Mutex::new(State {
         model: manifest.model_version.clone(),
         captures: BTreeMap::new(),
         alignment: cfg.alignment.health(),
@@ -150,6 +175,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys::request(&bench)))?;
     let serving = {
         let state = state.clone();
+        let coder = coder.clone();
         let bench = bench.clone();
         tokio::spawn(async move {
             while let Ok(query) = queryable.recv_async().await {
@@ -158,9 +184,11 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                     .map(|p| p.to_bytes().to_vec())
                     .unwrap_or_default();
                 let state = state.clone();
+                let coder = coder.clone();
                 let bench = bench.clone();
                 let reply = tokio::task::spawn_blocking(move || {
-                    let mut s = state.lock().expect("grower state");
+                    let mut guard = state.lock().expect("grower state");
+                    let s = &mut *guard;
                     s.stats.requests += 1;
                     let req = match protocol::expect(&bytes, &s.model, Kind::Request) {
                         Ok(Message::Request(r)) if r.grower == bench => r,
@@ -175,19 +203,33 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                             return None;
                         }
                     };
-                    let codes: Vec<(CodeId, Vec<f32>)> = req
+                    let wanted: Vec<(CodeId, Option<Array2<f32>>)> = req
                         .wanted
                         .iter()
                         .take(protocol::MAX_CODES)
-                        .filter_map(|id| s.code(id).map(|v| (*id, v)))
+                        .map(|id| {
+                            let f = s
+                                .captures
+                                .get(&id.capture)
+                                .and_then(|c| c.features.get(&id.slot));
+                            (*id, f.cloned())
+                        })
                         .collect();
-                    s.stats.codes_sent += codes.len() as u64;
+                    let model = s.model.clone();
+                    drop(guard);
+                    let codes = codes_for(&coder, wanted);
                     let out = Message::Codes(Codes {
                         grower: bench.clone(),
                         format: req.format,
                         codes,
-                    })
-                    .encode(&s.model);
+                    });
+                    let n = match &out {
+                        Message::Codes(c) => c.codes.len() as u64,
+                        _ => 0,
+                    };
+                    let out = out.encode(&model);
+                    let mut s = state.lock().expect("grower state");
+                    s.stats.codes_sent += n;
                     s.stats.bytes_sent += out.len() as u64;
                     Some(out)
                 })
@@ -280,12 +322,12 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                     let capture = capture_number(&path, next);
                     next = next.max(capture + 1);
                     let msgs = {
-                        let state = state.clone();
+                        let (state, encoding) = (state.clone(), encoding.clone());
                         let (layout, keep, bench, format, publish_growth) =
                             (cfg.bench_layout.clone(), cfg.keep_captures, bench.clone(), cfg.format, cfg.publish_growth);
                         let path = path.clone();
                         tokio::task::spawn_blocking(move || {
-                            encode_capture(&state, &path, capture, &layout, keep, &bench, format, publish_growth)
+                            encode_capture(&encoding, &state, &path, capture, &layout, keep, &bench, format, publish_growth)
                         })
                         .await
                         .context("capture task")?
@@ -337,7 +379,8 @@ async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>, state: &Arc<Mu
 /// Align and encode one capture; the announcement and first-pass codes to send.
 #[allow(clippy::too_many_arguments)]
 fn encode_capture(
-    state: &Arc<Mutex<State>>,
+    encoding: &Mutex<Encoding>,
+    state: &Mutex<State>,
     path: &Path,
     capture: u32,
     layout: &crate::config::BenchLayout,
@@ -346,7 +389,8 @@ fn encode_capture(
     format: nqr_core::quant::Quant,
     publish_growth: bool,
 ) -> nqr_core::Result<Vec<(String, Vec<u8>)>> {
-    let mut guard = state.lock().expect("grower state");
+    let model = state.lock().expect("grower state").model.clone();
+    let mut guard = encoding.lock().expect("grower encoding");
     let s = &mut *guard;
     let img = nqr_core::camera::read_image(path)?;
     let named = |e: nqr_core::Error| nqr_core::Error::Image {
@@ -356,13 +400,13 @@ fn encode_capture(
     let (rafts, times) = s.pipeline.process(&img, &mut s.lens).map_err(named)?;
     let captured_ms = modified_ms(path);
     let mut growth_msgs = vec![];
-    s.stats.captures += 1;
+    let (mut rejected, mut growth_rejected) = (0u64, 0u64);
     let mut infos = vec![];
     let mut features = BTreeMap::new();
     let mut codes = vec![];
     for r in &rafts {
         if !r.accepted() {
-            s.stats.rafts_rejected += 1;
+            rejected += 1;
             info!(capture, reason = r.fit.reason, "raft rejected");
             continue;
         }
@@ -417,10 +461,10 @@ fn encode_capture(
                             .map(|x| (x * 255.0).round().clamp(0.0, 255.0) as u8)
                             .collect(),
                     })
-                    .encode(&s.model),
+                    .encode(&model),
                 ),
                 None => {
-                    s.stats.growth_rejected += 1;
+                    growth_rejected += 1;
                     warn!(
                         capture,
                         slot, "growth: implausible mask (lighting change?), capture not counted"
@@ -429,6 +473,12 @@ fn encode_capture(
             }
         }
     }
+    drop(guard); // the networks are free: what follows is bookkeeping
+    let mut guard = state.lock().expect("grower state");
+    let s = &mut *guard;
+    s.stats.captures += 1;
+    s.stats.rafts_rejected += rejected;
+    s.stats.growth_rejected += growth_rejected;
     s.stats.rafts_announced += infos.len() as u64;
     s.stats.growth_published += growth_msgs.len() as u64;
     // Only fitted grids were announced above; here the bench as a whole is judged.
@@ -466,13 +516,13 @@ fn encode_capture(
         captured_ms,
         rafts: infos,
     };
-    let a = Message::Announce(announce.clone()).encode(&s.model);
+    let a = Message::Announce(announce.clone()).encode(&model);
     let c = Message::Codes(Codes {
         grower: bench.to_string(),
         format,
         codes,
     })
-    .encode(&s.model);
+    .encode(&model);
     s.captures.insert(
         capture,
         Capture {

@@ -24,8 +24,8 @@ use nqr_core::watch::{DirWatch, modified_ms};
 use nqr_core::{link, runtime};
 use serde::Serialize;
 use tokio::sync::mpsc;
-use zenoh::query::ConsolidationMode;
 use tracing::{error, info, warn};
+use zenoh::query::ConsolidationMode;
 
 use crate::SeederConfig;
 use crate::store::{CandidateRow, DecisionRow, SeedingRow, Store};
