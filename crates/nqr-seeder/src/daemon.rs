@@ -59,6 +59,8 @@ pub struct Stats {
     /// Payload bytes received (announcements, codes).
     pub bytes_received: u64,
     pub codes_received: u64,
+    /// Codes dropped as of no use (an unknown or matched grow raft, another capture).
+    pub codes_unused: u64,
     /// Growth messages (one per grow raft and capture).
     pub growth_received: u64,
     pub requests_sent: u64,
@@ -464,8 +466,13 @@ impl Seeder {
             self.candidates.insert((c.grower.clone(), c.slot), c);
         }
         for (g, id, code) in self.store.codes()? {
+            let cand = (g, id.slot);
+            // Codes of grow rafts matched before the stop are of no more use.
+            if self.claimed.contains(&cand) {
+                continue;
+            }
             self.codes
-                .insert(((g, id.slot), id.capture, id.pass, id.floats), code);
+                .insert((cand, id.capture, id.pass, id.floats), code);
         }
         self.refresh_counts();
         if !self.queries.is_empty() {
@@ -606,8 +613,23 @@ impl Seeder {
                 self.want_growth(&a);
             }
             Ok(Message::Codes(c)) => {
+                let passes = self.cfg.policy.passes_16 + self.cfg.policy.passes_128;
                 for (id, code) in c.codes {
                     if id.floats as usize != code.len() {
+                        continue;
+                    }
+                    // Only codes a round can use are kept: of a grow raft heard of, not yet
+                    // matched, at the capture it is matched by, within the passes run. So
+                    // no peer can grow the seeder's memory with codes nobody asked for.
+                    let cand = (c.grower.clone(), id.slot);
+                    let useful = self
+                        .candidates
+                        .get(&cand)
+                        .is_some_and(|k| k.capture == id.capture)
+                        && !self.claimed.contains(&cand)
+                        && u32::from(id.pass) < passes;
+                    if !useful {
+                        self.stats.codes_unused += 1;
                         continue;
                     }
                     self.stats.codes_received += 1;
@@ -965,6 +987,11 @@ impl Seeder {
         let taken = row.matched.as_ref().map(|(g, s, _, _)| (g.clone(), *s));
         if let Some(t) = &taken {
             self.claimed.insert(t.clone());
+            // A matched grow raft is asked for nothing more: its codes go.
+            self.codes.retain(|k, _| k.0 != *t);
+            if let Err(e) = self.store.delete_codes(&t.0, t.1) {
+                warn!("database: {e}");
+            }
         }
         self.outbox.push((key, msg));
         self.refresh_counts();

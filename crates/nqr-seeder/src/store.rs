@@ -199,6 +199,15 @@ impl Store {
         Ok(())
     }
 
+    /// Forget a grow raft's codes (it is matched: nothing more is asked of it).
+    pub fn delete_codes(&self, grower: &str, slot: u8) -> Sql<()> {
+        self.db.execute(
+            "DELETE FROM codes WHERE grower = ?1 AND slot = ?2",
+            params![grower, slot],
+        )?;
+        Ok(())
+    }
+
     pub fn codes(&self) -> Sql<Vec<(String, CodeId, Vec<f32>)>> {
         let mut st = self
             .db
@@ -401,6 +410,10 @@ mod tests {
         assert_eq!(seeding[0].features.as_ref().unwrap()[1][[2, 1]], 6.0);
         assert_eq!(s.candidates().unwrap()[0].capture, 1);
         assert_eq!(s.codes().unwrap()[0].2, vec![0.5, -0.5]);
+        s.delete_codes("G001", 4).unwrap();
+        assert_eq!(s.codes().unwrap().len(), 1, "another slot's codes stay");
+        s.delete_codes("G001", 3).unwrap();
+        assert!(s.codes().unwrap().is_empty());
         s.add_growth(&nqr_core::protocol::Growth {
             grower: "G001".into(),
             slot: 3,
