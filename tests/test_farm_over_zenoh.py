@@ -4,10 +4,13 @@ router are caught up; malformed and foreign payloads are dropped and counted; th
 Zenoh client decodes what the daemons publish from docs/protocol.md alone."""
 
 import json
+import os
+import shutil
 import socket
 import sqlite3
 import subprocess
 import time
+from datetime import datetime
 from pathlib import Path
 
 import pytest
@@ -126,6 +129,19 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         _wait(lambda: run.status().get("queries", 0) >= expected, 60, "the seeder to reload")
         after = {d["raft"]: d for d in run.decisions()}
         assert before == after
+        # The same raft photographed again after the restart: its grow raft already has
+        # its origin, so no second seeding raft is matched to it.
+        first = next(d for d in after.values() if d["matched"])
+        shot = next(c for c in small_farm.meta["captures"] if c["image"].endswith(first["raft"].split("/")[1] + ".jpg"))
+        again = run.robot_dir(run.seeder) / "camera" / "again.jpg"
+        shutil.copyfile(small_farm.root / shot["image"], again.with_suffix(".part"))
+        t = datetime.fromisoformat(shot["time"].replace("Z", "+00:00")).timestamp()
+        os.utime(again.with_suffix(".part"), (t, t))
+        os.replace(again.with_suffix(".part"), again)
+        _wait(lambda: run.status().get("queries", 0) >= expected + 1, 60, "the raft seen again encoded")
+        time.sleep(15)  # settle, rounds and requests: time enough for a second match
+        matched = [(d["grower"], d["slot"]) for d in run.decisions() if d["matched"]]
+        assert len(matched) == len(set(matched)), matched
         # Decisions stay queryable on Zenoh.
         c = zenoh.Config()
         c.insert_json5("mode", '"client"')
