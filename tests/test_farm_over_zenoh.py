@@ -203,7 +203,8 @@ def test_two_seeders_match_their_own_rafts_against_the_same_growers(tmp_path):
     farm.generate(config.preset("paper", growers=3, seeders=2, seed=78, captures=1), d, workers=1, progress=False)
     f = Farm.open(d)
     port = _free_port()
-    run = FarmRun(f, tmp_path / "robots", port, profile=PROFILE, settle_s=2.0, growth=False)
+    # Authenticated robots behind an access-controlled router: each may say only its own.
+    run = FarmRun(f, tmp_path / "robots", port, profile=PROFILE, settle_s=2.0, growth=False, secure=True)
     run.layout()
     assert run.seeders == ["S00", "S01"]
     expected = run.expected_queries()
@@ -230,7 +231,7 @@ def test_growth_put_while_the_seeder_is_away_is_caught_up(tmp_path):
     for the growth of the captures it announces and gets every message."""
     d = tmp_path / "farm"
     farm.generate(config.preset("easy", growers=2, captures=2, seed=11), d, workers=1, progress=False)
-    run = FarmRun(Farm.open(d), tmp_path / "robots", _free_port(), profile=PROFILE, settle_s=2.0)
+    run = FarmRun(Farm.open(d), tmp_path / "robots", _free_port(), profile=PROFILE, settle_s=2.0, secure=True)
     run.layout()
     run.start_router()
     time.sleep(0.5)

@@ -106,6 +106,9 @@ class FarmRun:
     profile: str = "release"
     settle_s: float = 3.0
     growth: bool = True  # growers publish growth series (off when measuring matching bytes)
+    # Robots authenticate with passwords and the router enforces each one's access
+    # (`nqr-seeder credentials`; docs/deploy.md, "Credentials and access").
+    secure: bool = False
     # How to start a grower, before its arguments (default: this profile's nqr-grower);
     # e.g. an aarch64 build under scripts/run-aarch64.
     grower_command: list[str] = field(default_factory=list)
@@ -140,6 +143,12 @@ class FarmRun:
         ppc = float(params["config"]["grow_ppc"])
         pitch = [SLOT_PITCH[0] * ppc, SLOT_PITCH[1] * ppc]
         (self.work / "logs").mkdir(parents=True, exist_ok=True)
+        if self.secure:
+            self._credentials("init", "--listen", self.router_endpoint)
+            for g in self.growers:
+                self._credentials("add", g, "--role", "grower")
+            for name in self.seeders:
+                self._credentials("add", name, "--role", "seeder")
         net = f'[network]\nmode = "client"\nconnect = {_toml_list([self.client_endpoint])}\n'
         for g in self.growers:
             d = self.robot_dir(g)
@@ -150,7 +159,9 @@ class FarmRun:
                 f'models = "{self.models}"\nstatus_file = "{d / "status.json"}"\n'
                 f'format = "int8"\nthreads = 1\npoll_ms = 200\nannounce_every_s = 30\n'
                 f"publish_growth = {'true' if self.growth else 'false'}\n"
-                f"[bench_layout]\nrows = {bench['rows']}\ncols = {bench['cols']}\npitch_px = {pitch}\n" + net
+                f"[bench_layout]\nrows = {bench['rows']}\ncols = {bench['cols']}\npitch_px = {pitch}\n"
+                + net
+                + self._password(g)
             )
         for name in self.seeders:
             self._layout_seeder(name, net)
@@ -164,8 +175,22 @@ class FarmRun:
             f'models = "{self.models}"\ndatabase = "{d / "seeder.sqlite"}"\nstatus_file = "{d / "status.json"}"\n'
             f'format = "int8"\nthreads = 2\npoll_ms = 200\n'
             f"[policy]\nalpha = 0.2\npasses_16 = 10\npasses_128 = 10\ngermination_days = [3.0, 30.0]\n"
-            f"contention = 0.15\nmax_distance = 1.25\nsettle_s = {self.settle_s}\nrequest_timeout_ms = 3000\n" + net
+            f"contention = 0.15\nmax_distance = 1.25\nsettle_s = {self.settle_s}\nrequest_timeout_ms = 3000\n"
+            + net
+            + self._password(name)
         )
+
+    @property
+    def credentials(self) -> Path:
+        return self.work / "credentials"
+
+    def _credentials(self, *args: str) -> None:
+        cmd = [binary("nqr-seeder", self.profile), "credentials", "--dir", self.credentials, *args]
+        subprocess.run([str(a) for a in cmd], check=True, capture_output=True)
+
+    def _password(self, name: str) -> str:
+        """The [network] line of a robot's password file (secure farms only)."""
+        return f'password_file = "{self.credentials / f"{name}.password"}"\n' if self.secure else ""
 
     def _start(self, name: str, args: list) -> None:
         log = open(self.work / "logs" / f"{name}.log", "ab")  # noqa: SIM115 (closed with the process)
@@ -173,7 +198,8 @@ class FarmRun:
         self.procs[name] = subprocess.Popen([str(a) for a in args], stdout=log, stderr=log, env=env)
 
     def start_router(self) -> None:
-        self._start("router", [binary("nqr-seeder", self.profile), "router", "--listen", self.router_endpoint])
+        how = ["--config", self.credentials / "router.json5"] if self.secure else ["--listen", self.router_endpoint]
+        self._start("router", [binary("nqr-seeder", self.profile), "router", *how])
         if self.relay is None:
             self.relay = Relay(self.port + 1, self.port)
 
@@ -328,7 +354,8 @@ def demo(farm_dir: Path, out: Path, port: int = 17500, timeout: float = 240, pro
     run.layout()
     print(
         f"robots: {len(run.growers)} growers + seeder {run.seeder}, router {run.router_endpoint}; "
-        f"logs in {work / 'logs'}"
+        f"logs in {work / 'logs'}\n"
+        "an open router on loopback: no credentials, unlike a farm's (docs/deploy.md, 'Credentials and access')"
     )
     run.start()
     try:

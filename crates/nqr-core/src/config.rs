@@ -43,6 +43,15 @@ pub struct NetworkConfig {
     /// (zenoh's own default is 1 GiB, a memory bomb from any peer).
     #[serde(default = "default_max_message_bytes")]
     pub max_message_bytes: usize,
+    /// The robot's Zenoh password, in a file (`nqr-seeder credentials`; docs/deploy.md,
+    /// "Credentials and access"). A relative path is under systemd's
+    /// `$CREDENTIALS_DIRECTORY` (`LoadCredential=`). Unset: the robot does not
+    /// authenticate, and only an open router (tests, the demo) takes it.
+    #[serde(default)]
+    pub password_file: Option<std::path::PathBuf>,
+    /// The Zenoh user: always the robot's name (the daemons set it; not configurable).
+    #[serde(skip_deserializing, skip_serializing_if = "Option::is_none")]
+    pub user: Option<String>,
 }
 
 /// A reply of `protocol::MAX_CODES` 128-float codes in f32 is 2.1 MB: twice that.
@@ -62,11 +71,52 @@ impl Default for NetworkConfig {
             listen: Vec::new(),
             multicast_scouting: false,
             max_message_bytes: default_max_message_bytes(),
+            password_file: None,
+            user: None,
         }
     }
 }
 
 impl NetworkConfig {
+    /// The password file's path: a relative one under `$CREDENTIALS_DIRECTORY`.
+    pub fn password_path(&self) -> Result<Option<std::path::PathBuf>> {
+        let Some(p) = &self.password_file else {
+            return Ok(None);
+        };
+        if p.is_absolute() {
+            return Ok(Some(p.clone()));
+        }
+        match std::env::var_os("CREDENTIALS_DIRECTORY") {
+            Some(d) => Ok(Some(std::path::Path::new(&d).join(p))),
+            None => Err(Error::ConfigValue {
+                key: "network.password_file".into(),
+                message: format!(
+                    "{} is relative, and $CREDENTIALS_DIRECTORY is not set (systemd's LoadCredential=)",
+                    p.display()
+                ),
+            }),
+        }
+    }
+
+    /// The password, read from its file (trimmed); None without a password file.
+    pub fn password(&self) -> Result<Option<String>> {
+        let Some(path) = self.password_path()? else {
+            return Ok(None);
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::ConfigValue {
+            key: "network.password_file".into(),
+            message: format!("{}: {e}", path.display()),
+        })?;
+        let pw = text.trim().to_string();
+        if pw.is_empty() || pw.contains(['\n', '\r']) {
+            return Err(Error::ConfigValue {
+                key: "network.password_file".into(),
+                message: format!("{}: expected one line, the password", path.display()),
+            });
+        }
+        Ok(Some(pw))
+    }
+
     /// Reject settings that cannot work, naming the key under `section`.
     pub fn validate(&self, section: &str) -> Result<()> {
         let key = |k: &str| format!("{section}.{k}");

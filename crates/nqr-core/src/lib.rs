@@ -6,6 +6,7 @@
 //! the wire (`quant`), the raft grid's geometry, the farm dataset format,
 //! configuration, and the ONNX Runtime set-up. Growth analysis builds on these.
 
+pub mod acl;
 pub mod align;
 pub mod camera;
 pub mod config;

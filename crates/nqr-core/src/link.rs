@@ -35,6 +35,22 @@ pub fn zenoh_config(net: &NetworkConfig) -> Result<zenoh::Config> {
         "transport/link/rx/max_message_size",
         &net.max_message_bytes.to_string(),
     )?;
+    if let Some(pw) = net.password()? {
+        let user = net.user.as_deref().ok_or_else(|| Error::ConfigValue {
+            key: "network.password_file".into(),
+            message: "a password needs a user (the robot's name)".into(),
+        })?;
+        set(
+            &mut c,
+            "transport/auth/usrpwd/user",
+            &serde_json::to_string(user).expect("a string"),
+        )?;
+        set(
+            &mut c,
+            "transport/auth/usrpwd/password",
+            &serde_json::to_string(&pw).expect("a string"),
+        )?;
+    }
     // Start without the router and keep retrying it; never exit because it is away.
     set(&mut c, "connect/timeout_ms", "0")?;
     set(&mut c, "connect/exit_on_failure", "false")?;

@@ -155,6 +155,8 @@ impl GrowerConfig {
         if let Some(c) = &o.connect {
             self.network.connect = c.clone();
         }
+        // On the network the robot is its bench name.
+        self.network.user = Some(self.bench.clone());
     }
 
     /// Checks that need nothing but the values; files are checked by [`Self::check_files`].

@@ -118,7 +118,9 @@ impl Default for PolicyConfig {
 
 impl SeederConfig {
     pub fn load(path: &Path) -> Result<Self> {
-        let cfg: SeederConfig = load_toml(path)?;
+        let mut cfg: SeederConfig = load_toml(path)?;
+        // On the network the robot is its name.
+        cfg.network.user = Some(cfg.seeder.clone());
         cfg.validate()?;
         Ok(cfg)
     }

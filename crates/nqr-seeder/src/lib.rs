@@ -5,6 +5,7 @@
 //! `eval`).
 
 pub mod config;
+pub mod credentials;
 pub mod daemon;
 pub mod eval;
 pub mod growth;

@@ -34,10 +34,26 @@ enum Command {
         )]
         config: PathBuf,
     },
-    /// A Zenoh router on the given endpoints (tests and demos; farms run zenohd).
+    /// A Zenoh router: open on the given endpoints (tests and the demo), or as a
+    /// configuration says (`credentials`' router.json5: authenticated, access-controlled).
     Router {
-        #[arg(long, required = true, value_delimiter = ',')]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            required_unless_present = "config",
+            conflicts_with = "config"
+        )]
         listen: Vec<String>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// The farm's robot credentials and the router configuration that enforces them.
+    Credentials {
+        /// Where they are kept (readable by its owner only).
+        #[arg(long, default_value = "/etc/nqr/zenoh")]
+        dir: PathBuf,
+        #[command(subcommand)]
+        action: CredentialsAction,
     },
     /// Open a farm dataset directory, check its labels and print what it holds as JSON.
     DatasetInfo {
@@ -115,6 +131,24 @@ enum Command {
     },
 }
 
+#[derive(Subcommand)]
+enum CredentialsAction {
+    /// Start: the router's endpoints.
+    Init {
+        #[arg(long, required = true, value_delimiter = ',')]
+        listen: Vec<String>,
+    },
+    /// Add a robot, or give a listed one a new password (rotation).
+    Add {
+        name: String,
+        /// grower, seeder or observer (read-only decisions); kept when rotating.
+        #[arg(long)]
+        role: Option<String>,
+    },
+    /// Take a robot off the network.
+    Remove { name: String },
+}
+
 fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
@@ -141,22 +175,45 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             })?;
             serde_json::to_string_pretty(&stats)?
         }
-        Command::Router { listen } => {
+        Command::Router { listen, config } => {
             nqr_core::logging::init();
-            let net = nqr_core::config::NetworkConfig {
-                mode: "router".into(),
-                listen,
-                ..Default::default()
+            let zc = match &config {
+                Some(p) => zenoh::Config::from_file(p)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+                None => {
+                    let net = nqr_core::config::NetworkConfig {
+                        mode: "router".into(),
+                        listen: listen.clone(),
+                        ..Default::default()
+                    };
+                    net.validate("router")?;
+                    nqr_core::link::zenoh_config(&net)?
+                }
             };
-            net.validate("router")?;
             let rt = tokio::runtime::Runtime::new()?;
             rt.block_on(async {
-                let session = nqr_core::link::open(&net).await?;
-                tracing::info!(endpoints = ?net.listen, "router up");
+                let session = zenoh::open(zc)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("cannot start the router: {e}"))?;
+                tracing::info!(endpoints = ?listen, config = ?config, "router up");
                 nqr_core::logging::terminated().await;
                 session.close().await.map_err(|e| anyhow::anyhow!("{e}"))
             })?;
             String::new()
+        }
+        Command::Credentials { dir, action } => {
+            let c = nqr_seeder::credentials::Credentials::new(&dir);
+            match action {
+                CredentialsAction::Init { listen } => c.init(&listen)?,
+                CredentialsAction::Add { name, role } => {
+                    let role = role
+                        .as_deref()
+                        .map(nqr_core::acl::Role::parse)
+                        .transpose()?;
+                    c.add(&name, role)?
+                }
+                CredentialsAction::Remove { name } => c.remove(&name)?,
+            }
         }
         Command::DatasetInfo { data } => {
             serde_json::to_string_pretty(&nqr_seeder::dataset_info(&data)?)?
