@@ -5,6 +5,7 @@ Zenoh client decodes what the daemons publish from docs/protocol.md alone."""
 
 import json
 import os
+import re
 import shutil
 import socket
 import sqlite3
@@ -261,3 +262,48 @@ def test_growth_put_while_the_seeder_is_away_is_caught_up(tmp_path):
     finally:
         codes = run.stop_all()
     assert all(c == 0 for c in codes.values()), codes
+
+
+def test_a_router_outage_while_growers_capture_loses_nothing(tmp_path):
+    """The router stops for 60 s while every grower captures; once it is back, each
+    seeding raft is decided exactly once and every growth message reaches the seeder."""
+    d = tmp_path / "farm"
+    farm.generate(config.preset("paper", growers=3, seed=91, captures=2), d, workers=1, progress=False)
+    run = FarmRun(Farm.open(d), tmp_path / "robots", _free_port(), profile=PROFILE, settle_s=2.0)
+    run.layout()
+    expected = run.expected_queries()
+    assert expected >= 4
+    run.start()
+    try:
+        _wait(lambda: run.status(), 60, "the seeder to start")
+        run.feed_seeding()
+        _wait(lambda: run.status().get("queries", 0) >= expected, 120, "seeding rafts encoded")
+        run.stop("router")
+        for c in range(2):
+            run.feed_growing(c)
+        _wait(lambda: all(run.status(g).get("captures", 0) >= 2 for g in run.growers), 120, "captures encoded")
+        made = sum(run.status(g)["growth_published"] for g in run.growers)
+        time.sleep(max(0.0, 60 - 5))  # the rest of the minute without a router
+        run.start_router()
+        _wait(lambda: run.status().get("decisions", 0) >= expected, 240, f"{expected} decisions")
+
+        def growth_rows():
+            db = sqlite3.connect(run.robot_dir(run.seeder) / "seeder.sqlite")
+            try:
+                return db.execute("SELECT COUNT(*) FROM growth").fetchone()[0]
+            finally:
+                db.close()
+
+        _wait(lambda: growth_rows() >= made, 120, f"{made} growth messages")
+        matched = [(x["grower"], x["slot"]) for x in run.decisions() if x["matched"]]
+        assert len(matched) == len(set(matched)), matched
+        # Nothing lost: every seeding raft with a grow raft on these benches is decided
+        # (how well is the other tests' business: 11 queries make a coarse top-1).
+        assert run.score()["decisions"] == expected, run.score()
+    finally:
+        codes = run.stop_all()
+    assert all(c in (0, None) for c in codes.values()), codes
+    # Each match was made once: one "decided" line per seeding raft in the seeder's log.
+    log = (tmp_path / "robots" / "logs" / f"{run.seeder}.log").read_text()
+    decided = re.findall(r"decided: seeding raft (\S+) is", log)
+    assert len(decided) >= expected and len(decided) == len(set(decided)), decided
