@@ -307,3 +307,45 @@ def test_a_router_outage_while_growers_capture_loses_nothing(tmp_path):
     log = (tmp_path / "robots" / "logs" / f"{run.seeder}.log").read_text()
     decided = re.findall(r"decided: seeding raft (\S+) is", log)
     assert len(decided) >= expected and len(decided) == len(set(decided)), decided
+
+
+def test_a_restarted_grower_sends_nothing_again_and_keeps_its_capture_numbers(tmp_path):
+    d = tmp_path / "farm"
+    farm.generate(config.preset("easy", growers=1, captures=2, seed=13), d, workers=1, progress=False)
+    run = FarmRun(Farm.open(d), tmp_path / "robots", _free_port(), profile=PROFILE)
+    run.layout()
+    (g,) = run.growers
+    codes: list[dict] = []
+    run.start_router()
+    time.sleep(0.5)
+    listener = _listener(run.port, [])
+    listener.declare_subscriber(
+        f"nqr/v1/codes/{g}", lambda s: codes.append(protocol.decode(bytes(s.payload.to_bytes())))
+    )
+    run.start_grower(g)
+    try:
+        _wait(lambda: run.status(g), 60, "the grower to start")
+        run.feed_growing(0)
+        run.feed_growing(1)
+        _wait(lambda: len(codes) >= 2, 60, "both captures' codes")
+        # A file not named by number takes the next number.
+        camera = run.robot_dir(g) / "camera"
+        shutil.copyfile(camera / "0001.jpg", camera / ".late.part")
+        os.replace(camera / ".late.part", camera / "late.jpg")
+        _wait(lambda: len(codes) >= 3, 60, "the late capture's codes")
+        assert sorted(c["codes"][0]["capture"] for c in codes) == [0, 1, 2], codes
+        for _ in range(2):
+            run.stop(g)
+            run.start_grower(g)
+            _wait(lambda: run.status(g).get("captures_replayed", 0) >= 3, 60, "the captures encoded again")
+            time.sleep(1.0)
+            assert len(codes) == 3, "a restart sent codes again"
+        # A new capture after the restarts gets the next number.
+        shutil.copyfile(camera / "0001.jpg", camera / ".later.part")
+        os.replace(camera / ".later.part", camera / "later.jpg")
+        _wait(lambda: len(codes) >= 4, 60, "the next capture's codes")
+        assert codes[-1]["codes"][0]["capture"] == 3, codes[-1]
+    finally:
+        listener.close()
+        exits = run.stop_all()
+    assert all(c in (0, None) for c in exits.values()), exits

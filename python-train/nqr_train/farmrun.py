@@ -156,7 +156,7 @@ class FarmRun:
             shutil.copy(self.farm.root / "cameras" / f"{g}.json", d / "camera.json")
             (d / "grower.toml").write_text(
                 f'bench = "{g}"\ncamera_dir = "{d / "camera"}"\ncalibration = "{d / "camera.json"}"\n'
-                f'models = "{self.models}"\nstatus_file = "{d / "status.json"}"\n'
+                f'models = "{self.models}"\nstatus_file = "{d / "status.json"}"\nstate_file = "{d / "state"}"\n'
                 f'format = "int8"\nthreads = 1\npoll_ms = 200\nannounce_every_s = 30\n'
                 f"publish_growth = {'true' if self.growth else 'false'}\n"
                 f"[bench_layout]\nrows = {bench['rows']}\ncols = {bench['cols']}\npitch_px = {pitch}\n"

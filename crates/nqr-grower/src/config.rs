@@ -48,6 +48,11 @@ pub struct GrowerConfig {
     /// capture (unset: not written).
     #[serde(default)]
     pub status_file: Option<PathBuf>,
+    /// What the grower has published, kept across restarts (`journal`): a restart
+    /// re-encodes the camera directory but publishes none of it again, and files not
+    /// named by number keep their capture numbers. Unset: every start publishes anew.
+    #[serde(default)]
+    pub state_file: Option<PathBuf>,
     /// When the grower says its models do not fit the bench's images.
     #[serde(default)]
     pub alignment: AlignmentAlarm,

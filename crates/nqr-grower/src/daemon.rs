@@ -30,6 +30,7 @@ use serde::Serialize;
 use tracing::{error, info, warn};
 
 use crate::GrowerConfig;
+use crate::journal::Journal;
 
 /// What the daemon did, for its log and for tests.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -44,6 +45,8 @@ pub struct Stats {
     pub bad_requests: u64,
     pub codes_sent: u64,
     pub growth_rejected: u64,
+    /// Captures published before a restart, encoded again and not sent.
+    pub captures_replayed: u64,
     /// Growth messages made (one per raft and capture), put and kept for catch-up.
     pub growth_published: u64,
     /// Payload bytes put or replied (announcements, codes).
@@ -300,7 +303,8 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     let mut poll = tokio::time::interval(Duration::from_millis(cfg.poll_ms));
     let mut heartbeat = tokio::time::interval(Duration::from_secs(cfg.announce_every_s.max(1)));
     heartbeat.tick().await;
-    let mut next = 0u32;
+    let mut journal = Journal::open(cfg.state_file.as_deref(), &cfg.camera_dir);
+    let mut next = journal.next_capture();
     loop {
         tokio::select! {
             _ = &mut shutdown => break,
@@ -319,7 +323,9 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                     Err(e) => { warn!("{e}"); continue; }
                 };
                 for path in files {
-                    let capture = capture_number(&path, next);
+                    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
+                    let replay = journal.capture_of(&name);
+                    let capture = replay.unwrap_or_else(|| capture_number(&path, next));
                     next = next.max(capture + 1);
                     let msgs = {
                         let (state, encoding) = (state.clone(), encoding.clone());
@@ -333,10 +339,16 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                         .context("capture task")?
                     };
                     match msgs {
+                        // Published before a restart: encoded again for the trackers and
+                        // the requests, sent no more (the queryables still serve it).
+                        Ok(_) if replay.is_some() => {
+                            state.lock().expect("grower state").stats.captures_replayed += 1;
+                        }
                         Ok(out) => {
                             for (key, bytes) in out {
                                 put(&session, &key, bytes, &state).await;
                             }
+                            journal.record(&name, capture);
                         }
                         Err(e) => {
                             state.lock().expect("grower state").stats.bad_captures += 1;

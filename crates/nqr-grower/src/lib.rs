@@ -6,5 +6,6 @@
 pub mod config;
 pub mod daemon;
 pub mod encode;
+pub mod journal;
 
 pub use config::{GrowerConfig, Overrides};
