@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from . import parallel
 from .dataset import Farm, normalize_raft, rotate_180
+from .figures import mean, pct
 
 CELL_PX = 32  # normalized cell size for the baselines (also the patch size of the models)
 
@@ -146,10 +147,11 @@ def rank_metrics(scores: np.ndarray, target: np.ndarray) -> dict:
     rank = (scores >= true[:, None]).sum(1) - 1  # candidates scoring at least as well, besides itself
     n_c = scores.shape[1]
     return {
-        "top1": round(100 * float(np.mean(rank < 1)), 1),
-        "top3": round(100 * float(np.mean(rank < 3)), 1),
-        "top5": round(100 * float(np.mean(rank < 5)), 1),
-        "mean_percentile": round(100 * float(np.mean(rank / max(n_c - 1, 1))), 2),
+        "top1": pct(int((rank < 1).sum()), len(rank)),
+        "top3": pct(int((rank < 3).sum()), len(rank)),
+        "top5": pct(int((rank < 5).sum()), len(rank)),
+        # A rank means nothing with one candidate: None then, as over no queries.
+        "mean_percentile": mean(rank / (n_c - 1), 2, 100) if n_c > 1 else None,
     }
 
 

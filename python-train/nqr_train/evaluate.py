@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from . import align, locations
 from .dataset import DatasetError, Farm
+from .figures import mean, pct
 from .seeds import counted_seed_points, seed_points
 
 BOX_TOL = 0.25  # cells: a raft is detected when each corner lies this close
@@ -57,16 +58,6 @@ CONTENTION = [0.3, 0.15]  # Table IV's extra rows: paper alpha = 2, passes asked
 # Least share of a side's labelled rafts whose grid the networks fit and accept before the figures
 # mean anything. Must equal MIN_ALIGNED_SHARE in crates/nqr-core/src/health.rs (the Rust twin).
 MIN_ALIGNED = 0.8
-
-
-def pct(hits, n: int, nd: int = 1) -> float | None:
-    """100 * hits / n rounded to `nd` places; None over an empty set (a metric over nothing is no figure)."""
-    return None if n == 0 else round(100 * float(hits) / n, nd)
-
-
-def mean(x, nd: int, scale: float = 1.0) -> float | None:
-    """scale * mean(x) rounded to `nd` places; None over an empty set."""
-    return None if len(x) == 0 else round(scale * float(np.mean(x)), nd)
 
 
 class Models:

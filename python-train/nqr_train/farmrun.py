@@ -24,6 +24,7 @@ from datetime import datetime
 from pathlib import Path
 
 from .dataset import Farm
+from .figures import mean, pct
 from .sim.farm import SLOT_PITCH
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -322,7 +323,7 @@ class FarmRun:
     def score(self) -> dict:
         truth = {p["seeding"]: f"{p['grower']}/{p['slot']}" for p in self.farm.correspondence()["pairs"]}
         dec = [d for d in self.decisions() if d["raft"] in truth and truth[d["raft"]].split("/")[0] in self.growers]
-        n = max(self.expected_queries(), 1)
+        n = self.expected_queries()
 
         def rank(d: dict) -> int | None:
             names = [f"{g}/{s}" for g, s, _ in d["ranking"]]
@@ -334,9 +335,9 @@ class FarmRun:
         return {
             "queries": self.expected_queries(),
             "decisions": len(dec),
-            "top1": round(100 * top1 / n, 1),
-            "top3": round(100 * top3 / n, 1),
-            "mean_passes": round(sum(d["passes"] for d in dec) / max(len(dec), 1), 2),
+            "top1": pct(top1, n),
+            "top3": pct(top3, n),
+            "mean_passes": mean([d["passes"] for d in dec], 2),
         }
 
 

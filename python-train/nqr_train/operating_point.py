@@ -21,6 +21,7 @@ from tqdm import tqdm
 from . import seeds
 from .dataset import DatasetError, Farm
 from .evaluate import SEED_TOL, Models, match_seeds, seeding_rafts, true_seeds
+from .figures import pct
 
 BIASES = tuple(round(0.25 * k, 2) for k in range(13))  # 0 .. 3
 
@@ -49,13 +50,20 @@ def scores(rafts: list[dict], bias: float, tol: float) -> dict:
         det = seeds.counted_points(r["out"], r["det"], r["rc"], r["logits"], bias)
         hits = len(match_seeds(det, r["true"], tol))
         tp, fp, fn = tp + hits, fp + len(det) - hits, fn + len(r["true"]) - hits
-    return {"pile_bias": bias, "precision": round(100 * tp / max(tp + fp, 1), 2),
-            "recall": round(100 * tp / max(tp + fn, 1), 2), "seeds": tp + fn}  # fmt: skip
+    return {"pile_bias": bias, "precision": pct(tp, tp + fp, 2), "recall": pct(tp, tp + fn, 2),
+            "seeds": tp + fn}  # fmt: skip
 
 
 def choose(table: list[dict]) -> dict:
-    """The row with the largest min(precision, recall); the smaller bias on a tie."""
-    return max(table, key=lambda r: (min(r["precision"], r["recall"]), -r["pile_bias"]))
+    """The row with the largest min(precision, recall); the smaller bias on a tie. A
+    precision over no detections is None: that row's recall is 0, so it counts as 0."""
+    if not table or all(r["recall"] is None for r in table):
+        raise ValueError("no true seeds in these rafts: no operating point can be chosen")
+
+    def worst(r: dict) -> float:
+        return min(0.0 if x is None else x for x in (r["precision"], r["recall"]))
+
+    return max(table, key=lambda r: (worst(r), -r["pile_bias"]))
 
 
 def _farm(d: Path) -> dict:

@@ -23,6 +23,7 @@ from torch.nn import functional as nnf
 from tqdm import tqdm
 
 from . import locations
+from .figures import mean, pct
 from .models.matching import Ensembler, Side, cells, standardize
 from .rafts import RaftSet
 
@@ -219,12 +220,14 @@ def evaluate(seed_side: Side, grow_side: Side, rs: RaftSet, passes: int = 10, ca
                 single = _ranks(torch.minimum(acc[0], acc[1]), rs.match)
         multi = _ranks(torch.minimum(acc[0], acc[1]) / passes, rs.match)
         n_c = len(grow)
+        # A rank means nothing with one candidate: those figures are None, as over no queries.
+        ranked = n_c > 1 and len(single) > 0
         res[f"F{f}"] = {
             # 1-vs-1: the true match beats a random other candidate (single pass).
-            "one_vs_one": round(100 * float(1 - np.mean(single / (n_c - 1))), 1),
+            "one_vs_one": round(100 * float(1 - np.mean(single / (n_c - 1))), 1) if ranked else None,
             "single": _topk(single),
             "multi": _topk(multi),
-            "mean_percentile": round(100 * float(np.mean(multi / (n_c - 1))), 2),
+            "mean_percentile": mean(multi / (n_c - 1), 2, 100) if n_c > 1 else None,
         }
     return res
 
@@ -235,7 +238,7 @@ def _ranks(d: torch.Tensor, match: np.ndarray) -> np.ndarray:
 
 
 def _topk(rank: np.ndarray) -> dict:
-    return {f"top{k}": round(100 * float(np.mean(rank < k)), 1) for k in (1, 3, 5)}
+    return {f"top{k}": pct(int((rank < k).sum()), len(rank)) for k in (1, 3, 5)}
 
 
 def concat(sets: list[RaftSet]) -> RaftSet:
