@@ -5,7 +5,8 @@
 //! One task owns all state and ticks every 100 ms; network input arrives through a
 //! channel (subscribers, replies), so no lock is held across the network and nothing
 //! a peer sends can stop the loop: malformed or foreign payloads are dropped and
-//! counted, growers that vanish time out of a pass.
+//! counted, growers that vanish time out of a pass. Seeding images go through the
+//! networks on a thread of their own, one at a time, and come back on the same channel.
 
 use std::collections::{BTreeSet, HashMap, HashSet, VecDeque};
 use std::future::Future;
@@ -14,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use ndarray::Array2;
 use nqr_core::camera::Lens;
+use nqr_core::encode::Encoder;
 use nqr_core::ensemble::l2;
 use nqr_core::health::{AlignmentHealth, AlignmentReport, CaptureAlignment};
 use nqr_core::models::Manifest;
@@ -129,6 +131,46 @@ enum Incoming {
     /// A sample's key expression and payload.
     Payload(String, Vec<u8>),
     RequestDone(String),
+    /// A seeding image, through the pipeline on the encoding thread.
+    Encoded(PathBuf, Result<Encoded, String>),
+}
+
+/// What the encoding thread made of a seeding image.
+struct Encoded {
+    seen: CaptureAlignment,
+    /// The first raft whose grid was fitted: both readings' cell features, its fit score.
+    raft: Option<([Array2<f32>; 2], f64)>,
+}
+
+/// Align and encode one seeding image (on the encoding thread, never the event loop).
+fn encode_seeding(
+    pipeline: &mut Pipeline,
+    lens: &mut Lens,
+    path: &Path,
+) -> Result<Encoded, String> {
+    let (rafts, _) = pipeline
+        .process_file(path, lens)
+        .map_err(|e| e.to_string())?;
+    let seen = CaptureAlignment::from_scores(
+        &rafts
+            .iter()
+            .map(|r| r.accepted().then_some(r.fit.score))
+            .collect::<Vec<_>>(),
+    );
+    let raft = match rafts.into_iter().find(|r| r.accepted()) {
+        Some(r) => {
+            let score = r.fit.score;
+            let two: [Array2<f32>; 2] = r.features.try_into().map_err(|_| {
+                format!(
+                    "{}: expected two readings of the seeding raft",
+                    path.display()
+                )
+            })?;
+            Some((two, score))
+        }
+        None => None,
+    };
+    Ok(Encoded { seen, raft })
 }
 
 impl Incoming {
@@ -156,8 +198,10 @@ struct Seeder {
     cfg: SeederConfig,
     model: String,
     store: Store,
-    pipeline: Pipeline,
-    lens: Lens,
+    /// The matching network's copy that computes the seeding rafts' codes per pass (the
+    /// pipeline itself lives on the encoding thread).
+    encoder: Encoder,
+    grid: nqr_core::RaftGrid,
     queries: Vec<Query>,
     candidates: HashMap<Cand, CandidateRow>,
     codes: HashMap<(Cand, u32, u16, u16), Vec<f32>>,
@@ -181,13 +225,15 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
     let rt = runtime::init(cfg.onnxruntime.as_deref())?;
     let manifest = Manifest::load(&cfg.models)?;
     let grid = manifest.grid()?;
-    let pipeline = Pipeline::open(rt, &manifest, &grid, Side::Seeding, cfg.threads)?;
+    let mut pipeline = Pipeline::open(rt, &manifest, &grid, Side::Seeding, cfg.threads)?;
+    let mut lens = Lens::new(&cal)?;
+    let encoder = Encoder::open(rt, &manifest, Side::Seeding.letter(), 1)?;
     let store = Store::open(&cfg.database, &manifest.model_version)?;
     let mut s = Seeder {
         model: manifest.model_version.clone(),
-        lens: Lens::new(&cal)?,
+        encoder,
+        grid,
         store,
-        pipeline,
         queries: vec![],
         candidates: HashMap::new(),
         codes: HashMap::new(),
@@ -213,6 +259,21 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         _ = &mut shutdown => return Ok(s.stats),
     };
     let (tx, mut rx) = mpsc::channel::<Incoming>(4096);
+    // Seeding images are encoded on their own thread, one at a time, so payloads,
+    // requests and the status are served while a raft goes through the networks.
+    let (jobs, job_rx) = std::sync::mpsc::channel::<PathBuf>();
+    let encoding_thread = {
+        let tx = tx.clone();
+        std::thread::spawn(move || {
+            while let Ok(path) = job_rx.recv() {
+                let r = encode_seeding(&mut pipeline, &mut lens, &path);
+                if tx.blocking_send(Incoming::Encoded(path, r)).is_err() {
+                    break;
+                }
+            }
+        })
+    };
+    let mut encoding = false;
     let mut tasks = vec![];
     for key in [keys::ALL_ANNOUNCE, keys::ALL_CODES, keys::ALL_GROWTH] {
         let sub = session
@@ -265,6 +326,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
             Some(msg) = rx.recv() => match msg {
                 Incoming::Payload(key, b) => s.on_payload(&key, &b),
                 Incoming::RequestDone(g) => { s.in_flight.remove(&g); }
+                Incoming::Encoded(path, r) => { encoding = false; s.on_seeding_encoded(&path, r); }
             },
             _ = poll.tick() => {
                 match watch.poll() {
@@ -272,11 +334,11 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
                     Err(e) => warn!("{e}"),
                 }
             }
-            // One seeding image per turn, so payloads and the status file are served
-            // between the rafts of a backlog (a debug build takes seconds per raft).
-            _ = std::future::ready(()), if !backlog.is_empty() => {
+            // One seeding image at a time to the encoding thread; the loop goes on
+            // serving payloads and the status meanwhile.
+            _ = std::future::ready(()), if !backlog.is_empty() && !encoding => {
                 if let Some(f) = backlog.pop_front() {
-                    s.on_seeding_image(&f);
+                    encoding = jobs.send(f).is_ok();
                 }
             }
             _ = tick.tick() => {
@@ -310,6 +372,10 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         }
     }
     info!("seeder stopping");
+    // An image still being encoded is not in the database: the next start finds it again.
+    drop(jobs);
+    drop(rx);
+    let _ = tokio::task::spawn_blocking(move || encoding_thread.join()).await;
     s.write_status();
     for t in tasks {
         t.abort();
@@ -496,7 +562,7 @@ impl Seeder {
         }
     }
 
-    fn on_seeding_image(&mut self, path: &Path) {
+    fn on_seeding_encoded(&mut self, path: &Path, encoded: Result<Encoded, String>) {
         let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("raft");
         let raft = format!("{}/{stem}", self.cfg.seeder);
         let image = path
@@ -506,30 +572,13 @@ impl Seeder {
             .to_string();
         let seeded_ms = modified_ms(path);
         self.stats.seeding_images += 1;
-        let features = match self.pipeline.process_file(path, &mut self.lens) {
-            Ok((rafts, _)) => {
-                let seen = CaptureAlignment::from_scores(
-                    &rafts
-                        .iter()
-                        .map(|r| r.accepted().then_some(r.fit.score))
-                        .collect::<Vec<_>>(),
-                );
+        let features = match encoded {
+            Ok(Encoded { seen, raft: found }) => {
                 self.note_alignment(seen);
-                match rafts.into_iter().find(|r| r.accepted()) {
-                    Some(r) => {
-                        let [a, b]: [Array2<f32>; 2] = match r.features.try_into() {
-                            Ok(f) => f,
-                            Err(_) => {
-                                warn!(raft, "expected two readings of the seeding raft");
-                                return;
-                            }
-                        };
-                        info!(
-                            raft,
-                            score = format!("{:.2}", r.fit.score),
-                            "seeding raft encoded"
-                        );
-                        Some([a, b])
+                match found {
+                    Some((features, score)) => {
+                        info!(raft, score = format!("{score:.2}"), "seeding raft encoded");
+                        Some(features)
                     }
                     None => {
                         warn!(raft, file = %path.display(), "no raft could be aligned in the seeding image");
@@ -580,7 +629,7 @@ impl Seeder {
                 let e = format!("a {:?} message under {key} names another robot", m.kind());
                 return self.drop_message("key", &e);
             }
-            Ok(Message::Growth(g)) => match g.check_grid(self.pipeline.grid.cell_count()) {
+            Ok(Message::Growth(g)) => match g.check_grid(self.grid.cell_count()) {
                 Ok(()) => Ok(Message::Growth(g)),
                 Err(e) => return self.drop_message(e.reason(), &e),
             },
@@ -869,7 +918,7 @@ impl Seeder {
             return None;
         }
         if !q.codes.contains_key(&(pass, dim)) {
-            let codes = [0, 1].map(|k| self.pipeline.encoder.code(&q.features[k], pass, dim));
+            let codes = [0, 1].map(|k| self.encoder.code(&q.features[k], pass, dim));
             match codes {
                 [Ok(a), Ok(b)] => {
                     q.codes.insert((pass, dim), [a, b]);
