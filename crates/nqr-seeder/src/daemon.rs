@@ -399,11 +399,7 @@ fn catch_up(session: &zenoh::Session, tx: &mpsc::Sender<Incoming>) {
         else {
             return;
         };
-        while let Ok(r) = replies.recv_async().await {
-            if let Ok(sample) = r.result() {
-                let _ = tx.send(Incoming::of(sample)).await;
-            }
-        }
+        forward(replies, &tx).await;
     });
 }
 
@@ -423,17 +419,23 @@ fn send_request(
             .timeout(Duration::from_millis(timeout_ms))
             .await
         {
-            Ok(replies) => {
-                while let Ok(r) = replies.recv_async().await {
-                    if let Ok(sample) = r.result() {
-                        let _ = tx.send(Incoming::of(sample)).await;
-                    }
-                }
-            }
+            Ok(replies) => forward(replies, &tx).await,
             Err(e) => warn!("request to {grower}: {e}"),
         }
         let _ = tx.send(Incoming::RequestDone(grower)).await;
     });
+}
+
+/// Every reply's sample into the loop's channel, as a payload.
+async fn forward(
+    replies: zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
+    tx: &mpsc::Sender<Incoming>,
+) {
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(sample) = r.result() {
+            let _ = tx.send(Incoming::of(sample)).await;
+        }
+    }
 }
 
 /// Ask a grower for the growth of some of its captures; replies come in as payloads.
@@ -454,13 +456,7 @@ fn ask_growth(
             .timeout(Duration::from_millis(timeout_ms))
             .await
         {
-            Ok(replies) => {
-                while let Ok(r) = replies.recv_async().await {
-                    if let Ok(sample) = r.result() {
-                        let _ = tx.send(Incoming::of(sample)).await;
-                    }
-                }
-            }
+            Ok(replies) => forward(replies, &tx).await,
             Err(e) => warn!("asking {selector}: {e}"),
         }
     });
