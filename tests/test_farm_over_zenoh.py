@@ -9,6 +9,7 @@ import re
 import shutil
 import socket
 import sqlite3
+import struct
 import subprocess
 import time
 from datetime import datetime
@@ -83,6 +84,16 @@ def _publish(port: int, key: str, payload: bytes, query: bool = False) -> int:
         return 0
 
 
+def _announce(model: str, grower: str) -> bytes:
+    """An Announce of one raft (docs/protocol.md), byte by byte."""
+
+    def text(x: str) -> bytes:
+        return bytes([len(x)]) + x.encode()
+
+    body = text(grower) + struct.pack("<Iq", 0, 1_765_000_000_000) + bytes([1]) + struct.pack("<Bfff", 0, 0.9, 1, 2)
+    return b"NQR" + bytes([1, 1, 0, 0, 0]) + text(model) + body
+
+
 def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
     port = _free_port()
     run = FarmRun(small_farm, tmp_path / "robots", port, profile=PROFILE, settle_s=2.0)
@@ -100,8 +111,12 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         # Hostile input first: garbage, a wrong model version, a request for another grower.
         _publish(port, "nqr/v1/announce/G999", b"\x00garbage")
         _publish(port, "nqr/v1/announce/G998", b"NQR\x01\x01\x00\x00\x00\x07nqr-9.9\x04G998\x00\x00\x00\x00" + bytes(9))
+        # A well-formed announcement naming G998, put under G997's key: someone pretending.
+        model = json.loads((Path(run.models) / "manifest.json").read_text())["model_version"]
+        _publish(port, "nqr/v1/announce/G997", _announce(model, "G998"))
         # Counted between seeding rafts, while the seeder works through them.
-        _wait(lambda: run.status().get("bad_messages", 0) >= 2, 30, "the seeder to drop two bad messages")
+        _wait(lambda: run.status().get("bad_messages", 0) >= 3, 30, "the seeder to drop three bad messages")
+        assert run.status()["dropped"].get("key") == 1, run.status()["dropped"]
         assert _publish(port, f"nqr/v1/request/{run.growers[1]}", b"NQR\x01\x03junk", query=True) == 0
 
         # The seeding rafts are in; kill the seeder (no clean shutdown) and bring it back.
@@ -185,8 +200,8 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
             m = protocol.decode(b)
         except protocol.WireError:
             continue  # the garbage sent above
-        # Not the foreign-model announcement sent above; a decision that matched.
-        if m["model"] == model and m.get("match", True) is not None:
+        # Not the foreign-model or pretending announcements sent above; a decision that matched.
+        if m["model"] == model and m.get("match", True) is not None and m.get("grower", run.growers[0]) in run.growers:
             kinds.setdefault(m["kind"], m)
     assert {"announce", "codes", "decision", "growth"} <= set(kinds), set(kinds)
     g = kinds["growth"]
