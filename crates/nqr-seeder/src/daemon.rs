@@ -294,11 +294,22 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         .declare_queryable(format!("{}/decision/{}/**", protocol::PREFIX, s.cfg.seeder))
         .await
         .map_err(|e| anyhow::anyhow!("declaring the decision queryable: {e}"))?;
-    let db_path = s.cfg.database.clone();
+    // Its own connection, opened once, read off the event loop (WAL: it sees every commit).
+    let reader = std::sync::Arc::new(std::sync::Mutex::new(Store::open(
+        &s.cfg.database,
+        &s.model,
+    )?));
     let (seeder_name, model) = (s.cfg.seeder.clone(), s.model.clone());
     tasks.push(tokio::spawn(async move {
         while let Ok(query) = decisions_q.recv_async().await {
-            let rows = Store::open(&db_path, &model).and_then(|st| Ok(st.decisions()?));
+            let reader = reader.clone();
+            let rows = tokio::task::spawn_blocking(move || {
+                let st = reader.lock().expect("decision reader");
+                st.decisions().map_err(|e| warn!("database: {e}")).ok()
+            })
+            .await
+            .ok()
+            .flatten();
             for d in rows.unwrap_or_default() {
                 let msg = decision_message(&seeder_name, &d, 0);
                 let key = keys::decision(&seeder_name, &d.raft);
