@@ -137,6 +137,8 @@ pub struct AlignmentHealth {
     recent: VecDeque<CaptureAlignment>,
     window: usize,
     min_share: f64,
+    /// Images added so far (the reminder's clock).
+    images: u64,
 }
 
 impl AlignmentHealth {
@@ -145,6 +147,7 @@ impl AlignmentHealth {
             recent: VecDeque::new(),
             window: window.max(1),
             min_share,
+            images: 0,
         }
     }
 
@@ -156,6 +159,15 @@ impl AlignmentHealth {
             self.recent.pop_front();
         }
         !was_failing && self.report().problem.is_some()
+    }
+
+    /// Add an image; the problem to log, when there is one and it is news: when the
+    /// models stop fitting, then once every `window` images while they do not.
+    pub fn note(&mut self, c: CaptureAlignment) -> Option<String> {
+        let turned_bad = self.add(c);
+        self.images += 1;
+        let due = turned_bad || self.images.is_multiple_of(self.window as u64);
+        self.report().problem.filter(|_| due)
     }
 
     pub fn report(&self) -> AlignmentReport {
@@ -203,6 +215,16 @@ impl AlignmentHealth {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_problem_is_told_when_it_starts_then_once_a_window() {
+        let mut h = AlignmentHealth::new(3, 0.8);
+        let told: Vec<bool> = (0..8)
+            .map(|_| h.note(CaptureAlignment::default()).is_some())
+            .collect();
+        // Judged from the third image on; then every third image.
+        assert_eq!(told, [false, false, true, false, false, true, false, false]);
+    }
 
     #[test]
     fn shares_over_nothing_are_none() {

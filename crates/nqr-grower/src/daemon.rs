@@ -248,56 +248,23 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         })
     };
     // The latest announcements, for seeders that start after them.
-    let announcing = session
-        .declare_queryable(keys::announce(&bench))
-        .await
-        .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys::announce(&bench)))?;
-    let answering = {
-        let state = state.clone();
-        // Replies go under this grower's own key, not the query's wildcard: the seeder
-        // accepts an announcement only under the key of the grower it names.
-        let key = keys::announce(&bench);
-        tokio::spawn(async move {
-            while let Ok(query) = announcing.recv_async().await {
-                let replies: Vec<Vec<u8>> = {
-                    let s = state.lock().expect("grower state");
-                    s.captures
-                        .values()
-                        .map(|c| Message::Announce(c.announce.clone()).encode(&s.model))
-                        .collect()
-                };
-                for r in replies {
-                    let _ = query.reply(&key, r).await;
-                }
-            }
-        })
-    };
-
+    let answering = serve_kept(&session, keys::announce(&bench), &state, |s, _| {
+        s.captures
+            .values()
+            .map(|c| Message::Announce(c.announce.clone()).encode(&s.model))
+            .collect()
+    })
+    .await?;
     // Growth again, for a seeder that was away or restarted when it was put.
-    let growth_q = session
-        .declare_queryable(keys::growth(&bench))
-        .await
-        .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys::growth(&bench)))?;
-    let growing = {
-        let state = state.clone();
-        let key = keys::growth(&bench);
-        tokio::spawn(async move {
-            while let Ok(query) = growth_q.recv_async().await {
-                let wanted = captures_asked(query.parameters().get("captures"));
-                let replies: Vec<Vec<u8>> = {
-                    let s = state.lock().expect("grower state");
-                    s.captures
-                        .iter()
-                        .filter(|(c, _)| wanted.as_ref().is_none_or(|w| w.contains(c)))
-                        .flat_map(|(_, c)| c.growth.iter().cloned())
-                        .collect()
-                };
-                for r in replies {
-                    let _ = query.reply(&key, r).await;
-                }
-            }
-        })
-    };
+    let growing = serve_kept(&session, keys::growth(&bench), &state, |s, q| {
+        let wanted = captures_asked(q.parameters().get("captures"));
+        s.captures
+            .iter()
+            .filter(|(c, _)| wanted.as_ref().is_none_or(|w| w.contains(c)))
+            .flat_map(|(_, c)| c.growth.iter().cloned())
+            .collect()
+    })
+    .await?;
 
     let mut watch = DirWatch::new(&cfg.camera_dir);
     let mut poll = tokio::time::interval(Duration::from_millis(cfg.poll_ms));
@@ -371,6 +338,30 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     }
     info!(?stats, "grower stopped");
     Ok(stats)
+}
+
+/// A queryable on `key` answering from what the grower keeps: `replies` picks the
+/// messages (under the state's lock, briefly), sent under this grower's own key, not
+/// the query's wildcard: the seeder accepts a message only under its grower's key.
+async fn serve_kept(
+    session: &zenoh::Session,
+    key: String,
+    state: &Arc<Mutex<State>>,
+    replies: fn(&State, &zenoh::query::Query) -> Vec<Vec<u8>>,
+) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    let queryable = session
+        .declare_queryable(&key)
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
+    let state = state.clone();
+    Ok(tokio::spawn(async move {
+        while let Ok(query) = queryable.recv_async().await {
+            let out = replies(&state.lock().expect("grower state"), &query);
+            for r in out {
+                let _ = query.reply(&key, r).await;
+            }
+        }
+    }))
 }
 
 fn write_status(cfg: &GrowerConfig, state: &Arc<Mutex<State>>) {
@@ -500,14 +491,7 @@ fn encode_capture(
             .map(|r| r.accepted().then_some(r.fit.score))
             .collect::<Vec<_>>(),
     );
-    let turned_bad = s.alignment.add(seen);
-    s.stats.alignment = s.alignment.report();
-    if let Some(problem) = &s.stats.alignment.problem
-        && (turned_bad
-            || s.stats
-                .captures
-                .is_multiple_of(s.stats.alignment.captures.max(1) as u64))
-    {
+    if let Some(problem) = s.alignment.note(seen) {
         error!(
             capture,
             found = seen.found,
@@ -515,6 +499,7 @@ fn encode_capture(
             "{problem}"
         );
     }
+    s.stats.alignment = s.alignment.report();
     info!(
         capture,
         file = %path.display(),

@@ -1056,18 +1056,10 @@ impl Seeder {
 
     /// A seeding image's alignment into the alarm (nqr_core::health).
     fn note_alignment(&mut self, seen: CaptureAlignment) {
-        let turned_bad = self.alignment.add(seen);
-        self.stats.alignment = self.alignment.report();
-        let a = &self.stats.alignment;
-        if let Some(problem) = &a.problem
-            && (turned_bad
-                || self
-                    .stats
-                    .seeding_images
-                    .is_multiple_of(a.captures.max(1) as u64))
-        {
+        if let Some(problem) = self.alignment.note(seen) {
             error!(found = seen.found, fitted = seen.fitted, "{problem}");
         }
+        self.stats.alignment = self.alignment.report();
     }
 
     fn write_status(&self) {
