@@ -62,16 +62,6 @@ pub fn zenoh_config(net: &NetworkConfig) -> Result<zenoh::Config> {
     Ok(c)
 }
 
-/// Open a session; errors name the network settings.
-pub async fn open(net: &NetworkConfig) -> Result<zenoh::Session> {
-    zenoh::open(zenoh_config(net)?)
-        .await
-        .map_err(|e| Error::ConfigValue {
-            key: "network".into(),
-            message: format!("cannot open the Zenoh session: {e}"),
-        })
-}
-
 /// Open a session, retrying every few seconds while no router answers (a robot that
 /// boots before the network, or while its router restarts); logs each failure.
 pub async fn open_retrying(net: &NetworkConfig) -> Result<zenoh::Session> {
