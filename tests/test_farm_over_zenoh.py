@@ -9,7 +9,6 @@ import re
 import shutil
 import socket
 import sqlite3
-import struct
 import subprocess
 import time
 from datetime import datetime
@@ -84,16 +83,6 @@ def _publish(port: int, key: str, payload: bytes, query: bool = False) -> int:
         return 0
 
 
-def _announce(model: str, grower: str) -> bytes:
-    """An Announce of one raft (docs/protocol.md), byte by byte."""
-
-    def text(x: str) -> bytes:
-        return bytes([len(x)]) + x.encode()
-
-    body = text(grower) + struct.pack("<Iq", 0, 1_765_000_000_000) + bytes([1]) + struct.pack("<Bfff", 0, 0.9, 1, 2)
-    return b"NQR" + bytes([1, 1, 0, 0, 0]) + text(model) + body
-
-
 def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
     port = _free_port()
     run = FarmRun(small_farm, tmp_path / "robots", port, profile=PROFILE, settle_s=2.0)
@@ -113,7 +102,11 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         _publish(port, "nqr/v1/announce/G998", b"NQR\x01\x01\x00\x00\x00\x07nqr-9.9\x04G998\x00\x00\x00\x00" + bytes(9))
         # A well-formed announcement naming G998, put under G997's key: someone pretending.
         model = json.loads((Path(run.models) / "manifest.json").read_text())["model_version"]
-        _publish(port, "nqr/v1/announce/G997", _announce(model, "G998"))
+        _publish(
+            port,
+            "nqr/v1/announce/G997",
+            protocol.encode_announce(model, "G998", 0, 1_765_000_000_000, [(0, 0.9, 1, 2)]),
+        )
         # Counted between seeding rafts, while the seeder works through them.
         _wait(lambda: run.status().get("bad_messages", 0) >= 3, 30, "the seeder to drop three bad messages")
         assert run.status()["dropped"].get("key") == 1, run.status()["dropped"]

@@ -86,3 +86,31 @@ def decode(b: bytes) -> dict:
     if r.at != len(r.b):
         raise WireError(f"{len(r.b) - r.at} bytes left over")
     return out
+
+
+# ---- writing: the two messages Python tools and tests send (Request, Announce) ----------
+
+
+def _text(x: str) -> bytes:
+    b = x.encode()
+    return bytes([len(b)]) + b
+
+
+def _header(kind: int, fmt: int, model: str) -> bytes:
+    return b"NQR" + bytes([1, kind, fmt, 0, 0]) + _text(model)
+
+
+def encode_request(
+    model: str, seeder: str, grower: str, wanted: list[tuple[int, int, int, int]], fmt: int = 2
+) -> bytes:
+    """A Request for (slot, capture, pass, floats) codes, in code format `fmt` (2: int8)."""
+    body = _text(seeder) + _text(grower) + struct.pack("<H", len(wanted))
+    return _header(3, fmt, model) + body + b"".join(struct.pack("<BIHH", *w) for w in wanted)
+
+
+def encode_announce(
+    model: str, grower: str, capture: int, captured_ms: int, rafts: list[tuple[int, float, float, float]]
+) -> bytes:
+    """An Announce of (slot, score, centre x, centre y) rafts."""
+    body = _text(grower) + struct.pack("<Iq", capture, captured_ms) + bytes([len(rafts)])
+    return _header(1, 0, model) + body + b"".join(struct.pack("<Bfff", *r) for r in rafts)
