@@ -342,12 +342,32 @@ def test_a_restarted_grower_sends_nothing_again_and_keeps_its_capture_numbers(tm
         os.replace(camera / ".late.part", camera / "late.jpg")
         _wait(lambda: len(codes) >= 3, 60, "the late capture's codes")
         assert sorted(c["codes"][0]["capture"] for c in codes) == [0, 1, 2], codes
+        model = json.loads((Path(run.models) / "manifest.json").read_text())["model_version"]
+        slots = [c["slot"] for c in codes[-1]["codes"]]
+        ask = protocol.encode_request(model, "S00", g, [(s, 2, 1, 16) for s in slots] + [(s, 0, 3, 128) for s in slots])
+
+        def kept() -> tuple[list, list]:
+            """Further-pass codes and every growth message the grower serves."""
+            further = [protocol.decode(bytes(r.ok.payload.to_bytes())) for r in listener.get(
+                f"nqr/v1/request/{g}", payload=ask, timeout=10) if r.ok is not None]  # fmt: skip
+            growth = [protocol.decode(bytes(r.ok.payload.to_bytes())) for r in listener.get(
+                f"nqr/v1/growth/{g}", timeout=10) if r.ok is not None]  # fmt: skip
+            codes = sorted((c for m in further for c in m["codes"]), key=lambda c: (c["capture"], c["pass"], c["slot"]))
+            return codes, sorted(growth, key=lambda m: (m["capture"], m["slot"]))
+
+        before = kept()
+        assert len(before[0]) == 2 * len(slots) and before[1], before
         for _ in range(2):
             run.stop(g)
             run.start_grower(g)
-            _wait(lambda: run.status(g).get("captures_replayed", 0) >= 3, 60, "the captures encoded again")
+            _wait(lambda: run.status(g).get("captures_replayed", 0) >= 3, 60, "the captures replayed")
             time.sleep(1.0)
             assert len(codes) == 3, "a restart sent codes again"
+            # Nothing encoded again, and the same further passes and growth served.
+            assert run.status(g)["captures"] == 0, run.status(g)
+            after = kept()
+            assert after[0] == before[0], "further passes differ"
+            assert after[1] == before[1], "growth differs"
         # A new capture after the restarts gets the next number.
         shutil.copyfile(camera / "0001.jpg", camera / ".later.part")
         os.replace(camera / ".later.part", camera / "later.jpg")

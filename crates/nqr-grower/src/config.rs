@@ -49,8 +49,9 @@ pub struct GrowerConfig {
     #[serde(default)]
     pub status_file: Option<PathBuf>,
     /// What the grower has published, kept across restarts (`journal`): a restart
-    /// re-encodes the camera directory but publishes none of it again, and files not
-    /// named by number keep their capture numbers. Unset: every start publishes anew.
+    /// neither encodes nor publishes it again (growth is replayed from the kept
+    /// homographies, requests answered from the kept features), and files not named by
+    /// number keep their capture numbers. Unset: every start encodes and publishes anew.
     #[serde(default)]
     pub state_file: Option<PathBuf>,
     /// When the grower says its models do not fit the bench's images.

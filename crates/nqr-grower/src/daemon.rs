@@ -30,7 +30,7 @@ use serde::Serialize;
 use tracing::{error, info, warn};
 
 use crate::GrowerConfig;
-use crate::journal::Journal;
+use crate::journal::{Entry, Journal, RaftRecord};
 
 /// What the daemon did, for its log and for tests.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -45,7 +45,7 @@ pub struct Stats {
     pub bad_requests: u64,
     pub codes_sent: u64,
     pub growth_rejected: u64,
-    /// Captures published before a restart, encoded again and not sent.
+    /// Captures published before a restart: growth replayed, nothing encoded or sent.
     pub captures_replayed: u64,
     /// Growth messages made (one per raft and capture), put and kept for catch-up.
     pub growth_published: u64,
@@ -291,31 +291,44 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                 };
                 for path in files {
                     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
-                    let replay = journal.capture_of(&name);
-                    let capture = replay.unwrap_or_else(|| capture_number(&path, next));
+                    let replay = journal.entry(&name).cloned();
+                    let capture = replay.as_ref().map_or_else(|| capture_number(&path, next), |e| e.capture);
                     next = next.max(capture + 1);
-                    let msgs = {
-                        let (state, encoding) = (state.clone(), encoding.clone());
-                        let (layout, keep, bench, format, publish_growth) =
-                            (cfg.bench_layout.clone(), cfg.keep_captures, bench.clone(), cfg.format, cfg.publish_growth);
-                        let path = path.clone();
-                        tokio::task::spawn_blocking(move || {
-                            encode_capture(&encoding, &state, &path, capture, &layout, keep, &bench, format, publish_growth)
-                        })
-                        .await
-                        .context("capture task")?
+                    let job = Job {
+                        encoding: encoding.clone(),
+                        state: state.clone(),
+                        layout: cfg.bench_layout.clone(),
+                        keep: cfg.keep_captures,
+                        bench: bench.clone(),
+                        format: cfg.format,
+                        publish_growth: cfg.publish_growth,
                     };
-                    match msgs {
-                        // Published before a restart: encoded again for the trackers and
-                        // the requests, sent no more (the queryables still serve it).
-                        Ok(_) if replay.is_some() => {
-                            state.lock().expect("grower state").stats.captures_replayed += 1;
+                    let done = match replay {
+                        // Published before a restart: its growth replayed and its features
+                        // read back, nothing encoded or sent again (the queryables serve it).
+                        Some(entry) => {
+                            let features = journal.load_features(entry.capture);
+                            let path = path.clone();
+                            tokio::task::spawn_blocking(move || job.replay(&path, &entry, features).map(Done::Replayed))
+                                .await
+                                .context("capture task")?
                         }
-                        Ok(out) => {
-                            for (key, bytes) in out {
+                        None => {
+                            let path = path.clone();
+                            tokio::task::spawn_blocking(move || job.encode(&path, capture).map(Done::Encoded))
+                                .await
+                                .context("capture task")?
+                        }
+                    };
+                    match done {
+                        Ok(Done::Replayed(forgotten)) => journal.forget_features(&forgotten),
+                        Ok(Done::Encoded(e)) => {
+                            for (key, bytes) in e.out {
                                 put(&session, &key, bytes, &state).await;
                             }
-                            journal.record(&name, capture);
+                            journal.save_features(capture, &e.features);
+                            journal.forget_features(&e.forgotten);
+                            journal.record(Entry { file: name, ..e.entry });
                         }
                         Err(e) => {
                             state.lock().expect("grower state").stats.bad_captures += 1;
@@ -379,162 +392,306 @@ async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>, state: &Arc<Mu
     }
 }
 
-/// Align and encode one capture; the announcement and first-pass codes to send.
-#[allow(clippy::too_many_arguments)]
-fn encode_capture(
-    encoding: &Mutex<Encoding>,
-    state: &Mutex<State>,
-    path: &Path,
-    capture: u32,
-    layout: &crate::config::BenchLayout,
+/// What one capture's work needs, moved onto a blocking thread.
+struct Job {
+    encoding: Arc<Mutex<Encoding>>,
+    state: Arc<Mutex<State>>,
+    layout: crate::config::BenchLayout,
     keep: usize,
-    bench: &str,
+    bench: String,
     format: nqr_core::quant::Quant,
     publish_growth: bool,
-) -> nqr_core::Result<Vec<(String, Vec<u8>)>> {
-    let model = state.lock().expect("grower state").model.clone();
-    let mut guard = encoding.lock().expect("grower encoding");
-    let s = &mut *guard;
-    let img = nqr_core::camera::read_image(path)?;
-    let named = |e: nqr_core::Error| nqr_core::Error::Image {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    };
-    let (rafts, times) = s.pipeline.process(&img, &mut s.lens).map_err(named)?;
-    let captured_ms = modified_ms(path);
-    let mut growth_msgs = vec![];
-    let (mut rejected, mut growth_rejected) = (0u64, 0u64);
-    let mut infos = vec![];
-    let mut features = BTreeMap::new();
-    let mut codes = vec![];
-    for r in &rafts {
-        if !r.accepted() {
-            rejected += 1;
-            info!(capture, reason = r.fit.reason, "raft rejected");
-            continue;
-        }
-        let c = crate::config::raft_centre(&r.fit);
-        let slot = layout.slot(c, s.lens.width, s.lens.height);
-        if features.contains_key(&slot) {
-            warn!(
-                capture,
-                slot, "two rafts in one slot: keeping the first (check bench_layout)"
-            );
-            continue;
-        }
-        infos.push(RaftInfo {
-            slot,
-            score: r.fit.score as f32,
-            centre: [c[0] as f32, c[1] as f32],
-        });
-        let code = s.pipeline.codes(r, 0, Dim::F16)?.remove(0);
-        codes.push((
-            CodeId {
+}
+
+enum Done {
+    Encoded(Encoded),
+    /// Replayed from the journal; the captures no longer kept.
+    Replayed(Vec<u32>),
+}
+
+/// A capture encoded: the messages to put, and what the journal keeps of it.
+struct Encoded {
+    out: Vec<(String, Vec<u8>)>,
+    entry: Entry,
+    features: BTreeMap<u8, Array2<f32>>,
+    /// Captures no longer kept, whose features the journal drops.
+    forgotten: Vec<u32>,
+}
+
+impl Job {
+    /// Align and encode one capture; the announcement, first-pass codes and growth to send.
+    fn encode(&self, path: &Path, capture: u32) -> nqr_core::Result<Encoded> {
+        let model = self.state.lock().expect("grower state").model.clone();
+        let bench = self.bench.as_str();
+        let mut guard = self.encoding.lock().expect("grower encoding");
+        let s = &mut *guard;
+        let img = nqr_core::camera::read_image(path)?;
+        let (rafts, times) = s.pipeline.process(&img, &mut s.lens).map_err(named(path))?;
+        let captured_ms = modified_ms(path);
+        let mut growth_msgs = vec![];
+        let (mut rejected, mut growth_rejected) = (0u64, 0u64);
+        let mut infos = vec![];
+        let mut records = vec![];
+        let mut features = BTreeMap::new();
+        let mut codes = vec![];
+        for r in &rafts {
+            if !r.accepted() {
+                rejected += 1;
+                info!(capture, reason = r.fit.reason, "raft rejected");
+                continue;
+            }
+            let c = crate::config::raft_centre(&r.fit);
+            let slot = self.layout.slot(c, s.lens.width, s.lens.height);
+            if features.contains_key(&slot) {
+                warn!(
+                    capture,
+                    slot, "two rafts in one slot: keeping the first (check bench_layout)"
+                );
+                continue;
+            }
+            let info = RaftInfo {
                 slot,
-                capture,
-                pass: 0,
-                floats: 16,
-            },
-            code,
-        ));
-        features.insert(slot, r.features[0].clone());
-        // Growth of this slot's raft, capture after capture.
-        if let Some(h) = r.fit.homography.as_ref().filter(|_| publish_growth) {
-            let grid = s.pipeline.grid;
-            let raft = align::normalize(&img, &s.lens, h, &grid, growth::CELL_PX).map_err(named)?;
-            let plants = match s.plants.as_mut() {
-                Some(n) => Some(n.segment(&raft, &grid)?),
-                None => None,
+                score: r.fit.score as f32,
+                centre: [c[0] as f32, c[1] as f32],
             };
-            let tracker = match s.growth.entry(slot) {
-                std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
-                std::collections::btree_map::Entry::Vacant(e) => {
-                    e.insert(GrowthTracker::standard(&grid)?)
-                }
-            };
-            match tracker.add(&raft, plants.as_ref().map(|p| &p.mask))? {
-                Some(shares) => growth_msgs.push(
-                    Message::Growth(protocol::Growth {
-                        grower: bench.to_string(),
+            let code = s.pipeline.codes(r, 0, Dim::F16)?.remove(0);
+            codes.push((
+                CodeId {
+                    slot,
+                    capture,
+                    pass: 0,
+                    floats: 16,
+                },
+                code,
+            ));
+            features.insert(slot, r.features[0].clone());
+            let h = r.fit.homography.filter(|_| self.publish_growth);
+            records.push(RaftRecord {
+                slot,
+                score: info.score,
+                centre: info.centre,
+                homography: h.map(|h| std::array::from_fn(|i| h[(i / 3, i % 3)])),
+            });
+            infos.push(info);
+            if let Some(h) = h {
+                let g = s.track_growth(&img, slot, &h, path)?;
+                match g {
+                    Some(shares) => growth_msgs.push(growth_message(
+                        &model,
+                        bench,
                         slot,
                         capture,
                         captured_ms,
-                        shares: shares
-                            .iter()
-                            .map(|x| (x * 255.0).round().clamp(0.0, 255.0) as u8)
-                            .collect(),
-                    })
-                    .encode(&model),
-                ),
-                None => {
-                    growth_rejected += 1;
-                    warn!(
-                        capture,
-                        slot, "growth: implausible mask (lighting change?), capture not counted"
-                    );
+                        &shares,
+                    )),
+                    None => growth_rejected += 1,
                 }
             }
         }
-    }
-    drop(guard); // the networks are free: what follows is bookkeeping
-    let mut guard = state.lock().expect("grower state");
-    let s = &mut *guard;
-    s.stats.captures += 1;
-    s.stats.rafts_rejected += rejected;
-    s.stats.growth_rejected += growth_rejected;
-    s.stats.rafts_announced += infos.len() as u64;
-    s.stats.growth_published += growth_msgs.len() as u64;
-    // Only fitted grids were announced above; here the bench as a whole is judged.
-    let seen = CaptureAlignment::from_scores(
-        &rafts
-            .iter()
-            .map(|r| r.accepted().then_some(r.fit.score))
-            .collect::<Vec<_>>(),
-    );
-    if let Some(problem) = s.alignment.note(seen) {
-        error!(
-            capture,
-            found = seen.found,
-            fitted = seen.fitted,
-            "{problem}"
+        drop(guard); // the networks are free: what follows is bookkeeping
+        let mut guard = self.state.lock().expect("grower state");
+        let s = &mut *guard;
+        s.stats.captures += 1;
+        s.stats.rafts_rejected += rejected;
+        s.stats.growth_rejected += growth_rejected;
+        s.stats.rafts_announced += infos.len() as u64;
+        s.stats.growth_published += growth_msgs.len() as u64;
+        // Only fitted grids were announced above; here the bench as a whole is judged.
+        let seen = CaptureAlignment::from_scores(
+            &rafts
+                .iter()
+                .map(|r| r.accepted().then_some(r.fit.score))
+                .collect::<Vec<_>>(),
         );
+        if let Some(problem) = s.alignment.note(seen) {
+            error!(
+                capture,
+                found = seen.found,
+                fitted = seen.fitted,
+                "{problem}"
+            );
+        }
+        s.stats.alignment = s.alignment.report();
+        info!(
+            capture,
+            file = %path.display(),
+            rafts = infos.len(),
+            ms = format!("{:.0}", times.total()),
+            "capture encoded"
+        );
+        let announce = Announce {
+            grower: bench.to_string(),
+            capture,
+            captured_ms,
+            rafts: infos,
+        };
+        let a = Message::Announce(announce.clone()).encode(&model);
+        let c = Message::Codes(Codes {
+            grower: bench.to_string(),
+            format: self.format,
+            codes,
+        })
+        .encode(&model);
+        let forgotten = s.keep(
+            Capture {
+                announce,
+                features: features.clone(),
+                growth: growth_msgs.clone(),
+            },
+            self.keep,
+        );
+        let mut out = vec![(keys::announce(bench), a), (keys::codes(bench), c)];
+        out.extend(growth_msgs.into_iter().map(|g| (keys::growth(bench), g)));
+        Ok(Encoded {
+            out,
+            entry: Entry {
+                capture,
+                file: String::new(),
+                captured_ms,
+                rafts: records,
+            },
+            features,
+            forgotten,
+        })
     }
-    s.stats.alignment = s.alignment.report();
-    info!(
-        capture,
-        file = %path.display(),
-        rafts = infos.len(),
-        ms = format!("{:.0}", times.total()),
-        "capture encoded"
-    );
-    let announce = Announce {
+
+    /// A capture published before a restart: its growth trackers fed again from the
+    /// journal's homographies (no raft or vertex network, no encoder) and it is kept as
+    /// it was, with `features` read back, for the queryables.
+    fn replay(
+        &self,
+        path: &Path,
+        entry: &Entry,
+        features: BTreeMap<u8, Array2<f32>>,
+    ) -> nqr_core::Result<Vec<u32>> {
+        let model = self.state.lock().expect("grower state").model.clone();
+        let mut growth_msgs = vec![];
+        let tracked: Vec<_> = entry
+            .rafts
+            .iter()
+            .filter_map(|r| Some((r.slot, r.homography?)))
+            .collect();
+        if !tracked.is_empty() {
+            let img = nqr_core::camera::read_image(path)?;
+            let mut guard = self.encoding.lock().expect("grower encoding");
+            for (slot, h) in tracked {
+                let h = nalgebra::Matrix3::from_row_slice(&h);
+                if let Some(shares) = guard.track_growth(&img, slot, &h, path)? {
+                    growth_msgs.push(growth_message(
+                        &model,
+                        &self.bench,
+                        slot,
+                        entry.capture,
+                        entry.captured_ms,
+                        &shares,
+                    ));
+                }
+            }
+        }
+        let announce = Announce {
+            grower: self.bench.clone(),
+            capture: entry.capture,
+            captured_ms: entry.captured_ms,
+            rafts: entry
+                .rafts
+                .iter()
+                .map(|r| RaftInfo {
+                    slot: r.slot,
+                    score: r.score,
+                    centre: r.centre,
+                })
+                .collect(),
+        };
+        let mut s = self.state.lock().expect("grower state");
+        s.stats.captures_replayed += 1;
+        Ok(s.keep(
+            Capture {
+                announce,
+                features,
+                growth: growth_msgs,
+            },
+            self.keep,
+        ))
+    }
+}
+
+impl State {
+    /// Keep a capture for the queryables, forgetting the oldest beyond `keep`; the
+    /// captures forgotten.
+    fn keep(&mut self, c: Capture, keep: usize) -> Vec<u32> {
+        self.captures.insert(c.announce.capture, c);
+        let mut gone = vec![];
+        while self.captures.len() > keep {
+            let first = *self.captures.keys().next().expect("non-empty");
+            self.captures.remove(&first);
+            gone.push(first);
+        }
+        gone
+    }
+}
+
+impl Encoding {
+    /// The slot's growth tracker fed with this capture's raft; its shares, or None when
+    /// the mask was implausible (logged).
+    fn track_growth(
+        &mut self,
+        img: &opencv::core::Mat,
+        slot: u8,
+        h: &nalgebra::Matrix3<f64>,
+        path: &Path,
+    ) -> nqr_core::Result<Option<Vec<f32>>> {
+        let grid = self.pipeline.grid;
+        let raft =
+            align::normalize(img, &self.lens, h, &grid, growth::CELL_PX).map_err(named(path))?;
+        let plants = match self.plants.as_mut() {
+            Some(n) => Some(n.segment(&raft, &grid)?),
+            None => None,
+        };
+        let tracker = match self.growth.entry(slot) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => {
+                e.insert(GrowthTracker::standard(&grid)?)
+            }
+        };
+        let shares = tracker.add(&raft, plants.as_ref().map(|p| &p.mask))?;
+        if shares.is_none() {
+            warn!(
+                slot,
+                file = %path.display(),
+                "growth: implausible mask (lighting change?), capture not counted"
+            );
+        }
+        Ok(shares)
+    }
+}
+
+/// An error of one image, naming it.
+fn named(path: &Path) -> impl Fn(nqr_core::Error) -> nqr_core::Error + '_ {
+    move |e| nqr_core::Error::Image {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+fn growth_message(
+    model: &str,
+    bench: &str,
+    slot: u8,
+    capture: u32,
+    captured_ms: i64,
+    shares: &[f32],
+) -> Vec<u8> {
+    Message::Growth(protocol::Growth {
         grower: bench.to_string(),
+        slot,
         capture,
         captured_ms,
-        rafts: infos,
-    };
-    let a = Message::Announce(announce.clone()).encode(&model);
-    let c = Message::Codes(Codes {
-        grower: bench.to_string(),
-        format,
-        codes,
+        shares: shares
+            .iter()
+            .map(|x| (x * 255.0).round().clamp(0.0, 255.0) as u8)
+            .collect(),
     })
-    .encode(&model);
-    s.captures.insert(
-        capture,
-        Capture {
-            announce,
-            features,
-            growth: growth_msgs.clone(),
-        },
-    );
-    while s.captures.len() > keep {
-        let first = *s.captures.keys().next().expect("non-empty");
-        s.captures.remove(&first);
-    }
-    let mut out = vec![(keys::announce(bench), a), (keys::codes(bench), c)];
-    out.extend(growth_msgs.into_iter().map(|g| (keys::growth(bench), g)));
-    Ok(out)
+    .encode(model)
 }
 
 #[cfg(test)]

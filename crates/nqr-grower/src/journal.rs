@@ -1,22 +1,49 @@
-//! What a grower has published, kept across restarts: one `capture<TAB>file name` line
-//! per capture, appended as it goes out.
+//! What a grower has published, kept across restarts, so that a restart sends nothing
+//! again and encodes nothing again.
 //!
-//! A restarted grower re-encodes its camera directory (its growth trackers' background
-//! model and the features it answers requests from live only in memory), but publishes
-//! none of it again, and a file not named by number keeps the capture number it had.
+//! `state_file` holds one JSON line per published capture, appended as it goes out: its
+//! number, file, time, and each announced raft's slot, score, centre and homography. A
+//! restarted grower replays its growth trackers from those homographies (warp and
+//! background model, no raft or vertex network) and reads the cell features of its last
+//! `keep_captures` captures, which answer requests for further passes, from
+//! `<state_file>.features/<capture>`. A file not named by number keeps its number.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use ndarray::Array2;
+use serde::{Deserialize, Serialize};
 use tracing::warn;
+
+/// One announced raft as the journal keeps it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RaftRecord {
+    pub slot: u8,
+    pub score: f32,
+    pub centre: [f32; 2],
+    /// Raft frame -> undistorted pixels, row-major (None: no growth was tracked).
+    pub homography: Option<[f64; 9]>,
+}
+
+/// One published capture; `file` empty: only the highest number ever given.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Entry {
+    pub capture: u32,
+    #[serde(default)]
+    pub file: String,
+    #[serde(default)]
+    pub captured_ms: i64,
+    #[serde(default)]
+    pub rafts: Vec<RaftRecord>,
+}
 
 #[derive(Debug, Default)]
 pub struct Journal {
     path: Option<PathBuf>,
-    published: HashMap<String, u32>,
+    published: HashMap<String, Entry>,
     /// The highest capture number ever published, also of files since deleted: a
-    /// number is never given twice (kept as a line with no file name).
+    /// number is never given twice.
     high: Option<u32>,
 }
 
@@ -32,18 +59,17 @@ impl Journal {
         match std::fs::read_to_string(path) {
             Ok(text) => {
                 for line in text.lines().filter(|l| !l.is_empty()) {
-                    let entry = line
-                        .split_once('\t')
-                        .and_then(|(c, n)| Some((c.parse::<u32>().ok()?, n)));
-                    if let Some((c, _)) = entry {
-                        high = high.max(Some(c));
-                    }
-                    match entry {
-                        Some((c, name)) if !name.is_empty() && camera_dir.join(name).is_file() => {
-                            published.insert(name.to_string(), c);
+                    match serde_json::from_str::<Entry>(line) {
+                        Ok(e) => {
+                            high = high.max(Some(e.capture));
+                            if !e.file.is_empty() && camera_dir.join(&e.file).is_file() {
+                                published.insert(e.file.clone(), e);
+                            }
                         }
-                        Some(_) => {} // the mark, or a file since deleted: only its number stays
-                        None => warn!(file = %path.display(), line, "grower state: line skipped"),
+                        // A line cut by a crash mid-write, or not ours.
+                        Err(err) => {
+                            warn!(file = %path.display(), line, "grower state: line skipped ({err})")
+                        }
                     }
                 }
             }
@@ -58,16 +84,22 @@ impl Journal {
             high,
         };
         j.rewrite();
+        j.forget_features_except(&j.published.values().map(|e| e.capture).collect());
         j
     }
 
     fn rewrite(&self) {
         let Some(path) = &self.path else { return };
-        let mut entries: Vec<_> = self.published.iter().collect();
-        entries.sort_by_key(|(n, c)| (**c, n.to_string()));
-        let mut text: String = entries.iter().map(|(n, c)| format!("{c}\t{n}\n")).collect();
+        let mut entries: Vec<&Entry> = self.published.values().collect();
+        entries.sort_by_key(|e| (e.capture, e.file.clone()));
+        let mut text = String::new();
+        for e in entries {
+            text += &serde_json::to_string(e).expect("entry as JSON");
+            text.push('\n');
+        }
         if let Some(h) = self.high {
-            text += &format!("{h}\t\n");
+            text += &serde_json::to_string(&mark(h)).expect("entry as JSON");
+            text.push('\n');
         }
         let tmp = path.with_extension("tmp");
         if let Err(e) = std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, path)) {
@@ -75,9 +107,9 @@ impl Journal {
         }
     }
 
-    /// The capture number a file was published under.
-    pub fn capture_of(&self, name: &str) -> Option<u32> {
-        self.published.get(name).copied()
+    /// What was published of a file before.
+    pub fn entry(&self, name: &str) -> Option<&Entry> {
+        self.published.get(name)
     }
 
     /// The first capture number after every one published.
@@ -86,14 +118,11 @@ impl Journal {
     }
 
     /// A capture went out: remember it (appended, so a crash loses at most this line).
-    pub fn record(&mut self, name: &str, capture: u32) {
-        if name.contains(['\t', '\n']) {
-            return; // cannot be written as a line; such a file is published again
-        }
-        self.published.insert(name.to_string(), capture);
-        self.high = self.high.max(Some(capture));
+    pub fn record(&mut self, entry: Entry) {
+        self.high = self.high.max(Some(entry.capture));
+        let line = serde_json::to_string(&entry).expect("entry as JSON") + "\n";
+        self.published.insert(entry.file.clone(), entry);
         let Some(path) = &self.path else { return };
-        let line = format!("{capture}\t{name}\n");
         let res = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -103,11 +132,131 @@ impl Journal {
             warn!(file = %path.display(), "cannot write the grower state: {e}");
         }
     }
+
+    fn features_dir(&self) -> Option<PathBuf> {
+        let p = self.path.as_ref()?;
+        let mut name = p.file_name()?.to_os_string();
+        name.push(".features");
+        Some(p.with_file_name(name))
+    }
+
+    /// Keep a capture's cell features for requests after a restart.
+    pub fn save_features(&self, capture: u32, features: &BTreeMap<u8, Array2<f32>>) {
+        let Some(dir) = self.features_dir() else {
+            return;
+        };
+        let path = dir.join(capture.to_string());
+        let tmp = dir.join(format!("{capture}.tmp"));
+        let res = std::fs::create_dir_all(&dir)
+            .and_then(|_| std::fs::write(&tmp, features_to_bytes(features)))
+            .and_then(|_| std::fs::rename(&tmp, &path));
+        if let Err(e) = res {
+            warn!(file = %path.display(), "cannot keep the capture's features: {e}");
+        }
+    }
+
+    /// A capture's kept features; empty when none were kept or the file is damaged
+    /// (its further passes then go unanswered, as for a capture no longer kept).
+    pub fn load_features(&self, capture: u32) -> BTreeMap<u8, Array2<f32>> {
+        let Some(dir) = self.features_dir() else {
+            return BTreeMap::new();
+        };
+        let path = dir.join(capture.to_string());
+        match std::fs::read(&path) {
+            Ok(b) => features_from_bytes(&b).unwrap_or_else(|| {
+                warn!(file = %path.display(), "damaged features file: not used");
+                BTreeMap::new()
+            }),
+            Err(_) => BTreeMap::new(),
+        }
+    }
+
+    /// Delete the features of captures no longer kept.
+    pub fn forget_features(&self, captures: &[u32]) {
+        let Some(dir) = self.features_dir() else {
+            return;
+        };
+        for c in captures {
+            let _ = std::fs::remove_file(dir.join(c.to_string()));
+        }
+    }
+
+    /// Delete the features of every capture not in `keep`.
+    pub fn forget_features_except(&self, keep: &std::collections::BTreeSet<u32>) {
+        let Some(dir) = self.features_dir() else {
+            return;
+        };
+        let Ok(rd) = std::fs::read_dir(&dir) else {
+            return;
+        };
+        for f in rd.flatten() {
+            let name = f.file_name();
+            let c = name.to_str().and_then(|n| n.parse::<u32>().ok());
+            if c.is_none_or(|c| !keep.contains(&c)) {
+                let _ = std::fs::remove_file(f.path());
+            }
+        }
+    }
+}
+
+fn mark(capture: u32) -> Entry {
+    Entry {
+        capture,
+        file: String::new(),
+        captured_ms: 0,
+        rafts: vec![],
+    }
+}
+
+/// Per slot: slot u8, rows u32, cols u32, then rows x cols f32, little-endian.
+fn features_to_bytes(features: &BTreeMap<u8, Array2<f32>>) -> Vec<u8> {
+    let mut out = vec![];
+    for (slot, f) in features {
+        out.push(*slot);
+        out.extend((f.nrows() as u32).to_le_bytes());
+        out.extend((f.ncols() as u32).to_le_bytes());
+        for x in f.iter() {
+            out.extend(x.to_le_bytes());
+        }
+    }
+    out
+}
+
+fn features_from_bytes(mut b: &[u8]) -> Option<BTreeMap<u8, Array2<f32>>> {
+    let mut out = BTreeMap::new();
+    let u32_at = |b: &[u8], i: usize| Some(u32::from_le_bytes(b.get(i..i + 4)?.try_into().ok()?));
+    while !b.is_empty() {
+        let slot = b[0];
+        let (rows, cols) = (u32_at(b, 1)? as usize, u32_at(b, 5)? as usize);
+        let n = rows.checked_mul(cols)?;
+        let body = b.get(9..9 + n.checked_mul(4)?)?;
+        let v = body
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect();
+        out.insert(slot, Array2::from_shape_vec((rows, cols), v).ok()?);
+        b = &b[9 + 4 * n..];
+    }
+    Some(out)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn entry(capture: u32, file: &str) -> Entry {
+        Entry {
+            capture,
+            file: file.into(),
+            captured_ms: 1_000 + i64::from(capture),
+            rafts: vec![RaftRecord {
+                slot: 3,
+                score: 0.9,
+                centre: [10.0, 20.0],
+                homography: Some([1.0, 0.0, 5.0, 0.0, 1.0, 6.0, 0.0, 0.0, 1.0]),
+            }],
+        }
+    }
 
     #[test]
     fn published_captures_survive_a_restart_and_vanished_files_are_forgotten() {
@@ -120,21 +269,54 @@ mod tests {
         let state = dir.path().join("state");
         let mut j = Journal::open(Some(&state), &cam);
         assert_eq!(j.next_capture(), 0);
-        j.record("0000.jpg", 0);
-        j.record("late.jpg", 1);
-        j.record("gone.jpg", 2);
+        j.record(entry(0, "0000.jpg"));
+        j.record(entry(1, "late.jpg"));
+        j.record(entry(2, "gone.jpg"));
         std::fs::remove_file(cam.join("gone.jpg")).unwrap();
         let j = Journal::open(Some(&state), &cam);
-        assert_eq!(j.capture_of("late.jpg"), Some(1));
-        assert_eq!(j.capture_of("gone.jpg"), None);
+        assert_eq!(j.entry("late.jpg"), Some(&entry(1, "late.jpg")));
+        assert_eq!(j.entry("gone.jpg"), None);
         assert_eq!(
             j.next_capture(),
             3,
             "a deleted file's number is not given again"
         );
-        std::fs::write(&state, "junk\n7\tlate.jpg\n").unwrap();
+        // A line cut by a crash is skipped, the others stay.
+        let good = serde_json::to_string(&entry(7, "late.jpg")).unwrap();
+        std::fs::write(&state, format!("{good}\n{{\"capture\":8,\"fi")).unwrap();
         let j = Journal::open(Some(&state), &cam);
-        assert_eq!(j.capture_of("late.jpg"), Some(7));
+        assert_eq!(j.entry("late.jpg").map(|e| e.capture), Some(7));
+        assert_eq!(j.next_capture(), 8);
         assert_eq!(Journal::open(None, &cam).next_capture(), 0);
+    }
+
+    #[test]
+    fn features_are_kept_read_back_and_forgotten() {
+        let dir = tempfile::tempdir().unwrap();
+        let cam = dir.path().join("camera");
+        std::fs::create_dir(&cam).unwrap();
+        let j = Journal::open(Some(&dir.path().join("state")), &cam);
+        let f: BTreeMap<u8, Array2<f32>> = [
+            (
+                0,
+                Array2::from_shape_fn((3, 4), |(r, c)| (r * 4 + c) as f32),
+            ),
+            (9, Array2::from_elem((2, 4), -1.5)),
+        ]
+        .into();
+        j.save_features(5, &f);
+        j.save_features(6, &f);
+        assert_eq!(j.load_features(5), f);
+        j.forget_features_except(&[5, 6].into());
+        assert_eq!(j.load_features(5), f);
+        j.forget_features(&[5]);
+        assert!(j.load_features(5).is_empty());
+        assert_eq!(j.load_features(6), f);
+        // A damaged file is not used.
+        let path = dir.path().join("state.features/6");
+        let b = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &b[..b.len() - 1]).unwrap();
+        assert!(j.load_features(6).is_empty());
+        assert!(features_from_bytes(&[1, 255, 255, 255, 255, 255, 255, 255, 255]).is_none());
     }
 }
