@@ -317,6 +317,43 @@ def test_a_router_outage_while_growers_capture_loses_nothing(tmp_path):
     assert len(decided) >= expected and len(decided) == len(set(decided)), decided
 
 
+def test_a_seeder_killed_between_storing_and_publishing_publishes_the_decision_once(tmp_path):
+    d = tmp_path / "farm"
+    farm.generate(config.preset("easy", growers=1, captures=1, seed=21), d, workers=1, progress=False)
+    run = FarmRun(Farm.open(d), tmp_path / "robots", _free_port(), profile=PROFILE)
+    run.layout()
+    heard: list[dict] = []
+    run.start_router()
+    time.sleep(0.5)
+    listener = _listener(run.port, [])
+    listener.declare_subscriber(
+        "nqr/v1/decision/**", lambda s: heard.append(protocol.decode(bytes(s.payload.to_bytes())))
+    )
+    # The test hook holds the matcher between storing its first decision and handing it
+    # out to be published: there the seeder is killed.
+    run.start_seeder(env={"NQR_SEEDER_PAUSE_AFTER_STORE_MS": "600000"})
+    for g in run.growers:
+        run.start_grower(g)
+    try:
+        run.feed_seeding()
+        run.feed_growing(0)
+        _wait(lambda: run.decisions(), 180, "a decision stored")
+        stored = run.decisions()[0]["raft"]
+        time.sleep(1.0)
+        assert heard == [], "published while it should be held"
+        run.stop(run.seeder, sig=9)
+        run.start_seeder()
+        _wait(lambda: any(h["raft"] == stored for h in heard), 60, "the stored decision, published after the restart")
+        expected = run.expected_queries()
+        _wait(lambda: run.status().get("decisions", 0) >= expected, 180, "every decision")
+        time.sleep(3.0)
+        rafts = [h["raft"] for h in heard]
+        assert rafts.count(stored) == 1 and len(rafts) == len(set(rafts)) == expected, rafts
+    finally:
+        listener.close()
+        run.stop_all()
+
+
 def test_a_restarted_grower_sends_nothing_again_and_keeps_its_capture_numbers(tmp_path):
     d = tmp_path / "farm"
     farm.generate(config.preset("easy", growers=1, captures=2, seed=13), d, workers=1, progress=False)

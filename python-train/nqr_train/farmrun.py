@@ -193,9 +193,9 @@ class FarmRun:
         """The [network] line of a robot's password file (secure farms only)."""
         return f'password_file = "{self.credentials / f"{name}.password"}"\n' if self.secure else ""
 
-    def _start(self, name: str, args: list) -> None:
+    def _start(self, name: str, args: list, env: dict | None = None) -> None:
         log = open(self.work / "logs" / f"{name}.log", "ab")  # noqa: SIM115 (closed with the process)
-        env = {**os.environ, "NQR_LOG": os.environ.get("NQR_LOG", "info")}
+        env = {**os.environ, "NQR_LOG": os.environ.get("NQR_LOG", "info"), **(env or {})}
         self.procs[name] = subprocess.Popen([str(a) for a in args], stdout=log, stderr=log, env=env)
 
     def start_router(self) -> None:
@@ -208,10 +208,10 @@ class FarmRun:
         exe = self.grower_command or [binary("nqr-grower", self.profile)]
         self._start(g, [*exe, "run", "--config", self.robot_dir(g) / "grower.toml"])
 
-    def start_seeder(self, name: str | None = None) -> None:
+    def start_seeder(self, name: str | None = None, env: dict | None = None) -> None:
         name = name or self.seeder
         d = self.robot_dir(name)
-        self._start(name, [binary("nqr-seeder", self.profile), "run", "--config", d / "seeder.toml"])
+        self._start(name, [binary("nqr-seeder", self.profile), "run", "--config", d / "seeder.toml"], env)
 
     def start(self) -> None:
         self.start_router()

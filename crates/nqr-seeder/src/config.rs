@@ -39,7 +39,34 @@ pub struct SeederConfig {
     #[serde(default)]
     pub alignment: AlignmentAlarm,
     #[serde(default)]
+    pub retention: Retention,
+    #[serde(default)]
     pub network: NetworkConfig,
+}
+
+/// How long the seeder keeps what it may still need, counted back from its newest
+/// seeding image's time (its own clock, not a grower's).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Retention {
+    /// Grow rafts never matched and first seen earlier, with their codes and growth,
+    /// and "no match" seeding rafts seeded earlier are forgotten; growth captured
+    /// earlier is deleted (export the growth report before). At least the germination
+    /// window's end.
+    #[serde(default = "default_retention_days")]
+    pub days: f64,
+}
+
+fn default_retention_days() -> f64 {
+    60.0
+}
+
+impl Default for Retention {
+    fn default() -> Self {
+        Self {
+            days: default_retention_days(),
+        }
+    }
 }
 
 fn default_format() -> Quant {
@@ -157,6 +184,15 @@ impl SeederConfig {
                 "settle_s must be >= 0 and request_timeout_ms >= 1".into(),
             );
         }
+        if !(self.retention.days.is_finite() && self.retention.days >= hi) {
+            return bad(
+                "retention.days",
+                format!(
+                    "{} must be a number of days no shorter than the germination window's end ({hi})",
+                    self.retention.days
+                ),
+            );
+        }
         if self.threads == 0 || self.poll_ms == 0 {
             return bad("threads / poll_ms", "must be at least 1".into());
         }
@@ -193,6 +229,16 @@ mod tests {
         cfg.policy.germination_days = [14.0, 7.0];
         let e = cfg.validate().unwrap_err().to_string();
         assert!(e.contains("policy.germination_days"), "{e}");
+    }
+
+    #[test]
+    fn retention_shorter_than_germination_is_rejected_naming_the_key() {
+        let mut cfg = example();
+        cfg.retention.days = 10.0;
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("retention.days"), "{e}");
+        cfg.retention.days = f64::NAN;
+        assert!(cfg.validate().is_err());
     }
 
     #[test]

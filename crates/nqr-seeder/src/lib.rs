@@ -9,6 +9,7 @@ pub mod credentials;
 pub mod daemon;
 pub mod eval;
 pub mod growth;
+pub mod matcher;
 pub mod seeds;
 pub mod store;
 

@@ -208,6 +208,39 @@ impl Store {
         Ok(())
     }
 
+    /// Forget a grow raft never matched: its row, codes and growth.
+    pub fn forget_grow_raft(&self, grower: &str, slot: u8) -> Sql<()> {
+        let tx = self.db.unchecked_transaction()?;
+        for table in ["candidates", "codes", "growth"] {
+            tx.execute(
+                &format!("DELETE FROM {table} WHERE grower = ?1 AND slot = ?2"),
+                params![grower, slot],
+            )?;
+        }
+        tx.commit()
+    }
+
+    /// Retention: growth captured before `cutoff_ms`, except of grow rafts still
+    /// waiting for a match; the cell features of seeding rafts matched, or found no
+    /// match and seeded before `cutoff_ms` (no round needs them again).
+    pub fn prune(&self, cutoff_ms: i64) -> Sql<()> {
+        let tx = self.db.unchecked_transaction()?;
+        tx.execute(
+            "DELETE FROM growth WHERE captured_ms < ?1 AND NOT EXISTS (
+                 SELECT 1 FROM candidates c WHERE c.grower = growth.grower AND c.slot = growth.slot
+                 AND NOT EXISTS (SELECT 1 FROM decisions d
+                     WHERE d.matched = 1 AND d.grower = c.grower AND d.slot = c.slot))",
+            [cutoff_ms],
+        )?;
+        tx.execute(
+            "UPDATE seeding_rafts SET features = NULL WHERE features IS NOT NULL AND raft IN (
+                 SELECT d.raft FROM decisions d WHERE d.matched = 1
+                 OR (d.matched = 0 AND seeding_rafts.seeded_ms < ?1))",
+            [cutoff_ms],
+        )?;
+        tx.commit()
+    }
+
     pub fn codes(&self) -> Sql<Vec<(String, CodeId, Vec<f32>)>> {
         let mut st = self
             .db

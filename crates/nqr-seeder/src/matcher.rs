@@ -1,0 +1,975 @@
+//! The seeder's matcher: everything the seeder decides, as events in and effects out,
+//! with the clock given by the caller. It hears of grow rafts, runs the transmission
+//! policy per seeding raft (asking growers for further passes only where a decision is
+//! still open), decides, persists in its [`Store`] and says what to publish.
+//!
+//! It touches neither the network nor the networks: [`crate::daemon`] runs it on a
+//! thread of its own (so SQLite never blocks the async executor), turns its effects
+//! into Zenoh traffic and feeds it what arrives; the encoding thread computes the
+//! seeding rafts' cell features and codes. Nothing a peer sends can stop it: malformed
+//! or foreign payloads are dropped and counted, growers that vanish time out of a pass.
+
+use std::collections::{BTreeSet, HashMap, HashSet};
+use std::time::{Duration, Instant};
+
+use ndarray::Array2;
+use nqr_core::ensemble::l2;
+use nqr_core::health::{AlignmentHealth, AlignmentReport, CaptureAlignment};
+use nqr_core::policy::{Action, Decision as PolicyDecision, Dim, QueryPolicy};
+use nqr_core::protocol::{self, CodeId, Message, Request, keys};
+use serde::Serialize;
+use tracing::{error, info, warn};
+
+use crate::SeederConfig;
+use crate::store::{CandidateRow, DecisionRow, SeedingRow, Store};
+
+const DAY_MS: f64 = 86_400_000.0;
+/// Growth normally comes with its announcement; missing after this long, it is asked
+/// for, then again after 3 and 9 times as long (a grower that publishes no growth is
+/// asked three times per capture, then left alone).
+const GROWTH_GRACE: Duration = Duration::from_secs(10);
+const GROWTH_ASKS: u8 = 3;
+/// Captures awaiting growth, at most (beyond, the ones given up on are forgotten first).
+const MAX_GROWTH_WANTED: usize = 100_000;
+
+/// What the daemon did; also written to `status_file`.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Stats {
+    /// The process writing the status (a restarted seeder has a new one).
+    pub pid: u32,
+    pub seeding_images: u64,
+    pub bad_images: u64,
+    pub queries: u64,
+    pub decisions: u64,
+    pub matched: u64,
+    pub open: u64,
+    pub candidates: u64,
+    pub messages: u64,
+    pub bad_messages: u64,
+    /// Messages dropped, by reason (`protocol::WireError::reason`, `key` for a payload
+    /// under another robot's key, `grid` for growth of another grid).
+    pub dropped: std::collections::BTreeMap<String, u64>,
+    /// Payload bytes received (announcements, codes).
+    pub bytes_received: u64,
+    pub codes_received: u64,
+    /// Codes dropped as of no use (an unknown or matched grow raft, another capture).
+    pub codes_unused: u64,
+    /// Growth messages (one per grow raft and capture).
+    pub growth_received: u64,
+    pub requests_sent: u64,
+    /// Forgotten by retention: grow rafts never matched, "no match" seeding rafts.
+    pub forgotten_grow_rafts: u64,
+    pub forgotten_seeding_rafts: u64,
+    /// Growth asked of growers again (captures announced whose growth was not heard).
+    pub growth_asked: u64,
+    /// Captures whose growth never came after every ask.
+    pub growth_missing: u64,
+    pub bytes_sent: u64,
+    pub timeouts: u64,
+    /// The last failed database write, while decisions wait for the database (None: healthy).
+    pub database_error: Option<String>,
+    /// How the last seeding images aligned; `alignment.problem` says when the models do not fit.
+    pub alignment: AlignmentReport,
+}
+
+/// A grow raft: a grower's slot, at its earliest capture heard of.
+type Cand = (String, u8);
+
+struct Round {
+    policy: QueryPolicy,
+    cands: Vec<Cand>,
+    pass: u32,
+    dim: Dim,
+    awaiting: BTreeSet<usize>,
+    deadline: Instant,
+}
+
+impl Round {
+    /// Wait for the pass a Request asks for; a final action (decide, no match) is returned.
+    fn follow(&mut self, action: Action, timeout: Duration, now: Instant) -> Option<Action> {
+        match action {
+            Action::Request {
+                pass,
+                dim,
+                candidates,
+            } => {
+                self.pass = pass;
+                self.dim = dim;
+                self.awaiting = candidates.into_iter().collect();
+                self.deadline = now + timeout;
+                None
+            }
+            other => Some(other),
+        }
+    }
+}
+
+struct GrowthWant {
+    slots: Vec<u8>,
+    next_ask: Instant,
+    asked: u8,
+}
+
+/// A seeding raft's codes, both readings, per pass (each pass at its policy size).
+pub type SeedCodes = HashMap<(u32, Dim), [Vec<f32>; 2]>;
+
+struct Query {
+    raft: String,
+    seeded_ms: i64,
+    /// Empty until the encoding thread has computed them: no round starts before.
+    codes: SeedCodes,
+    round: Option<Round>,
+    /// Candidates in the window when the last round ended without a match.
+    tried_with: Option<usize>,
+    decided: bool,
+}
+
+/// What the encoding thread made of a seeding image.
+pub struct Encoded {
+    pub seen: CaptureAlignment,
+    /// The first raft whose grid was fitted: both readings' cell features, its codes,
+    /// its fit score.
+    pub raft: Option<([Array2<f32>; 2], SeedCodes, f64)>,
+}
+
+/// What the matcher is told.
+pub enum Event {
+    /// A sample's key expression and payload (subscriptions and replies alike).
+    Payload(String, Vec<u8>),
+    /// A request to this grower has had all its replies, or timed out.
+    RequestDone(String),
+    /// A seeding image (its file name and time) through the pipeline.
+    Seeding {
+        image: String,
+        seeded_ms: i64,
+        encoded: Result<Encoded, String>,
+    },
+    /// A reloaded seeding raft's codes, asked for by [`Effect::EncodeCodes`].
+    SeedCodes(String, Result<SeedCodes, String>),
+    /// Time passes: start and feed rounds, time them out, decide, publish.
+    Tick,
+    /// [`Effect::Publish`] went out, or failed (it is published again on a later tick).
+    Published(String, Vec<u8>),
+    PublishFailed(String, Vec<u8>),
+}
+
+/// What the matcher wants done.
+#[derive(Debug, PartialEq)]
+pub enum Effect {
+    /// Query `nqr/v1/request/<grower>` with this Request; replies come back as payloads.
+    Request(String, Vec<u8>),
+    /// Ask a grower for the growth of these captures.
+    AskGrowth(String, Vec<u32>),
+    /// Put a stored decision; answer with [`Event::Published`] or [`Event::PublishFailed`].
+    Publish(String, Vec<u8>),
+    /// Compute a seeding raft's codes from its features; answer with [`Event::SeedCodes`].
+    EncodeCodes(String, Box<[Array2<f32>; 2]>),
+}
+
+/// A grower may speak only under its own keys: a payload naming another grower than
+/// its key does is somebody pretending.
+fn key_fits(key: &str, msg: &Message) -> bool {
+    match msg {
+        Message::Announce(a) => key == keys::announce(&a.grower),
+        // First-pass codes are put; further passes are replies under the request key.
+        Message::Codes(c) => key == keys::codes(&c.grower) || key == keys::request(&c.grower),
+        Message::Growth(g) => key == keys::growth(&g.grower),
+        Message::Decision(_) | Message::Request(_) => false,
+    }
+}
+
+pub struct Matcher {
+    cfg: SeederConfig,
+    model: String,
+    store: Store,
+    grid: nqr_core::RaftGrid,
+    /// The caller's clock at the event being handled.
+    now: Instant,
+    /// The newest seeding time seen: the clock retention counts by (the seeder's own
+    /// images, so no grower's clock can make it forget).
+    clock_ms: i64,
+    out: Vec<Effect>,
+    queries: Vec<Query>,
+    candidates: HashMap<Cand, CandidateRow>,
+    codes: HashMap<(Cand, u32, u16, u16), Vec<f32>>,
+    last_change: Instant,
+    in_flight: HashMap<String, Instant>,
+    /// Grow rafts matched to one of this seeder's rafts: a grow raft has one origin.
+    claimed: HashSet<Cand>,
+    /// Captures announced whose growth the database lacks: (grower, capture) -> want.
+    growth_wanted: std::collections::BTreeMap<(String, u32), GrowthWant>,
+    /// Decisions to publish (also in the database's outbox until sent).
+    outbox: Vec<(String, Vec<u8>)>,
+    /// After a failed database write no decision is made until then.
+    db_retry_at: Option<Instant>,
+    alignment: AlignmentHealth,
+    pub stats: Stats,
+    /// Fault injection for tests: sleep this long between storing a decision and
+    /// handing it out to be published (`NQR_SEEDER_PAUSE_AFTER_STORE_MS`), so a test
+    /// can kill the process in between.
+    pause_after_store: Option<Duration>,
+}
+
+/// Run until `shutdown` completes; returns what was done.
+pub(crate) fn decision_message(seeder: &str, d: &DecisionRow, seeded_ms: i64) -> Message {
+    Message::Decision(protocol::Decision {
+        seeder: seeder.to_string(),
+        raft: d.raft.clone(),
+        seeded_ms,
+        decided_ms: d.decided_ms,
+        matched: d
+            .matched
+            .as_ref()
+            .map(|(g, slot, capture, turned)| protocol::Match {
+                grower: g.clone(),
+                slot: *slot,
+                capture: *capture,
+                turned: *turned,
+                distance: d.distance,
+                margin: d.margin,
+                passes: d.passes as u16,
+            }),
+    })
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+impl Matcher {
+    /// The matcher over its database: seeding rafts, decisions, grow rafts and their
+    /// codes reloaded, so no decision is lost and open queries resume where they were.
+    /// Also the seeding images the database holds (not to be encoded again).
+    pub fn open(
+        cfg: SeederConfig,
+        store: Store,
+        model: String,
+        grid: nqr_core::RaftGrid,
+        now: Instant,
+    ) -> anyhow::Result<(Self, Vec<String>)> {
+        let mut m = Matcher {
+            alignment: cfg.alignment.health(),
+            model,
+            grid,
+            store,
+            now,
+            clock_ms: i64::MIN,
+            out: vec![],
+            queries: vec![],
+            candidates: HashMap::new(),
+            codes: HashMap::new(),
+            last_change: now,
+            in_flight: HashMap::new(),
+            claimed: HashSet::new(),
+            outbox: vec![],
+            growth_wanted: Default::default(),
+            db_retry_at: None,
+            pause_after_store: std::env::var("NQR_SEEDER_PAUSE_AFTER_STORE_MS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .map(Duration::from_millis),
+            stats: Stats {
+                pid: std::process::id(),
+                ..Default::default()
+            },
+            cfg,
+        };
+        let images = m.reload()?;
+        Ok((m, images))
+    }
+
+    fn reload(&mut self) -> anyhow::Result<Vec<String>> {
+        let rows = self.store.decisions()?;
+        let decided: HashSet<String> = rows.iter().map(|d| d.raft.clone()).collect();
+        // A grow raft keeps its one origin across restarts.
+        self.claimed = rows
+            .iter()
+            .filter_map(|d| d.matched.as_ref().map(|(g, slot, _, _)| (g.clone(), *slot)))
+            .collect();
+        // Decisions stored but not published before a stop or crash.
+        self.outbox = self.store.outbox()?;
+        let unmatched: HashSet<String> = rows
+            .iter()
+            .filter(|d| d.matched.is_none())
+            .map(|d| d.raft.clone())
+            .collect();
+        let mut images = vec![];
+        for row in self.store.seeding()? {
+            images.push(row.image.clone());
+            self.stats.seeding_images += 1;
+            self.clock_ms = self.clock_ms.max(row.seeded_ms);
+            // Aligned: features kept, or decided (features of a decided raft may be pruned).
+            if row.features.is_some() || decided.contains(&row.raft) {
+                self.stats.queries += 1;
+            }
+            let Some(features) = row.features else {
+                continue;
+            };
+            // A matched raft is done; a "no match" is tried again with whatever grow
+            // rafts are heard of now, once its codes are computed again.
+            if decided.contains(&row.raft) && !unmatched.contains(&row.raft) {
+                continue;
+            }
+            let tried_with = unmatched.contains(&row.raft).then_some(usize::MAX);
+            self.out
+                .push(Effect::EncodeCodes(row.raft.clone(), Box::new(features)));
+            self.queries.push(Query {
+                raft: row.raft,
+                seeded_ms: row.seeded_ms,
+                codes: HashMap::new(),
+                round: None,
+                tried_with,
+                decided: tried_with.is_some(),
+            });
+        }
+        for c in self.store.candidates()? {
+            self.candidates.insert((c.grower.clone(), c.slot), c);
+        }
+        for (g, id, code) in self.store.codes()? {
+            let cand = (g, id.slot);
+            // Codes of grow rafts matched before the stop are of no more use.
+            if self.claimed.contains(&cand) {
+                continue;
+            }
+            self.codes
+                .insert((cand, id.capture, id.pass, id.floats), code);
+        }
+        self.prune();
+        self.refresh_counts();
+        if !images.is_empty() {
+            info!(
+                queries = self.queries.len(),
+                decided = decided.len(),
+                candidates = self.candidates.len(),
+                "resumed from the database"
+            );
+        }
+        Ok(images)
+    }
+
+    /// Handle one event at `now`; what is to be done about it.
+    pub fn handle(&mut self, event: Event, now: Instant) -> Vec<Effect> {
+        self.now = now;
+        match event {
+            Event::Payload(key, bytes) => self.on_payload(&key, &bytes),
+            Event::RequestDone(g) => {
+                self.in_flight.remove(&g);
+            }
+            Event::Seeding {
+                image,
+                seeded_ms,
+                encoded,
+            } => self.on_seeding_encoded(&image, seeded_ms, encoded),
+            Event::SeedCodes(raft, codes) => match codes {
+                Ok(c) => {
+                    if let Some(q) = self.queries.iter_mut().find(|q| q.raft == raft) {
+                        q.codes = c;
+                    }
+                }
+                Err(e) => warn!(raft, "cannot encode the seeding raft: {e}"),
+            },
+            Event::Tick => {
+                for (grower, req) in self.step() {
+                    let bytes = Message::Request(req).encode(&self.model);
+                    self.stats.bytes_sent += bytes.len() as u64;
+                    self.stats.requests_sent += 1;
+                    self.out.push(Effect::Request(grower, bytes));
+                }
+                for (grower, captures) in self.growth_due() {
+                    self.stats.growth_asked += 1;
+                    self.out.push(Effect::AskGrowth(grower, captures));
+                }
+                for (key, bytes) in std::mem::take(&mut self.outbox) {
+                    self.out.push(Effect::Publish(key, bytes));
+                }
+            }
+            Event::Published(key, bytes) => {
+                self.stats.bytes_sent += bytes.len() as u64;
+                if let Err(e) = self.store.sent(&key, &bytes) {
+                    warn!("database: {e} (the decision will be published again)");
+                }
+            }
+            Event::PublishFailed(key, bytes) => {
+                warn!("put {key} failed; retried");
+                self.outbox.push((key, bytes));
+            }
+        }
+        std::mem::take(&mut self.out)
+    }
+
+    /// Decisions stored and not yet published.
+    pub fn unpublished(&self) -> usize {
+        self.outbox.len()
+    }
+
+    /// Forget what retention no longer keeps, counting `retention.days` back from the
+    /// newest seeding time: "no match" seeding rafts seeded before then (no longer
+    /// retried; their decision stays); grow rafts never matched, first seen before then
+    /// and in no remaining seeding raft's window, with their codes and growth; older
+    /// growth of matched grow rafts. A seeding raft still open is never forgotten.
+    fn prune(&mut self) {
+        if self.clock_ms == i64::MIN {
+            return;
+        }
+        let cutoff = self
+            .clock_ms
+            .saturating_sub((self.cfg.retention.days * DAY_MS) as i64);
+        let before = self.queries.len();
+        self.queries
+            .retain(|q| !(q.decided && q.round.is_none() && q.seeded_ms < cutoff));
+        let dropped = before - self.queries.len();
+        let old: Vec<Cand> = self
+            .candidates
+            .iter()
+            .filter(|(k, c)| {
+                c.captured_ms < cutoff
+                    && !self.claimed.contains(*k)
+                    && !self.queries.iter().any(|q| self.in_window(q, c))
+            })
+            .map(|(k, _)| k.clone())
+            .collect();
+        for k in &old {
+            self.candidates.remove(k);
+            self.codes.retain(|c, _| c.0 != *k);
+            if let Err(e) = self.store.forget_grow_raft(&k.0, k.1) {
+                warn!("database: {e}");
+            }
+        }
+        if let Err(e) = self.store.prune(cutoff) {
+            warn!("database: {e}");
+        }
+        if !old.is_empty() || dropped > 0 {
+            info!(
+                grow_rafts = old.len(),
+                seeding_rafts = dropped,
+                "retention: forgotten"
+            );
+        }
+        self.stats.forgotten_grow_rafts += old.len() as u64;
+        self.stats.forgotten_seeding_rafts += dropped as u64;
+    }
+
+    fn refresh_counts(&mut self) {
+        self.stats.open = self.queries.iter().filter(|q| !q.decided).count() as u64;
+        self.stats.candidates = self.candidates.len() as u64;
+        if let Ok((all, matched)) = self.store.decision_counts() {
+            self.stats.decisions = all;
+            self.stats.matched = matched;
+        }
+    }
+
+    fn on_seeding_encoded(
+        &mut self,
+        image: &str,
+        seeded_ms: i64,
+        encoded: Result<Encoded, String>,
+    ) {
+        let stem = std::path::Path::new(image)
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("raft");
+        let raft = format!("{}/{stem}", self.cfg.seeder);
+        self.stats.seeding_images += 1;
+        let found = match encoded {
+            Ok(Encoded { seen, raft: found }) => {
+                self.note_alignment(seen);
+                match found {
+                    Some((features, codes, score)) => {
+                        info!(raft, score = format!("{score:.2}"), "seeding raft encoded");
+                        Some((features, codes))
+                    }
+                    None => {
+                        warn!(raft, image, "no raft could be aligned in the seeding image");
+                        None
+                    }
+                }
+            }
+            Err(e) => {
+                self.stats.bad_images += 1;
+                warn!("skipped seeding image: {e}");
+                return;
+            }
+        };
+        let (features, codes) = found.unzip();
+        let row = SeedingRow {
+            raft: raft.clone(),
+            image: image.to_string(),
+            seeded_ms,
+            features,
+        };
+        if let Err(e) = self.store.add_seeding(&row) {
+            warn!(raft, "database: {e}");
+        }
+        if let Some(codes) = codes {
+            self.stats.queries += 1;
+            self.queries.push(Query {
+                raft,
+                seeded_ms,
+                codes,
+                round: None,
+                tried_with: None,
+                decided: false,
+            });
+        }
+        if seeded_ms > self.clock_ms {
+            self.clock_ms = seeded_ms;
+            self.prune();
+        }
+        self.refresh_counts();
+    }
+
+    fn drop_message(&mut self, reason: &str, why: &dyn std::fmt::Display) {
+        self.stats.bad_messages += 1;
+        *self.stats.dropped.entry(reason.to_string()).or_default() += 1;
+        warn!("dropped a message: {why}");
+    }
+
+    fn on_payload(&mut self, key: &str, bytes: &[u8]) {
+        self.stats.messages += 1;
+        self.stats.bytes_received += bytes.len() as u64;
+        let msg = match protocol::decode(bytes, &self.model) {
+            Ok(m) if !key_fits(key, &m) => {
+                let e = format!("a {:?} message under {key} names another robot", m.kind());
+                return self.drop_message("key", &e);
+            }
+            Ok(Message::Growth(g)) => match g.check_grid(self.grid.cell_count()) {
+                Ok(()) => Ok(Message::Growth(g)),
+                Err(e) => return self.drop_message(e.reason(), &e),
+            },
+            other => other,
+        };
+        match msg {
+            Ok(Message::Announce(a)) => {
+                for r in &a.rafts {
+                    let c = CandidateRow {
+                        grower: a.grower.clone(),
+                        slot: r.slot,
+                        capture: a.capture,
+                        captured_ms: a.captured_ms,
+                        score: r.score,
+                    };
+                    let key = (a.grower.clone(), r.slot);
+                    let newer = self
+                        .candidates
+                        .get(&key)
+                        .is_none_or(|old| c.capture < old.capture);
+                    if newer {
+                        if let Err(e) = self.store.add_candidate(&c) {
+                            warn!("database: {e}");
+                        }
+                        self.candidates.insert(key, c);
+                        self.last_change = self.now;
+                    }
+                }
+                self.stats.candidates = self.candidates.len() as u64;
+                self.want_growth(&a);
+            }
+            Ok(Message::Codes(c)) => {
+                let passes = self.cfg.policy.passes_16 + self.cfg.policy.passes_128;
+                for (id, code) in c.codes {
+                    if id.floats as usize != code.len() {
+                        continue;
+                    }
+                    // Only codes a round can use are kept: of a grow raft heard of, not yet
+                    // matched, at the capture it is matched by, within the passes run. So
+                    // no peer can grow the seeder's memory with codes nobody asked for.
+                    let cand = (c.grower.clone(), id.slot);
+                    let useful = self
+                        .candidates
+                        .get(&cand)
+                        .is_some_and(|k| k.capture == id.capture)
+                        && !self.claimed.contains(&cand)
+                        && u32::from(id.pass) < passes;
+                    if !useful {
+                        self.stats.codes_unused += 1;
+                        continue;
+                    }
+                    self.stats.codes_received += 1;
+                    if let Err(e) = self.store.add_code(&c.grower, &id, &code) {
+                        warn!("database: {e}");
+                    }
+                    self.codes.insert(
+                        ((c.grower.clone(), id.slot), id.capture, id.pass, id.floats),
+                        code,
+                    );
+                }
+            }
+            Ok(Message::Growth(g)) => {
+                self.stats.growth_received += 1;
+                if let Err(e) = self.store.add_growth(&g) {
+                    warn!("database: {e}");
+                }
+            }
+            Ok(Message::Decision(_) | Message::Request(_)) => {}
+            Err(e) => self.drop_message(e.reason(), &e),
+        }
+    }
+
+    /// Note a capture whose growth should be in the database soon.
+    fn want_growth(&mut self, a: &protocol::Announce) {
+        let key = (a.grower.clone(), a.capture);
+        if a.rafts.is_empty() || self.growth_wanted.contains_key(&key) {
+            return;
+        }
+        if self.growth_wanted.len() >= MAX_GROWTH_WANTED {
+            self.growth_wanted.retain(|_, w| w.asked <= GROWTH_ASKS);
+            if self.growth_wanted.len() >= MAX_GROWTH_WANTED {
+                return;
+            }
+        }
+        self.growth_wanted.insert(
+            key,
+            GrowthWant {
+                slots: a.rafts.iter().map(|r| r.slot).collect(),
+                next_ask: self.now + GROWTH_GRACE,
+                asked: 0,
+            },
+        );
+    }
+
+    /// Captures whose growth is due to be asked for again, by grower; complete ones
+    /// are forgotten.
+    fn growth_due(&mut self) -> Vec<(String, Vec<u32>)> {
+        let now = self.now;
+        let mut due: std::collections::BTreeMap<String, Vec<u32>> = Default::default();
+        let mut done = vec![];
+        for ((g, c), w) in self
+            .growth_wanted
+            .iter_mut()
+            .filter(|(_, w)| w.asked <= GROWTH_ASKS && w.next_ask <= now)
+        {
+            match self.store.growth_slots(g, *c) {
+                Ok(have) if w.slots.iter().all(|s| have.contains(s)) => {
+                    done.push((g.clone(), *c));
+                    continue;
+                }
+                Ok(_) => {}
+                Err(e) => {
+                    warn!("database: {e}");
+                    continue;
+                }
+            }
+            w.asked += 1;
+            if w.asked > GROWTH_ASKS {
+                self.stats.growth_missing += 1; // asked enough: kept only so it is not asked again
+                continue;
+            }
+            w.next_ask = now + GROWTH_GRACE * 3u32.pow(u32::from(w.asked));
+            due.entry(g.clone()).or_default().push(*c);
+        }
+        for k in done {
+            self.growth_wanted.remove(&k);
+        }
+        due.into_iter().collect()
+    }
+
+    fn in_window(&self, q: &Query, c: &CandidateRow) -> bool {
+        let days = c.captured_ms.saturating_sub(q.seeded_ms) as f64 / DAY_MS;
+        let [lo, hi] = self.cfg.policy.germination_days;
+        (lo..=hi).contains(&days)
+    }
+
+    /// One tick: start rounds, feed them the codes that arrived, time them out, decide.
+    /// Returns the requests to send, one per grower.
+    fn step(&mut self) -> Vec<(String, Request)> {
+        if self.db_retry_at.is_some_and(|t| self.now < t) {
+            return vec![]; // decisions wait for a database that can store them
+        }
+        let settled =
+            self.now.duration_since(self.last_change).as_secs_f64() >= self.cfg.policy.settle_s;
+        let cfg = self.cfg.policy.core();
+        let mut needs: HashMap<String, BTreeSet<CodeId>> = HashMap::new();
+        let mut done: Vec<(usize, Action)> = vec![];
+        for qi in 0..self.queries.len() {
+            if self.queries[qi].decided {
+                let q = &self.queries[qi];
+                let Some(tried) = q.tried_with else { continue };
+                let now_in = self
+                    .candidates
+                    .values()
+                    .filter(|c| self.in_window(q, c))
+                    .count();
+                if !settled || now_in == tried {
+                    continue;
+                }
+                self.queries[qi].decided = false; // a "no match" meets new grow rafts
+            }
+            if self.queries[qi].round.is_none() {
+                if !settled || self.queries[qi].codes.is_empty() {
+                    continue;
+                }
+                let q = &self.queries[qi];
+                let mut cands: Vec<Cand> = self
+                    .candidates
+                    .iter()
+                    .filter(|(k, c)| self.in_window(q, c) && !self.claimed.contains(*k))
+                    .map(|(k, _)| k.clone())
+                    .collect();
+                if cands.is_empty() || q.tried_with == Some(cands.len()) {
+                    continue;
+                }
+                cands.sort();
+                let (policy, first) = QueryPolicy::start(cfg, cands.len());
+                let q = &mut self.queries[qi];
+                q.round = Some(Round {
+                    policy,
+                    cands,
+                    pass: 0,
+                    dim: Dim::F16,
+                    awaiting: BTreeSet::new(),
+                    deadline: self.now,
+                });
+                if let Some(a) = self.apply(qi, first) {
+                    done.push((qi, a));
+                    continue;
+                }
+            }
+            // Feed codes that are here; time out the pass; collect what is missing.
+            while let Some(action) = self.feed(qi) {
+                if let Some(a) = self.apply(qi, action) {
+                    done.push((qi, a));
+                    break;
+                }
+            }
+            let Some(round) = &self.queries[qi].round else {
+                continue;
+            };
+            if round.awaiting.is_empty() {
+                continue;
+            }
+            if self.now > round.deadline {
+                self.stats.timeouts += 1;
+                let action = self.queries[qi].round.as_mut().and_then(|r| {
+                    r.awaiting.clear();
+                    r.policy.on_timeout()
+                });
+                if let Some(a) = action.and_then(|a| self.apply(qi, a)) {
+                    done.push((qi, a));
+                }
+                continue;
+            }
+            for &i in &round.awaiting {
+                let (g, slot) = &round.cands[i];
+                let Some(c) = self.candidates.get(&(g.clone(), *slot)) else {
+                    continue;
+                };
+                needs.entry(g.clone()).or_default().insert(CodeId {
+                    slot: *slot,
+                    capture: c.capture,
+                    pass: round.pass as u16,
+                    floats: round.dim.floats() as u16,
+                });
+            }
+        }
+        while let Some((qi, action)) = done.pop() {
+            if let Some(taken) = self.finish(qi, action) {
+                // Other open rounds lose that grow raft; some may decide because of it.
+                for (oi, q) in self.queries.iter_mut().enumerate() {
+                    let Some(r) = q.round.as_mut() else { continue };
+                    let Some(i) = r.cands.iter().position(|c| *c == taken) else {
+                        continue;
+                    };
+                    r.awaiting.remove(&i);
+                    let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
+                    let now = self.now;
+                    if let Some(end) = r.policy.exclude(i).and_then(|a| r.follow(a, timeout, now)) {
+                        done.push((oi, end));
+                    }
+                }
+            }
+        }
+        // A matched seeding raft needs nothing more in memory (the database has it).
+        self.queries
+            .retain(|q| !q.decided || q.tried_with.is_some());
+        let now = self.now;
+        let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
+        self.in_flight
+            .retain(|_, t| now.duration_since(*t) < timeout * 2);
+        let mut out = vec![];
+        for (grower, wanted) in needs {
+            if self.in_flight.contains_key(&grower) {
+                continue;
+            }
+            self.in_flight.insert(grower.clone(), now);
+            out.push((
+                grower.clone(),
+                Request {
+                    seeder: self.cfg.seeder.clone(),
+                    grower,
+                    format: self.cfg.format,
+                    // More would be refused; the rest is asked on a later tick.
+                    wanted: wanted.into_iter().take(protocol::MAX_CODES).collect(),
+                },
+            ));
+        }
+        out
+    }
+
+    /// Give the round every awaited code that has arrived; the policy's next action, if any.
+    fn feed(&mut self, qi: usize) -> Option<Action> {
+        let q = &mut self.queries[qi];
+        let r = q.round.as_mut()?;
+        let (pass, dim) = (r.pass, r.dim);
+        let ready: Vec<(usize, Vec<f32>)> = r
+            .awaiting
+            .iter()
+            .filter_map(|&i| {
+                let key = r.cands[i].clone();
+                let c = self.candidates.get(&key)?;
+                let code = self
+                    .codes
+                    .get(&(key, c.capture, pass as u16, dim.floats() as u16))?;
+                Some((i, code.clone()))
+            })
+            .collect();
+        if ready.is_empty() {
+            return None;
+        }
+        let Some(s) = q.codes.get(&(pass, dim)) else {
+            warn!(raft = q.raft, pass, "no seeding code for this pass");
+            return None;
+        };
+        let mut next = None;
+        for (i, g) in ready {
+            r.awaiting.remove(&i);
+            let d = [l2(&s[0], &g), l2(&s[1], &g)];
+            if let Some(a) = r.policy.on_codes(i, pass, d) {
+                next = Some(a);
+            }
+        }
+        if next.is_some() {
+            r.awaiting.clear();
+        }
+        next
+    }
+
+    /// Act on a policy action; a final action (decide, no match) is returned.
+    fn apply(&mut self, qi: usize, action: Action) -> Option<Action> {
+        let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
+        let now = self.now;
+        self.queries[qi]
+            .round
+            .as_mut()?
+            .follow(action, timeout, now)
+    }
+
+    /// Record a round's end; the grow raft it took, if it matched one.
+    fn finish(&mut self, qi: usize, action: Action) -> Option<Cand> {
+        let round = self.queries[qi].round.take()?;
+        let (n_in_window, cands) = (round.cands.len(), round.cands);
+        let ranking: Vec<(String, u8, f32)> = round
+            .policy
+            .distances()
+            .ranking()
+            .into_iter()
+            .filter(|(c, _)| !self.claimed.contains(&cands[*c])) // as the policy ranked them
+            .take(5)
+            .map(|(c, d)| (cands[c].0.clone(), cands[c].1, d))
+            .collect();
+        let q = &mut self.queries[qi];
+        let row = match action {
+            Action::Decide(PolicyDecision {
+                candidate,
+                turned,
+                distance,
+                margin,
+                passes,
+            }) => {
+                let (g, slot) = cands[candidate].clone();
+                let capture = self
+                    .candidates
+                    .get(&(g.clone(), slot))
+                    .map_or(0, |c| c.capture);
+                info!(
+                    raft = q.raft,
+                    grower = g,
+                    slot,
+                    distance = format!("{distance:.3}"),
+                    margin = format!("{margin:.3}"),
+                    passes,
+                    candidates = n_in_window,
+                    "decided: seeding raft {} is {g} slot {slot}",
+                    q.raft
+                );
+                DecisionRow {
+                    raft: q.raft.clone(),
+                    matched: Some((g, slot, capture, turned)),
+                    distance,
+                    margin,
+                    passes,
+                    reason: String::new(),
+                    decided_ms: now_ms(),
+                    ranking,
+                }
+            }
+            Action::NoMatch { reason } => {
+                info!(
+                    raft = q.raft,
+                    reason, "no match; retried when other grow rafts appear"
+                );
+                DecisionRow {
+                    raft: q.raft.clone(),
+                    matched: None,
+                    distance: ranking.first().map_or(f32::NAN, |r| r.2),
+                    margin: f32::NAN,
+                    passes: round.policy.pass() + 1,
+                    reason,
+                    decided_ms: now_ms(),
+                    ranking,
+                }
+            }
+            Action::Request { .. } => return None,
+        };
+        let key = keys::decision(&self.cfg.seeder, &row.raft);
+        let msg = decision_message(&self.cfg.seeder, &row, q.seeded_ms).encode(&self.model);
+        if let Err(e) = self.store.add_decision(&row, &key, &msg) {
+            // Not stored, so not decided: the query is tried again once the database
+            // takes writes, and nothing is published that a restart would not know.
+            error!(raft = row.raft, "database: {e}; decisions paused");
+            self.stats.database_error = Some(e.to_string());
+            self.db_retry_at = Some(self.now + Duration::from_secs(10));
+            return None;
+        }
+        if let Some(p) = self.pause_after_store {
+            warn!(
+                raft = row.raft,
+                "decision stored; pausing {p:?} before publishing (test hook)"
+            );
+            std::thread::sleep(p);
+        }
+        self.stats.database_error = None;
+        self.db_retry_at = None;
+        q.decided = true;
+        if row.matched.is_none() {
+            q.tried_with = Some(n_in_window);
+        }
+        let taken = row.matched.as_ref().map(|(g, s, _, _)| (g.clone(), *s));
+        if let Some(t) = &taken {
+            self.claimed.insert(t.clone());
+            // A matched grow raft is asked for nothing more: its codes go.
+            self.codes.retain(|k, _| k.0 != *t);
+            if let Err(e) = self.store.delete_codes(&t.0, t.1) {
+                warn!("database: {e}");
+            }
+        }
+        self.outbox.push((key, msg));
+        self.refresh_counts();
+        taken
+    }
+
+    /// A seeding image's alignment into the alarm (nqr_core::health).
+    fn note_alignment(&mut self, seen: CaptureAlignment) {
+        if let Some(problem) = self.alignment.note(seen) {
+            error!(found = seen.found, fitted = seen.fitted, "{problem}");
+        }
+        self.stats.alignment = self.alignment.report();
+    }
+
+    pub fn write_status(&self) {
+        if let Some(path) = &self.cfg.status_file {
+            nqr_core::logging::write_status(path, &self.stats);
+        }
+    }
+}

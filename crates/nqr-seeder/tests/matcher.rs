@@ -1,0 +1,271 @@
+//! The matcher as events in, effects out, on a clock the test moves: no network, no
+//! models. Seeding codes and grower codes are made up so that one grow raft is the
+//! seeding raft's twin and the others are far.
+
+use std::time::{Duration, Instant};
+
+use ndarray::Array2;
+use nqr_core::RaftGrid;
+use nqr_core::health::CaptureAlignment;
+use nqr_core::policy::Dim;
+use nqr_core::protocol::{self, Announce, CodeId, Codes, Growth, Message, RaftInfo, keys};
+use nqr_core::quant::Quant;
+use nqr_seeder::SeederConfig;
+use nqr_seeder::matcher::{Effect, Encoded, Event, Matcher, SeedCodes};
+use nqr_seeder::store::Store;
+
+const MODEL: &str = "test-model";
+const DAY: i64 = 86_400_000;
+const T0: i64 = 1_765_000_000_000;
+
+fn config(dir: &std::path::Path) -> SeederConfig {
+    let text = include_str!("../../../deploy/seeder.toml");
+    let mut cfg: SeederConfig = nqr_core::config::parse_toml(text).unwrap();
+    cfg.database = dir.join("seeder.db");
+    cfg.status_file = None;
+    cfg.validate().unwrap();
+    cfg
+}
+
+fn open(cfg: &SeederConfig, now: Instant) -> (Matcher, Vec<String>) {
+    let store = Store::open(&cfg.database, MODEL).unwrap();
+    Matcher::open(
+        cfg.clone(),
+        store,
+        MODEL.into(),
+        RaftGrid::new(8, 12).unwrap(),
+        now,
+    )
+    .unwrap()
+}
+
+/// Raft `id`'s code for a pass: the same for the seeding raft and its grow raft.
+fn code(id: u32, pass: u32, floats: usize) -> Vec<f32> {
+    (0..floats)
+        .map(|i| (((id * 7919 + pass * 104_729 + i as u32 * 31) % 97) as f32 / 97.0) - 0.5)
+        .collect()
+}
+
+fn seeding(cfg: &SeederConfig, image: &str, id: u32, seeded_ms: i64) -> Event {
+    let p = cfg.policy.core();
+    let codes: SeedCodes = (0..p.max_passes())
+        .map(|pass| {
+            let dim = p.dim_of_pass(pass).unwrap();
+            let c = code(id, pass, dim.floats());
+            ((pass, dim), [c.clone(), c])
+        })
+        .collect();
+    let features = [Array2::zeros((96, 4)), Array2::zeros((96, 4))];
+    Event::Seeding {
+        image: image.into(),
+        seeded_ms,
+        encoded: Ok(Encoded {
+            seen: CaptureAlignment::from_scores(&[Some(0.9)]),
+            raft: Some((features, codes, 0.9)),
+        }),
+    }
+}
+
+fn announce(grower: &str, slots: &[u8], captured_ms: i64) -> Event {
+    let m = Message::Announce(Announce {
+        grower: grower.into(),
+        capture: 0,
+        captured_ms,
+        rafts: slots
+            .iter()
+            .map(|&slot| RaftInfo {
+                slot,
+                score: 0.9,
+                centre: [0.0, 0.0],
+            })
+            .collect(),
+    });
+    Event::Payload(keys::announce(grower), m.encode(MODEL))
+}
+
+/// Grower codes of a pass; slot s holds raft `ids[s]`.
+fn codes(grower: &str, ids: &[(u8, u32)], pass: u32, dim: Dim) -> Event {
+    let m = Message::Codes(Codes {
+        grower: grower.into(),
+        format: Quant::F32,
+        codes: ids
+            .iter()
+            .map(|&(slot, id)| {
+                (
+                    CodeId {
+                        slot,
+                        capture: 0,
+                        pass: pass as u16,
+                        floats: dim.floats() as u16,
+                    },
+                    code(id, pass, dim.floats()),
+                )
+            })
+            .collect(),
+    });
+    let key = if pass == 0 {
+        keys::codes(grower)
+    } else {
+        keys::request(grower)
+    };
+    Event::Payload(key, m.encode(MODEL))
+}
+
+/// Tick until the matcher publishes, answering its requests from `ids`; the decisions.
+fn run_until_decided(
+    m: &mut Matcher,
+    cfg: &SeederConfig,
+    now: &mut Instant,
+    grower: &str,
+    ids: &[(u8, u32)],
+) -> Vec<protocol::Decision> {
+    let p = cfg.policy.core();
+    for _ in 0..200 {
+        *now += Duration::from_millis(500);
+        let mut published = vec![];
+        for e in m.handle(Event::Tick, *now) {
+            match e {
+                Effect::Request(g, bytes) => {
+                    let Ok(Message::Request(r)) = protocol::decode(&bytes, MODEL) else {
+                        panic!("not a request");
+                    };
+                    assert_eq!(g, grower);
+                    for pass in r.wanted.iter().map(|w| u32::from(w.pass)) {
+                        let dim = p.dim_of_pass(pass).unwrap();
+                        m.handle(codes(grower, ids, pass, dim), *now);
+                    }
+                    m.handle(Event::RequestDone(g), *now);
+                }
+                Effect::Publish(key, bytes) => {
+                    let Ok(Message::Decision(d)) = protocol::decode(&bytes, MODEL) else {
+                        panic!("not a decision");
+                    };
+                    assert_eq!(key, keys::decision(&cfg.seeder, &d.raft));
+                    m.handle(Event::Published(key, bytes), *now);
+                    published.push(d);
+                }
+                Effect::AskGrowth(..) | Effect::EncodeCodes(..) => {}
+            }
+        }
+        if !published.is_empty() {
+            return published;
+        }
+    }
+    panic!("no decision after 100 s");
+}
+
+#[test]
+fn the_twin_grow_raft_is_decided_once_and_stays_decided_after_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let mut now = Instant::now();
+    let (mut m, taken) = open(&cfg, now);
+    assert!(taken.is_empty());
+    m.handle(seeding(&cfg, "0001.jpg", 42, T0), now);
+    let ids = [(0, 1), (1, 42), (2, 3)];
+    m.handle(announce("G001", &[0, 1, 2], T0 + 10 * DAY), now);
+    m.handle(codes("G001", &ids, 0, Dim::F16), now);
+    // Nothing is decided before the farm has settled.
+    assert!(
+        m.handle(Event::Tick, now)
+            .iter()
+            .all(|e| !matches!(e, Effect::Publish(..)))
+    );
+    let got = run_until_decided(&mut m, &cfg, &mut now, "G001", &ids);
+    assert_eq!(got.len(), 1);
+    let matched = got[0].matched.as_ref().expect("a match");
+    assert_eq!((matched.grower.as_str(), matched.slot), ("G001", 1));
+    assert_eq!(m.stats.matched, 1);
+    assert_eq!(m.unpublished(), 0);
+    drop(m);
+
+    // Restarted: the image is known, nothing to publish or encode again, and a new
+    // seeding raft that is the same grow raft's twin is not given it a second time.
+    let (mut m, taken) = open(&cfg, now);
+    assert_eq!(taken, ["0001.jpg"]);
+    let first = m.handle(Event::Tick, now);
+    assert!(first.is_empty(), "{first:?}");
+    m.handle(seeding(&cfg, "0002.jpg", 42, T0 + DAY), now);
+    m.handle(announce("G001", &[0, 1, 2], T0 + 10 * DAY), now);
+    m.handle(codes("G001", &ids, 0, Dim::F16), now);
+    let got = run_until_decided(&mut m, &cfg, &mut now, "G001", &ids);
+    let again = got[0].matched.as_ref().map(|x| (x.grower.clone(), x.slot));
+    assert_ne!(again, Some(("G001".into(), 1)), "{got:?}");
+}
+
+#[test]
+fn retention_forgets_old_unmatched_grow_rafts_with_their_codes_and_growth() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let now = Instant::now();
+    let (mut m, _) = open(&cfg, now);
+    m.handle(seeding(&cfg, "0001.jpg", 42, T0), now);
+    // First seen 20 days after the seeding raft: in no seeding raft's window (7-14 days).
+    m.handle(announce("G002", &[4], T0 + 20 * DAY), now);
+    // First seen 10 days after it: in the window of a seeding raft still open.
+    m.handle(announce("G003", &[5], T0 + 10 * DAY), now);
+    m.handle(codes("G002", &[(4, 7)], 0, Dim::F16), now);
+    let g = Message::Growth(Growth {
+        grower: "G002".into(),
+        slot: 4,
+        capture: 0,
+        captured_ms: T0 + 20 * DAY,
+        shares: vec![3; 96 * 25],
+    });
+    m.handle(Event::Payload(keys::growth("G002"), g.encode(MODEL)), now);
+    assert_eq!(m.stats.candidates, 2);
+    assert_eq!(m.stats.growth_received, 1);
+    let reader = Store::open(&cfg.database, MODEL).unwrap();
+    assert_eq!(reader.growth("G002", 4).unwrap().len(), 1);
+
+    // A seeding image 30 days on keeps it (60 days by default) ...
+    m.handle(seeding(&cfg, "0002.jpg", 43, T0 + 30 * DAY), now);
+    assert_eq!(m.stats.forgotten_grow_rafts, 0);
+    assert_eq!(reader.candidates().unwrap().len(), 2);
+    // ... one 100 days on forgets it, in memory and in the database.
+    m.handle(seeding(&cfg, "0003.jpg", 44, T0 + 100 * DAY), now);
+    assert_eq!(m.stats.forgotten_grow_rafts, 1);
+    let left = reader.candidates().unwrap();
+    assert_eq!(
+        left.len(),
+        1,
+        "the grow raft an open seeding raft may match stays"
+    );
+    assert_eq!(left[0].grower, "G003");
+    assert!(reader.codes().unwrap().is_empty());
+    assert!(reader.growth("G002", 4).unwrap().is_empty());
+    // Seeding rafts still open keep everything, however old.
+    let rows = reader.seeding().unwrap();
+    assert_eq!(rows.len(), 3);
+    assert!(rows.iter().all(|r| r.features.is_some()));
+    assert_eq!(m.stats.forgotten_seeding_rafts, 0);
+}
+
+#[test]
+fn hostile_payloads_are_dropped_and_counted_by_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let now = Instant::now();
+    let (mut m, _) = open(&cfg, now);
+    // Another grower's announcement under G001's key, garbage, and growth of another grid.
+    let Event::Payload(_, foreign) = announce("G007", &[0], T0) else {
+        unreachable!()
+    };
+    m.handle(Event::Payload(keys::announce("G001"), foreign), now);
+    m.handle(
+        Event::Payload(keys::codes("G001"), b"NQR\x01junk".to_vec()),
+        now,
+    );
+    let g = Message::Growth(Growth {
+        grower: "G001".into(),
+        slot: 0,
+        capture: 0,
+        captured_ms: T0,
+        shares: vec![0; 25],
+    });
+    m.handle(Event::Payload(keys::growth("G001"), g.encode(MODEL)), now);
+    assert_eq!(m.stats.bad_messages, 3);
+    assert_eq!(m.stats.dropped.get("key"), Some(&1));
+    assert_eq!(m.stats.candidates, 0);
+    assert_eq!(m.stats.growth_received, 0);
+}
