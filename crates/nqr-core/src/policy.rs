@@ -175,6 +175,16 @@ impl QueryPolicy {
         (self.awaiting.remove(&candidate) && self.awaiting.is_empty()).then(|| self.step())
     }
 
+    /// This query decided on `candidate`, but another query took it first (both
+    /// finished in the same round of decisions): leave it out and decide again from
+    /// the distances so far (another candidate, no match, or the next pass).
+    pub fn withdraw(&mut self, candidate: usize) -> Action {
+        self.excluded.insert(candidate);
+        self.awaiting.clear();
+        self.finished = false;
+        self.step()
+    }
+
     /// The pass timed out: candidates that did not answer are left out of it (a vanished
     /// peer), and the query moves on with what arrived.
     pub fn on_timeout(&mut self) -> Option<Action> {
@@ -411,5 +421,23 @@ mod tests {
             q.on_codes(0, 0, [f32::NAN, 0.1]),
             Some(Action::NoMatch { .. })
         ));
+    }
+
+    #[test]
+    fn a_withdrawn_decision_goes_to_the_next_candidate() {
+        let cfg = PolicyConfig::default();
+        let (mut q, _) = QueryPolicy::start(cfg, 3);
+        let Some(Action::Decide(d)) = answer(&mut q, &[0.1, 0.9, 1.0]) else {
+            panic!("no decision");
+        };
+        assert_eq!(d.candidate, 0);
+        assert!(q.finished());
+        // Taken by another query: candidates 1 and 2 are 0.1 apart, less than alpha.
+        match q.withdraw(0) {
+            Action::Request { pass: 1, candidates, .. } => assert_eq!(candidates, [1, 2]),
+            a => panic!("{a:?}"),
+        }
+        assert!(!q.finished());
+        assert!(answer(&mut q, &[0.1, 0.9, 1.0]).is_some());
     }
 }

@@ -764,6 +764,22 @@ impl Matcher {
             }
         }
         while let Some((qi, action)) = done.pop() {
+            // A decision for a grow raft that a round finished earlier in this tick took:
+            // the round decides again without it.
+            if let Action::Decide(d) = &action
+                && let Some(r) = self.queries[qi].round.as_mut()
+                && self.claimed.contains(&r.cands[d.candidate])
+            {
+                let (now, timeout) = (
+                    self.now,
+                    Duration::from_millis(self.cfg.policy.request_timeout_ms),
+                );
+                let again = r.policy.withdraw(d.candidate);
+                if let Some(end) = r.follow(again, timeout, now) {
+                    done.push((qi, end));
+                }
+                continue;
+            }
             if let Some(taken) = self.finish(qi, action) {
                 // Other open rounds lose that grow raft; some may decide because of it.
                 for (oi, q) in self.queries.iter_mut().enumerate() {
@@ -969,7 +985,7 @@ impl Matcher {
 
     pub fn write_status(&self) {
         if let Some(path) = &self.cfg.status_file {
-            nqr_core::logging::write_status(path, &self.stats);
+            nqr_node::logging::write_status(path, &self.stats);
         }
     }
 }

@@ -20,7 +20,7 @@ const T0: i64 = 1_765_000_000_000;
 
 fn config(dir: &std::path::Path) -> SeederConfig {
     let text = include_str!("../../../deploy/seeder.toml");
-    let mut cfg: SeederConfig = nqr_core::config::parse_toml(text).unwrap();
+    let mut cfg: SeederConfig = nqr_node::config::parse_toml(text).unwrap();
     cfg.database = dir.join("seeder.db");
     cfg.status_file = None;
     cfg.validate().unwrap();
@@ -268,4 +268,34 @@ fn hostile_payloads_are_dropped_and_counted_by_reason() {
     assert_eq!(m.stats.dropped.get("key"), Some(&1));
     assert_eq!(m.stats.candidates, 0);
     assert_eq!(m.stats.growth_received, 0);
+}
+
+#[test]
+fn two_rafts_deciding_on_one_grow_raft_in_the_same_tick_do_not_both_get_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let mut now = Instant::now();
+    let (mut m, _) = open(&cfg, now);
+    // Two seeding rafts that look alike: both are nearest to slot 1.
+    m.handle(seeding(&cfg, "0001.jpg", 42, T0), now);
+    m.handle(seeding(&cfg, "0002.jpg", 42, T0 + 1000), now);
+    let ids = [(0, 1), (1, 42), (2, 3)];
+    m.handle(announce("G001", &[0, 1, 2], T0 + 10 * DAY), now);
+    m.handle(codes("G001", &ids, 0, Dim::F16), now);
+    let mut decided = vec![];
+    for _ in 0..10 {
+        decided.extend(run_until_decided(&mut m, &cfg, &mut now, "G001", &ids));
+        if decided.len() == 2 {
+            break;
+        }
+    }
+    assert_eq!(decided.len(), 2, "{decided:?}");
+    let matched: Vec<_> = decided
+        .iter()
+        .filter_map(|d| d.matched.as_ref().map(|x| (x.grower.clone(), x.slot)))
+        .collect();
+    let mut unique = matched.clone();
+    unique.dedup();
+    assert_eq!(matched.len(), unique.len(), "one grow raft, two origins: {decided:?}");
+    assert!(matched.contains(&("G001".into(), 1)));
 }
