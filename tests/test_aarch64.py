@@ -17,12 +17,11 @@ import pytest
 from test_farm_over_zenoh import _free_port
 
 from nqr_train.dataset import Farm
-from nqr_train.farmrun import ROOT, FarmRun, binary
+from nqr_train.farmrun import PROFILE, ROOT, FarmRun, binary
 from nqr_train.sim import config, farm
 
 A64 = ROOT / "target" / "aarch64-unknown-linux-gnu" / "release"
 QEMU = ROOT / "scripts" / "run-aarch64"
-PROFILE = "debug"  # the x86 side: what scripts/test builds
 
 
 @pytest.fixture(scope="module")

@@ -19,10 +19,8 @@ import zenoh
 
 from nqr_train import protocol
 from nqr_train.dataset import Farm
-from nqr_train.farmrun import FarmRun, binary
+from nqr_train.farmrun import PROFILE, FarmRun, binary
 from nqr_train.sim import config, farm
-
-PROFILE = "debug"  # what scripts/test builds
 
 
 def _free_port() -> int:

@@ -12,9 +12,7 @@ import pytest
 import zenoh
 from test_farm_over_zenoh import _free_port, _wait
 
-from nqr_train.farmrun import binary
-
-PROFILE = "debug"
+from nqr_train.farmrun import PROFILE, binary
 
 
 def _session(port: int, creds=None, user: str | None = None, password: str | None = None):

@@ -1,5 +1,5 @@
 """End to end: when the committed models do not fit a farm's images (every image replaced by
-smooth noise), `nqr-seeder eval` and `nqr-seeder growth` exit 1 naming the farm after writing
+smooth noise), `nqr-tools eval` and `nqr-seeder growth` exit 1 naming the farm after writing
 their figures, and a running grower says so in its log and status file (docs/models.md,
 "When the models do not fit a farm"); the untouched simulated farm passes the same checks."""
 
@@ -14,10 +14,9 @@ import pytest
 from test_farm_over_zenoh import _free_port, _wait
 
 from nqr_train.dataset import Farm
-from nqr_train.farmrun import FarmRun, binary
+from nqr_train.farmrun import PROFILE, FarmRun, binary
 from nqr_train.sim import config, farm
 
-PROFILE = "debug"  # what scripts/test builds
 MODELS = Path(__file__).resolve().parents[1] / "models"
 NOT_FIT = "do not fit"  # in every message of nqr_core::health that says the models do not fit
 
@@ -45,7 +44,7 @@ def _tiny_farm(d: Path, noise: bool) -> Path:
 
 @pytest.fixture(scope="module")
 def noise_farm(tmp_path_factory) -> Path:
-    for name in ("nqr-seeder", "nqr-grower"):
+    for name in ("nqr-seeder", "nqr-grower", "nqr-tools"):
         binary(name, PROFILE)  # built by scripts/test
     return _tiny_farm(tmp_path_factory.mktemp("noise") / "farm", noise=True)
 
@@ -56,7 +55,9 @@ def simulated_farm(tmp_path_factory) -> Path:
 
 
 def _seeder(*args) -> subprocess.CompletedProcess:
-    cmd = [binary("nqr-seeder", PROFILE), *args]
+    """The seeder's command (its growth report), or nqr-tools' for eval."""
+    exe = "nqr-tools" if args[0] == "eval" else "nqr-seeder"
+    cmd = [binary(exe, PROFILE), *args]
     return subprocess.run([str(a) for a in cmd], capture_output=True, text=True, timeout=300)
 
 

@@ -22,7 +22,7 @@ def test_rust_and_python_align_the_same_rafts(tmp_path):
         config.preset("paper", growers=3, seed=21, captures=1), data, workers=1, progress=False
     )  # no fork: ONNX Runtime threads may live here
     res = subprocess.run(
-        [_binary("nqr-seeder"), "align", "--data", data, "--models", MODELS],
+        [_binary("nqr-tools"), "align", "--data", data, "--models", MODELS],
         capture_output=True, text=True, check=True,
     )  # fmt: skip
     rust = json.loads(res.stdout)

@@ -17,7 +17,7 @@ def test_rust_eval_agrees_with_python(tmp_path):
     data = tmp_path / "farm"
     farm.generate(config.preset("paper", growers=4, seed=31, captures=1), data, workers=1, progress=False)
     out = subprocess.run(
-        [_binary("nqr-seeder"), "eval", "--data", data, "--models", MODELS, "--json", "-"],
+        [_binary("nqr-tools"), "eval", "--data", data, "--models", MODELS, "--json", "-"],
         capture_output=True,
         text=True,
         check=True,

@@ -19,7 +19,7 @@ def test_normalized_rafts_agree_with_python(tmp_path):
         config.preset("paper", growers=2, seed=9, captures=1), data, workers=1, progress=False
     )  # no fork: ONNX Runtime threads may live here
     res = subprocess.run(
-        [_binary("nqr-seeder"), "normalize", "--data", data, "--out", out], capture_output=True, text=True, check=True
+        [_binary("nqr-tools"), "normalize", "--data", data, "--out", out], capture_output=True, text=True, check=True
     )
     f = Farm.open(data)
     n_grow = sum(len(lab["rafts"]) for lab in f.growing_labels())

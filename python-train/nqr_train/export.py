@@ -5,7 +5,7 @@ Keypoint networks (`box`, `vertex_S`, `vertex_G`, `seeds`): `<name>.onnx`, image
 [B, H, W, 3] float32 BGR 0..255 -> `heatmaps` [B, C, H/2, W/2] (H, W multiples of 8).
 
 Plant-pixel network: `plants.onnx`, a normalized grow raft [B, H, W, 3] -> `plant`
-logits [B, 1, H/2, W/2] (growth measurement, nqr_core::growth).
+logits [B, 1, H/2, W/2] (growth measurement, nqr_vision::growth).
 
 Matching networks, per side (S = seeding, G = growing):
 - `matching_<side>_patches.onnx`: the raft's normalized image -> the feature of every

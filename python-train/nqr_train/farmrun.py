@@ -28,13 +28,16 @@ from .figures import mean, pct
 from .sim.farm import SLOT_PITCH
 
 ROOT = Path(__file__).resolve().parents[2]
+# The build the tests run: scripts/test builds the workspace once, in release.
+PROFILE = os.environ.get("NQR_PROFILE", "release")
 
 
 def binary(name: str, profile: str = "release") -> Path:
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
     p = target / profile / name
     if not p.is_file():
-        raise FileNotFoundError(f"{p} missing: build it first (cargo build --{profile} -p {name})")
+        flag = "--release " if profile == "release" else ""
+        raise FileNotFoundError(f"{p} missing: build it first (cargo build {flag}-p {name})")
     return p
 
 

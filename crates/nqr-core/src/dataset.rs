@@ -159,7 +159,7 @@ pub struct Farm {
     pub meta: FarmMeta,
 }
 
-/// Counts of a dataset, for `nqr-seeder dataset-info` and sanity checks.
+/// Counts of a dataset, for `nqr-tools dataset-info` and sanity checks.
 #[derive(Debug, Clone, Serialize, PartialEq, Eq)]
 pub struct Summary {
     pub seeders: usize,

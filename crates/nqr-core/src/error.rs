@@ -38,21 +38,21 @@ pub enum Error {
 }
 
 impl Error {
-    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
             error: source,
         }
     }
 
-    pub(crate) fn model(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+    pub fn model(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
         Error::Model {
             path: path.into(),
             message: message.into(),
         }
     }
 
-    pub(crate) fn dataset(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+    pub fn dataset(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
         Error::Dataset {
             path: path.into(),
             message: message.into(),

@@ -26,6 +26,15 @@ pub fn pct(part: usize, whole: usize) -> Option<f64> {
     share(part, whole).map(|s| (1000.0 * s).round() / 10.0)
 }
 
+/// A figure for a table: "n/a" where it is over an empty set (JSON null).
+pub fn na(v: &serde_json::Value) -> String {
+    if v.is_null() {
+        "n/a".into()
+    } else {
+        v.to_string()
+    }
+}
+
 /// The mean of `v`, `None` when empty.
 pub fn mean(v: &[f64]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
@@ -53,6 +62,29 @@ pub fn check_aligned(
             "farm {}: no labelled {side} rafts to align, so nothing can be scored",
             farm.display()
         )),
+    }
+}
+
+/// [`check_aligned`] on both sides of a report (`alignment.seeding` and
+/// `alignment.growing`, each with `aligned` and `rafts`, as `eval` and `growth`
+/// write them): every side's problem, one line each.
+pub fn check_report_aligned(
+    report: &serde_json::Value,
+    farm: &std::path::Path,
+    min: f64,
+) -> Result<(), String> {
+    let mut problems = vec![];
+    for side in ["seeding", "growing"] {
+        let a = &report["alignment"][side];
+        let n = |k: &str| a[k].as_u64().unwrap_or(0) as usize;
+        if let Err(e) = check_aligned(farm, side, n("aligned"), n("rafts"), min) {
+            problems.push(e);
+        }
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(problems.join("\n"))
     }
 }
 

@@ -1,32 +1,22 @@
-//! N-QR core: what every robot of the farm shares.
+//! N-QR core: the logic every robot and tool shares, with no OpenCV, ONNX Runtime,
+//! Zenoh or tokio.
 //!
-//! Modules follow the data: the camera and the alignment of rafts (`camera`,
-//! `align`), the exported models (`models`) and encoding (`encode`), multi-pass
-//! distance ensembling (`ensemble`), the transmission policy (`policy`), codes on
-//! the wire (`quant`), the raft grid's geometry, the farm dataset format,
-//! configuration, and the ONNX Runtime set-up. Growth analysis builds on these.
+//! The raft grid's geometry (`grid`), where each pass samples its patches
+//! (`locations`), multi-pass distance ensembling (`ensemble`), the transmission policy
+//! (`policy`), codes and messages on the wire (`quant`, `protocol`), the alignment
+//! alarm and figures over possibly empty sets (`health`), the farm dataset format
+//! (`dataset`) and the error type. The pipeline that runs the networks is
+//! `nqr-vision`; the daemons' shared plumbing is `nqr-node`.
 
-pub mod acl;
-pub mod align;
-pub mod camera;
-pub mod config;
 pub mod dataset;
-pub mod encode;
 pub mod ensemble;
 pub mod error;
 pub mod grid;
-pub mod growth;
 pub mod health;
-pub mod link;
 pub mod locations;
-pub mod logging;
-pub mod models;
-pub mod pipeline;
 pub mod policy;
 pub mod protocol;
 pub mod quant;
-pub mod runtime;
-pub mod watch;
 
 pub use error::{Error, Result};
 pub use grid::RaftGrid;

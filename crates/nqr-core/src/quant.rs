@@ -1,7 +1,7 @@
 //! Code quantization for the wire: a pass's unit-length code as float32, float16 or int8.
 //!
 //! Components of a unit vector lie in [-1, 1], so int8 stores round(127 x). Whether a
-//! format is safe is measured, not assumed: `nqr-seeder eval` scores every format
+//! format is safe is measured, not assumed: `nqr-tools eval` scores every format
 //! (docs/results.md).
 
 use serde::{Deserialize, Serialize};

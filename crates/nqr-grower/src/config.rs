@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use nqr_core::config::{NetworkConfig, check_robot_name, load_toml};
+use nqr_node::config::{NetworkConfig, check_robot_name, load_toml};
 use nqr_core::dataset::CameraCalibration;
 use nqr_core::health::AlignmentAlarm;
 use nqr_core::quant::Quant;
@@ -89,7 +89,7 @@ impl Default for BenchLayout {
 }
 
 /// The centroid of a fitted raft's grid vertices, in raw image pixels.
-pub fn raft_centre(fit: &nqr_core::align::RaftFit) -> [f64; 2] {
+pub fn raft_centre(fit: &nqr_vision::align::RaftFit) -> [f64; 2] {
     let n = fit.vertices.len().max(1) as f64;
     [
         fit.vertices.iter().map(|p| p.x).sum::<f64>() / n,
@@ -111,7 +111,7 @@ impl BenchLayout {
     }
 
     /// The slot of a fitted raft (the one nearest its [`raft_centre`]).
-    pub fn raft_slot(&self, fit: &nqr_core::align::RaftFit, width: i32, height: i32) -> u8 {
+    pub fn raft_slot(&self, fit: &nqr_vision::align::RaftFit, width: i32, height: i32) -> u8 {
         self.slot(raft_centre(fit), width, height)
     }
 }
@@ -217,7 +217,7 @@ mod tests {
 
     #[test]
     fn shipped_default_config_parses_and_validates() {
-        let cfg: GrowerConfig = nqr_core::config::parse_toml(EXAMPLE).unwrap();
+        let cfg: GrowerConfig = nqr_node::config::parse_toml(EXAMPLE).unwrap();
         cfg.validate().unwrap();
         assert_eq!(cfg.network.mode, "client");
     }
@@ -234,7 +234,7 @@ mod tests {
 
     #[test]
     fn overrides_replace_file_values() {
-        let mut cfg: GrowerConfig = nqr_core::config::parse_toml(EXAMPLE).unwrap();
+        let mut cfg: GrowerConfig = nqr_node::config::parse_toml(EXAMPLE).unwrap();
         cfg.apply(&Overrides {
             bench: Some("G007".into()),
             camera_dir: Some("/tmp/cam".into()),
@@ -247,7 +247,7 @@ mod tests {
 
     #[test]
     fn bad_bench_name_is_rejected_naming_the_key() {
-        let mut cfg: GrowerConfig = nqr_core::config::parse_toml(EXAMPLE).unwrap();
+        let mut cfg: GrowerConfig = nqr_node::config::parse_toml(EXAMPLE).unwrap();
         cfg.bench = "G/1".into();
         assert!(cfg.validate().unwrap_err().to_string().contains("`bench`"));
     }
@@ -255,7 +255,7 @@ mod tests {
     #[test]
     fn missing_files_are_reported_with_their_key() {
         let dir = tempfile::tempdir().unwrap();
-        let mut cfg: GrowerConfig = nqr_core::config::parse_toml(EXAMPLE).unwrap();
+        let mut cfg: GrowerConfig = nqr_node::config::parse_toml(EXAMPLE).unwrap();
         cfg.camera_dir = dir.path().join("nope");
         assert!(
             cfg.check_files()

@@ -15,17 +15,18 @@ use std::time::Duration;
 
 use anyhow::Context;
 use ndarray::Array2;
-use nqr_core::align;
-use nqr_core::camera::Lens;
-use nqr_core::encode::Encoder;
-use nqr_core::growth::{self, GrowthTracker, PlantNet};
+use nqr_vision::align;
+use nqr_vision::camera::Lens;
+use nqr_vision::encode::Encoder;
+use nqr_vision::growth::{self, GrowthTracker, PlantNet};
 use nqr_core::health::{AlignmentHealth, AlignmentReport, CaptureAlignment};
-use nqr_core::models::Manifest;
-use nqr_core::pipeline::{Pipeline, Side};
+use nqr_vision::models::Manifest;
+use nqr_vision::pipeline::{Pipeline, Side};
 use nqr_core::policy::Dim;
 use nqr_core::protocol::{self, Announce, CodeId, Codes, Kind, Message, RaftInfo, keys};
-use nqr_core::watch::{DirWatch, modified_ms};
-use nqr_core::{link, runtime};
+use nqr_node::watch::{DirWatch, modified_ms};
+use nqr_node::link;
+use nqr_vision::runtime;
 use serde::Serialize;
 use tracing::{error, info, warn};
 
@@ -81,7 +82,7 @@ fn captures_asked(param: Option<&str>) -> Option<std::collections::BTreeSet<u32>
 struct Encoding {
     pipeline: Pipeline,
     lens: Lens,
-    /// Growth of the raft in each slot over the captures (nqr_core::growth).
+    /// Growth of the raft in each slot over the captures (nqr_vision::growth).
     growth: BTreeMap<u8, GrowthTracker>,
     /// Plant pixels for growth (None: models without plants.onnx).
     plants: Option<PlantNet>,
@@ -380,7 +381,7 @@ async fn serve_kept(
 fn write_status(cfg: &GrowerConfig, state: &Arc<Mutex<State>>) {
     if let Some(path) = &cfg.status_file {
         let stats = state.lock().expect("grower state").stats.clone();
-        nqr_core::logging::write_status(path, &stats);
+        nqr_node::logging::write_status(path, &stats);
     }
 }
 
@@ -425,7 +426,7 @@ impl Job {
         let bench = self.bench.as_str();
         let mut guard = self.encoding.lock().expect("grower encoding");
         let s = &mut *guard;
-        let img = nqr_core::camera::read_image(path)?;
+        let img = nqr_vision::camera::read_image(path)?;
         let (rafts, times) = s.pipeline.process(&img, &mut s.lens).map_err(named(path))?;
         let captured_ms = modified_ms(path);
         let mut growth_msgs = vec![];
@@ -572,7 +573,7 @@ impl Job {
             .filter_map(|r| Some((r.slot, r.homography?)))
             .collect();
         if !tracked.is_empty() {
-            let img = nqr_core::camera::read_image(path)?;
+            let img = nqr_vision::camera::read_image(path)?;
             let mut guard = self.encoding.lock().expect("grower encoding");
             for (slot, h) in tracked {
                 let h = nalgebra::Matrix3::from_row_slice(&h);

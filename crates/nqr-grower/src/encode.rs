@@ -6,11 +6,11 @@
 
 use std::path::{Path, PathBuf};
 
-use nqr_core::camera::Lens;
-use nqr_core::models::Manifest;
-use nqr_core::pipeline::{Pipeline, Side, StageTimes};
+use nqr_vision::camera::Lens;
+use nqr_vision::models::Manifest;
+use nqr_vision::pipeline::{Pipeline, Side, StageTimes};
 use nqr_core::policy::Dim;
-use nqr_core::runtime;
+use nqr_vision::runtime;
 use serde::Serialize;
 
 use crate::GrowerConfig;

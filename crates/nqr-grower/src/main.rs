@@ -113,12 +113,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Run { config } => {
-            nqr_core::logging::init();
+            nqr_node::logging::init();
             let cfg = config.load()?;
             let rt = tokio::runtime::Runtime::new()?;
             rt.block_on(async {
                 // Signal handlers first: a stop during start-up is honoured, not fatal.
-                let stop = nqr_core::logging::terminated();
+                let stop = nqr_node::logging::terminated();
                 nqr_grower::daemon::run(cfg, stop).await
             })?;
             Ok(())

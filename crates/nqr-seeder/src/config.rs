@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use nqr_core::config::{NetworkConfig, check_robot_name, load_toml};
+use nqr_node::config::{NetworkConfig, check_robot_name, load_toml};
 use nqr_core::health::AlignmentAlarm;
 use nqr_core::quant::Quant;
 use nqr_core::{Error, Result};
@@ -207,7 +207,7 @@ mod tests {
     const EXAMPLE: &str = include_str!("../../../deploy/seeder.toml");
 
     fn example() -> SeederConfig {
-        nqr_core::config::parse_toml(EXAMPLE).unwrap()
+        nqr_node::config::parse_toml(EXAMPLE).unwrap()
     }
 
     #[test]
@@ -218,7 +218,7 @@ mod tests {
     #[test]
     fn infinite_alpha_means_always_send_every_pass() {
         let cfg: SeederConfig =
-            nqr_core::config::parse_toml(&EXAMPLE.replace("alpha = 0.2", "alpha = inf")).unwrap();
+            nqr_node::config::parse_toml(&EXAMPLE.replace("alpha = 0.2", "alpha = inf")).unwrap();
         cfg.validate().unwrap();
         assert!(cfg.policy.alpha.is_infinite());
     }

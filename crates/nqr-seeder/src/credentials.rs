@@ -14,7 +14,7 @@ use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use nqr_core::acl::{self, Role};
+use nqr_node::acl::{self, Role};
 
 /// Write a file only its owner can read (the directory may be shared with backups).
 fn write_private(path: &Path, text: &str) -> anyhow::Result<()> {
@@ -87,7 +87,7 @@ impl Credentials {
     pub fn init(&self, listen: &[String]) -> anyhow::Result<String> {
         std::fs::create_dir_all(&self.dir).with_context(|| format!("{}", self.dir.display()))?;
         for e in listen {
-            nqr_core::config::check_endpoint(e).map_err(|m| anyhow::anyhow!("--listen: {m}"))?;
+            nqr_node::config::check_endpoint(e).map_err(|m| anyhow::anyhow!("--listen: {m}"))?;
         }
         write_private(&self.dir.join("listen"), &(listen.join("\n") + "\n"))?;
         self.write_router()?;
@@ -171,7 +171,7 @@ impl Credentials {
             &listen,
             &users,
             &self.robots()?,
-            nqr_core::config::NetworkConfig::default().max_message_bytes,
+            nqr_node::config::NetworkConfig::default().max_message_bytes,
         )?;
         write_private(
             &self.dir.join("router.json5"),

@@ -2,7 +2,7 @@
 //!
 //! Every seeding image is aligned and its raft run through the seed detector; every
 //! bench's capture series is aligned capture by capture and each raft's growth h(t)
-//! measured with MOG2 (`nqr_core::growth`), with excess green beside it. Seeds are
+//! measured with MOG2 (`nqr_vision::growth`), with excess green beside it. Seeds are
 //! linked to the growth of their sub-patch through the correspondences — here the
 //! simulator's truth, so that H and the seed detector are measured alone — and the
 //! growth score of a seed is the mean of h(t) over the captures (eq. 17). On a
@@ -16,21 +16,22 @@ use std::time::Instant;
 
 use anyhow::Context;
 use nalgebra::Point2;
-use nqr_core::align::{self, Aligner, Lenses, RaftFit};
-use nqr_core::camera;
+use nqr_vision::align::{self, Aligner, Lenses, RaftFit};
+use nqr_vision::camera;
 use nqr_core::dataset::Farm;
-use nqr_core::growth::{
+use nqr_vision::growth::{
     CELL_PX as GROWTH_CELL_PX, EXG_THRESHOLD, GrowthTracker, PlantNet, SUB, excess_green_mask,
     seed_subpatch, subpatch_shares, turn_shares,
 };
 use nqr_core::health;
-use nqr_core::models::Manifest;
-use nqr_core::{RaftGrid, runtime};
+use nqr_vision::models::Manifest;
+use nqr_core::RaftGrid;
+use nqr_vision::runtime;
 use opencv::core::Mat;
 use serde_json::{Value, json};
 
-use crate::eval::na;
-use crate::seeds::SeedDetector;
+use nqr_core::health::na;
+use nqr_vision::seeds::SeedDetector;
 
 const SEED_TOL: f64 = 0.05; // cells, as in nqr-train eval
 /// Also reported: half a sub-patch (what the growth statistic resolves) and a whole one.
@@ -724,7 +725,7 @@ pub fn analyse(
             "recall": health::pct(tp, tp + fn_),
             "tolerance_cells": SEED_TOL, "true_seeds": tp + fn_,
             "counter": counter_threshold.is_some(),
-            "threshold": counter_threshold.unwrap_or(crate::seeds::SEED_THRESHOLD),
+            "threshold": counter_threshold.unwrap_or(nqr_vision::seeds::SEED_THRESHOLD),
             "pile_bias": pile_bias,
             "looser": LOOSER_TOL.iter().zip(looser).map(|(t, h)| json!({
                 "tolerance_cells": t,

@@ -3,7 +3,6 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::{Parser, Subcommand};
 use nqr_seeder::SeederConfig;
 
@@ -55,39 +54,6 @@ enum Command {
         #[command(subcommand)]
         action: CredentialsAction,
     },
-    /// Open a farm dataset directory, check its labels and print what it holds as JSON.
-    DatasetInfo {
-        #[arg(long)]
-        data: PathBuf,
-    },
-    /// Cut every labelled raft into a normalized raft image (PNG), as training does.
-    Normalize {
-        #[arg(long)]
-        data: PathBuf,
-        #[arg(long)]
-        out: PathBuf,
-        /// Pixels per cell of the normalized raft.
-        #[arg(long, default_value_t = 32)]
-        cell_px: u32,
-        /// Bench captures per grower to cut (from the first).
-        #[arg(long, default_value_t = 1)]
-        captures: u32,
-    },
-    /// Run the whole Rust pipeline on a farm and score it like `nqr-train eval`: prints
-    /// the tables (markdown), writes every figure as JSON.
-    Eval {
-        #[arg(long)]
-        data: PathBuf,
-        #[arg(long, default_value = "models")]
-        models: PathBuf,
-        /// Write the JSON here (`-`: to standard output, instead of the tables).
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// Fail (exit 1, after writing the figures) when a smaller share of either
-        /// side's rafts is aligned; 0 turns the check off.
-        #[arg(long, default_value_t = nqr_core::health::MIN_ALIGNED_SHARE)]
-        min_aligned: f64,
-    },
     /// Seed position against growth (paper §IV-C) on a farm directory: JSON, CSV,
     /// markdown and a histogram plot in OUT; prints the markdown.
     Growth {
@@ -118,16 +84,6 @@ enum Command {
         /// either side's rafts is aligned; 0 turns the check off.
         #[arg(long, default_value_t = nqr_core::health::MIN_ALIGNED_SHARE)]
         min_aligned: f64,
-    },
-    /// Align a farm's images with the exported networks and print every raft found as JSON.
-    Align {
-        #[arg(long)]
-        data: PathBuf,
-        #[arg(long, default_value = "models")]
-        models: PathBuf,
-        /// Only the first N images (seeding images first).
-        #[arg(long)]
-        limit: Option<usize>,
     },
 }
 
@@ -165,29 +121,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             serde_json::to_string_pretty(&SeederConfig::load(&config)?)?
         }
         Command::Run { config } => {
-            nqr_core::logging::init();
+            nqr_node::logging::init();
             let cfg = SeederConfig::load(&config)?;
             let rt = tokio::runtime::Runtime::new()?;
             let stats = rt.block_on(async {
                 // Signal handlers first: a stop during start-up is honoured, not fatal.
-                let stop = nqr_core::logging::terminated();
+                let stop = nqr_node::logging::terminated();
                 nqr_seeder::daemon::run(cfg, stop).await
             })?;
             serde_json::to_string_pretty(&stats)?
         }
         Command::Router { listen, config } => {
-            nqr_core::logging::init();
+            nqr_node::logging::init();
             let zc = match &config {
                 Some(p) => zenoh::Config::from_file(p)
                     .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
                 None => {
-                    let net = nqr_core::config::NetworkConfig {
+                    let net = nqr_node::config::NetworkConfig {
                         mode: "router".into(),
                         listen: listen.clone(),
                         ..Default::default()
                     };
                     net.validate("router")?;
-                    nqr_core::link::zenoh_config(&net)?
+                    nqr_node::link::zenoh_config(&net)?
                 }
             };
             let rt = tokio::runtime::Runtime::new()?;
@@ -196,7 +152,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     .await
                     .map_err(|e| anyhow::anyhow!("cannot start the router: {e}"))?;
                 tracing::info!(endpoints = ?listen, config = ?config, "router up");
-                nqr_core::logging::terminated().await;
+                nqr_node::logging::terminated().await;
                 session.close().await.map_err(|e| anyhow::anyhow!("{e}"))
             })?;
             String::new()
@@ -208,45 +164,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 CredentialsAction::Add { name, role } => {
                     let role = role
                         .as_deref()
-                        .map(nqr_core::acl::Role::parse)
+                        .map(nqr_node::acl::Role::parse)
                         .transpose()?;
                     c.add(&name, role)?
                 }
                 CredentialsAction::Remove { name } => c.remove(&name)?,
             }
-        }
-        Command::DatasetInfo { data } => {
-            serde_json::to_string_pretty(&nqr_seeder::dataset_info(&data)?)?
-        }
-        Command::Normalize {
-            data,
-            out,
-            cell_px,
-            captures,
-        } => {
-            let n = nqr_seeder::normalize_labelled(&data, &out, cell_px, captures)?;
-            serde_json::to_string_pretty(&serde_json::json!({ "rafts": n, "out": out }))?
-        }
-        Command::Eval {
-            data,
-            models,
-            json,
-            min_aligned,
-        } => {
-            let res = nqr_seeder::eval::eval(&data, &models)?;
-            let text = serde_json::to_string_pretty(&res)?;
-            let shown = match json {
-                Some(p) if p.as_os_str() == "-" => text,
-                Some(p) => {
-                    std::fs::write(&p, format!("{text}\n"))
-                        .with_context(|| format!("{}", p.display()))?;
-                    nqr_seeder::eval::markdown(&res)
-                }
-                None => nqr_seeder::eval::markdown(&res),
-            };
-            println!("{shown}");
-            // The figures are out first: a failing farm is still looked at.
-            return nqr_seeder::eval::check_aligned(&res, &data, min_aligned);
         }
         Command::Growth {
             data,
@@ -265,7 +188,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     });
                     let res = nqr_seeder::growth::analyse(&data, &models, &out, limit, workers)?;
                     println!("{}", std::fs::read_to_string(out.join("growth.md"))?);
-                    return nqr_seeder::eval::check_aligned(&res, &data, min_aligned);
+                    return nqr_core::health::check_report_aligned(&res, &data, min_aligned)
+                        .map_err(anyhow::Error::msg);
                 }
                 (None, Some(cfg)) => {
                     nqr_seeder::growth::analyse_seeder(
@@ -278,11 +202,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             std::fs::read_to_string(out.join("growth.md"))?
         }
-        Command::Align {
-            data,
-            models,
-            limit,
-        } => serde_json::to_string(&nqr_seeder::align_farm(&data, &models, limit)?)?,
     };
     println!("{json}");
     Ok(())

@@ -1,5 +1,5 @@
 //! The paper's Table III: per-stage time of the grower pipeline on one bench image and
-//! of the seeder pipeline on one seeding image, through `nqr_core::pipeline`.
+//! of the seeder pipeline on one seeding image, through `nqr_vision::pipeline`.
 //!
 //! Needs a farm: `NQR_BENCH_FARM=DIR` (`scripts/bench` simulates one with full benches).
 //! ONNX Runtime runs with `NQR_BENCH_THREADS` intra-op threads (default 2); the models are
@@ -9,10 +9,10 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use nqr_core::camera::{self, Lens};
+use nqr_vision::camera::{self, Lens};
 use nqr_core::dataset::Farm;
-use nqr_core::models::Manifest;
-use nqr_core::pipeline::{Pipeline, Side, StageTimes};
+use nqr_vision::models::Manifest;
+use nqr_vision::pipeline::{Pipeline, Side, StageTimes};
 
 type Stage = fn(&StageTimes) -> f64;
 
@@ -39,7 +39,7 @@ fn table3(c: &mut Criterion) {
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models"));
     let farm = Farm::open(&farm_dir).expect("bench farm");
-    let rt = nqr_core::runtime::init(None).expect("ONNX Runtime");
+    let rt = nqr_vision::runtime::init(None).expect("ONNX Runtime");
     let manifest = Manifest::load(&models).expect("models");
     let seeding = farm.seeding_labels().expect("labels");
     let benches = farm.growing_labels().expect("labels");

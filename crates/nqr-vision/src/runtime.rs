@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 
-use crate::{Error, Result};
+use nqr_core::{Error, Result};
 
 /// The variable that names the library when no path is configured (ort's own convention).
 pub const LIBRARY_ENV: &str = "ORT_DYLIB_PATH";

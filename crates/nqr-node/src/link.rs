@@ -5,7 +5,7 @@
 //! every few seconds (Zenoh does the retrying; the daemons re-announce).
 
 use crate::config::NetworkConfig;
-use crate::{Error, Result};
+use nqr_core::{Error, Result};
 
 fn set(c: &mut zenoh::Config, key: &str, json: &str) -> Result<()> {
     c.insert_json5(key, json).map_err(|e| Error::ConfigValue {

@@ -14,7 +14,7 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
 use crate::runtime::Runtime;
-use crate::{Error, Result};
+use nqr_core::{Error, Result};
 
 /// The model version this code was written against (`model_version` in the manifest).
 pub const MODEL_VERSION: &str = "nqr-0.2";
@@ -71,11 +71,11 @@ impl Manifest {
     }
 
     /// The raft grid the models were trained for (the patch models' metadata).
-    pub fn grid(&self) -> Result<crate::RaftGrid> {
+    pub fn grid(&self) -> Result<nqr_core::RaftGrid> {
         let file = "matching_S_patches.onnx";
         let e = self.entry(file)?;
         match (e.meta_u64("grid_rows"), e.meta_u64("grid_cols")) {
-            (Some(r), Some(c)) => crate::RaftGrid::new(r as usize, c as usize),
+            (Some(r), Some(c)) => nqr_core::RaftGrid::new(r as usize, c as usize),
             _ => Err(Error::model(
                 self.dir.join(file),
                 "manifest gives no grid_rows / grid_cols",

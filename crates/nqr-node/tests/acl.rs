@@ -1,9 +1,9 @@
-//! The router configuration of `nqr_core::acl` run by Zenoh itself, on loopback: no
+//! The router configuration of `nqr_node::acl` run by Zenoh itself, on loopback: no
 //! session without a password, and a grower's password speaks only for that grower.
 
 use std::time::Duration;
 
-use nqr_core::acl::{Role, router_config};
+use nqr_node::acl::{Role, router_config};
 
 fn client(port: u16, login: Option<(&str, &str)>) -> zenoh::Config {
     let mut c = zenoh::Config::default();

@@ -19,7 +19,8 @@ use opencv::video;
 
 use crate::models::{Manifest, Model};
 use crate::runtime::Runtime;
-use crate::{Error, RaftGrid, Result, align};
+use crate::align;
+use nqr_core::{Error, RaftGrid, Result};
 
 /// Sub-patches per cell side (the paper's 5 x 5).
 pub const SUB: usize = 5;

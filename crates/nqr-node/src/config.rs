@@ -7,7 +7,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize, de::DeserializeOwned};
 
-use crate::{Error, Result};
+use nqr_core::{Error, Result};
 
 /// Read a TOML file into `T`; unknown keys are errors (a typo must not be ignored).
 pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T> {
@@ -256,7 +256,7 @@ mod tests {
 
 /// A robot name as used in dataset paths and network keys: 1-32 of [A-Za-z0-9_-].
 pub fn check_robot_name(key: &str, name: &str) -> Result<()> {
-    if crate::protocol::is_robot_name(name) {
+    if nqr_core::protocol::is_robot_name(name) {
         Ok(())
     } else {
         Err(Error::ConfigValue {

@@ -1,4 +1,4 @@
-//! `nqr-seeder eval`: the whole Rust pipeline on a farm directory, scored like
+//! `nqr-tools eval`: the whole Rust pipeline on a farm directory, scored like
 //! `nqr-train eval` (python-train/nqr_train/evaluate.py).
 //!
 //! Robots' inputs only (images, calibrations) go through the pipeline; labels pair
@@ -12,16 +12,16 @@ use std::time::Instant;
 
 use anyhow::Context;
 use nalgebra::Point2;
-use nqr_core::align::{self, Lenses, RaftFit};
-use nqr_core::camera;
+use nqr_vision::align::{self, Lenses, RaftFit};
+use nqr_vision::camera;
 use nqr_core::dataset::Farm;
 use nqr_core::ensemble::l2;
-use nqr_core::health::{self, pct};
-use nqr_core::models::Manifest;
-use nqr_core::pipeline::{EncodedRaft, Pipeline, Side, StageTimes};
+use nqr_core::health::{self, na, pct};
+use nqr_vision::models::Manifest;
+use nqr_vision::pipeline::{EncodedRaft, Pipeline, Side, StageTimes};
 use nqr_core::policy::{Action, Dim, PolicyConfig, QueryPolicy};
 use nqr_core::quant::Quant;
-use nqr_core::runtime;
+use nqr_vision::runtime;
 use serde_json::{Value, json};
 
 const PASSES: u32 = 10;
@@ -469,29 +469,6 @@ fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<
         }));
     }
     json!({"table2": table2, "table4": table4})
-}
-
-/// An error when fewer than `min` of either side's labelled rafts were aligned.
-pub fn check_aligned(res: &Value, data: &Path, min: f64) -> anyhow::Result<()> {
-    let mut problems = vec![];
-    for side in ["seeding", "growing"] {
-        let a = &res["alignment"][side];
-        let n = |k: &str| a[k].as_u64().unwrap_or(0) as usize;
-        if let Err(e) = health::check_aligned(data, side, n("aligned"), n("rafts"), min) {
-            problems.push(e);
-        }
-    }
-    anyhow::ensure!(problems.is_empty(), "{}", problems.join("\n"));
-    Ok(())
-}
-
-/// A figure for a table: "n/a" where it is over an empty set.
-pub(crate) fn na(v: &Value) -> String {
-    if v.is_null() {
-        "n/a".into()
-    } else {
-        v.to_string()
-    }
 }
 
 /// The tables of an `eval` result, as `nqr-train eval --markdown` prints them.

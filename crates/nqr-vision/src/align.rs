@@ -15,9 +15,9 @@ use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
 
 use crate::camera::Lens;
-use crate::grid::{self, RaftGrid};
+use nqr_core::grid::{self, RaftGrid};
 use crate::models::Model;
-use crate::{Error, Result};
+use nqr_core::{Error, Result};
 
 /// Normalized raft pixel centres -> raft frame: cell corners at -0.5 and cell_px - 0.5.
 pub fn normalized_to_raft(cell_px: u32) -> Matrix3<f64> {
@@ -752,7 +752,7 @@ impl Aligner {
 pub struct Lenses(std::collections::HashMap<String, Lens>);
 
 impl Lenses {
-    pub fn get(&mut self, farm: &crate::dataset::Farm, robot: &str) -> Result<&mut Lens> {
+    pub fn get(&mut self, farm: &nqr_core::dataset::Farm, robot: &str) -> Result<&mut Lens> {
         if !self.0.contains_key(robot) {
             let lens = Lens::new(&farm.camera(robot)?)?;
             self.0.insert(robot.to_string(), lens);

@@ -17,9 +17,9 @@ use crate::align::{self, Aligner, RaftFit};
 use crate::camera::Lens;
 use crate::encode::Encoder;
 use crate::models::Manifest;
-use crate::policy::Dim;
+use nqr_core::policy::Dim;
 use crate::runtime::Runtime;
-use crate::{Error, RaftGrid, Result};
+use nqr_core::{Error, RaftGrid, Result};
 
 /// Which robot runs the pipeline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

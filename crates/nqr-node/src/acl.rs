@@ -10,8 +10,8 @@ use std::path::Path;
 
 use serde_json::{Value, json};
 
-use crate::protocol::{PREFIX, is_robot_name};
-use crate::{Error, Result};
+use nqr_core::protocol::{PREFIX, is_robot_name};
+use nqr_core::{Error, Result};
 
 /// What a robot is on the farm network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

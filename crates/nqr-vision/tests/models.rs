@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 
 use ndarray::{ArrayD, Axis, Ix1};
 use ndarray_npy::NpzReader;
-use nqr_core::models::{Manifest, Model};
-use nqr_core::{locations, runtime};
+use nqr_vision::models::{Manifest, Model};
+use nqr_core::locations;
+use nqr_vision::runtime;
 
 fn models_dir() -> PathBuf {
     std::env::var_os("NQR_MODELS")

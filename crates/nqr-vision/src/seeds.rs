@@ -10,9 +10,10 @@
 //! (dark seeds in the dark hole give faint peaks).
 
 use ndarray::{Array4, ArrayView3, Axis};
-use nqr_core::align::{self, Peak};
-use nqr_core::models::{Manifest, Model};
-use nqr_core::{RaftGrid, camera, runtime};
+use crate::align::{self, Peak};
+use crate::models::{Manifest, Model};
+use crate::{camera, runtime};
+use nqr_core::RaftGrid;
 use opencv::core::Mat;
 
 /// Peaks without a counter. Chosen on farms 1002 and 1003: against 0.5, recall
@@ -366,7 +367,7 @@ fn seed_points(heat: &ArrayView3<'_, f32>, threshold: f64) -> Vec<(f64, f64)> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nqr_core::align::Peak;
+    use crate::align::Peak;
 
     fn peak_at(j: usize, i: usize) -> Peak {
         // Output pixel (row i, col j) -> input pixels, as align::decode gives them.

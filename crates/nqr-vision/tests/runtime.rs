@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use nqr_core::runtime;
+use nqr_vision::runtime;
 
 fn installed_library() -> PathBuf {
     if let Some(p) = std::env::var_os(runtime::LIBRARY_ENV) {

@@ -10,8 +10,8 @@ use opencv::core::{self, Mat, Point2d, Point3d, Scalar, Size, TermCriteria, Vect
 use opencv::prelude::*;
 use opencv::{calib3d, imgcodecs, imgproc};
 
-use crate::dataset::CameraCalibration;
-use crate::{Error, Result};
+use nqr_core::dataset::CameraCalibration;
+use nqr_core::{Error, Result};
 
 fn cv(e: opencv::Error) -> Error {
     Error::Geometry(format!("OpenCV: {e}"))
