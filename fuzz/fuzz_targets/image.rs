@@ -4,7 +4,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use nqr_core::camera::{MAX_IMAGE_PIXELS, read_image};
+use nqr_vision::camera::{MAX_IMAGE_PIXELS, read_image};
 use opencv::prelude::*;
 use std::io::Write;
 
