@@ -434,7 +434,11 @@ mod tests {
         assert!(q.finished());
         // Taken by another query: candidates 1 and 2 are 0.1 apart, less than alpha.
         match q.withdraw(0) {
-            Action::Request { pass: 1, candidates, .. } => assert_eq!(candidates, [1, 2]),
+            Action::Request {
+                pass: 1,
+                candidates,
+                ..
+            } => assert_eq!(candidates, [1, 2]),
             a => panic!("{a:?}"),
         }
         assert!(!q.finished());

@@ -4,11 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
-use nqr_node::config::{NetworkConfig, check_robot_name, load_toml};
 use nqr_core::dataset::CameraCalibration;
 use nqr_core::health::AlignmentAlarm;
 use nqr_core::quant::Quant;
 use nqr_core::{Error, Result};
+use nqr_node::config::{NetworkConfig, check_robot_name, load_toml};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]

@@ -6,10 +6,10 @@
 
 use std::path::{Path, PathBuf};
 
+use nqr_core::policy::Dim;
 use nqr_vision::camera::Lens;
 use nqr_vision::models::Manifest;
 use nqr_vision::pipeline::{Pipeline, Side, StageTimes};
-use nqr_core::policy::Dim;
 use nqr_vision::runtime;
 use serde::Serialize;
 

@@ -16,16 +16,16 @@ use std::time::Instant;
 
 use anyhow::Context;
 use nalgebra::Point2;
+use nqr_core::RaftGrid;
+use nqr_core::dataset::Farm;
+use nqr_core::health;
 use nqr_vision::align::{self, Aligner, Lenses, RaftFit};
 use nqr_vision::camera;
-use nqr_core::dataset::Farm;
 use nqr_vision::growth::{
     CELL_PX as GROWTH_CELL_PX, EXG_THRESHOLD, GrowthTracker, PlantNet, SUB, excess_green_mask,
     seed_subpatch, subpatch_shares, turn_shares,
 };
-use nqr_core::health;
 use nqr_vision::models::Manifest;
-use nqr_core::RaftGrid;
 use nqr_vision::runtime;
 use opencv::core::Mat;
 use serde_json::{Value, json};

@@ -296,6 +296,10 @@ fn two_rafts_deciding_on_one_grow_raft_in_the_same_tick_do_not_both_get_it() {
         .collect();
     let mut unique = matched.clone();
     unique.dedup();
-    assert_eq!(matched.len(), unique.len(), "one grow raft, two origins: {decided:?}");
+    assert_eq!(
+        matched.len(),
+        unique.len(),
+        "one grow raft, two origins: {decided:?}"
+    );
     assert!(matched.contains(&("G001".into(), 1)));
 }

@@ -12,15 +12,15 @@ use std::time::Instant;
 
 use anyhow::Context;
 use nalgebra::Point2;
-use nqr_vision::align::{self, Lenses, RaftFit};
-use nqr_vision::camera;
 use nqr_core::dataset::Farm;
 use nqr_core::ensemble::l2;
 use nqr_core::health::{self, na, pct};
-use nqr_vision::models::Manifest;
-use nqr_vision::pipeline::{EncodedRaft, Pipeline, Side, StageTimes};
 use nqr_core::policy::{Action, Dim, PolicyConfig, QueryPolicy};
 use nqr_core::quant::Quant;
+use nqr_vision::align::{self, Lenses, RaftFit};
+use nqr_vision::camera;
+use nqr_vision::models::Manifest;
+use nqr_vision::pipeline::{EncodedRaft, Pipeline, Side, StageTimes};
 use nqr_vision::runtime;
 use serde_json::{Value, json};
 

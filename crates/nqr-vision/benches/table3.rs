@@ -9,8 +9,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use nqr_vision::camera::{self, Lens};
 use nqr_core::dataset::Farm;
+use nqr_vision::camera::{self, Lens};
 use nqr_vision::models::Manifest;
 use nqr_vision::pipeline::{Pipeline, Side, StageTimes};
 

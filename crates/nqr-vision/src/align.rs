@@ -15,8 +15,8 @@ use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
 
 use crate::camera::Lens;
-use nqr_core::grid::{self, RaftGrid};
 use crate::models::Model;
+use nqr_core::grid::{self, RaftGrid};
 use nqr_core::{Error, Result};
 
 /// Normalized raft pixel centres -> raft frame: cell corners at -0.5 and cell_px - 0.5.

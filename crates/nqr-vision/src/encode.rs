@@ -7,10 +7,10 @@ use opencv::core::{self, Mat};
 use opencv::prelude::*;
 
 use crate::align::to_input;
-use nqr_core::locations::{PROTOCOL_SEED, pass_locations};
 use crate::models::{Manifest, Model};
-use nqr_core::policy::Dim;
 use crate::runtime::Runtime;
+use nqr_core::locations::{PROTOCOL_SEED, pass_locations};
+use nqr_core::policy::Dim;
 use nqr_core::{Error, Result};
 
 /// One robot side's matching networks (`S`: seeding, `G`: growing).

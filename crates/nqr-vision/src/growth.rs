@@ -17,9 +17,9 @@ use opencv::core::{self, Mat, Ptr};
 use opencv::prelude::*;
 use opencv::video;
 
+use crate::align;
 use crate::models::{Manifest, Model};
 use crate::runtime::Runtime;
-use crate::align;
 use nqr_core::{Error, RaftGrid, Result};
 
 /// Sub-patches per cell side (the paper's 5 x 5).

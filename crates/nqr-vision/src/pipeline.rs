@@ -17,8 +17,8 @@ use crate::align::{self, Aligner, RaftFit};
 use crate::camera::Lens;
 use crate::encode::Encoder;
 use crate::models::Manifest;
-use nqr_core::policy::Dim;
 use crate::runtime::Runtime;
+use nqr_core::policy::Dim;
 use nqr_core::{Error, RaftGrid, Result};
 
 /// Which robot runs the pipeline.

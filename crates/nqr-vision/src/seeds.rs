@@ -9,10 +9,10 @@
 //! undercounts piles, and a count of 0 lets candidates come from a lower threshold
 //! (dark seeds in the dark hole give faint peaks).
 
-use ndarray::{Array4, ArrayView3, Axis};
 use crate::align::{self, Peak};
 use crate::models::{Manifest, Model};
 use crate::{camera, runtime};
+use ndarray::{Array4, ArrayView3, Axis};
 use nqr_core::RaftGrid;
 use opencv::core::Mat;
 

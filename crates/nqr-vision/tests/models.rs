@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 
 use ndarray::{ArrayD, Axis, Ix1};
 use ndarray_npy::NpzReader;
-use nqr_vision::models::{Manifest, Model};
 use nqr_core::locations;
+use nqr_vision::models::{Manifest, Model};
 use nqr_vision::runtime;
 
 fn models_dir() -> PathBuf {

@@ -3,11 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
-use nqr_vision::camera::{Lens, write_image};
 use nqr_core::dataset::CameraCalibration;
+use nqr_core::{Error, RaftGrid};
+use nqr_vision::camera::{Lens, write_image};
 use nqr_vision::models::Manifest;
 use nqr_vision::pipeline::{Pipeline, Side};
-use nqr_core::{Error, RaftGrid};
 use nqr_vision::runtime;
 use opencv::core::{CV_8UC3, Mat, Scalar};
 
