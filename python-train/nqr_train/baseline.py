@@ -1,4 +1,4 @@
-"""Classical matching baselines: what OpenCV alone achieves on a farm (issue 2, paper §IV-B).
+"""Classical matching baselines: what OpenCV alone achieves on a farm (paper §IV-B).
 
 Every seeding raft with a known match is a query; every grow raft of the farm (first
 capture, t = 10 days as in the paper) is a candidate. Rafts are cut out with the

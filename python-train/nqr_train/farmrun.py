@@ -353,7 +353,8 @@ def demo(farm_dir: Path, out: Path, port: int = 17500, timeout: float = 240, pro
     farm = Farm.open(farm_dir)
     work = out / "robots"
     shutil.rmtree(work, ignore_errors=True)
-    # Matching traffic only: growth series (2.4 KB per raft and capture) are issue 6's.
+    # Matching traffic only: growth series (2.4 KB per raft and capture) are measured
+    # on their own (docs/results.md, "Seed position and growth").
     run = FarmRun(farm, work, port, profile=profile, growth=False)
     run.layout()
     print(

@@ -11,7 +11,7 @@
 //! MOG2 foreground that is plant (the network's mask or excess green), and takes the
 //! first capture's plants from that mask: MOG2 alone also marks soil that dried or
 //! shifted, and learns the plants already there at the first capture as background
-//! (docs/results.md, issue 6).
+//! (docs/results.md, "Seed position and growth").
 
 use opencv::core::{self, Mat, Ptr};
 use opencv::prelude::*;
@@ -233,7 +233,7 @@ impl PlantNet {
         .map_err(cv)?;
         // Or excess green: on the simulated farms it marks no soil (0.000 on red-leaf
         // lettuce rafts) and catches the dark, shaded leaf parts of green crops that the
-        // network misses (docs/results.md, issue 6).
+        // network misses (docs/results.md, "Plant pixels").
         let green = excess_green_mask(raft, EXG_THRESHOLD)?;
         let mut either = Mat::default();
         core::bitwise_or(&mask, &green, &mut either, &core::no_array()).map_err(cv)?;
