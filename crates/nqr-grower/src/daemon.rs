@@ -6,6 +6,11 @@
 //! is logged, counted and skipped; a malformed or foreign request is dropped and
 //! counted; a router that goes away is retried (and the latest capture re-announced
 //! every `announce_every_s`).
+//!
+//! Captures go through the networks on a thread of their own, one at a time; requests
+//! are answered meanwhile by a second copy of the matching network, so a reply never
+//! waits for a capture. On shutdown the serving tasks end after the query in hand and
+//! the capture thread after the capture in hand.
 
 use std::collections::BTreeMap;
 use std::future::Future;
@@ -28,6 +33,7 @@ use nqr_vision::models::Manifest;
 use nqr_vision::pipeline::{Pipeline, Side};
 use nqr_vision::runtime;
 use serde::Serialize;
+use tokio::sync::oneshot;
 use tracing::{error, info, warn};
 
 use crate::GrowerConfig;
@@ -77,8 +83,8 @@ fn captures_asked(param: Option<&str>) -> Option<std::collections::BTreeSet<u32>
     )
 }
 
-/// What a capture's encode owns, locked for the whole capture: the alignment and
-/// matching networks, the camera and each slot's growth tracker.
+/// What the capture thread owns: the alignment and matching networks, the camera and
+/// each slot's growth tracker.
 struct Encoding {
     pipeline: Pipeline,
     lens: Lens,
@@ -136,12 +142,12 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     let manifest = Manifest::load(&cfg.models)?;
     let grid = manifest.grid()?;
     let pipeline = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
-    let encoding = Arc::new(Mutex::new(Encoding {
+    let encoding = Encoding {
         pipeline,
         lens: Lens::new(&cal)?,
         growth: BTreeMap::new(),
         plants: PlantNet::open_if_listed(rt, &manifest, cfg.threads)?,
-    }));
+    };
     // A second copy of the matching network answers requests while a capture encodes.
     let coder = Arc::new(Mutex::new(Encoder::open(
         rt,
@@ -158,6 +164,31 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
             ..Default::default()
         },
     }));
+    // The capture networks on a thread of their own, one capture at a time.
+    let (work, work_rx) =
+        std::sync::mpsc::channel::<(Work, oneshot::Sender<nqr_core::Result<Done>>)>();
+    let worker = {
+        let mut w = Worker {
+            encoding,
+            state: state.clone(),
+            layout: cfg.bench_layout.clone(),
+            keep: cfg.keep_captures,
+            bench: cfg.bench.clone(),
+            format: cfg.format,
+            publish_growth: cfg.publish_growth,
+        };
+        std::thread::spawn(move || {
+            while let Ok((job, reply)) = work_rx.recv() {
+                let done = match job {
+                    Work::Encode(path, capture) => w.encode(&path, capture).map(Done::Encoded),
+                    Work::Replay(path, entry, features) => {
+                        w.replay(&path, &entry, features).map(Done::Replayed)
+                    }
+                };
+                let _ = reply.send(done);
+            }
+        })
+    };
     tokio::pin!(shutdown);
     let session = tokio::select! {
         s = link::open_retrying(&cfg.network) => s?,
@@ -172,6 +203,8 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         "grower started"
     );
 
+    // Tasks serving the network end on this, after the query in hand.
+    let (stopper, stop) = nqr_node::shutdown::channel();
     // Requests for further passes and earlier codes.
     let queryable = session
         .declare_queryable(keys::request(&bench))
@@ -181,8 +214,16 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         let state = state.clone();
         let coder = coder.clone();
         let bench = bench.clone();
+        let mut stop = stop.clone();
         tokio::spawn(async move {
-            while let Ok(query) = queryable.recv_async().await {
+            loop {
+                let query = tokio::select! {
+                    _ = stop.stopped() => break,
+                    q = queryable.recv_async() => match q {
+                        Ok(q) => q,
+                        Err(_) => break,
+                    },
+                };
                 let bytes = query
                     .payload()
                     .map(|p| p.to_bytes().to_vec())
@@ -249,7 +290,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         })
     };
     // The latest announcements, for seeders that start after them.
-    let answering = serve_kept(&session, keys::announce(&bench), &state, |s, _| {
+    let answering = serve_kept(&session, keys::announce(&bench), &state, &stop, |s, _| {
         s.captures
             .values()
             .map(|c| Message::Announce(c.announce.clone()).encode(&s.model))
@@ -257,7 +298,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     })
     .await?;
     // Growth again, for a seeder that was away or restarted when it was put.
-    let growing = serve_kept(&session, keys::growth(&bench), &state, |s, q| {
+    let growing = serve_kept(&session, keys::growth(&bench), &state, &stop, |s, q| {
         let wanted = captures_asked(q.parameters().get("captures"));
         s.captures
             .iter()
@@ -295,32 +336,18 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
                     let replay = journal.entry(&name).cloned();
                     let capture = replay.as_ref().map_or_else(|| capture_number(&path, next), |e| e.capture);
                     next = next.max(capture + 1);
-                    let job = Job {
-                        encoding: encoding.clone(),
-                        state: state.clone(),
-                        layout: cfg.bench_layout.clone(),
-                        keep: cfg.keep_captures,
-                        bench: bench.clone(),
-                        format: cfg.format,
-                        publish_growth: cfg.publish_growth,
-                    };
-                    let done = match replay {
+                    let job = match replay {
                         // Published before a restart: its growth replayed and its features
                         // read back, nothing encoded or sent again (the queryables serve it).
                         Some(entry) => {
                             let features = journal.load_features(entry.capture);
-                            let path = path.clone();
-                            tokio::task::spawn_blocking(move || job.replay(&path, &entry, features).map(Done::Replayed))
-                                .await
-                                .context("capture task")?
+                            Work::Replay(path.clone(), entry, features)
                         }
-                        None => {
-                            let path = path.clone();
-                            tokio::task::spawn_blocking(move || job.encode(&path, capture).map(Done::Encoded))
-                                .await
-                                .context("capture task")?
-                        }
+                        None => Work::Encode(path.clone(), capture),
                     };
+                    let (reply, done) = oneshot::channel();
+                    work.send((job, reply)).context("the capture thread is gone")?;
+                    let done = done.await.context("the capture thread is gone")?;
                     match done {
                         Ok(Done::Replayed(forgotten)) => journal.forget_features(&forgotten),
                         Ok(Done::Encoded(e)) => {
@@ -342,9 +369,12 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         }
     }
     info!("grower stopping");
-    serving.abort();
-    answering.abort();
-    growing.abort();
+    stopper
+        .stop_and_await(vec![serving, answering, growing])
+        .await;
+    // The capture in hand (if any) finishes; then the thread ends.
+    drop(work);
+    let _ = tokio::task::spawn_blocking(move || worker.join()).await;
     write_status(&cfg, &state);
     let stats = state.lock().expect("grower state").stats.clone();
     if let Err(e) = session.close().await {
@@ -361,15 +391,23 @@ async fn serve_kept(
     session: &zenoh::Session,
     key: String,
     state: &Arc<Mutex<State>>,
+    stop: &nqr_node::shutdown::Stop,
     replies: fn(&State, &zenoh::query::Query) -> Vec<Vec<u8>>,
 ) -> anyhow::Result<tokio::task::JoinHandle<()>> {
     let queryable = session
         .declare_queryable(&key)
         .await
         .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
-    let state = state.clone();
+    let (state, mut stop) = (state.clone(), stop.clone());
     Ok(tokio::spawn(async move {
-        while let Ok(query) = queryable.recv_async().await {
+        loop {
+            let query = tokio::select! {
+                _ = stop.stopped() => break,
+                q = queryable.recv_async() => match q {
+                    Ok(q) => q,
+                    Err(_) => break,
+                },
+            };
             let out = replies(&state.lock().expect("grower state"), &query);
             for r in out {
                 let _ = query.reply(&key, r).await;
@@ -393,9 +431,15 @@ async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>, state: &Arc<Mu
     }
 }
 
-/// What one capture's work needs, moved onto a blocking thread.
-struct Job {
-    encoding: Arc<Mutex<Encoding>>,
+/// The capture thread's work.
+enum Work {
+    Encode(std::path::PathBuf, u32),
+    Replay(std::path::PathBuf, Entry, BTreeMap<u8, Array2<f32>>),
+}
+
+/// What the capture thread owns: the networks and trackers, and what it reports to.
+struct Worker {
+    encoding: Encoding,
     state: Arc<Mutex<State>>,
     layout: crate::config::BenchLayout,
     keep: usize,
@@ -419,13 +463,12 @@ struct Encoded {
     forgotten: Vec<u32>,
 }
 
-impl Job {
+impl Worker {
     /// Align and encode one capture; the announcement, first-pass codes and growth to send.
-    fn encode(&self, path: &Path, capture: u32) -> nqr_core::Result<Encoded> {
+    fn encode(&mut self, path: &Path, capture: u32) -> nqr_core::Result<Encoded> {
         let model = self.state.lock().expect("grower state").model.clone();
         let bench = self.bench.as_str();
-        let mut guard = self.encoding.lock().expect("grower encoding");
-        let s = &mut *guard;
+        let s = &mut self.encoding;
         let img = nqr_vision::camera::read_image(path)?;
         let (rafts, times) = s.pipeline.process(&img, &mut s.lens).map_err(named(path))?;
         let captured_ms = modified_ms(path);
@@ -489,7 +532,6 @@ impl Job {
                 }
             }
         }
-        drop(guard); // the networks are free: what follows is bookkeeping
         let mut guard = self.state.lock().expect("grower state");
         let s = &mut *guard;
         s.stats.captures += 1;
@@ -560,7 +602,7 @@ impl Job {
     /// journal's homographies (no raft or vertex network, no encoder) and it is kept as
     /// it was, with `features` read back, for the queryables.
     fn replay(
-        &self,
+        &mut self,
         path: &Path,
         entry: &Entry,
         features: BTreeMap<u8, Array2<f32>>,
@@ -574,10 +616,9 @@ impl Job {
             .collect();
         if !tracked.is_empty() {
             let img = nqr_vision::camera::read_image(path)?;
-            let mut guard = self.encoding.lock().expect("grower encoding");
             for (slot, h) in tracked {
                 let h = nalgebra::Matrix3::from_row_slice(&h);
-                if let Some(shares) = guard.track_growth(&img, slot, &h, path)? {
+                if let Some(shares) = self.encoding.track_growth(&img, slot, &h, path)? {
                     growth_msgs.push(growth_message(
                         &model,
                         &self.bench,

@@ -2,10 +2,12 @@
 //!
 //! Zenoh sessions (`link`) and the router's access rules (`acl`), the network
 //! configuration and TOML loading (`config`), logging and the status file (`logging`),
-//! and watching a camera directory for new captures (`watch`).
+//! watching a camera directory for new captures (`watch`), and stopping a daemon's
+//! tasks by signal and awaiting them (`shutdown`).
 
 pub mod acl;
 pub mod config;
 pub mod link;
 pub mod logging;
+pub mod shutdown;
 pub mod watch;

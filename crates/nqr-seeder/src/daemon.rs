@@ -180,15 +180,24 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         m.stats
     });
 
+    // Tasks serving the network end on this, after the item in hand.
+    let (stopper, stop) = nqr_node::shutdown::channel();
     let mut tasks = vec![];
     for key in [keys::ALL_ANNOUNCE, keys::ALL_CODES, keys::ALL_GROWTH] {
         let sub = session
             .declare_subscriber(key)
             .await
             .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
-        let events = events.clone();
+        let (events, mut stop) = (events.clone(), stop.clone());
         tasks.push(tokio::spawn(async move {
-            while let Ok(sample) = sub.recv_async().await {
+            loop {
+                let sample = tokio::select! {
+                    _ = stop.stopped() => break,
+                    s = sub.recv_async() => match s {
+                        Ok(s) => s,
+                        Err(_) => break,
+                    },
+                };
                 if events.send(payload(&sample)).await.is_err() {
                     break;
                 }
@@ -202,9 +211,16 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         .map_err(|e| anyhow::anyhow!("declaring the decision queryable: {e}"))?;
     // Its own connection, opened once, read off the event loop (WAL: it sees every commit).
     let reader = std::sync::Arc::new(std::sync::Mutex::new(Store::open(&cfg.database, &model)?));
-    let (seeder_name, model_q) = (cfg.seeder.clone(), model.clone());
+    let (seeder_name, model_q, mut stop_q) = (cfg.seeder.clone(), model.clone(), stop.clone());
     tasks.push(tokio::spawn(async move {
-        while let Ok(query) = decisions_q.recv_async().await {
+        loop {
+            let query = tokio::select! {
+                _ = stop_q.stopped() => break,
+                q = decisions_q.recv_async() => match q {
+                    Ok(q) => q,
+                    Err(_) => break,
+                },
+            };
             let reader = reader.clone();
             let rows = tokio::task::spawn_blocking(move || {
                 let st = reader.lock().expect("decision reader");
@@ -269,9 +285,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
     info!("seeder stopping");
     // An image still being encoded is not in the database: the next start finds it again.
     drop(jobs);
-    for t in tasks {
-        t.abort();
-    }
+    stopper.stop_and_await(tasks).await;
     drop(events);
     let _ = tokio::task::spawn_blocking(move || encoding_thread.join()).await;
     // The matcher ends once every sender (also of requests in flight) is gone.
