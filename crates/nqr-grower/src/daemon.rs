@@ -216,14 +216,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         let bench = bench.clone();
         let mut stop = stop.clone();
         tokio::spawn(async move {
-            loop {
-                let query = tokio::select! {
-                    _ = stop.stopped() => break,
-                    q = queryable.recv_async() => match q {
-                        Ok(q) => q,
-                        Err(_) => break,
-                    },
-                };
+            while let Some(query) = stop.or(queryable.recv_async()).await {
                 let bytes = query
                     .payload()
                     .map(|p| p.to_bytes().to_vec())
@@ -400,14 +393,7 @@ async fn serve_kept(
         .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
     let (state, mut stop) = (state.clone(), stop.clone());
     Ok(tokio::spawn(async move {
-        loop {
-            let query = tokio::select! {
-                _ = stop.stopped() => break,
-                q = queryable.recv_async() => match q {
-                    Ok(q) => q,
-                    Err(_) => break,
-                },
-            };
+        while let Some(query) = stop.or(queryable.recv_async()).await {
             let out = replies(&state.lock().expect("grower state"), &query);
             for r in out {
                 let _ = query.reply(&key, r).await;

@@ -2,6 +2,8 @@
 //! [`Stop::stopped`] beside its work and ends after the item in hand, so nothing is
 //! cut off half-way (a reply half sent, a message half handled).
 
+use std::future::Future;
+
 use tokio::sync::watch;
 
 /// Held by a task: completes once the daemon stops.
@@ -20,6 +22,14 @@ impl Stop {
     pub async fn stopped(&mut self) {
         // An error means the Stopper is gone: stopped as well.
         let _ = self.0.wait_for(|s| *s).await;
+    }
+
+    /// What `recv` gives next; None once stopped or when the source has closed.
+    pub async fn or<T, E>(&mut self, recv: impl Future<Output = Result<T, E>>) -> Option<T> {
+        tokio::select! {
+            _ = self.stopped() => None,
+            r = recv => r.ok(),
+        }
     }
 }
 

@@ -190,14 +190,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
             .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
         let (events, mut stop) = (events.clone(), stop.clone());
         tasks.push(tokio::spawn(async move {
-            loop {
-                let sample = tokio::select! {
-                    _ = stop.stopped() => break,
-                    s = sub.recv_async() => match s {
-                        Ok(s) => s,
-                        Err(_) => break,
-                    },
-                };
+            while let Some(sample) = stop.or(sub.recv_async()).await {
                 if events.send(payload(&sample)).await.is_err() {
                     break;
                 }
@@ -213,14 +206,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
     let reader = std::sync::Arc::new(std::sync::Mutex::new(Store::open(&cfg.database, &model)?));
     let (seeder_name, model_q, mut stop_q) = (cfg.seeder.clone(), model.clone(), stop.clone());
     tasks.push(tokio::spawn(async move {
-        loop {
-            let query = tokio::select! {
-                _ = stop_q.stopped() => break,
-                q = decisions_q.recv_async() => match q {
-                    Ok(q) => q,
-                    Err(_) => break,
-                },
-            };
+        while let Some(query) = stop_q.or(decisions_q.recv_async()).await {
             let reader = reader.clone();
             let rows = tokio::task::spawn_blocking(move || {
                 let st = reader.lock().expect("decision reader");
