@@ -24,6 +24,8 @@ use crate::SeederConfig;
 use crate::store::{CandidateRow, DecisionRow, SeedingRow, Store};
 
 const DAY_MS: f64 = 86_400_000.0;
+/// Retention runs at most once per this much of the seeding clock.
+const PRUNE_EVERY_MS: i64 = 3_600_000;
 /// Growth normally comes with its announcement; missing after this long, it is asked
 /// for, then again after 3 and 9 times as long (a grower that publishes no growth is
 /// asked three times per capture, then left alone).
@@ -188,6 +190,8 @@ pub struct Matcher {
     /// The newest seeding time seen: the clock retention counts by (the seeder's own
     /// images, so no grower's clock can make it forget).
     clock_ms: i64,
+    /// The clock at the last retention pass.
+    pruned_at_ms: i64,
     out: Vec<Effect>,
     queries: Vec<Query>,
     candidates: HashMap<Cand, CandidateRow>,
@@ -256,6 +260,7 @@ impl Matcher {
             store,
             now,
             clock_ms: i64::MIN,
+            pruned_at_ms: i64::MIN,
             out: vec![],
             queries: vec![],
             candidates: HashMap::new(),
@@ -413,6 +418,7 @@ impl Matcher {
         if self.clock_ms == i64::MIN {
             return;
         }
+        self.pruned_at_ms = self.clock_ms;
         let cutoff = self
             .clock_ms
             .saturating_sub((self.cfg.retention.days * DAY_MS) as i64);
@@ -515,7 +521,11 @@ impl Matcher {
         }
         if seeded_ms > self.clock_ms {
             self.clock_ms = seeded_ms;
-            self.prune();
+            // Retention counts in days: once a farm hour is plenty, and it keeps the
+            // database scans off most seeding images.
+            if self.clock_ms >= self.pruned_at_ms.saturating_add(PRUNE_EVERY_MS) {
+                self.prune();
+            }
         }
         self.refresh_counts();
     }
