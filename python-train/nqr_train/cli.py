@@ -27,7 +27,9 @@ def _sim(args: argparse.Namespace) -> int:
     if args.out is None:
         print("nqr-train sim: --out DIR is required", file=sys.stderr)
         return 2
-    overrides = {"growers": args.growers, "seed": args.seed, "seeders": args.seeders}
+    overrides = {"growers": args.growers, "seed": args.seed}
+    if args.seeders is not None:
+        overrides["seeders"] = args.seeders
     if args.captures is not None:
         overrides["captures"] = args.captures
     try:
@@ -128,14 +130,16 @@ def _seed_bias(args: argparse.Namespace) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
+    from .sim.config import PRESETS
+
     p = argparse.ArgumentParser(prog="nqr-train", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("sim", help="generate a simulated farm, or `sim preview` a contact sheet of one")
     s.add_argument("action", nargs="?", choices=["generate", "preview"], default="generate")
-    s.add_argument("--preset", default="paper", choices=["easy", "paper", "hard"])
+    s.add_argument("--preset", default="paper", choices=sorted(PRESETS))
     s.add_argument("--growers", type=int, default=100)
-    s.add_argument("--seeders", type=int, default=1)
+    s.add_argument("--seeders", type=int, default=None, help="seeder robots (preset default: 1, styled: 4)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--captures", type=int, default=None, help="bench captures per grower (preset default 6)")
     s.add_argument("--out", type=Path, default=None, help="dataset directory (generate) or PNG file (preview)")

@@ -63,6 +63,23 @@ def ensure_farm(spec: dict, farms: Path, progress: bool) -> Path:
     return d
 
 
+def check_held_out(dirs: list[Path]) -> None:
+    """Refuse a training farm that shows a held-out style family (sim/style.py HELD_OUT):
+    the model set's zero-shot figures are measured on those families."""
+    from .sim import style
+
+    for d in dirs:
+        params = d / "truth" / "params.json"
+        if not params.exists():
+            print(f"warning: {d}: no truth/params.json, so its style families cannot be checked "
+                  "against the held-out ones", file=sys.stderr)  # fmt: skip
+            continue
+        seen = style.held_out_in_params(json.loads(params.read_text()))
+        if seen:
+            raise DatasetError(f"{d}: shows held-out style famil{'ies' if len(seen) > 1 else 'y'} "
+                               f"{', '.join(seen)}; this config says held_out: true")  # fmt: skip
+
+
 def load_config(path: Path) -> dict:
     try:
         cfg = yaml.safe_load(Path(path).read_text())
@@ -210,8 +227,15 @@ def main(
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     dirs = [ensure_farm(spec, farms, progress) for spec in cfg["data"]["train"]]
+    if cfg["data"].get("held_out", False):
+        check_held_out(dirs)
     first = Farm.open(dirs[0])
     rows, cols = first.rows, first.cols
+    for d in dirs[1:]:
+        f = Farm.open(d)
+        if (f.rows, f.cols) != (rows, cols):
+            raise DatasetError(f"{d}: grid {f.rows} x {f.cols}, but {dirs[0]} has {rows} x {cols}; "
+                               "one run trains one grid")  # fmt: skip
     border = float(cfg["data"].get("border", 0.375))
     report = {
         "command": "nqr-train " + shlex.join(argv if argv is not None else sys.argv[1:]),

@@ -28,6 +28,8 @@ class PlantType:
     size: float  # leaf length of a full-rate plant at `mature_day`, in cell widths
     mature_day: float  # age (days since seeding) at which leaf length reaches `size`
     germination: float  # germination probability of a seed placed in the hole
+    seed_size: float = 0.09  # seed length, cells
+    seed_aspect: float = 0.5  # seed width / length (round seeds near 1)
 
 
 PLANT_TYPES: tuple[PlantType, ...] = (
@@ -41,6 +43,14 @@ PLANT_TYPES: tuple[PlantType, ...] = (
     PlantType("bok-choy", (0.42, 0.64, 0.30), (0.20, 0.12, 0.10), 5, 0.75, 0.40, 14, 0.90),
     PlantType("purple-basil", (0.30, 0.12, 0.28), (0.10, 0.09, 0.08), 4, 0.55, 0.32, 19, 0.86),
     PlantType("mizuna", (0.36, 0.62, 0.18), (0.50, 0.36, 0.22), 8, 0.22, 0.44, 15, 0.92),
+    # Only styled farms grow these (sim/style.py CROPS); the presets use the ones above.
+    PlantType("chives", (0.28, 0.55, 0.22), (0.08, 0.07, 0.07), 3, 0.10, 0.50, 16, 0.85, 0.07, 0.6),
+    PlantType("pea-shoots", (0.45, 0.72, 0.30), (0.75, 0.70, 0.40), 4, 0.35, 0.50, 12, 0.95, 0.10, 0.95),
+    PlantType("mache", (0.20, 0.50, 0.16), (0.72, 0.66, 0.50), 12, 0.85, 0.22, 18, 0.88, 0.06, 0.8),
+    PlantType("tatsoi", (0.12, 0.38, 0.14), (0.22, 0.14, 0.10), 10, 0.90, 0.28, 15, 0.90, 0.06, 0.95),
+    PlantType("claytonia", (0.40, 0.66, 0.28), (0.08, 0.07, 0.07), 9, 0.95, 0.24, 16, 0.87, 0.05, 0.95),
+    PlantType("red-amaranth", (0.58, 0.12, 0.26), (0.12, 0.08, 0.06), 6, 0.55, 0.36, 15, 0.90, 0.04, 0.95),
+    PlantType("red-mustard", (0.40, 0.14, 0.30), (0.30, 0.16, 0.10), 5, 0.65, 0.42, 14, 0.92, 0.06, 0.95),
 )
 
 
@@ -98,6 +108,7 @@ class FarmConfig:
     bench_rows: int = 2
     bench_cols: int = 5
     slot_fill: float = 0.473  # share of slots holding a raft (the paper: 473 rafts on 100 robots)
+    full_bench_share: float = 0.4  # styled farms: share of full benches (the rest hold 30-100%)
     rotate_180_share: float = 0.5
     placement_jitter: float = 0.25  # cells
     placement_rotation_deg: float = 3.0
@@ -134,6 +145,9 @@ class FarmConfig:
     # Also write every grow raft's plant mask (truth/plant_masks/, docs/dataset.md):
     # per-pixel labels for the plant-pixel network.
     plant_masks: bool = False
+
+    # Families per look axis (sim/style.py): empty is the classic look of the presets.
+    style: dict = field(default_factory=dict)
 
     extra: dict = field(default_factory=dict)
 
@@ -190,6 +204,24 @@ PRESETS: dict[str, dict] = {
 }
 
 
+def _styled_presets() -> None:
+    """`wild`: every family but the held-out ones (training); `heldout`: the held-out families;
+    `heldout-<axis>`: the training families but for one axis, held out.
+
+    Both: four seeders, months of drift, and the `paper` biology; benches full or sparse.
+    """
+    from . import style
+
+    common = dict(seeders=4, plant_types=10, mixed_bench_share=0.3)
+    PRESETS["wild"] = dict(common, style=style.training_families())
+    PRESETS["heldout"] = dict(common, style=style.held_out_families())
+    for axis, fam in style.HELD_OUT.items():  # one held-out family at a time
+        PRESETS[f"heldout-{axis}"] = dict(common, style={**style.training_families(), axis: [fam]})
+
+
+_styled_presets()
+
+
 def parse_overrides(items: list[str]) -> dict:
     """`KEY=VALUE` strings (VALUE as JSON, lists become tuples) -> FarmConfig overrides."""
     import json
@@ -213,4 +245,8 @@ def preset(name: str, **overrides) -> FarmConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     values = {**PRESETS[name], **overrides}
+    if "style" in values:
+        from . import style
+
+        style.check(values["style"])
     return FarmConfig(preset=name, **values)

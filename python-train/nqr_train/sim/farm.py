@@ -22,11 +22,12 @@ from tqdm import tqdm
 
 from .. import parallel
 from . import raft as rafts
+from . import style
 from .camera import Camera, make_camera, vignette
 from .config import DATASET_VERSION, PLANT_TYPES, FarmConfig
 
 EPOCH = dt.datetime(2026, 1, 5, tzinfo=dt.UTC)
-SLOT_PITCH = (9.0, 13.0)  # bench slot spacing in cells (rafts lie turned 90° on the bench)
+SLOT_PITCH = (9.0, 13.0)  # classic bench slot spacing in cells (rafts lie turned 90° on the bench)
 
 # Random streams (first key after the farm seed).
 _PLAN, _RAFT, _SEEDER, _GROWER, _SEED_SHOT, _GROW_SHOT, _PLACEMENT = 0, 1, 2, 3, 4, 5, 6
@@ -64,14 +65,15 @@ def plan(cfg: FarmConfig) -> Plan:
     rng = np.random.default_rng([cfg.seed, _PLAN])
     span = 30.0 * cfg.months
     germ_lo, germ_hi = cfg.germination_days
-    types = list(range(min(cfg.plant_types, len(PLANT_TYPES))))
+    types = style.plant_types(cfg)
     plant_of: list[int] = []
     seeded_day: list[float] = []
     benches: list[list[GrowRaft]] = []
     capture_days: list[list[float]] = []
     seen: list[int] = []
     for g in range(cfg.growers):
-        filled = np.nonzero(rng.random(cfg.slots) < cfg.slot_fill)[0]
+        fill = style.slot_fill(cfg, g) if cfg.style else cfg.slot_fill
+        filled = np.nonzero(rng.random(cfg.slots) < fill)[0]
         if len(filled) == 0:
             filled = np.array([rng.integers(cfg.slots)])
         load = rng.uniform(germ_hi + 1, span)
@@ -129,19 +131,24 @@ def month_of(day: float) -> int:
 # ----------------------------------------------------------------------------- looks
 
 
-def _lighting(cfg: FarmConfig, month: int, rng: np.random.Generator, grower: bool) -> np.ndarray:
+def _lighting(cfg: FarmConfig, month: int, rng: np.random.Generator, tint) -> np.ndarray:
     """Per-channel gain of a capture: the camera's white balance, the month's drift, exposure."""
     drift_rng = np.random.default_rng([cfg.seed, 9, month])
     drift = 1.0 + cfg.month_light_drift * drift_rng.normal(0, 1, 3)
     gain = drift * rng.uniform(0.93, 1.07)
-    if grower:
-        gain = gain * np.array(cfg.grow_tint)
+    if tint is not None:
+        gain = gain * np.array(tint)
+    if cfg.style:
+        gain = gain * style.exposure(rng)
     return gain.astype(np.float32)
 
 
-def _soil(cfg: FarmConfig, month: int, wetness: float) -> np.ndarray:
+SOIL = (0.42, 0.30, 0.20)  # classic dry soil
+
+
+def _soil(cfg: FarmConfig, month: int, wetness: float, base=SOIL) -> np.ndarray:
     drift_rng = np.random.default_rng([cfg.seed, 10, month])
-    dry = np.array([0.42, 0.30, 0.20]) * (1 + cfg.month_soil_drift * drift_rng.normal(0, 1, 3))
+    dry = np.array(base) * (1 + cfg.month_soil_drift * drift_rng.normal(0, 1, 3))
     wet = dry * (1 - cfg.watering_darkening) * np.array([0.95, 0.92, 0.9])
     return (dry * (1 - wetness) + wet * wetness).astype(np.float32)
 
@@ -179,10 +186,10 @@ def grid_vertices(cfg: FarmConfig) -> np.ndarray:
 class _Composer:
     """Draws raft textures into one camera image through the camera's plane lookup."""
 
-    def __init__(self, cam: Camera, rgb, stripes: float):
+    def __init__(self, cam: Camera, rgb, stripes: float, period: float = 0.8, speckle: float = 0.0):
         self.cam = cam
         self.X, self.Y = cam.plane_lookup()
-        self.background = _background(self.X, self.Y, rgb, stripes)
+        self.background = _background(self.X, self.Y, rgb, stripes, period, speckle)
 
     def compose(self, cfg: FarmConfig, layers: list[tuple[np.ndarray, np.ndarray, int]]) -> np.ndarray:
         """`layers`: (texture, pose, ppc). Returns the RGB float image before photometry."""
@@ -207,16 +214,22 @@ class _Composer:
         return img
 
 
-def _finish(cfg: FarmConfig, img: np.ndarray, gain: np.ndarray, vig: np.ndarray, rng) -> np.ndarray:
-    """Photometry: white balance and exposure, vignetting, sensor noise; RGB float -> BGR uint8."""
+def _finish(img: np.ndarray, gain: np.ndarray, vig: np.ndarray, rng, noise: float, scene=None) -> np.ndarray:
+    """Photometry: white balance and exposure, vignetting, glare and shadow (styled farms),
+    sensor noise; RGB float -> BGR uint8."""
     out = img * gain[None, None, :] * vig
-    out += rng.normal(0, cfg.noise_sigma, out.shape[:2])[..., None].astype(np.float32)
+    if scene is not None:
+        add, mul = style.highlights(scene, out.shape[1], out.shape[0], rng)
+        out = out * mul + add
+    out += rng.normal(0, noise, out.shape[:2])[..., None].astype(np.float32)
     out = np.clip(out, 0, 1) ** (1 / 1.1)
     return cv2.cvtColor((out * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
 
 
-def _background(X: np.ndarray, Y: np.ndarray, rgb, stripes: float) -> np.ndarray:
-    pattern = 1.0 + stripes * np.sin(X * 2 * np.pi / 0.8) + 0.03 * np.sin(Y * 2 * np.pi / 3.1)
+def _background(X: np.ndarray, Y: np.ndarray, rgb, stripes: float, period: float = 0.8, speckle: float = 0.0):
+    pattern = 1.0 + stripes * np.sin(X * 2 * np.pi / period) + 0.03 * np.sin(Y * 2 * np.pi / 3.1)
+    if speckle:  # fine texture (brushed metal, moulded plastic) without a random stream
+        pattern = pattern + speckle * np.sin(X * 97.3 + 3.1 * np.sin(Y * 11.7)) * np.sin(Y * 89.1)
     return (pattern[..., None] * np.array(rgb, np.float32)[None, None, :]).astype(np.float32)
 
 
@@ -224,42 +237,87 @@ MASK_CELL_PX = 40  # plant masks: the raft frame at the growth measurement's res
 
 
 def _write(path: Path, bgr: np.ndarray, quality: int) -> None:
-    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    """JPEG at `quality`, or PNG when it is 0 (the name's suffix must agree: `image_suffix`)."""
+    if quality:
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    else:
+        ok, buf = cv2.imencode(".png", bgr)
     if not ok:
-        raise RuntimeError(f"{path}: JPEG encoding failed")
+        raise RuntimeError(f"{path}: image encoding failed")
     tmp = path.with_suffix(".part")
     tmp.write_bytes(buf.tobytes())
     os.replace(tmp, path)  # a watcher never sees a half-written capture
 
 
+def seeder_scene(cfg: FarmConfig, s: int) -> style.Scene:
+    """A seeder's camera and surroundings: the config's for a classic farm."""
+    if cfg.style:
+        return style.seeder_scene(cfg, s)
+    bg = ((0.20, 0.20, 0.21), 0.04, 0.8, 0.0)
+    return style.Scene(cfg.seed_image, cfg.seed_ppc, cfg.seed_k1, cfg.seed_tilt_deg, bg, None,
+                       cfg.vignetting * 0.4, cfg.noise_sigma, cfg.jpeg_quality, 0.0, 0.0)  # fmt: skip
+
+
+def grower_scene(cfg: FarmConfig, g: int) -> style.Scene:
+    if cfg.style:
+        return style.grower_scene(cfg, g)
+    bg = ((0.16, 0.18, 0.21), 0.02, 0.8, 0.0)
+    return style.Scene(cfg.grow_image, cfg.grow_ppc, cfg.grow_k1, cfg.grow_tilt_deg, bg, cfg.grow_tint,
+                       cfg.vignetting, cfg.noise_sigma, cfg.jpeg_quality, 0.0, 0.0)  # fmt: skip
+
+
+def image_suffix(scene: style.Scene) -> str:
+    return ".jpg" if scene.jpeg_quality else ".png"
+
+
+def seeding_image(cfg: FarmConfig, shot: SeedingShot) -> str:
+    suffix = image_suffix(seeder_scene(cfg, shot.seeder))
+    return f"seeding/{seeder_name(shot.seeder)}/{shot.capture:06d}{suffix}"
+
+
+def growing_image(cfg: FarmConfig, g: int, k: int) -> str:
+    return f"growing/{grower_name(g)}/{k:04d}{image_suffix(grower_scene(cfg, g))}"
+
+
 def seeder_camera(cfg: FarmConfig, s: int) -> Camera:
     rng = np.random.default_rng([cfg.seed, _SEEDER, s])
-    return make_camera(rng, cfg.seed_image, cfg.seed_ppc, cfg.seed_k1, cfg.seed_tilt_deg)
+    sc = seeder_scene(cfg, s)
+    return make_camera(rng, sc.image, sc.ppc, sc.k1, sc.tilt_deg)
 
 
 def grower_camera(cfg: FarmConfig, g: int) -> Camera:
     rng = np.random.default_rng([cfg.seed, _GROWER, g])
-    return make_camera(rng, cfg.grow_image, cfg.grow_ppc, cfg.grow_k1, cfg.grow_tilt_deg)
+    sc = grower_scene(cfg, g)
+    return make_camera(rng, sc.image, sc.ppc, sc.k1, sc.tilt_deg)
 
 
 def slot_centre(cfg: FarmConfig, slot: int) -> np.ndarray:
     r, c = divmod(slot, cfg.bench_cols)
-    return np.array([(c - (cfg.bench_cols - 1) / 2) * SLOT_PITCH[0], (r - (cfg.bench_rows - 1) / 2) * SLOT_PITCH[1]])
+    px, py = style.slot_pitch(cfg) if cfg.style else SLOT_PITCH
+    return np.array([(c - (cfg.bench_cols - 1) / 2) * px, (r - (cfg.bench_rows - 1) / 2) * py])
+
+
+def raft_look(cfg: FarmConfig, raft: int, wetness: float, month: int, growing: bool) -> rafts.Look:
+    """Soil and foam colours of one view of a raft."""
+    if not cfg.style:
+        return rafts.Look(_soil(cfg, month, wetness), FOAM * 0.97 if growing else FOAM, wetness)
+    look = style.raft_look(cfg, raft)
+    return rafts.Look(_soil(cfg, month, wetness, look.soil), look.foam * (0.97 if growing else 1.0), wetness)
 
 
 _COMPOSERS: dict = {}
 
 
-def _composer(key, cam: Camera, rgb, stripes) -> _Composer:
+def _composer(key, cam: Camera, background) -> _Composer:
     """Per-process cache: seeders' cameras are kept, growers' one at a time. The key holds
     the camera itself: robot numbers repeat across farms, and a forked worker inherits its
     parent's cache (a stale camera drew images that disagreed with their labels)."""
-    key = (*key, cam.width, cam.height, *(a.tobytes() for a in (cam.K, cam.dist, cam.rvec, cam.tvec)), rgb, stripes)
+    key = (*key, cam.width, cam.height, *(a.tobytes() for a in (cam.K, cam.dist, cam.rvec, cam.tvec)), background)
     if key not in _COMPOSERS:
         if key[0] == "G":
             for k in [k for k in _COMPOSERS if k[0] == "G"]:
                 del _COMPOSERS[k]
-        _COMPOSERS[key] = _Composer(cam, rgb, stripes)
+        _COMPOSERS[key] = _Composer(cam, *background)
     return _COMPOSERS[key]
 
 
@@ -267,20 +325,23 @@ def render_seeding(cfg: FarmConfig, p: Plan, shot: SeedingShot, out: Path | None
     """Render one seeding capture; write it under `out` if given; return its label."""
     rng = np.random.default_rng([cfg.seed, _SEED_SHOT, shot.raft])
     cam = seeder_camera(cfg, shot.seeder)
-    comp = _composer(("S", shot.seeder), cam, (0.20, 0.20, 0.21), 0.04)
-    identity = rafts.make_raft(cfg, shot.raft, PLANT_TYPES[p.plant_of[shot.raft]])
+    scene = seeder_scene(cfg, shot.seeder)
+    comp = _composer(("S", shot.seeder), cam, scene.background)
+    rcfg = style.raft_cfg(cfg, shot.raft)
+    identity = rafts.make_raft(rcfg, shot.raft, PLANT_TYPES[p.plant_of[shot.raft]])
     month = month_of(shot.day)
-    look = rafts.Look(_soil(cfg, month, 0.15), FOAM, 0.15)
-    tex, _ = rafts.render(cfg, identity, cfg.render_seed_ppc, look, rng)
+    look = raft_look(cfg, shot.raft, 0.15, month, growing=False)
+    tex, _ = rafts.render(rcfg, identity, cfg.render_seed_ppc, look, rng)
     centre = rng.normal(0, cfg.seed_pose_jitter, 2)
     angle = np.deg2rad(rng.normal(0, cfg.seed_pose_rotation_deg))
     pose = _raft_pose(cfg, centre, angle)
     img = comp.compose(cfg, [(tex, pose, cfg.render_seed_ppc)])
-    vig = vignette(cam.width, cam.height, cfg.vignetting * 0.4, rng)
-    bgr = _finish(cfg, img, _lighting(cfg, month, rng, grower=False), vig, rng)
-    name = f"seeding/{seeder_name(shot.seeder)}/{shot.capture:06d}.jpg"
+    vig = vignette(cam.width, cam.height, scene.vignetting, rng)
+    gain = _lighting(cfg, month, rng, scene.tint)
+    bgr = _finish(img, gain, vig, rng, scene.noise_sigma, scene if cfg.style else None)
+    name = seeding_image(cfg, shot)
     if out is not None:
-        _write(out / name, bgr, cfg.jpeg_quality)
+        _write(out / name, bgr, scene.jpeg_quality)
     label = {
         "image": name,
         "robot": seeder_name(shot.seeder),
@@ -299,10 +360,11 @@ def render_seeding(cfg: FarmConfig, p: Plan, shot: SeedingShot, out: Path | None
 def bench_poses(cfg: FarmConfig, p: Plan, g: int) -> list[np.ndarray]:
     """Where each raft of grower g's bench lies: raft frame -> bench plane (2x3 affine)."""
     rng = np.random.default_rng([cfg.seed, _PLACEMENT, g])
+    base = style.LAYOUTS[style.layout(cfg)] if cfg.style else np.pi / 2
     poses = []
     for r in p.benches[g]:
         centre = slot_centre(cfg, r.slot) + rng.normal(0, cfg.placement_jitter, 2)
-        angle = np.pi / 2 + np.deg2rad(rng.normal(0, cfg.placement_rotation_deg)) + (np.pi if r.rotated_180 else 0)
+        angle = base + np.deg2rad(rng.normal(0, cfg.placement_rotation_deg)) + (np.pi if r.rotated_180 else 0)
         poses.append(_raft_pose(cfg, centre, angle))
     return poses
 
@@ -310,10 +372,14 @@ def bench_poses(cfg: FarmConfig, p: Plan, g: int) -> list[np.ndarray]:
 def render_grower(cfg: FarmConfig, p: Plan, g: int, out: Path | None) -> dict:
     """Render every capture of grower g's bench; return labels and the true plant coverage."""
     cam = grower_camera(cfg, g)
-    comp = _composer(("G", g), cam, (0.16, 0.18, 0.21), 0.02)
+    scene = grower_scene(cfg, g)
+    comp = _composer(("G", g), cam, scene.background)
     bench = p.benches[g]
     rng = np.random.default_rng([cfg.seed, _GROW_SHOT, g])
-    identities = [rafts.make_raft(cfg, r.raft, PLANT_TYPES[p.plant_of[r.raft]]) for r in bench]
+    rcfgs = [style.raft_cfg(cfg, r.raft) for r in bench]
+    identities = [
+        rafts.make_raft(c, r.raft, PLANT_TYPES[p.plant_of[r.raft]]) for c, r in zip(rcfgs, bench, strict=True)
+    ]
     poses = bench_poses(cfg, p, g)
     jostles = [rng.normal(0, cfg.jostle_sigma, (len(i.seeds_uv), 2)) for i in identities]
     fresh = [rng.normal(0, 1, i.moisture.shape).astype(np.float32) for i in identities]
@@ -322,11 +388,11 @@ def render_grower(cfg: FarmConfig, p: Plan, g: int, out: Path | None) -> dict:
     for k, day in enumerate(p.capture_days[g]):
         month = month_of(day)
         wet = float(np.clip(0.75 + rng.normal(0, 0.12), 0.4, 1.0))
-        look = rafts.Look(_soil(cfg, month, wet), FOAM * 0.97, wet)
         layers, cov = [], []
-        for r, ident, pose, jos, fr in zip(bench, identities, poses, jostles, fresh, strict=True):
+        for r, rc, ident, pose, jos, fr in zip(bench, rcfgs, identities, poses, jostles, fresh, strict=True):
             age = day - p.seeded_day[r.raft]
-            tex, mask = rafts.render(cfg, ident, ppc, look, rng, age=age, moisture_fresh=fr, jostle=jos)
+            look = raft_look(cfg, r.raft, wet, month, growing=True)
+            tex, mask = rafts.render(rc, ident, ppc, look, rng, age=age, moisture_fresh=fr, jostle=jos)
             layers.append((tex, pose, ppc))
             cov.append(rafts.subpatch_coverage(cfg, ppc, mask))
             if cfg.plant_masks and out is not None:
@@ -338,11 +404,12 @@ def render_grower(cfg: FarmConfig, p: Plan, g: int, out: Path | None) -> dict:
                     raise RuntimeError(f"{path}: PNG encoding failed")
                 path.write_bytes(buf.tobytes())
         img = comp.compose(cfg, layers)
-        vig = vignette(cam.width, cam.height, cfg.vignetting, rng)
-        bgr = _finish(cfg, img, _lighting(cfg, month, rng, grower=True), vig, rng)
-        name = f"growing/{grower_name(g)}/{k:04d}.jpg"
+        vig = vignette(cam.width, cam.height, scene.vignetting, rng)
+        gain = _lighting(cfg, month, rng, scene.tint)
+        bgr = _finish(img, gain, vig, rng, scene.noise_sigma, scene if cfg.style else None)
+        name = growing_image(cfg, g, k)
         if out is not None:
-            _write(out / name, bgr, cfg.jpeg_quality)
+            _write(out / name, bgr, scene.jpeg_quality)
         else:
             images.append(bgr)
         labels.append(
@@ -451,7 +518,7 @@ def _write_metadata(cfg: FarmConfig, p: Plan, out: Path, seed_labels: dict, grow
         robots.append({"name": name, "role": "grower", "camera": f"cameras/{name}.json", "slots": cfg.slots})
     captures = [
         {
-            "image": f"seeding/{seeder_name(s.seeder)}/{s.capture:06d}.jpg",
+            "image": seeding_image(cfg, s),
             "robot": seeder_name(s.seeder),
             "time": timestamp(s.day),
         }
@@ -460,7 +527,7 @@ def _write_metadata(cfg: FarmConfig, p: Plan, out: Path, seed_labels: dict, grow
     for g in range(cfg.growers):
         for k, day in enumerate(p.capture_days[g]):
             captures.append(
-                {"image": f"growing/{grower_name(g)}/{k:04d}.jpg", "robot": grower_name(g), "time": timestamp(day)}
+                {"image": growing_image(cfg, g, k), "robot": grower_name(g), "time": timestamp(day)}
             )
     farm = {
         "format": "nqr-farm",
@@ -506,7 +573,7 @@ def _write_metadata(cfg: FarmConfig, p: Plan, out: Path, seed_labels: dict, grow
     cols = {k: [] for k in ("raft", "u", "v", "hole_distance", "germinated", "rate")}
     raft_ids = []
     for r in sorted(set(shot_of) | placed):
-        ident = rafts.make_raft(cfg, r, PLANT_TYPES[p.plant_of[r]])
+        ident = rafts.make_raft(style.raft_cfg(cfg, r), r, PLANT_TYPES[p.plant_of[r]])
         n = len(ident.seeds_uv)
         cols["raft"].append(np.full(n, len(raft_ids)))
         cols["u"].append(ident.seeds_uv[:, 0])
@@ -528,7 +595,8 @@ def _write_metadata(cfg: FarmConfig, p: Plan, out: Path, seed_labels: dict, grow
         np.savez_compressed(out / "truth" / "growth.npz", grow_raft=np.array(cov_ids), coverage=np.stack(cov))
     params = {
         "config": cfg.to_json(),
-        "plant_types": [PLANT_TYPES[t].name for t in range(min(cfg.plant_types, len(PLANT_TYPES)))],
+        "plant_types": [PLANT_TYPES[t].name for t in style.plant_types(cfg)],
+        "families": style.families_used(cfg),
         "effect": {
             "germination": "p = type.germination * (1 - effect_germination * min(d / effect_radius, 1))",
             "rate": "rate = (1 - effect_rate * min(d / effect_radius, 1)) * lognormal(0, rate_sigma)",

@@ -218,7 +218,8 @@ def _draw_discs(img: np.ndarray, centres: np.ndarray, radii: np.ndarray, rgb) ->
 
 def _draw_seeds(cfg: FarmConfig, raft: RaftIdentity, ppc: int, img: np.ndarray, rng) -> None:
     base = np.array(raft.plant.seed_rgb, np.float32)
-    length, width = 0.09 * ppc / 2, 0.045 * ppc / 2
+    size = raft.plant.seed_size
+    length, width = size * ppc / 2, size * raft.plant.seed_aspect * ppc / 2
     centres = texture_coords(cfg, ppc, raft.seeds_uv)
     shades = rng.uniform(0.85, 1.12, len(centres))
     for (x, y), ang, s in zip(centres, raft.seed_angle, shades, strict=True):

@@ -1,0 +1,41 @@
+# Domain-randomized alignment and matching networks (docs/models.md, "Any farm"):
+# `nqr-train train --config python-train/configs/wild.yaml --out runs/wild`.
+# Three `wild` farms: every style family of sim/style.py but the held-out ones, which
+# this config promises never to train on (`held_out: true` makes train refuse a farm
+# that shows one). Their zero-shot figures are scored on `heldout` farms (seeds 3000+).
+seed: 0
+data:
+  border: 0.375
+  held_out: true
+  train:
+    - {preset: wild, growers: 100, seed: 21, captures: 2}
+    - {preset: wild, growers: 100, seed: 22, captures: 2}
+    - {preset: wild, growers: 100, seed: 23, captures: 2}
+models:
+  box:
+    widths: [12, 24, 48]
+    box_scale: 4
+    steps: 3000
+    batch: 8
+    lr: 0.003
+  vertex_S:
+    widths: [10, 20, 40]
+    crop_ppc: 24
+    corner_jitter_px: 6.0
+    copies: 1
+    steps: 1200
+    batch: 8
+    lr: 0.003
+  vertex_G:
+    widths: [10, 20, 40]
+    crop_ppc: 12
+    corner_jitter_px: 3.0
+    copies: 1
+    steps: 1500
+    batch: 16
+    lr: 0.003
+  matching:
+    captures: 2
+    steps: 1500
+    batch: 32
+    model: {}
