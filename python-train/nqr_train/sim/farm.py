@@ -526,9 +526,7 @@ def _write_metadata(cfg: FarmConfig, p: Plan, out: Path, seed_labels: dict, grow
     ]
     for g in range(cfg.growers):
         for k, day in enumerate(p.capture_days[g]):
-            captures.append(
-                {"image": growing_image(cfg, g, k), "robot": grower_name(g), "time": timestamp(day)}
-            )
+            captures.append({"image": growing_image(cfg, g, k), "robot": grower_name(g), "time": timestamp(day)})
     farm = {
         "format": "nqr-farm",
         "version": DATASET_VERSION,
