@@ -26,12 +26,11 @@ pub fn pct(part: usize, whole: usize) -> Option<f64> {
     share(part, whole).map(|s| (1000.0 * s).round() / 10.0)
 }
 
-/// A figure for a table: "n/a" where it is over an empty set (JSON null).
-pub fn na(v: &serde_json::Value) -> String {
-    if v.is_null() {
-        "n/a".into()
-    } else {
-        v.to_string()
+/// A figure for a table, as JSON writes it: "n/a" where it is over an empty set (null).
+pub fn na<T: Serialize + ?Sized>(v: &T) -> String {
+    match serde_json::to_value(v) {
+        Ok(serde_json::Value::Null) | Err(_) => "n/a".into(),
+        Ok(v) => v.to_string(),
     }
 }
 
@@ -65,27 +64,34 @@ pub fn check_aligned(
     }
 }
 
-/// [`check_aligned`] on both sides of a report (`alignment.seeding` and
-/// `alignment.growing`, each with `aligned` and `rafts`, as `eval` and `growth`
-/// write them): every side's problem, one line each.
-pub fn check_report_aligned(
-    report: &serde_json::Value,
+/// [`check_aligned`] on each side of a report (`(side, aligned, rafts)`, as `eval` and
+/// `growth` count them): every side's problem, one line each.
+pub fn check_sides_aligned(
     farm: &std::path::Path,
+    sides: &[(&str, usize, usize)],
     min: f64,
 ) -> Result<(), String> {
-    let mut problems = vec![];
-    for side in ["seeding", "growing"] {
-        let a = &report["alignment"][side];
-        let n = |k: &str| a[k].as_u64().unwrap_or(0) as usize;
-        if let Err(e) = check_aligned(farm, side, n("aligned"), n("rafts"), min) {
-            problems.push(e);
-        }
-    }
+    let problems: Vec<String> = sides
+        .iter()
+        .filter_map(|&(side, aligned, rafts)| check_aligned(farm, side, aligned, rafts, min).err())
+        .collect();
     if problems.is_empty() {
         Ok(())
     } else {
         Err(problems.join("\n"))
     }
+}
+
+/// [`check_sides_aligned`] on a JSON report (`alignment.seeding` and `alignment.growing`,
+/// each with `aligned` and `rafts`).
+pub fn check_report_aligned(
+    report: &serde_json::Value,
+    farm: &std::path::Path,
+    min: f64,
+) -> Result<(), String> {
+    let n = |side: &str, k: &str| report["alignment"][side][k].as_u64().unwrap_or(0) as usize;
+    let sides = ["seeding", "growing"].map(|s| (s, n(s, "aligned"), n(s, "rafts")));
+    check_sides_aligned(farm, &sides, min)
 }
 
 /// How one capture aligned: rafts the box network found, grids fitted, their confidence.
@@ -277,6 +283,16 @@ mod tests {
         );
         assert!(check_aligned(farm, "seeding", 0, 0, 0.8).is_err());
         assert!(check_aligned(farm, "seeding", 0, 0, 0.0).is_err());
+        let both = check_sides_aligned(farm, &[("seeding", 0, 4), ("growing", 1, 8)], 0.8);
+        assert_eq!(both.unwrap_err().lines().count(), 2);
+    }
+
+    #[test]
+    fn a_figure_over_nothing_prints_n_a() {
+        assert_eq!(na(&None::<f64>), "n/a");
+        assert_eq!(na(&f64::NAN), "n/a");
+        assert_eq!(na(&Some(95.0)), "95.0");
+        assert_eq!(na(&13usize), "13");
     }
 
     #[test]

@@ -7,7 +7,8 @@
 //! aligned is a miss. Every pass's distances are computed once; the transmission
 //! policy is then replayed through `nqr_core::policy` for each setting.
 
-use std::path::Path;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -22,11 +23,169 @@ use nqr_vision::camera;
 use nqr_vision::models::Manifest;
 use nqr_vision::pipeline::{EncodedRaft, Pipeline, Side, StageTimes};
 use nqr_vision::runtime;
-use serde_json::{Value, json};
+use serde::Serialize;
 
 const PASSES: u32 = 10;
 const BOX_TOL: f64 = 0.25; // cells, as in python-train/nqr_train/evaluate.py
 const VERTEX_TOL: f64 = 0.1;
+
+// Every report struct lists its fields in alphabetical order: the JSON keeps the key
+// order it had when it was built as a `serde_json::Value` (and the committed docs/runs
+// files theirs).
+
+/// What `nqr-tools eval` writes: the headline figures, then every table.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub aligned_queries: usize,
+    pub alignment: Sides<AlignReport>,
+    /// Of the default policy row (Table IV, alpha 0.3, contention 0.3).
+    pub bytes_per_grow_raft: Option<f64>,
+    pub candidates: usize,
+    pub data: PathBuf,
+    /// Per code format (`f32`, `f16`, ...), the tables with its codes.
+    pub formats: BTreeMap<String, FormatScore>,
+    pub model_version: String,
+    pub models: PathBuf,
+    pub one_vs_one: Option<f64>,
+    pub ort_threads: usize,
+    pub packets_per_grow_raft: Option<f64>,
+    pub policy: &'static str,
+    pub queries: usize,
+    pub stage_median_ms: StageMedians,
+    /// As `formats["f32"]`.
+    pub table2: Table2,
+    pub table4: Vec<PolicyRow>,
+    /// Multi-pass F128 retrieval.
+    pub top1: Option<f64>,
+    pub top3: Option<f64>,
+    pub top5: Option<f64>,
+}
+
+/// A figure per side of the farm.
+#[derive(Debug, Clone, Serialize)]
+pub struct Sides<T> {
+    pub growing: T,
+    pub seeding: T,
+}
+
+/// How well one side's labelled rafts were aligned.
+#[derive(Debug, Clone, Serialize)]
+pub struct AlignReport {
+    pub aligned: usize,
+    pub aligned_share: Option<f64>,
+    pub corner_accuracy: Option<f64>,
+    pub corner_rmse_px: Option<f64>,
+    pub corner_tolerance_cells: f64,
+    pub detection_accuracy: Option<f64>,
+    pub fitted_vertex_accuracy: Option<f64>,
+    pub rafts: usize,
+    pub vertex_tolerance_cells: f64,
+}
+
+/// Table II and Table IV with one code format.
+#[derive(Debug, Clone, Serialize)]
+pub struct FormatScore {
+    pub table2: Table2,
+    pub table4: Vec<PolicyRow>,
+}
+
+/// Table II: retrieval per code size.
+#[derive(Debug, Clone, Serialize)]
+pub struct Table2 {
+    #[serde(rename = "F128")]
+    pub f128: Retrieval,
+    #[serde(rename = "F16")]
+    pub f16: Retrieval,
+}
+
+/// One row of Table II.
+#[derive(Debug, Clone, Serialize)]
+pub struct Retrieval {
+    pub mean_percentile: Option<f64>,
+    /// Ten passes' distances averaged.
+    pub multi: TopK,
+    pub one_to_one_top1: Option<f64>,
+    pub one_vs_one: Option<f64>,
+    /// The first pass alone.
+    pub single: TopK,
+}
+
+/// Top-k accuracies in percent.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct TopK {
+    pub top1: Option<f64>,
+    pub top3: Option<f64>,
+    pub top5: Option<f64>,
+}
+
+/// One row of Table IV: a policy setting replayed.
+#[derive(Debug, Clone, Serialize)]
+pub struct PolicyRow {
+    pub alpha: Alpha,
+    pub bytes_per_grow_raft: Option<f64>,
+    /// None: every candidate is asked.
+    pub contention: Option<f64>,
+    pub floats_per_candidate: Option<f64>,
+    pub packets_per_grow_raft: Option<f64>,
+    pub top1: Option<f64>,
+    pub top3: Option<f64>,
+}
+
+/// A policy's margin: a number, or "inf" / "-inf", which JSON has no number for.
+#[derive(Debug, Clone, Copy, Serialize)]
+#[serde(untagged)]
+pub enum Alpha {
+    Finite(f64),
+    Infinite(&'static str),
+}
+
+impl Alpha {
+    // Widened from the policy's f32, as the report has always printed it.
+    fn of(alpha: f32) -> Self {
+        if alpha.is_finite() {
+            Alpha::Finite(f64::from(alpha))
+        } else if alpha > 0.0 {
+            Alpha::Infinite("inf")
+        } else {
+            Alpha::Infinite("-inf")
+        }
+    }
+}
+
+/// Median time per stage and image, in milliseconds (None over no images).
+#[derive(Debug, Clone, Serialize)]
+pub struct StageMedians {
+    pub bench_image: ImageStages,
+    pub code_per_pass: Option<f64>,
+    pub policy_per_query: Option<f64>,
+    pub seeding_image: ImageStages,
+}
+
+/// The pipeline's stages of one image (`nqr_vision::pipeline::StageTimes`).
+#[derive(Debug, Clone, Serialize)]
+pub struct ImageStages {
+    pub bbox_nn: Option<f64>,
+    pub matching_nn: Option<f64>,
+    pub patch_extraction: Option<f64>,
+    pub total: Option<f64>,
+    pub undistort: Option<f64>,
+    pub vertex_nn: Option<f64>,
+}
+
+impl EvalReport {
+    /// Each side's alignment against `min` (`nqr_core::health::check_aligned`).
+    pub fn check_aligned(&self, farm: &Path, min: f64) -> Result<(), String> {
+        let (s, g) = (&self.alignment.seeding, &self.alignment.growing);
+        health::check_sides_aligned(
+            farm,
+            &[
+                ("seeding", s.aligned, s.rafts),
+                ("growing", g.aligned, g.rafts),
+            ],
+            min,
+        )
+    }
+}
 
 fn centre(p: &[Point2<f64>]) -> Point2<f64> {
     let n = p.len() as f64;
@@ -124,28 +283,25 @@ impl AlignScore {
         }
     }
 
-    fn json(&self) -> Value {
+    fn report(&self) -> AlignReport {
         let rmse = health::mean(&self.corner_sq).map(|m| (m.sqrt() * 100.0).round() / 100.0);
-        json!({
-            "rafts": self.rafts,
-            "aligned": self.fitted,
-            "aligned_share": health::share(self.fitted, self.rafts),
-            "detection_accuracy": pct(self.detected, self.rafts),
-            "corner_accuracy": pct(self.corners_ok, self.rafts),
-            "corner_rmse_px": rmse,
-            "corner_tolerance_cells": BOX_TOL,
-            "fitted_vertex_accuracy": pct(self.vertices_ok, self.vertices),
-            "vertex_tolerance_cells": VERTEX_TOL,
-        })
+        AlignReport {
+            rafts: self.rafts,
+            aligned: self.fitted,
+            aligned_share: health::share(self.fitted, self.rafts),
+            detection_accuracy: pct(self.detected, self.rafts),
+            corner_accuracy: pct(self.corners_ok, self.rafts),
+            corner_rmse_px: rmse,
+            corner_tolerance_cells: BOX_TOL,
+            fitted_vertex_accuracy: pct(self.vertices_ok, self.vertices),
+            vertex_tolerance_cells: VERTEX_TOL,
+        }
     }
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
+fn median(mut v: Vec<f64>) -> Option<f64> {
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    v.get(v.len() / 2).copied()
 }
 
 /// The rank of each query's true candidate; a query without one (not aligned, or its
@@ -172,8 +328,8 @@ fn mean_rank_share(r: &[usize], n_c: usize) -> Option<f64> {
     health::mean(&r.iter().map(|r| (*r as f64).min(n) / n).collect::<Vec<_>>()).map(|m| 100.0 * m)
 }
 
-/// Run the pipeline on `data` with the models in `models`; the figures as JSON.
-pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
+/// Run the pipeline on `data` with the models in `models`; every figure.
+pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
     let farm = Farm::open(data)?;
     let grid = farm.grid();
     let rt = runtime::init(None)?;
@@ -290,7 +446,7 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
             codes.insert((dim.floats(), c), (ss, gs));
         }
     }
-    let mut by_format = serde_json::Map::new();
+    let mut by_format = BTreeMap::new();
     for quant in Quant::ALL {
         // Distances per pass and size, [query][candidate] = [as aligned, turned], with the
         // grow codes as the seeder receives them in this format.
@@ -311,56 +467,62 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<Value> {
             score(&dist, &truth, quant, &mut t_policy),
         );
     }
-    let f32s = &by_format["f32"];
-    let table2 = f32s["table2"].clone();
-    let table4 = f32s["table4"].clone();
-    let default = &table4[5];
-    let f128 = &table2["F128"]["multi"];
-    let n_q = queries.len();
-    let n_c = growing.len();
-    Ok::<Value, anyhow::Error>(json!({
-        "data": data,
-        "models": models,
-        "model_version": manifest.model_version,
-        "queries": n_q,
-        "candidates": n_c,
-        "aligned_queries": queries.iter().filter(|(_, r)| r.is_some()).count(),
-        "top1": f128["top1"], "top3": f128["top3"], "top5": f128["top5"],
-        "one_vs_one": table2["F128"]["one_vs_one"],
-        "bytes_per_grow_raft": default["bytes_per_grow_raft"],
-        "packets_per_grow_raft": default["packets_per_grow_raft"],
-        "policy": "alpha 0.3, contention 0.3 (docs/results.md Table IV)",
-        "alignment": {"seeding": scores[0].json(), "growing": scores[1].json()},
-        "table2": table2,
-        "table4": table4,
-        "formats": by_format,
-        "ort_threads": 2,
-        "stage_median_ms": {
-            "seeding_image": stage_medians(&stages[0]),
-            "bench_image": stage_medians(&stages[1]),
-            "code_per_pass": median(t_code),
-            "policy_per_query": median(t_policy),
+    let f32s = by_format.get("f32").context("eval: no f32 format")?;
+    let (table2, table4) = (f32s.table2.clone(), f32s.table4.clone());
+    let default = table4.get(5).context("eval: no default policy row")?;
+    let f128 = table2.f128.multi;
+    Ok(EvalReport {
+        data: data.to_path_buf(),
+        models: models.to_path_buf(),
+        model_version: manifest.model_version.clone(),
+        queries: queries.len(),
+        candidates: growing.len(),
+        aligned_queries: queries.iter().filter(|(_, r)| r.is_some()).count(),
+        top1: f128.top1,
+        top3: f128.top3,
+        top5: f128.top5,
+        one_vs_one: table2.f128.one_vs_one,
+        bytes_per_grow_raft: default.bytes_per_grow_raft,
+        packets_per_grow_raft: default.packets_per_grow_raft,
+        policy: "alpha 0.3, contention 0.3 (docs/results.md Table IV)",
+        alignment: Sides {
+            seeding: scores[0].report(),
+            growing: scores[1].report(),
         },
-    }))
-    .context("eval")
+        table2,
+        table4,
+        formats: by_format,
+        ort_threads: 2,
+        stage_median_ms: StageMedians {
+            seeding_image: stage_medians(&stages[0]),
+            bench_image: stage_medians(&stages[1]),
+            code_per_pass: median(t_code),
+            policy_per_query: median(t_policy),
+        },
+    })
 }
 
-fn stage_medians(t: &[StageTimes]) -> Value {
+fn stage_medians(t: &[StageTimes]) -> ImageStages {
     let m = |f: fn(&StageTimes) -> f64| median(t.iter().map(f).collect());
-    json!({
-        "undistort": m(|s| s.undistort),
-        "bbox_nn": m(|s| s.bbox_nn),
-        "vertex_nn": m(|s| s.vertex_nn),
-        "patch_extraction": m(|s| s.patch_extraction),
-        "matching_nn": m(|s| s.matching_nn),
-        "total": m(StageTimes::total),
-    })
+    ImageStages {
+        undistort: m(|s| s.undistort),
+        bbox_nn: m(|s| s.bbox_nn),
+        vertex_nn: m(|s| s.vertex_nn),
+        patch_extraction: m(|s| s.patch_extraction),
+        matching_nn: m(|s| s.matching_nn),
+        total: m(StageTimes::total),
+    }
 }
 
 type Dist = std::collections::HashMap<(usize, u32), Vec<Vec<[f32; 2]>>>;
 
 /// Table II (per code size) and Table IV (the policy replayed per setting) from one format's distances.
-fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<f64>) -> Value {
+fn score(
+    dist: &Dist,
+    truth: &[Option<usize>],
+    quant: Quant,
+    t_policy: &mut Vec<f64>,
+) -> FormatScore {
     let n_q = truth.len();
     let n_c = dist
         .values()
@@ -398,15 +560,23 @@ fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<
             .count();
         let one_vs_one = mean_rank_share(&single, n_c).map(|m| ((100.0 - m) * 10.0).round() / 10.0);
         let percentile = mean_rank_share(&multi, n_c).map(|m| (m * 100.0).round() / 100.0);
-        json!({
-            "one_vs_one": one_vs_one,
-            "single": {"top1": topk(&single, 1), "top3": topk(&single, 3), "top5": topk(&single, 5)},
-            "multi": {"top1": topk(&multi, 1), "top3": topk(&multi, 3), "top5": topk(&multi, 5)},
-            "mean_percentile": percentile,
-            "one_to_one_top1": pct(right, n_q),
-        })
+        let top = |r: &[usize]| TopK {
+            top1: topk(r, 1),
+            top3: topk(r, 3),
+            top5: topk(r, 5),
+        };
+        Retrieval {
+            one_vs_one,
+            single: top(&single),
+            multi: top(&multi),
+            mean_percentile: percentile,
+            one_to_one_top1: pct(right, n_q),
+        }
     };
-    let table2 = json!({"F16": retrieval(Dim::F16), "F128": retrieval(Dim::F128)});
+    let table2 = Table2 {
+        f16: retrieval(Dim::F16),
+        f128: retrieval(Dim::F128),
+    };
 
     // The transmission policy, replayed through the state machine.
     let settings: Vec<(f32, Option<f32>)> = vec![
@@ -458,45 +628,46 @@ fn score(dist: &Dist, truth: &[Option<usize>], quant: Quant, t_policy: &mut Vec<
         // Traffic per grow raft is over the queries that could ask anything.
         let asked = if n_c == 0 { 0 } else { n_q };
         let per = |x: f64| (asked > 0).then(|| (x / asked as f64 * 100.0).round() / 100.0);
-        table4.push(json!({
-            "alpha": if alpha.is_finite() { json!(alpha) } else { json!(if *alpha > 0.0 { "inf" } else { "-inf" }) },
-            "contention": contention,
-            "floats_per_candidate": per(floats),
-            "bytes_per_grow_raft": per(floats * quant.bytes_per_float() as f64),
-            "packets_per_grow_raft": per(packets),
-            "top1": pct(top1, n_q),
-            "top3": pct(top3, n_q),
-        }));
+        table4.push(PolicyRow {
+            alpha: Alpha::of(*alpha),
+            contention: contention.map(f64::from),
+            floats_per_candidate: per(floats),
+            bytes_per_grow_raft: per(floats * quant.bytes_per_float() as f64),
+            packets_per_grow_raft: per(packets),
+            top1: pct(top1, n_q),
+            top3: pct(top3, n_q),
+        });
     }
-    json!({"table2": table2, "table4": table4})
+    FormatScore { table2, table4 }
 }
 
 /// The tables of an `eval` result, as `nqr-train eval --markdown` prints them.
-pub fn markdown(res: &Value) -> String {
+pub fn markdown(res: &EvalReport) -> String {
     let mut l = vec![format!(
         "Farm: {}; models: {} ({}); {} queries, {} candidates, {} queries aligned",
-        res["data"].as_str().unwrap_or("?"),
-        res["models"].as_str().unwrap_or("?"),
-        res["model_version"].as_str().unwrap_or("?"),
-        res["queries"],
-        res["candidates"],
-        res["aligned_queries"],
+        res.data.display(),
+        res.models.display(),
+        res.model_version,
+        res.queries,
+        res.candidates,
+        res.aligned_queries,
     )];
     l.push(String::new());
     l.push("| alignment | rafts | found % | aligned % | corners within 0.25 cell % | corner RMSE px | fitted vertices within 0.1 cell % |".into());
     l.push("|---|---|---|---|---|---|---|".into());
-    for side in ["seeding", "growing"] {
-        let a = &res["alignment"][side];
+    for (side, a) in [
+        ("seeding", &res.alignment.seeding),
+        ("growing", &res.alignment.growing),
+    ] {
         l.push(format!(
             "| {side} | {} | {} | {} | {} | {} | {} |",
-            na(&a["rafts"]),
-            na(&a["detection_accuracy"]),
-            a["aligned_share"]
-                .as_f64()
+            na(&a.rafts),
+            na(&a.detection_accuracy),
+            a.aligned_share
                 .map_or("n/a".into(), |x| format!("{:.1}", 100.0 * x)),
-            na(&a["corner_accuracy"]),
-            na(&a["corner_rmse_px"]),
-            na(&a["fitted_vertex_accuracy"]),
+            na(&a.corner_accuracy),
+            na(&a.corner_rmse_px),
+            na(&a.fitted_vertex_accuracy),
         ));
     }
     l.push(String::new());
@@ -507,20 +678,18 @@ pub fn markdown(res: &Value) -> String {
             .into(),
     );
     l.push("|---|---|---|---|---|---|---|---|---|".into());
-    for f in ["F16", "F128"] {
-        let r = &res["table2"][f];
-        let (s, m) = (&r["single"], &r["multi"]);
+    for (f, r) in [("16", &res.table2.f16), ("128", &res.table2.f128)] {
+        let (s, m) = (&r.single, &r.multi);
         l.push(format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-            &f[1..],
-            na(&r["one_vs_one"]),
-            na(&s["top1"]),
-            na(&s["top3"]),
-            na(&s["top5"]),
-            na(&m["top1"]),
-            na(&m["top3"]),
-            na(&m["top5"]),
-            na(&r["one_to_one_top1"]),
+            "| {f} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            na(&r.one_vs_one),
+            na(&s.top1),
+            na(&s.top3),
+            na(&s.top5),
+            na(&m.top1),
+            na(&m.top3),
+            na(&m.top5),
+            na(&r.one_to_one_top1),
         ));
     }
     l.push(String::new());
@@ -531,22 +700,22 @@ pub fn markdown(res: &Value) -> String {
             .into(),
     );
     l.push("|---|---|---|---|---|---|---|".into());
-    for r in res["table4"].as_array().into_iter().flatten() {
-        let alpha = match &r["alpha"] {
-            Value::Number(n) => format!("{:.3}", n.as_f64().unwrap_or(f64::NAN)),
-            other => other.as_str().unwrap_or("?").to_string(),
+    for r in &res.table4 {
+        let alpha = match r.alpha {
+            Alpha::Finite(a) => format!("{a:.3}"),
+            Alpha::Infinite(s) => s.to_string(),
         };
-        let asked = match r["contention"].as_f64() {
+        let asked = match r.contention {
             Some(c) => format!("within {c:.2}"),
             None => "all".into(),
         };
         l.push(format!(
             "| {alpha} | {asked} | {} | {} | {} | {} | {} |",
-            na(&r["floats_per_candidate"]),
-            na(&r["packets_per_grow_raft"]),
-            na(&r["bytes_per_grow_raft"]),
-            na(&r["top1"]),
-            na(&r["top3"]),
+            na(&r.floats_per_candidate),
+            na(&r.packets_per_grow_raft),
+            na(&r.bytes_per_grow_raft),
+            na(&r.top1),
+            na(&r.top3),
         ));
     }
     l.push(String::new());
@@ -554,13 +723,13 @@ pub fn markdown(res: &Value) -> String {
     l.push(String::new());
     l.push("| format | multi top1 (F128) | bytes per grow raft | top1 |".into());
     l.push("|---|---|---|---|".into());
-    for (name, f) in res["formats"].as_object().into_iter().flatten() {
-        let d = &f["table4"][5];
+    for (name, f) in &res.formats {
+        let d = f.table4.get(5);
         l.push(format!(
             "| {name} | {} | {} | {} |",
-            na(&f["table2"]["F128"]["multi"]["top1"]),
-            na(&d["bytes_per_grow_raft"]),
-            na(&d["top1"])
+            na(&f.table2.f128.multi.top1),
+            na(&d.and_then(|d| d.bytes_per_grow_raft)),
+            na(&d.and_then(|d| d.top1))
         ));
     }
     l.push(String::new());
@@ -583,6 +752,14 @@ mod tests {
     }
 
     #[test]
+    fn infinite_alphas_are_written_as_words_and_finite_ones_as_the_f32_widened() {
+        let alpha = |a: f32| serde_json::to_string(&Alpha::of(a)).unwrap();
+        assert_eq!(alpha(f32::INFINITY), "\"inf\"");
+        assert_eq!(alpha(f32::NEG_INFINITY), "\"-inf\"");
+        assert_eq!(alpha(0.3), "0.30000001192092896");
+    }
+
+    #[test]
     fn figures_over_nothing_are_none() {
         assert_eq!(topk(&[], 1), None);
         assert_eq!(
@@ -592,6 +769,6 @@ mod tests {
         );
         assert_eq!(mean_rank_share(&[], 10), None);
         assert_eq!(mean_rank_share(&[usize::MAX], 3), Some(100.0));
-        assert_eq!(na(&Value::Null), "n/a");
+        assert_eq!(na(&None::<f64>), "n/a");
     }
 }

@@ -106,7 +106,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             println!("{shown}");
             // The figures are out first: a failing farm is still looked at.
-            return nqr_core::health::check_report_aligned(&res, &data, min_aligned)
+            return res
+                .check_aligned(&data, min_aligned)
                 .map_err(anyhow::Error::msg);
         }
         Command::Align {
