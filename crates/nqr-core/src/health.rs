@@ -82,18 +82,6 @@ pub fn check_sides_aligned(
     }
 }
 
-/// [`check_sides_aligned`] on a JSON report (`alignment.seeding` and `alignment.growing`,
-/// each with `aligned` and `rafts`).
-pub fn check_report_aligned(
-    report: &serde_json::Value,
-    farm: &std::path::Path,
-    min: f64,
-) -> Result<(), String> {
-    let n = |side: &str, k: &str| report["alignment"][side][k].as_u64().unwrap_or(0) as usize;
-    let sides = ["seeding", "growing"].map(|s| (s, n(s, "aligned"), n(s, "rafts")));
-    check_sides_aligned(farm, &sides, min)
-}
-
 /// How one capture aligned: rafts the box network found, grids fitted, their confidence.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct CaptureAlignment {

@@ -9,9 +9,9 @@
 //! simulated farm the same statistics from the true seeds and true plant cover are
 //! reported beside the estimates.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::Read;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -28,7 +28,7 @@ use nqr_vision::growth::{
 use nqr_vision::models::Manifest;
 use nqr_vision::runtime;
 use opencv::core::Mat;
-use serde_json::{Value, json};
+use serde::Serialize;
 
 use nqr_core::health::na;
 use nqr_vision::seeds::SeedDetector;
@@ -36,6 +36,178 @@ use nqr_vision::seeds::SeedDetector;
 const SEED_TOL: f64 = 0.05; // cells, as in nqr-train eval
 /// Also reported: half a sub-patch (what the growth statistic resolves) and a whole one.
 const LOOSER_TOL: [f64; 2] = [0.1, 0.2];
+
+// Every report struct lists its fields in alphabetical order: the JSON keeps the key
+// order it had when it was built as a `serde_json::Value` (and the committed docs/runs
+// files theirs).
+
+/// The four statistics of the paper's §IV-C over a set of seeds; over no seeds every
+/// figure is None (null), not 0.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct SeedStats {
+    pub center_mean_growth: Option<f64>,
+    pub edge_growth_share: Option<f64>,
+    pub edge_mean_growth: Option<f64>,
+    pub edge_seed_share: Option<f64>,
+    pub seeds: usize,
+}
+
+/// growth.json of `nqr-seeder growth --data`: seeds against growth on a labelled farm.
+#[derive(Debug, Clone, Serialize)]
+pub struct GrowthReport {
+    pub alignment: Alignment,
+    pub bench_images: usize,
+    /// Per crop, at the detected seeds (with the simulator's truth only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub by_crop: Option<BTreeMap<String, CropStats>>,
+    /// The estimate's headline figures, as in `estimate`.
+    pub center_mean_growth: Option<f64>,
+    pub data: PathBuf,
+    pub edge_growth_share: Option<f64>,
+    pub edge_mean_growth: Option<f64>,
+    pub edge_seed_share: Option<f64>,
+    /// Detected seeds, MOG2 growth.
+    pub estimate: SeedStats,
+    pub excess_green: SeedStats,
+    pub grow_rafts: usize,
+    /// Per sub-patch and capture, against the true cover (with the truth only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub growth_mean_abs_error: Option<GrowthError>,
+    pub links: &'static str,
+    pub measure: &'static str,
+    pub models: PathBuf,
+    /// Null without a plant network (or without seeds).
+    pub plant_net: Option<SeedStats>,
+    pub rejected_captures: u32,
+    pub seconds: Seconds,
+    pub seed_detector: SeedDetectorReport,
+    pub seeding_rafts: usize,
+    /// True seeds, true cover; this and the `truth_*` figures only with the truth.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth: Option<SeedStats>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth_at_detected_seeds: Option<SeedStats>,
+    /// Outer None: no truth (left out); inner None: no true seeds there (null).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth_center_mean_growth: Option<Option<f64>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth_edge_mean_growth: Option<Option<f64>>,
+    /// The estimate with a share of the links wrong.
+    pub wrong_links: Vec<WrongLinks>,
+}
+
+/// growth.json of `nqr-seeder growth --seeder-config`: a running seeder's decisions.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeederGrowthReport {
+    pub center_mean_growth: Option<f64>,
+    pub database: PathBuf,
+    pub decisions: usize,
+    pub decisions_used: usize,
+    pub edge_growth_share: Option<f64>,
+    pub edge_mean_growth: Option<f64>,
+    pub edge_seed_share: Option<f64>,
+    pub estimate: SeedStats,
+    pub links: &'static str,
+    pub low_margin_excluded: usize,
+    pub min_margin: f64,
+    pub seconds: Seconds,
+    pub without_growth: usize,
+}
+
+/// Labelled rafts per side, and how many were aligned.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Alignment {
+    pub growing: SideAligned,
+    pub seeding: SideAligned,
+}
+
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct SideAligned {
+    pub aligned: usize,
+    pub aligned_share: Option<f64>,
+    pub rafts: usize,
+}
+
+impl SideAligned {
+    fn new(aligned: usize, rafts: usize) -> Self {
+        SideAligned {
+            aligned,
+            aligned_share: health::share(aligned, rafts),
+            rafts,
+        }
+    }
+}
+
+/// The statistics at the detected seeds of one crop, by each measure.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct CropStats {
+    pub excess_green: SeedStats,
+    pub mog2: SeedStats,
+    pub plant_net: SeedStats,
+    pub truth: SeedStats,
+}
+
+/// Mean absolute error of h(t) per sub-patch and capture, rounded to 1e-4.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct GrowthError {
+    pub excess_green: f64,
+    pub mog2: f64,
+    /// None without a plant network.
+    pub plant_net: Option<f64>,
+    pub subpatch_captures: usize,
+}
+
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Seconds {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub growth: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seeds: Option<f64>,
+    pub total: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedDetectorReport {
+    /// Whether the seed counter network decides the count.
+    pub counter: bool,
+    pub looser: Vec<SeedAccuracy>,
+    pub pile_bias: Option<f64>,
+    pub precision: Option<f64>,
+    pub recall: Option<f64>,
+    pub threshold: f64,
+    pub tolerance_cells: f64,
+    pub true_seeds: usize,
+}
+
+/// Seed detector precision and recall in percent within a tolerance.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct SeedAccuracy {
+    pub precision: Option<f64>,
+    pub recall: Option<f64>,
+    pub tolerance_cells: f64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct WrongLinks {
+    pub center_mean_growth: Option<f64>,
+    pub edge_mean_growth: Option<f64>,
+    pub wrong_share: f64,
+}
+
+impl GrowthReport {
+    /// Each side's alignment against `min` (`nqr_core::health::check_aligned`).
+    pub fn check_aligned(&self, farm: &Path, min: f64) -> Result<(), String> {
+        let (s, g) = (&self.alignment.seeding, &self.alignment.growing);
+        health::check_sides_aligned(
+            farm,
+            &[
+                ("seeding", s.aligned, s.rafts),
+                ("growing", g.aligned, g.rafts),
+            ],
+            min,
+        )
+    }
+}
 
 /// Detections matched one-to-one to true seeds within `tol` cells, nearest pairs first.
 fn match_seeds(det: &[(f64, f64)], truth: &[(f64, f64)], tol: f64) -> usize {
@@ -190,7 +362,7 @@ pub fn analyse_seeder(
     cfg: &crate::SeederConfig,
     out: &Path,
     min_margin: f32,
-) -> anyhow::Result<Value> {
+) -> anyhow::Result<SeederGrowthReport> {
     let t0 = Instant::now();
     let rt = runtime::init(cfg.onnxruntime.as_deref())?;
     let manifest = Manifest::load(&cfg.models)?;
@@ -249,29 +421,42 @@ pub fn analyse_seeder(
         }
     }
     let e = stats(&est);
-    let res = json!({
-        "database": cfg.database, "links": "seeder decisions", "min_margin": min_margin,
-        "decisions": decisions.len(), "decisions_used": used, "low_margin_excluded": low_margin,
-        "without_growth": no_growth,
-        "center_mean_growth": e["center_mean_growth"], "edge_mean_growth": e["edge_mean_growth"],
-        "edge_seed_share": e["edge_seed_share"], "edge_growth_share": e["edge_growth_share"],
-        "estimate": e,
-        "seconds": {"total": t0.elapsed().as_secs_f64()},
-    });
+    let res = SeederGrowthReport {
+        database: cfg.database.clone(),
+        links: "seeder decisions",
+        // Widened from f32, as the report has always printed it.
+        min_margin: f64::from(min_margin),
+        decisions: decisions.len(),
+        decisions_used: used,
+        low_margin_excluded: low_margin,
+        without_growth: no_growth,
+        center_mean_growth: e.center_mean_growth,
+        edge_mean_growth: e.edge_mean_growth,
+        edge_seed_share: e.edge_seed_share,
+        edge_growth_share: e.edge_growth_share,
+        estimate: e,
+        seconds: Seconds {
+            growth: None,
+            seeds: None,
+            total: t0.elapsed().as_secs_f64(),
+        },
+    };
     std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
     std::fs::write(out.join("seeds.csv"), csv)?;
     std::fs::write(
         out.join("growth.json"),
         serde_json::to_string_pretty(&res)? + "\n",
     )?;
-    let row = |s: &Value| {
+    // Figures as JSON writes them (null, not n/a: this table always was so).
+    let js = |x: Option<f64>| serde_json::to_string(&x).unwrap_or_default();
+    let row = |s: &SeedStats| {
         format!(
             "| {} | {} | {} | {} | {} |",
-            s["seeds"],
-            s["center_mean_growth"],
-            s["edge_mean_growth"],
-            s["edge_seed_share"],
-            s["edge_growth_share"]
+            s.seeds,
+            js(s.center_mean_growth),
+            js(s.edge_mean_growth),
+            js(s.edge_seed_share),
+            js(s.edge_growth_share)
         )
     };
     let md = format!(
@@ -436,21 +621,21 @@ fn measure_bench(
 }
 
 /// The four statistics of the paper's §IV-C from (r, growth score) per seed.
-fn stats(seeds: &[(usize, f64)]) -> Value {
+fn stats(seeds: &[(usize, f64)]) -> SeedStats {
     let (mut c, mut e) = (vec![], vec![]);
     for &(r, h) in seeds {
         if r <= 1 { c.push(h) } else { e.push(h) }
     }
     let total: f64 = c.iter().chain(&e).sum();
     let r4 = |x: f64| (x * 1e4).round() / 1e4;
-    // Over no seeds every figure is null, not 0.
-    json!({
-        "seeds": seeds.len(),
-        "center_mean_growth": health::mean(&c).map(r4),
-        "edge_mean_growth": health::mean(&e).map(r4),
-        "edge_seed_share": health::share(e.len(), seeds.len()).map(r4),
-        "edge_growth_share": (!seeds.is_empty()).then(|| r4(e.iter().sum::<f64>() / total.max(1e-12))),
-    })
+    SeedStats {
+        seeds: seeds.len(),
+        center_mean_growth: health::mean(&c).map(r4),
+        edge_mean_growth: health::mean(&e).map(r4),
+        edge_seed_share: health::share(e.len(), seeds.len()).map(r4),
+        edge_growth_share: (!seeds.is_empty())
+            .then(|| r4(e.iter().sum::<f64>() / total.max(1e-12))),
+    }
 }
 
 fn mean_over(series: &[Vec<f32>]) -> Vec<f64> {
@@ -471,7 +656,7 @@ pub fn analyse(
     out: &Path,
     limit: Option<usize>,
     workers: usize,
-) -> anyhow::Result<Value> {
+) -> anyhow::Result<GrowthReport> {
     let t0 = Instant::now();
     let farm = Farm::open(data)?;
     let grid: RaftGrid = farm.grid();
@@ -598,7 +783,7 @@ pub fn analyse(
     let crops: HashMap<String, String> =
         std::fs::read_to_string(farm.root.join("truth").join("params.json"))
             .ok()
-            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
             .and_then(|v| serde_json::from_value(v["raft_types"].clone()).ok())
             .unwrap_or_default();
     // Per crop: (r, [MOG2, excess green, plant network, true cover]) at each detected seed.
@@ -699,78 +884,105 @@ pub fn analyse(
             }
         }
         let st = stats(&s);
-        degraded.push(json!({"wrong_share": share, "center_mean_growth": st["center_mean_growth"], "edge_mean_growth": st["edge_mean_growth"]}));
+        degraded.push(WrongLinks {
+            wrong_share: share,
+            center_mean_growth: st.center_mean_growth,
+            edge_mean_growth: st.edge_mean_growth,
+        });
     }
     let e = stats(&est);
     let grow_aligned = pairs_wanted
         .iter()
         .filter(|p| measured.contains_key(&format!("{}/{}", p.grower, p.slot)))
         .count();
-    let side = |aligned: usize, rafts: usize| json!({"rafts": rafts, "aligned": aligned, "aligned_share": health::share(aligned, rafts)});
-    let mut res = json!({
-        "alignment": {
-            "seeding": side(seeding_aligned, seeding_labels.len()),
-            "growing": side(grow_aligned, pairs_wanted.len()),
-        },
-        "data": data, "models": models,
-        "seeding_rafts": seeding_labels.len(), "grow_rafts": measured.len(), "bench_images": images,
-        "center_mean_growth": e["center_mean_growth"], "edge_mean_growth": e["edge_mean_growth"],
-        "edge_seed_share": e["edge_seed_share"], "edge_growth_share": e["edge_growth_share"],
-        "estimate": e,
-        "excess_green": stats(&est_exg),
-        "plant_net": if est_net.is_empty() { Value::Null } else { stats(&est_net) },
-        "measure": if has_plants { "MOG2 gated by plant pixels (plants.onnx or excess green)" } else { "MOG2, first capture by excess green" },
-        "seed_detector": {
-            "precision": health::pct(tp, tp + fp),
-            "recall": health::pct(tp, tp + fn_),
-            "tolerance_cells": SEED_TOL, "true_seeds": tp + fn_,
-            "counter": counter_threshold.is_some(),
-            "threshold": counter_threshold.unwrap_or(nqr_vision::seeds::SEED_THRESHOLD),
-            "pile_bias": pile_bias,
-            "looser": LOOSER_TOL.iter().zip(looser).map(|(t, h)| json!({
-                "tolerance_cells": t,
-                "precision": health::pct(h, tp + fp),
-                "recall": health::pct(h, tp + fn_),
-            })).collect::<Vec<_>>(),
-        },
-        "rejected_captures": measured.values().map(|m| m.rejected).sum::<u32>(),
-        "wrong_links": degraded,
-        "links": "simulator truth",
-        "seconds": {"seeds": seconds_seeds, "growth": seconds_growth, "total": t0.elapsed().as_secs_f64()},
-    });
-    if truth.is_some() {
-        let t = stats(&tru);
-        let td = stats(&tru_detected);
-        res["truth"] = t.clone();
-        res["truth_center_mean_growth"] = t["center_mean_growth"].clone();
-        res["truth_edge_mean_growth"] = t["edge_mean_growth"].clone();
-        res["truth_at_detected_seeds"] = td;
+    // What only the simulator's truth gives: true cover at the true and the detected
+    // seeds, per crop, and the measures' error against it.
+    let truth_figures = truth.is_some().then(|| {
         // Where the measurement goes wrong: per crop, MOG2 and excess green against the
         // true cover at the same (detected) seeds.
         let pick = |v: &[(usize, [f64; 4])], k: usize| {
             stats(&v.iter().map(|x| (x.0, x.1[k])).collect::<Vec<_>>())
         };
-        res["by_crop"] = by_crop
+        let crops = by_crop
             .iter()
             .map(|(c, v)| {
-                (
-                    c.clone(),
-                    json!({
-                        "mog2": pick(v, 0), "excess_green": pick(v, 1), "plant_net": pick(v, 2),
-                        "truth": pick(v, 3),
-                    }),
-                )
+                let s = CropStats {
+                    mog2: pick(v, 0),
+                    excess_green: pick(v, 1),
+                    plant_net: pick(v, 2),
+                    truth: pick(v, 3),
+                };
+                (c.clone(), s)
             })
-            .collect::<serde_json::Map<_, _>>()
-            .into();
+            .collect::<BTreeMap<_, _>>();
         let r4 = |e: f64, n: usize| (e / n.max(1) as f64 * 1e4).round() / 1e4;
-        res["growth_mean_abs_error"] = json!({
-            "mog2": r4(err[0], n_err),
-            "excess_green": r4(err[1], n_err),
-            "plant_net": if n_err_net > 0 { json!(r4(err[2], n_err_net)) } else { Value::Null },
-            "subpatch_captures": n_err,
-        });
-    }
+        let error = GrowthError {
+            mog2: r4(err[0], n_err),
+            excess_green: r4(err[1], n_err),
+            plant_net: (n_err_net > 0).then(|| r4(err[2], n_err_net)),
+            subpatch_captures: n_err,
+        };
+        (stats(&tru), stats(&tru_detected), crops, error)
+    });
+    let (truth_all, truth_detected, by_crop, error) = match truth_figures {
+        Some((t, td, c, e)) => (Some(t), Some(td), Some(c), Some(e)),
+        None => (None, None, None, None),
+    };
+    let res = GrowthReport {
+        alignment: Alignment {
+            seeding: SideAligned::new(seeding_aligned, seeding_labels.len()),
+            growing: SideAligned::new(grow_aligned, pairs_wanted.len()),
+        },
+        data: data.to_path_buf(),
+        models: models.to_path_buf(),
+        seeding_rafts: seeding_labels.len(),
+        grow_rafts: measured.len(),
+        bench_images: images,
+        center_mean_growth: e.center_mean_growth,
+        edge_mean_growth: e.edge_mean_growth,
+        edge_seed_share: e.edge_seed_share,
+        edge_growth_share: e.edge_growth_share,
+        estimate: e,
+        excess_green: stats(&est_exg),
+        plant_net: (!est_net.is_empty()).then(|| stats(&est_net)),
+        measure: if has_plants {
+            "MOG2 gated by plant pixels (plants.onnx or excess green)"
+        } else {
+            "MOG2, first capture by excess green"
+        },
+        seed_detector: SeedDetectorReport {
+            precision: health::pct(tp, tp + fp),
+            recall: health::pct(tp, tp + fn_),
+            tolerance_cells: SEED_TOL,
+            true_seeds: tp + fn_,
+            counter: counter_threshold.is_some(),
+            threshold: counter_threshold.unwrap_or(nqr_vision::seeds::SEED_THRESHOLD),
+            pile_bias: pile_bias.map(f64::from),
+            looser: LOOSER_TOL
+                .iter()
+                .zip(looser)
+                .map(|(t, h)| SeedAccuracy {
+                    tolerance_cells: *t,
+                    precision: health::pct(h, tp + fp),
+                    recall: health::pct(h, tp + fn_),
+                })
+                .collect(),
+        },
+        rejected_captures: measured.values().map(|m| m.rejected).sum::<u32>(),
+        wrong_links: degraded,
+        links: "simulator truth",
+        seconds: Seconds {
+            seeds: Some(seconds_seeds),
+            growth: Some(seconds_growth),
+            total: t0.elapsed().as_secs_f64(),
+        },
+        truth_center_mean_growth: truth_all.map(|t| t.center_mean_growth),
+        truth_edge_mean_growth: truth_all.map(|t| t.edge_mean_growth),
+        truth: truth_all,
+        truth_at_detected_seeds: truth_detected,
+        by_crop,
+        growth_mean_abs_error: error,
+    };
     std::fs::write(out.join("seeds.csv"), csv)?;
     std::fs::write(
         out.join("growth.json"),
@@ -781,101 +993,97 @@ pub fn analyse(
     Ok(res)
 }
 
-fn markdown(r: &Value) -> String {
-    let row = |name: &str, s: &Value| {
+fn markdown(r: &GrowthReport) -> String {
+    let row = |name: &str, s: &SeedStats| {
         format!(
             "| {name} | {} | {} | {} | {} | {} |",
-            na(&s["seeds"]),
-            na(&s["center_mean_growth"]),
-            na(&s["edge_mean_growth"]),
-            na(&s["edge_seed_share"]),
-            na(&s["edge_growth_share"])
+            na(&s.seeds),
+            na(&s.center_mean_growth),
+            na(&s.edge_mean_growth),
+            na(&s.edge_seed_share),
+            na(&s.edge_growth_share)
         )
     };
     let mut l = vec![
-        format!("Farm {}: {} seeding rafts, {} grow rafts, {} bench images; growth by {}", r["data"].as_str().unwrap_or("?"), na(&r["seeding_rafts"]), na(&r["grow_rafts"]), na(&r["bench_images"]), r["measure"].as_str().unwrap_or("MOG2")),
+        format!(
+            "Farm {}: {} seeding rafts, {} grow rafts, {} bench images; growth by {}",
+            r.data.display(),
+            r.seeding_rafts,
+            r.grow_rafts,
+            r.bench_images,
+            r.measure
+        ),
         String::new(),
         "| seeds, growth | seeds | centre (r <= 1) mean growth | edge (r > 1) mean growth | edge seed share | edge growth share |".into(),
         "|---|---|---|---|---|---|".into(),
-        row("detected seeds, MOG2 growth (the estimate)", &r["estimate"]),
-        row("detected seeds, excess-green growth", &r["excess_green"]),
+        row("detected seeds, MOG2 growth (the estimate)", &r.estimate),
+        row("detected seeds, excess-green growth", &r.excess_green),
     ];
-    if !r["plant_net"].is_null() {
-        l.push(row("detected seeds, plant-network growth", &r["plant_net"]));
+    if let Some(p) = &r.plant_net {
+        l.push(row("detected seeds, plant-network growth", p));
     }
-    if r.get("truth").is_some() {
-        l.push(row(
-            "detected seeds, true cover",
-            &r["truth_at_detected_seeds"],
-        ));
-        l.push(row("true seeds, true cover (truth)", &r["truth"]));
+    if let (Some(t), Some(td)) = (&r.truth, &r.truth_at_detected_seeds) {
+        l.push(row("detected seeds, true cover", td));
+        l.push(row("true seeds, true cover (truth)", t));
     }
     l.push(String::new());
-    let aligned = |side: &str| {
-        let a = &r["alignment"][side];
-        let share = a["aligned_share"]
-            .as_f64()
+    let aligned = |side: &str, a: &SideAligned| {
+        let share = a
+            .aligned_share
             .map_or("n/a".into(), |x| format!("{:.1}%", 100.0 * x));
-        format!(
-            "{} of {} {side} rafts ({share})",
-            na(&a["aligned"]),
-            na(&a["rafts"])
-        )
+        format!("{} of {} {side} rafts ({share})", a.aligned, a.rafts)
     };
-    if r.get("alignment").is_some() {
-        l.push(format!(
-            "Aligned: {}, {}.",
-            aligned("seeding"),
-            aligned("growing")
-        ));
-    }
+    l.push(format!(
+        "Aligned: {}, {}.",
+        aligned("seeding", &r.alignment.seeding),
+        aligned("growing", &r.alignment.growing)
+    ));
+    let d = &r.seed_detector;
     l.push(format!(
         "Seed detector: precision {}%, recall {}% within {} cell. Growth mean absolute error per sub-patch and capture: {}. Captures rejected: {}.",
-        na(&r["seed_detector"]["precision"]), na(&r["seed_detector"]["recall"]), na(&r["seed_detector"]["tolerance_cells"]),
-        r.get("growth_mean_abs_error").map_or("n/a".into(), |v| v.to_string()), na(&r["rejected_captures"])
+        na(&d.precision),
+        na(&d.recall),
+        na(&d.tolerance_cells),
+        na(&r.growth_mean_abs_error),
+        r.rejected_captures
     ));
-    if let Some(loose) = r["seed_detector"]["looser"].as_array() {
-        let parts: Vec<String> = loose
-            .iter()
-            .map(|x| {
-                format!(
-                    "{} / {}% within {} cell",
-                    na(&x["precision"]),
-                    na(&x["recall"]),
-                    na(&x["tolerance_cells"])
-                )
-            })
-            .collect();
-        l.push(format!(
-            "Seed detector precision / recall at looser tolerances: {}.",
-            parts.join(", ")
-        ));
-    }
+    let parts: Vec<String> = d
+        .looser
+        .iter()
+        .map(|x| {
+            format!(
+                "{} / {}% within {} cell",
+                na(&x.precision),
+                na(&x.recall),
+                na(&x.tolerance_cells)
+            )
+        })
+        .collect();
+    l.push(format!(
+        "Seed detector precision / recall at looser tolerances: {}.",
+        parts.join(", ")
+    ));
     l.push(String::new());
-    if let Some(crops) = r
-        .get("by_crop")
-        .and_then(Value::as_object)
-        .filter(|c| !c.is_empty())
-    {
+    if let Some(crops) = r.by_crop.as_ref().filter(|c| !c.is_empty()) {
         l.push("Per crop, at the detected seeds (mean growth, centre / edge):".into());
         l.push(String::new());
         l.push("| crop | seeds | MOG2 | excess green | plant network | true cover |".into());
         l.push("|---|---|---|---|---|---|".into());
+        let ce = |s: &SeedStats| {
+            format!(
+                "{} / {}",
+                na(&s.center_mean_growth),
+                na(&s.edge_mean_growth)
+            )
+        };
         for (c, v) in crops {
-            let ce = |s: &Value| {
-                format!(
-                    "{} / {}",
-                    na(&s["center_mean_growth"]),
-                    na(&s["edge_mean_growth"])
-                )
-            };
             l.push(format!(
                 "| {c} | {} | {} | {} | {} | {} |",
-                na(&v["truth"]["seeds"]),
-                ce(&v["mog2"]),
-                ce(&v["excess_green"]),
-                ce(&v["plant_net"]),
-                ce(&v["truth"])
+                v.truth.seeds,
+                ce(&v.mog2),
+                ce(&v.excess_green),
+                ce(&v.plant_net),
+                ce(&v.truth)
             ));
         }
         l.push(String::new());

@@ -188,7 +188,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     });
                     let res = nqr_seeder::growth::analyse(&data, &models, &out, limit, workers)?;
                     println!("{}", std::fs::read_to_string(out.join("growth.md"))?);
-                    return nqr_core::health::check_report_aligned(&res, &data, min_aligned)
+                    return res
+                        .check_aligned(&data, min_aligned)
                         .map_err(anyhow::Error::msg);
                 }
                 (None, Some(cfg)) => {
