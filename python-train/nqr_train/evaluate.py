@@ -111,6 +111,16 @@ class Models:
         s = self.session(f"matching_{side}_ens{dim}.onnx")
         return lambda f: s.run(["embedding"], {"features": np.ascontiguousarray(f, np.float32)})[0]
 
+    def check_serves(self, farm: Farm) -> None:
+        """Refuse a farm whose raft grid is not the one these models were trained for."""
+        e = self.entries.get("matching_S_patches.onnx", {})
+        served = (e.get("grid_rows"), e.get("grid_cols"))
+        if served != (farm.rows, farm.cols):
+            raise DatasetError(
+                f"{self.root / 'manifest.json'}: these models serve {served[0]} x {served[1]} rafts, not "
+                f"{farm.root}'s {farm.rows} x {farm.cols}: train or adapt a model set for this grid"
+            )
+
     @property
     def patches(self) -> int:
         return int(self.entries["matching_S_ens16.onnx"]["patches"])
@@ -535,6 +545,8 @@ def evaluate(
 ) -> dict:  # fmt: skip
     models = Models(models_dir)
     farms = [Farm.open(d) for d in data]
+    for f in farms:
+        models.check_serves(f)
     rows, cols = farms[0].rows, farms[0].cols
     conf = align.AlignConf(box_scale=int(models.conf("box")["box_scale"])) if "nn" in modes else None
     t0 = time.time()

@@ -155,3 +155,11 @@ def test_eval_fails_loudly_when_the_models_do_not_fit_the_farm(noise_farm, tmp_p
     assert {r["top1"] for r in res["table4_nn"]} == {0.0}
     args = ["eval", "--data", str(noise_farm), "--models", str(MODELS), "--alignment", "nn", "--quiet"]
     assert main([*args, "--min-aligned", "0"]) == 0
+
+
+def test_eval_refuses_a_farm_of_a_grid_the_models_do_not_serve(tmp_path, capsys):
+    out = tmp_path / "farm-6x12"
+    farm.generate(config.preset("easy", growers=1, captures=1, seed=4, rows=6), out, workers=1, progress=False)
+    assert main(["eval", "--data", str(out), "--models", str(MODELS), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "these models serve 8 x 12 rafts, not" in err and "6 x 12" in err

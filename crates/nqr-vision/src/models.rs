@@ -83,6 +83,23 @@ impl Manifest {
         }
     }
 
+    /// Refuse a farm whose raft grid is not the one these models were trained for: the
+    /// vertex networks and the patch locations are drawn for one grid.
+    pub fn check_serves(&self, grid: &nqr_core::RaftGrid) -> Result<()> {
+        let served = self.grid()?;
+        if (served.rows, served.cols) != (grid.rows, grid.cols) {
+            return Err(Error::model(
+                self.dir.join("manifest.json"),
+                format!(
+                    "these models serve {} x {} rafts, not the farm's {} x {}: train or adapt a \
+                     model set for this grid (docs/models.md, \"Any farm\")",
+                    served.rows, served.cols, grid.rows, grid.cols
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     pub fn entry(&self, file: &str) -> Result<&ModelEntry> {
         self.models
             .iter()

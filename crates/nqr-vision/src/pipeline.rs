@@ -93,6 +93,7 @@ impl Pipeline {
         side: Side,
         threads: usize,
     ) -> Result<Self> {
+        manifest.check_serves(grid)?;
         let file = format!("matching_{}_patches.onnx", side.letter());
         let cell_px =
             manifest.entry(&file)?.meta_u64("patch_px").ok_or_else(|| {

@@ -150,3 +150,20 @@ fn models_reproduce_the_python_test_vectors_and_bad_files_are_refused() {
     let e = Manifest::load(tmp.path()).err().unwrap().to_string();
     assert!(e.contains("manifest.json") && e.contains("nqr-9.9"), "{e}");
 }
+
+#[test]
+fn a_farm_of_another_grid_is_refused_by_the_models_it_does_not_fit() {
+    let manifest = Manifest::load(&models_dir()).unwrap();
+    let served = manifest.grid().unwrap();
+    manifest.check_serves(&served).unwrap();
+    let other = nqr_core::RaftGrid::new(6, 12).unwrap();
+    let err = manifest.check_serves(&other).unwrap_err().to_string();
+    assert!(err.contains("manifest.json"), "{err}");
+    assert!(
+        err.contains(&format!(
+            "serve {} x {} rafts, not the farm's 6 x 12",
+            served.rows, served.cols
+        )),
+        "{err}"
+    );
+}
