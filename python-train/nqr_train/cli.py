@@ -77,6 +77,19 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _adapt(args: argparse.Namespace) -> int:
+    from . import adapt
+
+    if args.labels < 0 or args.rounds < 0:
+        print("nqr-train adapt: --labels and --rounds must be 0 or more", file=sys.stderr)
+        return 2
+    conf = adapt.AdaptConf(labels=args.labels, rounds=args.rounds, align_steps=args.align_steps,
+                           match_steps=args.match_steps, germination_days=tuple(args.germination_days))  # fmt: skip
+    rep = adapt.main(args.data, args.base, args.models, args.out, conf, progress=not args.quiet)
+    print(json.dumps({k: rep[k] for k in ("labels", "cut", "matching", "seconds")}, indent=2))
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from . import export
 
@@ -181,6 +194,26 @@ def parser() -> argparse.ArgumentParser:
     tr.add_argument("--only", default=None, help="comma-separated subset of the config's models")
     tr.add_argument("--quiet", action="store_true", help="no progress bars")
     tr.set_defaults(func=_train)
+
+    ad = sub.add_parser("adapt", help="fit a model set to a new farm: a few labelled images, no hand-matched pairs")
+    ad.add_argument("--data", type=Path, required=True, help="the farm (docs/dataset.md); labels optional")
+    ad.add_argument("--base", type=Path, required=True, help="the base model set's checkpoints (nqr-train train --out)")
+    ad.add_argument("--models", type=Path, default=Path("models"), help="the base model set (manifest.json)")
+    ad.add_argument("--out", type=Path, required=True, help="the adapted model set (a copy of --models)")
+    ad.add_argument("--labels", type=int, default=0, help="labelled images to fine-tune alignment on (0: none)")
+    ad.add_argument("--rounds", type=int, default=3, help="self-training rounds of the matching networks")
+    ad.add_argument("--align-steps", type=int, default=400)
+    ad.add_argument("--match-steps", type=int, default=500, help="training steps per round")
+    ad.add_argument(
+        "--germination-days",
+        type=float,
+        nargs=2,
+        default=[7.0, 14.0],
+        metavar=("LO", "HI"),
+        help="a grow raft's first capture comes LO to HI days after its seeding (the seeder's window)",
+    )
+    ad.add_argument("--quiet", action="store_true", help="no progress bars")
+    ad.set_defaults(func=_adapt)
 
     ev = sub.add_parser("eval", help="the paper's tables with the exported models on farms they never saw")
     ev.add_argument("--data", type=Path, nargs="+", required=True, help="farm(s); several are scored and pooled")

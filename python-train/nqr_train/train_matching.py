@@ -103,11 +103,17 @@ def _pairs(rs: RaftSet, groups: list[list[int]], n: int, share: float, rng: np.r
     return np.array(out[:n])
 
 
-def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Path | None = None):
+def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Path | None = None,
+          init: tuple[Side, Side] | None = None):  # fmt: skip
+    """Train Φ_S and Φ_G on `rs`'s pairs: new networks of `model_conf`, or `init`'s, fine-tuned in place."""
     torch.manual_seed(conf.seed)
     torch.set_num_threads(conf.threads)
     rng = np.random.default_rng(conf.seed)
-    seed_side, grow_side = Side(model_conf), Side(model_conf)
+    if init is None:
+        seed_side, grow_side = Side(model_conf), Side(model_conf)
+    else:
+        seed_side, grow_side = init
+        seed_side.train(), grow_side.train()
     P, dims = seed_side.conf["patches"], seed_side.conf["dims"]
     params = list(seed_side.parameters()) + list(grow_side.parameters())
     opt = torch.optim.AdamW(params, lr=conf.lr, weight_decay=1e-4)

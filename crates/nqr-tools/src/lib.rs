@@ -64,15 +64,17 @@ pub fn normalize_labelled(
     Ok(n)
 }
 
-/// Align every seeding image and every first bench capture of a farm with the exported
-/// networks (`models`), as a robot would: images and calibration only. Per image, the
-/// rafts found with their corners, fitted grid vertices (raw pixels) and confidence, or
-/// the reason a raft was rejected.
+/// Align every seeding image and the first `bench_captures` captures of every grower
+/// (farm.json order) with the exported networks (`models`), as a robot would: images
+/// and calibration only, no labels. Per image, the rafts found with their corners,
+/// fitted grid vertices (raw pixels) and confidence, or the reason a raft was rejected.
 pub fn align_farm(
     data: &Path,
     models: &Path,
     limit: Option<usize>,
+    bench_captures: usize,
 ) -> anyhow::Result<serde_json::Value> {
+    use nqr_core::dataset::Role;
     use nqr_vision::align::{Aligner, Lenses};
     use nqr_vision::models::Manifest;
     use nqr_vision::{camera, runtime};
@@ -81,17 +83,20 @@ pub fn align_farm(
     let rt = runtime::init(None)?;
     let mut aligner = Aligner::open(rt, &Manifest::load(models)?, &farm.grid(), 2)?;
     let mut lenses = Lenses::default();
-    let mut images: Vec<(String, String, bool)> = farm
-        .seeding_labels()?
-        .into_iter()
-        .map(|l| (l.image, l.robot, true))
-        .collect();
-    images.extend(
-        farm.growing_labels()?
-            .into_iter()
-            .filter(|l| l.capture == 0)
-            .map(|l| (l.image, l.robot, false)),
-    );
+    let seeders: std::collections::HashSet<&str> =
+        farm.robots(Role::Seeder).map(|r| r.name.as_str()).collect();
+    let mut seen: std::collections::HashMap<&str, usize> = Default::default();
+    let mut images: Vec<(String, String, bool)> = Vec::new();
+    for c in &farm.meta.captures {
+        let seeding = seeders.contains(c.robot.as_str());
+        let n = seen.entry(c.robot.as_str()).or_default();
+        if seeding || *n < bench_captures {
+            images.push((c.image.clone(), c.robot.clone(), seeding));
+        }
+        *n += 1;
+    }
+    // Seeding images first, as before: `limit` cuts bench images last.
+    images.sort_by_key(|(_, _, seeding)| !seeding);
     if let Some(n) = limit {
         images.truncate(n);
     }

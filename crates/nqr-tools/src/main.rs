@@ -60,6 +60,9 @@ enum Command {
         /// Only the first N images (seeding images first).
         #[arg(long)]
         limit: Option<usize>,
+        /// Bench captures per grower, from its first (farm.json order).
+        #[arg(long, default_value_t = 1)]
+        bench_captures: usize,
     },
 }
 
@@ -114,7 +117,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             data,
             models,
             limit,
-        } => serde_json::to_string(&nqr_tools::align_farm(&data, &models, limit)?)?,
+            bench_captures,
+        } => serde_json::to_string(&nqr_tools::align_farm(
+            &data,
+            &models,
+            limit,
+            bench_captures,
+        )?)?,
     };
     println!("{json}");
     Ok(())

@@ -1,0 +1,341 @@
+"""`nqr-train adapt`: fit a model set to a new farm with a few labelled images and no
+hand-matched pairs (docs/models.md, "Any farm").
+
+1. Alignment: the box and vertex networks are fine-tuned from the base checkpoints on
+   `labels` labelled images of the farm (half seeding, half bench), when there are any.
+2. Cutting: the Rust pipeline (`nqr-tools align`, the code the robots run) aligns every
+   seeding image and each grower's first bench capture with the (adapted) networks, and
+   every fitted raft is cut to a normalized raft image.
+3. Matching, self-trained: the matching networks rank every grow raft for every seeding
+   raft in the germination window (capture times from farm.json); pairs that are each
+   other's best, one to one, with the largest margins become training pairs; the networks
+   are fine-tuned on them, and again for `rounds` rounds, each taking a larger share. No
+   hand-matched pair and no truth file is read for this.
+4. Export: the adapted networks replace the base set's in a copy (`out`), whose manifest
+   says what they were adapted on.
+
+When the farm has truth (a simulated farm), the pseudo-pairs' precision per round is
+reported beside them; it is never used to choose them.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import align, locations
+from . import train_keypoints as tk
+from . import train_matching as tm
+from .dataset import DatasetError, Farm
+from .farmrun import PROFILE, binary
+from .models.keypoints import KeypointNet
+from .models.matching import Side
+from .rafts import CELL_PX, RaftSet
+
+ALIGNMENT = ("box", "vertex_S", "vertex_G")
+
+
+@dataclass
+class AdaptConf:
+    labels: int = 0  # labelled images for the alignment networks (half seeding, half bench)
+    align_steps: int = 400
+    align_lr: float = 1e-3
+    rounds: int = 3
+    match_steps: int = 500
+    match_lr: float = 5e-4
+    max_share: float = 0.8  # share of aligned seeding rafts taken as pairs in the last round
+    germination_days: tuple[float, float] = (7.0, 14.0)  # the seeder's default window
+    passes: int = 10
+    seed: int = 0
+
+
+# ---- 1. alignment from a few labels ---------------------------------------------------------------------
+
+
+def labelled_view(farm: Farm, n: int, seed: int, out: Path) -> dict:
+    """A farm directory at `out` holding `n` of `farm`'s labelled images (its images linked,
+    no truth): what a farm that labelled n images has. Returns the counts used."""
+    rng = np.random.default_rng(seed)
+    seeding, growing = farm.seeding_labels(), [lab for lab in farm.growing_labels() if lab["capture"] == 0]
+    k_s = min(n // 2, len(seeding))
+    k_g = min(n - k_s, len(growing))
+    pick_s = [seeding[i] for i in sorted(rng.choice(len(seeding), k_s, replace=False))]
+    pick_g = [growing[i] for i in sorted(rng.choice(len(growing), k_g, replace=False))]
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("farm.json", "cameras", "seeding", "growing"):
+        if not (out / name).exists():
+            os.symlink((farm.root / name).resolve(), out / name)
+    (out / "labels").mkdir(exist_ok=True)
+    for name, picked in (("seeding", pick_s), ("growing", pick_g)):
+        (out / "labels" / f"{name}.jsonl").write_text("".join(json.dumps(x) + "\n" for x in picked))
+    return {"seeding_images": k_s, "bench_images": k_g, "images": k_s + k_g}
+
+
+def finetune_alignment(base: Path, view: Path, out: Path, conf: AdaptConf, progress: bool) -> dict:
+    """Box and vertex checkpoints of `base`, fine-tuned on the labelled view, written to `out`."""
+    report = {}
+    for kind in ALIGNMENT:
+        ck = torch.load(base / f"{kind}.pt", map_location="cpu", weights_only=False)
+        c = ck["conf"]
+        net = KeypointNet(tuple(c["widths"]), int(c["heatmaps"]), bool(c.get("density", False)))
+        net.load_state_dict(ck["state"])
+        if kind == "box":
+            samples = tk.box_samples([view], int(c.get("box_scale", 4)), progress)
+            n, flips = sum(len(v) for v in samples.values()), False
+        else:
+            geo = align.CropGeometry(int(c["rows"]), int(c["cols"]), int(c["crop_ppc"]))
+            jitter = float(c.get("corner_jitter_px", 3.0))
+            samples = tk.vertex_samples([view], kind[-1], geo, float(c["border"]), jitter, 4, conf.seed, progress)
+            n, flips = len(samples), True
+        if n == 0:
+            shutil.copy(base / f"{kind}.pt", out / f"{kind}.pt")
+            report[kind] = {"samples": 0, "fine_tuned": False}
+            continue
+        tconf = tk.KeypointTrainConf(steps=conf.align_steps, batch=8, lr=conf.align_lr, seed=conf.seed)
+        net, seconds = tk.train_net(net, tk.drawer(samples, tconf.batch, tconf.sigma, flips), tconf, f"adapt {kind}")
+        torch.save({**ck, "state": net.state_dict()}, out / f"{kind}.pt")
+        report[kind] = {"samples": n, "fine_tuned": True, "train_seconds": round(seconds, 1)}
+    return report
+
+
+# ---- 2. cutting with the robots' code ---------------------------------------------------------------------
+
+
+@dataclass
+class Cut:
+    """A farm's rafts as the Rust pipeline found them, with capture times."""
+
+    seeding: np.ndarray  # [S x H x W x 3] uint8
+    seeding_images: list[str]
+    seeding_time: np.ndarray  # [S] days
+    growing: np.ndarray  # [G x H x W x 3] uint8, first capture
+    growing_ids: list[str]  # "<image>#<k>": the k-th raft the pipeline found in that image
+    growing_time: np.ndarray  # [G] days
+    grower_of: np.ndarray  # [G]
+    centres: list[np.ndarray]  # [G] raft centre in the raw image (truth mapping for the report)
+    found: dict  # counts: images, rafts found and fitted per side
+
+
+def _days(stamp: str) -> float:
+    return dt.datetime.fromisoformat(stamp).timestamp() / 86400.0
+
+
+def cut_farm(farm: Farm, models: Path, progress: bool) -> Cut:
+    exe = binary("nqr-tools", PROFILE)
+    res = subprocess.run([str(exe), "align", "--data", str(farm.root), "--models", str(models)],
+                         capture_output=True, text=True)  # fmt: skip
+    if res.returncode != 0:
+        raise DatasetError(f"{farm.root}: nqr-tools align failed: {res.stderr.strip()[-2000:]}")
+    fits = json.loads(res.stdout)
+    roles = {r["name"]: r["role"] for r in farm.meta["robots"]}
+    when = {c["image"]: (c["robot"], _days(c["time"])) for c in farm.meta["captures"]}
+    lenses = align.lenses(farm)
+    rows, cols = farm.rows, farm.cols
+    seeding, s_img, s_t, growing, g_ids, g_t, g_of, centres = [], [], [], [], [], [], [], []
+    growers: dict[str, int] = {}
+    found = {"seeding": {"images": 0, "found": 0, "fitted": 0}, "growing": {"images": 0, "found": 0, "fitted": 0}}
+    for image, rafts in tqdm(fits.items(), desc="cut rafts", disable=not progress, mininterval=5):
+        robot, t = when[image]
+        side = "seeding" if roles[robot] == "seeder" else "growing"
+        found[side]["images"] += 1
+        found[side]["found"] += len(rafts)
+        ok = [r for r in rafts if not r["reason"] and r["vertices"]]  # reason: "" when accepted
+        found[side]["fitted"] += len(ok)
+        if not ok:
+            continue
+        img = farm.image(image)
+        lens = lenses[robot]
+        for k, r in enumerate(ok):
+            v = np.array(r["vertices"], np.float64)
+            H = align.raft_from_label_vertices(lens, v, rows, cols)
+            raft = align.normalize(img, lens, H, rows, cols, CELL_PX)
+            if side == "seeding":
+                seeding.append(raft), s_img.append(image), s_t.append(t)
+            else:
+                growing.append(raft), g_ids.append(f"{image}#{k}"), g_t.append(t)
+                g_of.append(growers.setdefault(robot, len(growers)))
+                centres.append(np.array(r["corners"], np.float64).mean(0))
+    if not seeding or not growing:
+        raise DatasetError(
+            f"{farm.root}: the pipeline fitted {len(seeding)} seeding and {len(growing)} grow rafts: nothing to "
+            "self-train on (the alignment networks do not fit this farm; label some images: --labels)"
+        )
+    empty = np.zeros((0, rows * CELL_PX, cols * CELL_PX, 3), np.uint8)
+    return Cut(np.stack(seeding) if seeding else empty, s_img, np.array(s_t), np.stack(growing) if growing else empty,
+               g_ids, np.array(g_t), np.array(g_of), centres, found)  # fmt: skip
+
+
+def truth_of(farm: Farm, cut: Cut) -> np.ndarray | None:
+    """For the report only: the true grow-raft index of each seeding raft (-1: none), when the
+    farm has labels and truth; None otherwise."""
+    try:
+        corr = farm.correspondence()
+        seed_raft = {lab["image"]: lab["raft"] for lab in farm.seeding_labels()}
+        grow_labels = {lab["image"]: lab for lab in farm.growing_labels()}
+    except DatasetError:
+        return None
+    truth = {p["seeding"]: f"{p['grower']}/{p['slot']}" for p in corr["pairs"]}
+    slot_of = {}
+    for i, (gid, c) in enumerate(zip(cut.growing_ids, cut.centres, strict=True)):
+        lab = grow_labels.get(gid.rsplit("#", 1)[0])
+        if lab is None:
+            continue
+        d = [np.linalg.norm(np.array(r["corners"]).mean(0) - c) for r in lab["rafts"]]
+        if d and min(d) < 60:
+            r = lab["rafts"][int(np.argmin(d))]
+            slot_of[f"{lab['robot']}/{r['slot']}"] = i
+    out = np.full(len(cut.seeding_images), -1)
+    for s, image in enumerate(cut.seeding_images):
+        g = truth.get(seed_raft.get(image, ""))
+        out[s] = slot_of.get(g, -1) if g else -1
+    return out
+
+
+# ---- 3. self-training -------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def distances(seed_side: Side, grow_side: Side, cut: Cut, rows: int, cols: int, passes: int):
+    """Multi-pass 128-d distance [S x G] (the better of the seeding raft's two readings) and which reading."""
+    dim = max(seed_side.conf["dims"])
+    P = seed_side.conf["patches"]
+    fs = tm.all_features(seed_side, cut.seeding, rows, cols)
+    fs_t = tm.all_features(seed_side, np.ascontiguousarray(cut.seeding[:, ::-1, ::-1]), rows, cols)
+    fg = tm.all_features(grow_side, cut.growing, rows, cols)
+    acc = [0.0, 0.0]
+    for c in range(passes):
+        loc = torch.tensor(locations.pass_locations(c, rows * cols, P))
+        eg = grow_side.embed(fg[:, loc], dim)
+        for o, f in enumerate((fs, fs_t)):
+            acc[o] = acc[o] + torch.cdist(seed_side.embed(f[:, loc], dim), eg)
+    d = torch.stack(acc).numpy() / passes
+    return d.min(0), d.argmin(0)
+
+
+def select_pairs(d: np.ndarray, allowed: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mutual best pairs (seeding s, grow g) within `allowed`, the `share` of S with the largest
+    margins (second-best distance minus best). Returns (s, g, margin)."""
+    d = np.where(allowed, d, np.inf)
+    S, G = d.shape
+    if S == 0 or G == 0:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    order = np.argsort(d, axis=1)
+    best = order[:, 0]
+    d1 = d[np.arange(S), best]
+    d2 = d[np.arange(S), order[:, 1]] if G > 1 else np.full(S, np.inf)
+    with np.errstate(invalid="ignore"):  # inf - inf: no candidate in the window
+        margin = np.nan_to_num(np.minimum(d2 - d1, 10.0), nan=0.0)  # one candidate: confident, not infinitely
+    mutual = np.argmin(d, axis=0)[best] == np.arange(S)
+    ok = mutual & np.isfinite(d1)
+    s = np.nonzero(ok)[0]
+    s = s[np.argsort(-margin[s], kind="stable")][: int(np.ceil(share * S))]
+    return s, best[s], margin[s]
+
+
+def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptConf, truth: np.ndarray | None,
+               out: Path) -> dict:  # fmt: skip
+    ck = torch.load(base_matching, map_location="cpu", weights_only=False)
+    seed_side, grow_side = Side(ck["conf"]), Side(ck["conf"])
+    seed_side.load_state_dict(ck["seed"]), grow_side.load_state_dict(ck["grow"])
+    seed_side.eval(), grow_side.eval()
+    lo, hi = conf.germination_days
+    age = cut.growing_time[None, :] - cut.seeding_time[:, None]
+    allowed = (age >= lo) & (age <= hi)
+    rounds = []
+    for r in range(conf.rounds + 1):
+        d, reading = distances(seed_side, grow_side, cut, rows, cols, conf.passes)
+        row = {"round": r, **_score(d, allowed, truth)}
+        if r == conf.rounds:  # the last ranking: how the adapted networks do
+            rounds.append(row)
+            break
+        share = conf.max_share * (r + 1) / conf.rounds
+        s, g, margin = select_pairs(d, allowed, share)
+        row.update(pairs=int(len(s)), share=round(share, 3), median_margin=round(float(np.median(margin)), 4)
+                   if len(s) else None)  # fmt: skip
+        if truth is not None and len(s):
+            row["pair_precision"] = round(float(np.mean(truth[s] == g)), 4)
+        rounds.append(row)
+        print(f"adapt round {r}: {json.dumps(row)}", file=sys.stderr)
+        if len(s) < 2:
+            break
+        turned = reading[s, g] == 1
+        seeds = np.where(turned[:, None, None, None], cut.seeding[s, ::-1, ::-1], cut.seeding[s])
+        rs = RaftSet(np.ascontiguousarray(seeds), [cut.seeding_images[i] for i in s], cut.growing[:, None],
+                     cut.growing_ids, cut.grower_of, g, rows, cols)  # fmt: skip
+        tconf = tm.TrainConf(steps=conf.match_steps, batch=min(32, len(s)), lr=conf.match_lr, seed=conf.seed + r)
+        seed_side, grow_side, _ = tm.train(rs, tconf, init=(seed_side, grow_side))
+    torch.save({"seed": seed_side.state_dict(), "grow": grow_side.state_dict(), "conf": seed_side.conf},
+               out / "matching.pt")  # fmt: skip
+    return {"rounds": rounds}
+
+
+def _score(d: np.ndarray, allowed: np.ndarray, truth: np.ndarray | None) -> dict:
+    """Top-1 of the current ranking over the seeding rafts with a known, aligned match (report only)."""
+    if truth is None:
+        return {}
+    q = np.nonzero(truth >= 0)[0]
+    if len(q) == 0:
+        return {"top1": None, "top1_in_window": None, "queries": 0}
+    dw = np.where(allowed, d, np.inf)
+    return {
+        "queries": int(len(q)),
+        "top1": round(100 * float(np.mean(d[q].argmin(1) == truth[q])), 1),
+        "top1_in_window": round(100 * float(np.mean(dw[q].argmin(1) == truth[q])), 1),
+    }
+
+
+# ---- 4. the command ---------------------------------------------------------------------------------------
+
+
+def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progress: bool = True) -> dict:
+    t0 = time.time()
+    farm = Farm.open(data)
+    for kind in (ALIGNMENT if conf.labels > 0 else ()) + ("matching",):
+        if not (base / f"{kind}.pt").exists():
+            raise DatasetError(f"{base}: no {kind}.pt (the base checkpoints of `nqr-train train`)")
+    if not (models / "manifest.json").exists():
+        raise DatasetError(f"{models / 'manifest.json'}: file not found (the base model set)")
+    from . import export
+
+    ckpt = out / "checkpoints"
+    ckpt.mkdir(parents=True, exist_ok=True)
+    if out.resolve() != models.resolve():
+        for p in models.iterdir():  # the base set, then the adapted networks over it
+            if p.is_file():
+                shutil.copy(p, out / p.name)
+        if (models / "testvectors").is_dir():
+            shutil.copytree(models / "testvectors", out / "testvectors", dirs_exist_ok=True)
+    report: dict = {"data": str(data), "base": str(base), "base_models": str(models), "conf": conf.__dict__}
+    if conf.labels > 0:
+        view = out / "labelled-view"
+        report["labels"] = labelled_view(farm, conf.labels, conf.seed, view)
+        report["alignment"] = finetune_alignment(base, view, ckpt, conf, progress)
+        export.export(ckpt, out, provenance=_provenance(data, report, ALIGNMENT), merge=True)
+    else:
+        report["labels"] = {"seeding_images": 0, "bench_images": 0, "images": 0}
+    cut = cut_farm(farm, out, progress)
+    report["cut"] = cut.found
+    truth = truth_of(farm, cut)
+    report["matching"] = self_train(base / "matching.pt", cut, farm.rows, farm.cols, conf, truth, ckpt)
+    for kind in ALIGNMENT:  # export only the matching networks now
+        (ckpt / f"{kind}.pt").unlink(missing_ok=True)
+    export.export(ckpt, out, provenance=_provenance(data, report, ("matching",)), merge=True)
+    report["seconds"] = round(time.time() - t0, 1)
+    (out / "adapt.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+    return report
+
+
+def _provenance(data: Path, report: dict, what: tuple[str, ...]) -> dict:
+    return {"adapted": {"networks": list(what), "on": str(data), "labelled_images": report["labels"]["images"],
+                        "hand_matched_pairs": 0, "base": report["base"]}}  # fmt: skip

@@ -1,0 +1,90 @@
+"""Adaptation: pseudo-pairs are mutual, one to one, in the germination window, most confident first;
+`nqr-train adapt` runs on a farm without truth and ships a model set that says what it was adapted on."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nqr_train.adapt import select_pairs
+from nqr_train.cli import main
+from nqr_train.models.matching import Side
+from nqr_train.sim import config, farm
+
+MODELS = Path(__file__).resolve().parents[2] / "models"
+
+
+def test_pairs_are_mutual_best_in_the_window_and_ranked_by_margin():
+    d = np.array([
+        [0.1, 0.9, 0.9],  # s0 -> g0, margin 0.8
+        [0.2, 0.5, 0.9],  # s1 -> g0 too, but g0 prefers s0: not mutual
+        [0.9, 0.9, 0.3],  # s2 -> g2, margin 0.6
+        [0.9, 0.4, 0.45],  # s3 -> g1, margin 0.05
+    ])  # fmt: skip
+    allowed = np.ones_like(d, bool)
+    s, g, m = select_pairs(d, allowed, share=1.0)
+    assert s.tolist() == [0, 2, 3] and g.tolist() == [0, 2, 1]
+    assert np.all(np.diff(m) <= 0)
+    s, g, _ = select_pairs(d, allowed, share=0.5)  # half of S: the two most confident
+    assert s.tolist() == [0, 2]
+    allowed[0, 0] = False  # g0 cannot have come from s0 (seeded out of the window)
+    s, g, _ = select_pairs(d, allowed, share=1.0)
+    assert (1, 0) in zip(s.tolist(), g.tolist(), strict=True) and 0 not in s.tolist()
+    s, g, _ = select_pairs(np.zeros((0, 3)), np.zeros((0, 3), bool), 1.0)
+    assert len(s) == 0
+
+
+@pytest.fixture(scope="module")
+def farm_without_truth(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("adapt")
+    data = root / "farm"
+    farm.generate(config.preset("paper", growers=3, seed=31, captures=1), data, workers=1, progress=False)
+    blind = root / "blind"
+    shutil.copytree(data, blind)
+    shutil.rmtree(blind / "truth")
+    shutil.rmtree(blind / "labels")
+    base = root / "base"
+    base.mkdir()
+    torch.manual_seed(0)
+    s, g = Side(), Side()
+    torch.save({"seed": s.state_dict(), "grow": g.state_dict(), "conf": s.conf}, base / "matching.pt")
+    return data, blind, base
+
+
+def test_adapt_needs_no_labels_no_truth_and_says_what_it_adapted_on(farm_without_truth, tmp_path, capsys):
+    _, blind, base = farm_without_truth
+    out = tmp_path / "adapted"
+    args = ["adapt", "--data", str(blind), "--base", str(base), "--models", str(MODELS), "--out", str(out),
+            "--rounds", "1", "--match-steps", "3", "--germination-days", "0", "30", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    rep = json.loads((out / "adapt.json").read_text())
+    assert rep["labels"]["images"] == 0 and rep["cut"]["seeding"]["fitted"] > 0
+    first = rep["matching"]["rounds"][0]
+    assert first["pairs"] > 0 and "pair_precision" not in first  # no truth: nothing to score against
+    manifest = json.loads((out / "manifest.json").read_text())
+    update = manifest["updates"][-1]
+    assert update["adapted"]["hand_matched_pairs"] == 0 and update["adapted"]["on"] == str(blind)
+    assert "matching_G_patches.onnx" in update["files"] and "box.onnx" not in update["files"]
+    assert main(["eval", "--data", str(farm_without_truth[0]), "--models", str(out), "--alignment", "nn",
+                 "--min-aligned", "0", "--quiet"]) == 0  # fmt: skip
+
+
+def test_adapt_with_truth_reports_pseudo_pair_precision(farm_without_truth, tmp_path):
+    data, _, base = farm_without_truth
+    out = tmp_path / "adapted"
+    args = ["adapt", "--data", str(data), "--base", str(base), "--models", str(MODELS), "--out", str(out),
+            "--rounds", "1", "--match-steps", "2", "--germination-days", "0", "30", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    first = json.loads((out / "adapt.json").read_text())["matching"]["rounds"][0]
+    assert 0.0 <= first["pair_precision"] <= 1.0 and first["queries"] > 0
+
+
+def test_adapt_with_labels_needs_the_alignment_checkpoints(farm_without_truth, tmp_path, capsys):
+    data, _, base = farm_without_truth
+    args = ["adapt", "--data", str(data), "--base", str(base), "--models", str(MODELS), "--out",
+            str(tmp_path / "x"), "--labels", "4", "--quiet"]  # fmt: skip
+    assert main(args) == 1
+    assert "no box.pt" in capsys.readouterr().err
