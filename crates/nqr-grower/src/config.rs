@@ -22,6 +22,10 @@ pub struct GrowerConfig {
     pub calibration: PathBuf,
     /// Directory holding models/manifest.json and the ONNX files.
     pub models: PathBuf,
+    /// The farm's raft grid, `[rows, cols]` (farm.json's `grid`): the daemon refuses to
+    /// start with models that do not serve it. Unset: the models' grid.
+    #[serde(default)]
+    pub grid: Option<[usize; 2]>,
     /// ONNX Runtime shared library; unset means $ORT_DYLIB_PATH.
     #[serde(default)]
     pub onnxruntime: Option<PathBuf>,

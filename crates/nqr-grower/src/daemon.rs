@@ -140,7 +140,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     let cal = cfg.check_files()?;
     let rt = runtime::init(cfg.onnxruntime.as_deref())?;
     let manifest = Manifest::load(&cfg.models)?;
-    let grid = manifest.grid()?;
+    let grid = manifest.grid_for(cfg.grid)?;
     let pipeline = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
     let encoding = Encoding {
         pipeline,

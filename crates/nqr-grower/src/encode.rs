@@ -88,7 +88,7 @@ pub fn encode(
     let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
     let rt = runtime::init(cfg.onnxruntime.as_deref())?;
     let manifest = Manifest::load(&cfg.models)?;
-    let grid = manifest.grid()?;
+    let grid = manifest.grid_for(cfg.grid)?;
     let mut pipe = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
     let mut lens = Lens::new(&cal)?;
     let mut out = vec![];

@@ -19,6 +19,10 @@ pub struct SeederConfig {
     pub models: PathBuf,
     /// SQLite database of seeding rafts, candidates, distances and decisions.
     pub database: PathBuf,
+    /// The farm's raft grid, `[rows, cols]` (farm.json's `grid`): the daemon refuses to
+    /// start with models that do not serve it. Unset: the models' grid.
+    #[serde(default)]
+    pub grid: Option<[usize; 2]>,
     #[serde(default)]
     pub onnxruntime: Option<PathBuf>,
     /// Code format asked of growers: "int8" (measured lossless), "f16", "f32".

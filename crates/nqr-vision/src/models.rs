@@ -83,6 +83,19 @@ impl Manifest {
         }
     }
 
+    /// The grid a robot works on: the farm's (`[rows, cols]` from its config) once these
+    /// models are checked to serve it, or the models' own when the config names none.
+    pub fn grid_for(&self, farm: Option<[usize; 2]>) -> Result<nqr_core::RaftGrid> {
+        match farm {
+            None => self.grid(),
+            Some([rows, cols]) => {
+                let grid = nqr_core::RaftGrid::new(rows, cols)?;
+                self.check_serves(&grid)?;
+                Ok(grid)
+            }
+        }
+    }
+
     /// Refuse a farm whose raft grid is not the one these models were trained for: the
     /// vertex networks and the patch locations are drawn for one grid.
     pub fn check_serves(&self, grid: &nqr_core::RaftGrid) -> Result<()> {

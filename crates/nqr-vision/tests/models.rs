@@ -167,3 +167,13 @@ fn a_farm_of_another_grid_is_refused_by_the_models_it_does_not_fit() {
         "{err}"
     );
 }
+
+#[test]
+fn a_robot_configured_for_another_grid_gets_a_clear_refusal() {
+    let manifest = Manifest::load(&models_dir()).unwrap();
+    let own = manifest.grid().unwrap();
+    assert_eq!(manifest.grid_for(None).unwrap(), own);
+    assert_eq!(manifest.grid_for(Some([own.rows, own.cols])).unwrap(), own);
+    let err = manifest.grid_for(Some([10, 20])).unwrap_err().to_string();
+    assert!(err.contains("not the farm's 10 x 20"), "{err}");
+}
