@@ -90,6 +90,20 @@ def _adapt(args: argparse.Namespace) -> int:
     return 0
 
 
+def _any_farm(args: argparse.Namespace) -> int:
+    from . import adapt, anyfarm
+
+    labels = [int(x) for x in args.labels.split(",") if x]
+    conf = adapt.AdaptConf(rounds=args.rounds, match_steps=args.match_steps, align_steps=args.align_steps)
+    try:
+        anyfarm.main(args.models, args.score, args.base, args.base_models, args.adapt_farm, labels, args.out, conf)
+    except ValueError as e:
+        print(f"nqr-train any-farm: {e}", file=sys.stderr)
+        return 2
+    print((args.out / "any-farm.md").read_text())
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from . import export
 
@@ -214,6 +228,19 @@ def parser() -> argparse.ArgumentParser:
     )
     ad.add_argument("--quiet", action="store_true", help="no progress bars")
     ad.set_defaults(func=_adapt)
+
+    af = sub.add_parser("any-farm", help="zero-shot and adapted figures on held-out farms (docs/results.md)")
+    af.add_argument("--models", type=Path, nargs="+", required=True, help="model sets scored zero-shot")
+    af.add_argument("--score", type=Path, nargs="+", required=True, help="scoring farms (the first scores adaptation)")
+    af.add_argument("--base", type=Path, default=None, help="checkpoints to adapt (nqr-train train --out)")
+    af.add_argument("--base-models", type=Path, default=None, help="the model set of --base")
+    af.add_argument("--adapt-farm", type=Path, default=None, help="the farm adapted on (not a scoring farm)")
+    af.add_argument("--labels", default="0,10,25,50,100", help="labelled-image counts to adapt with")
+    af.add_argument("--rounds", type=int, default=3)
+    af.add_argument("--match-steps", type=int, default=500)
+    af.add_argument("--align-steps", type=int, default=400)
+    af.add_argument("--out", type=Path, required=True)
+    af.set_defaults(func=_any_farm)
 
     ev = sub.add_parser("eval", help="the paper's tables with the exported models on farms they never saw")
     ev.add_argument("--data", type=Path, nargs="+", required=True, help="farm(s); several are scored and pooled")

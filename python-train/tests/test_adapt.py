@@ -88,3 +88,14 @@ def test_adapt_with_labels_needs_the_alignment_checkpoints(farm_without_truth, t
             str(tmp_path / "x"), "--labels", "4", "--quiet"]  # fmt: skip
     assert main(args) == 1
     assert "no box.pt" in capsys.readouterr().err
+
+
+def test_any_farm_scores_zero_shot_and_refuses_to_score_on_the_adaptation_farm(farm_without_truth, tmp_path, capsys):
+    data, _, base = farm_without_truth
+    out = tmp_path / "any"
+    assert main(["any-farm", "--models", str(MODELS), "--score", str(data), "--out", str(out)]) == 0
+    row = json.loads((out / "any-farm.json").read_text())["zero_shot"][0]
+    assert row["queries"] > 0 and row["growing_aligned"] > 0.5
+    assert main(["any-farm", "--models", str(MODELS), "--score", str(data), "--adapt-farm", str(data),
+                 "--base", str(base), "--base-models", str(MODELS), "--out", str(out)]) == 2  # fmt: skip
+    assert "also a scoring farm" in capsys.readouterr().err

@@ -1,0 +1,116 @@
+"""`nqr-train any-farm`: the figures of docs/results.md, "Any farm", in one command.
+
+Zero-shot: every model set given is scored by `nqr-tools eval` (the robots' code) on
+every scoring farm. Adaptation: `nqr-train adapt` fits the base set to the adaptation
+farm with each number of labelled images, and each adapted set is scored on the
+first scoring farm: another farm of the same look, never used to adapt. Writes
+`OUT/any-farm.json`, `OUT/any-farm.md` and `OUT/adapt.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+from . import adapt
+from .farmrun import PROFILE, binary
+
+
+def score(data: Path, models: Path) -> dict:
+    """`nqr-tools eval` figures of one model set on one farm (no minimum alignment: it is reported)."""
+    out = models / f"eval-{data.name}.json"
+    res = subprocess.run([str(binary("nqr-tools", PROFILE)), "eval", "--data", str(data), "--models", str(models),
+                          "--json", str(out), "--min-aligned", "0"], capture_output=True, text=True)  # fmt: skip
+    if res.returncode != 0:
+        raise RuntimeError(f"nqr-tools eval {data} {models}: {res.stderr.strip()[-2000:]}")
+    r = json.loads(out.read_text())
+    paper = next(t for t in r["table4"] if t["alpha"] not in ("inf", "-inf") and abs(t["alpha"] - 0.3) < 1e-6
+                 and t["contention"] is None)  # fmt: skip
+    a = r["alignment"]
+    return {
+        "farm": str(data), "models": str(models), "queries": r["queries"], "candidates": r["candidates"],
+        "seeding_aligned": a["seeding"]["aligned_share"], "growing_aligned": a["growing"]["aligned_share"],
+        "seeding_found": a["seeding"]["detection_accuracy"], "growing_found": a["growing"]["detection_accuracy"],
+        "top1_F128_multi": r["table2"]["F128"]["multi"]["top1"], "top1_F16_multi": r["table2"]["F16"]["multi"]["top1"],
+        "one_vs_one_F128": r["table2"]["F128"]["one_vs_one"], "top1_policy": paper["top1"],
+        "one_to_one_top1_F128": r["table2"]["F128"].get("one_to_one_top1"),
+    }  # fmt: skip
+
+
+def main(model_sets: list[Path], scoring: list[Path], base: Path | None, base_models: Path | None,
+         adapt_farm: Path | None, labels: list[int], out: Path, conf: adapt.AdaptConf) -> dict:  # fmt: skip
+    if adapt_farm is not None and adapt_farm.resolve() in {d.resolve() for d in scoring}:
+        raise ValueError(f"{adapt_farm}: the adaptation farm is also a scoring farm; score on another farm")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    res: dict = {"zero_shot": [], "adapted": []}
+    for m in model_sets:
+        for d in scoring:
+            row = score(d, m)
+            print(json.dumps(row), flush=True)
+            res["zero_shot"].append(row)
+    if adapt_farm is not None and base is not None and base_models is not None:
+        for n in labels:
+            dst = out / f"adapted-{n}"
+            rep = adapt.main(adapt_farm, base, base_models, dst, adapt.AdaptConf(**{**conf.__dict__, "labels": n}),
+                             progress=False)  # fmt: skip
+            row = {"labels": n, "adapt_seconds": rep["seconds"], "rounds": rep["matching"]["rounds"],
+                   "cut": rep["cut"], **score(scoring[0], dst)}  # fmt: skip
+            print(json.dumps({k: v for k, v in row.items() if k != "rounds"}), flush=True)
+            res["adapted"].append(row)
+            _write(res, out)
+    res["seconds"] = round(time.time() - t0, 1)
+    _write(res, out)
+    return res
+
+
+def _na(x) -> str:
+    return "n/a" if x is None else f"{x}"
+
+
+def _write(res: dict, out: Path) -> None:
+    (out / "any-farm.json").write_text(json.dumps(res, indent=2) + "\n")
+    lines = ["| models | farm | seeding aligned % | growing aligned % | queries x candidates | top-1 F128 multi | "
+             "top-1 F16 multi | policy top-1 (α 0.3) |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in res["zero_shot"]:
+        lines.append(f"| {r['models']} | {r['farm']} | {_pct(r['seeding_aligned'])} | {_pct(r['growing_aligned'])} | "
+                     f"{r['queries']} x {r['candidates']} | {_na(r['top1_F128_multi'])} | {_na(r['top1_F16_multi'])} | "
+                     f"{_na(r['top1_policy'])} |")  # fmt: skip
+    if res["adapted"]:
+        lines += ["", "| labelled images | hand-matched pairs | seeding aligned % | growing aligned % | "
+                  "top-1 F128 multi | policy top-1 (α 0.3) | last round's pairs (precision) |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in res["adapted"]:
+            last = [x for x in r["rounds"] if "pairs" in x][-1:] or [{}]
+            prec = last[0].get("pair_precision")
+            lines.append(f"| {r['labels']} | 0 | {_pct(r['seeding_aligned'])} | {_pct(r['growing_aligned'])} | "
+                         f"{_na(r['top1_F128_multi'])} | {_na(r['top1_policy'])} | {last[0].get('pairs', 'n/a')} "
+                         f"({_pct(prec)}) |")  # fmt: skip
+        _plot(res["adapted"], out / "adapt.png")
+    (out / "any-farm.md").write_text("\n".join(lines) + "\n")
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}"
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    xs = [r["labels"] for r in rows]
+    ax.plot(xs, [r["top1_F128_multi"] for r in rows], "o-", label="multi-pass top-1 (F=128)")
+    ax.plot(xs, [100 * (r["growing_aligned"] or 0) for r in rows], "s--", label="grow rafts aligned %")
+    ax.set_xlabel("labelled images (0 hand-matched pairs)")
+    ax.set_ylabel("%")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
