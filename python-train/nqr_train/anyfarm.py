@@ -18,9 +18,10 @@ from . import adapt
 from .farmrun import PROFILE, binary
 
 
-def score(data: Path, models: Path) -> dict:
-    """`nqr-tools eval` figures of one model set on one farm (no minimum alignment: it is reported)."""
-    out = models / f"eval-{data.name}.json"
+def score(data: Path, models: Path, out_dir: Path) -> dict:
+    """`nqr-tools eval` figures of one model set on one farm (no minimum alignment: it is reported);
+    its whole JSON goes to `out_dir`."""
+    out = out_dir / f"eval-{models.name}-{data.name}.json"
     res = subprocess.run([str(binary("nqr-tools", PROFILE)), "eval", "--data", str(data), "--models", str(models),
                           "--json", str(out), "--min-aligned", "0"], capture_output=True, text=True)  # fmt: skip
     if res.returncode != 0:
@@ -48,7 +49,7 @@ def main(model_sets: list[Path], scoring: list[Path], base: Path | None, base_mo
     res: dict = {"zero_shot": [], "adapted": []}
     for m in model_sets:
         for d in scoring:
-            row = score(d, m)
+            row = score(d, m, out)
             print(json.dumps(row), flush=True)
             res["zero_shot"].append(row)
     if adapt_farm is not None and base is not None and base_models is not None:
@@ -57,7 +58,7 @@ def main(model_sets: list[Path], scoring: list[Path], base: Path | None, base_mo
             rep = adapt.main(adapt_farm, base, base_models, dst, adapt.AdaptConf(**{**conf.__dict__, "labels": n}),
                              progress=False)  # fmt: skip
             row = {"labels": n, "adapt_seconds": rep["seconds"], "rounds": rep["matching"]["rounds"],
-                   "cut": rep["cut"], **score(scoring[0], dst)}  # fmt: skip
+                   "cut": rep["cut"], **score(scoring[0], dst, out)}  # fmt: skip
             print(json.dumps({k: v for k, v in row.items() if k != "rounds"}), flush=True)
             res["adapted"].append(row)
             _write(res, out)
