@@ -21,7 +21,7 @@ from .farmrun import PROFILE, binary
 def score(data: Path, models: Path, out_dir: Path) -> dict:
     """`nqr-tools eval` figures of one model set on one farm (no minimum alignment: it is reported);
     its whole JSON goes to `out_dir`."""
-    out = out_dir / f"eval-{models.name}-{data.name}.json"
+    out = out_dir / f"eval-{models.parent.name}-{models.name}-{data.name}.json"
     res = subprocess.run([str(binary("nqr-tools", PROFILE)), "eval", "--data", str(data), "--models", str(models),
                           "--json", str(out), "--min-aligned", "0"], capture_output=True, text=True)  # fmt: skip
     if res.returncode != 0:
