@@ -17,7 +17,7 @@ use std::time::Instant;
 use anyhow::Context;
 use nalgebra::Point2;
 use nqr_core::RaftGrid;
-use nqr_core::dataset::Farm;
+use nqr_core::dataset::{Farm, GrowingLabel, Pair, SeedingLabel};
 use nqr_core::health;
 use nqr_vision::align::{self, Aligner, Lenses, RaftFit};
 use nqr_vision::camera;
@@ -414,7 +414,7 @@ pub fn analyse_seeder(
         let hbar = mean_over(&series);
         for (u, v) in seeds {
             if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
-                let k = cell * SUB * SUB + i * SUB + j;
+                let k = subpatch_index(cell, i, j);
                 est.push((r, hbar[k]));
                 csv += &format!("{},{g}/{slot},{cell},{i},{j},{r},{:.4}\n", d.raft, hbar[k]);
             }
@@ -649,58 +649,85 @@ fn mean_over(series: &[Vec<f32>]) -> Vec<f64> {
     m
 }
 
-/// Run the analysis; writes growth.json, seeds.csv, growth.md and growth.png into `out`.
-pub fn analyse(
-    data: &Path,
-    models: &Path,
-    out: &Path,
-    limit: Option<usize>,
+/// What every step of [`analyse`] runs with: the farm, its models, and how many workers
+/// share the cores (each with its own models and `threads` ONNX Runtime threads).
+struct Setup<'a> {
+    farm: &'a Farm,
+    grid: RaftGrid,
+    rt: &'static runtime::Runtime,
+    manifest: &'a Manifest,
+    has_plants: bool,
     workers: usize,
-) -> anyhow::Result<GrowthReport> {
-    let t0 = Instant::now();
-    let farm = Farm::open(data)?;
-    let grid: RaftGrid = farm.grid();
-    let rt = runtime::init(None)?;
-    let manifest = Manifest::load(models)?;
-    let workers = workers.max(1);
-    // Each worker runs its own models; ONNX Runtime threads share the cores among them.
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = (cores / workers).max(1);
-    let has_plants = PlantNet::listed(&manifest);
-    let counter_threshold = SeedDetector::counter_threshold(&manifest)?;
-    let pile_bias = counter_threshold
-        .map(|_| SeedDetector::pile_bias(&manifest))
-        .transpose()?;
-    std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
-    let corr = farm.correspondence()?;
+    threads: usize,
+}
 
-    // Seeds: detected (raft frame, via the labels' reading) and true.
-    let mut seeding_labels = farm.seeding_labels()?;
-    if let Some(n) = limit {
-        seeding_labels.truncate(n);
+/// The seeds of the seeding rafts, detected (raft frame, in the labels' reading) and
+/// true, and how the detections match the true seeds.
+#[derive(Default)]
+struct FoundSeeds {
+    /// Seeding rafts aligned by the detector.
+    aligned: usize,
+    detected: HashMap<String, Vec<(f64, f64)>>,
+    truth: HashMap<String, Vec<(f64, f64)>>,
+    /// Detections matched to a true seed within SEED_TOL, and within each LOOSER_TOL.
+    hits: usize,
+    looser: [usize; LOOSER_TOL.len()],
+    detections: usize,
+    true_seeds: usize,
+    seconds: f64,
+}
+
+impl FoundSeeds {
+    fn detected_in(&self, seeding: &str) -> &[(f64, f64)] {
+        self.detected.get(seeding).map_or(&[], Vec::as_slice)
     }
-    let wanted: std::collections::HashSet<&str> =
-        seeding_labels.iter().map(|l| l.raft.as_str()).collect();
-    let t_seeds = Instant::now();
+
+    fn report(&self, counter_threshold: Option<f64>, pile_bias: Option<f32>) -> SeedDetectorReport {
+        let precision = |hits: usize| health::pct(hits, self.detections);
+        let recall = |hits: usize| health::pct(hits, self.true_seeds);
+        SeedDetectorReport {
+            precision: precision(self.hits),
+            recall: recall(self.hits),
+            tolerance_cells: SEED_TOL,
+            true_seeds: self.true_seeds,
+            counter: counter_threshold.is_some(),
+            threshold: counter_threshold.unwrap_or(nqr_vision::seeds::SEED_THRESHOLD),
+            pile_bias: pile_bias.map(f64::from),
+            looser: LOOSER_TOL
+                .iter()
+                .zip(self.looser)
+                .map(|(t, h)| SeedAccuracy {
+                    tolerance_cells: *t,
+                    precision: precision(h),
+                    recall: recall(h),
+                })
+                .collect(),
+        }
+    }
+}
+
+/// Detect the seeds of every seeding raft and match them to its labelled seeds.
+fn find_seeds(s: &Setup, labels: &[SeedingLabel]) -> anyhow::Result<FoundSeeds> {
+    let t = Instant::now();
     let found = parallel(
-        &seeding_labels,
-        workers,
+        labels,
+        s.workers,
         "seeding rafts",
         || {
             Ok((
-                Aligner::open(rt, &manifest, &grid, threads)?,
-                SeedDetector::open(rt, &manifest, threads)?,
+                Aligner::open(s.rt, s.manifest, &s.grid, s.threads)?,
+                SeedDetector::open(s.rt, s.manifest, s.threads)?,
                 Lenses::default(),
             ))
         },
         |(aligner, detector, lenses), lab| {
-            let lens = lenses.get(&farm, &lab.robot)?;
-            let img = camera::read_image(&farm.root.join(&lab.image))?;
-            let Some((fit, seen)) = detector.detect(aligner, &img, lens, &grid)? else {
+            let lens = lenses.get(s.farm, &lab.robot)?;
+            let img = camera::read_image(&s.farm.root.join(&lab.image))?;
+            let Some((fit, seen)) = detector.detect(aligner, &img, lens, &s.grid)? else {
                 return Ok(None);
             };
             let rev = reversed(&fit, &lab.vertices);
-            let (rows, cols) = (grid.rows as f64, grid.cols as f64);
+            let (rows, cols) = (s.grid.rows as f64, s.grid.cols as f64);
             let det: Vec<(f64, f64)> = seen
                 .iter()
                 .map(|&(u, v)| if rev { (cols - u, rows - v) } else { (u, v) })
@@ -709,58 +736,69 @@ pub fn analyse(
             Ok(Some((det, truth)))
         },
     )?;
-    let seeding_aligned = found.iter().filter(|f| f.is_some()).count();
-    let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
-    let mut looser = [0usize; LOOSER_TOL.len()];
-    let mut detected: HashMap<String, Vec<(f64, f64)>> = HashMap::new();
-    let mut true_seeds: HashMap<String, Vec<(f64, f64)>> = HashMap::new();
-    for (lab, f) in seeding_labels.iter().zip(found) {
-        let Some((det, truth)) = f else { continue };
-        let hits = match_seeds(&det, &truth, SEED_TOL);
+    let mut f = FoundSeeds {
+        aligned: found.iter().filter(|f| f.is_some()).count(),
+        ..Default::default()
+    };
+    for (lab, x) in labels.iter().zip(found) {
+        let Some((det, truth)) = x else { continue };
+        f.hits += match_seeds(&det, &truth, SEED_TOL);
         for (k, tol) in LOOSER_TOL.iter().enumerate() {
-            looser[k] += match_seeds(&det, &truth, *tol);
+            f.looser[k] += match_seeds(&det, &truth, *tol);
         }
-        tp += hits;
-        fp += det.len() - hits;
-        fn_ += truth.len() - hits;
-        detected.insert(lab.raft.clone(), det);
-        true_seeds.insert(lab.raft.clone(), truth);
+        f.detections += det.len();
+        f.true_seeds += truth.len();
+        f.detected.insert(lab.raft.clone(), det);
+        f.truth.insert(lab.raft.clone(), truth);
     }
-    let seconds_seeds = t_seeds.elapsed().as_secs_f64();
+    f.seconds = t.elapsed().as_secs_f64();
+    Ok(f)
+}
 
-    // Growth: each bench's capture series, raft by raft (tracked by centre).
-    let pairs_wanted: Vec<_> = corr
-        .pairs
-        .iter()
-        .filter(|p| wanted.contains(p.seeding.as_str()))
-        .collect();
+/// Every grow raft's growth series, by id, with the bench images read and the time taken.
+struct MeasuredGrowth {
+    /// Grow raft id -> its series, in the raft frame.
+    rafts: HashMap<String, Measured>,
+    images: usize,
+    seconds: f64,
+}
+
+/// The capture series of every bench a linked grow raft is on, captures in order.
+fn benches<'p>(
+    farm: &Farm,
+    pairs: &[&'p Pair],
+) -> anyhow::Result<Vec<(&'p str, Vec<GrowingLabel>)>> {
     let growers: std::collections::BTreeSet<&str> =
-        pairs_wanted.iter().map(|p| p.grower.as_str()).collect();
-    let mut labels_by_grower: HashMap<String, Vec<nqr_core::dataset::GrowingLabel>> =
-        HashMap::new();
+        pairs.iter().map(|p| p.grower.as_str()).collect();
+    let mut by_grower: HashMap<String, Vec<GrowingLabel>> = HashMap::new();
     for l in farm.growing_labels()? {
         if growers.contains(l.robot.as_str()) {
-            labels_by_grower.entry(l.robot.clone()).or_default().push(l);
+            by_grower.entry(l.robot.clone()).or_default().push(l);
         }
     }
-    let benches: Vec<(&str, Vec<nqr_core::dataset::GrowingLabel>)> = growers
+    Ok(growers
         .iter()
         .map(|g| {
-            let mut caps = labels_by_grower.remove(*g).unwrap_or_default();
+            let mut caps = by_grower.remove(*g).unwrap_or_default();
             caps.sort_by_key(|l| l.capture);
             (*g, caps)
         })
-        .collect();
-    let t_growth = Instant::now();
+        .collect())
+}
+
+/// Measure the growth of every bench's rafts, raft by raft (tracked by centre).
+fn measure_growth(s: &Setup, pairs: &[&Pair]) -> anyhow::Result<MeasuredGrowth> {
+    let benches = benches(s.farm, pairs)?;
+    let t = Instant::now();
     let per_bench = parallel(
         &benches,
-        workers,
+        s.workers,
         "benches",
         || {
             Ok((
-                Aligner::open(rt, &manifest, &grid, threads)?,
-                if has_plants {
-                    Some(PlantNet::open(rt, &manifest, threads)?)
+                Aligner::open(s.rt, s.manifest, &s.grid, s.threads)?,
+                if s.has_plants {
+                    Some(PlantNet::open(s.rt, s.manifest, s.threads)?)
                 } else {
                     None
                 },
@@ -768,142 +806,202 @@ pub fn analyse(
             ))
         },
         |(aligner, plant_net, lenses), (g, caps)| {
-            measure_bench(aligner, plant_net.as_mut(), lenses, &farm, &grid, g, caps)
+            measure_bench(
+                aligner,
+                plant_net.as_mut(),
+                lenses,
+                s.farm,
+                &s.grid,
+                g,
+                caps,
+            )
         },
     )?;
-    // grow raft id -> its series, in the raft frame.
-    let measured: HashMap<String, Measured> = per_bench.into_iter().flatten().collect();
-    let images: usize = benches.iter().map(|b| b.1.len()).sum();
-    let seconds_growth = t_growth.elapsed().as_secs_f64();
+    Ok(MeasuredGrowth {
+        rafts: per_bench.into_iter().flatten().collect(),
+        images: benches.iter().map(|b| b.1.len()).sum(),
+        seconds: t.elapsed().as_secs_f64(),
+    })
+}
 
-    // Link seeds to growth (the truth's correspondences) and score.
-    let truth_path = farm.root.join("truth").join("growth.npz");
-    let truth = read_truth(&truth_path).ok();
-    // The simulator's crop of each seeding raft, when it says (truth/params.json).
-    let crops: HashMap<String, String> =
-        std::fs::read_to_string(farm.root.join("truth").join("params.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .and_then(|v| serde_json::from_value(v["raft_types"].clone()).ok())
-            .unwrap_or_default();
-    // Per crop: (r, [MOG2, excess green, plant network, true cover]) at each detected seed.
-    let mut by_crop: std::collections::BTreeMap<String, Vec<(usize, [f64; 4])>> =
-        Default::default();
-    let (mut est, mut est_exg, mut est_net, mut tru, mut tru_detected) =
-        (vec![], vec![], vec![], vec![], vec![]);
-    // Absolute error sums per sub-patch and capture: MOG2, excess green, plant network.
-    let (mut err, mut n_err, mut n_err_net) = ([0.0f64; 3], 0usize, 0usize);
-    let mut csv =
-        String::from("seeding_raft,grow_raft,cell,i,j,r,growth_mog2,growth_exg,growth_plant_net\n");
-    let mut links: Vec<(String, String)> = vec![];
-    for p in &pairs_wanted {
-        let gid = format!("{}/{}", p.grower, p.slot);
-        links.push((p.seeding.clone(), gid.clone()));
-        let Some(m) = measured.get(&gid) else {
-            continue;
+/// The simulator's crop of each seeding raft, when it says (truth/params.json).
+fn simulated_crops(farm: &Farm) -> HashMap<String, String> {
+    std::fs::read_to_string(farm.root.join("truth").join("params.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| serde_json::from_value(v["raft_types"].clone()).ok())
+        .unwrap_or_default()
+}
+
+/// Index of sub-patch (i, j) of `cell` in a growth share vector.
+fn subpatch_index(cell: usize, i: usize, j: usize) -> usize {
+    cell * SUB * SUB + i * SUB + j
+}
+
+/// One link from a seeding raft to a measured grow raft, with the grow raft's mean
+/// growth per sub-patch (eq. 17) by each measure.
+struct Link<'a> {
+    seeding: &'a str,
+    grow: &'a str,
+    measured: &'a Measured,
+    detected: &'a [(f64, f64)],
+    mog2: Vec<f64>,
+    excess_green: Vec<f64>,
+    /// Empty without a plant network.
+    plant_net: Vec<f64>,
+}
+
+impl Link<'_> {
+    /// Excess green and plant network growth at `k`, NaN where not measured.
+    fn others_at(&self, k: usize) -> (f64, f64) {
+        let at = |v: &[f64]| v.get(k).copied().unwrap_or(f64::NAN);
+        (at(&self.excess_green), at(&self.plant_net))
+    }
+}
+
+/// Seeds linked to the growth of their sub-patch, by each measure and by the truth.
+#[derive(Default)]
+struct Linked {
+    /// (r, growth score) at each detected seed: MOG2, excess green, plant network.
+    mog2: Vec<(usize, f64)>,
+    excess_green: Vec<(usize, f64)>,
+    plant_net: Vec<(usize, f64)>,
+    /// True cover at the true seeds, and at the detected ones.
+    truth: Vec<(usize, f64)>,
+    truth_detected: Vec<(usize, f64)>,
+    /// Per crop: (r, [MOG2, excess green, plant network, true cover]) at each detected seed.
+    by_crop: BTreeMap<String, Vec<(usize, [f64; 4])>>,
+    /// Absolute error sums per sub-patch and capture: MOG2, excess green, plant network.
+    err: [f64; 3],
+    n_err: usize,
+    n_err_net: usize,
+    /// seeds.csv
+    csv: String,
+    /// (seeding raft, grow raft) of every link, measured or not.
+    links: Vec<(String, String)>,
+}
+
+impl Linked {
+    /// Link every pair's detected seeds to its grow raft's growth and, with the truth,
+    /// true cover to both the true and the detected seeds.
+    fn new(
+        grid: &RaftGrid,
+        pairs: &[&Pair],
+        growth: &MeasuredGrowth,
+        seeds: &FoundSeeds,
+        truth: Option<&Truth>,
+        crops: &HashMap<String, String>,
+    ) -> Self {
+        let mut l = Linked {
+            csv: "seeding_raft,grow_raft,cell,i,j,r,growth_mog2,growth_exg,growth_plant_net\n"
+                .into(),
+            ..Default::default()
         };
-        let (hbar, ebar, nbar) = (
-            mean_over(&m.mog2),
-            mean_over(&m.excess_green),
-            mean_over(&m.plant_net),
-        );
-        let at = |v: &[f64], k: usize| v.get(k).copied().unwrap_or(f64::NAN);
-        for &(u, v) in detected.get(&p.seeding).into_iter().flatten() {
-            if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
-                let k = cell * SUB * SUB + i * SUB + j;
-                est.push((r, hbar[k]));
-                est_exg.push((r, at(&ebar, k)));
-                if !nbar.is_empty() {
-                    est_net.push((r, nbar[k]));
-                }
-                csv += &format!(
-                    "{},{gid},{cell},{i},{j},{r},{:.4},{:.4},{:.4}\n",
-                    p.seeding,
-                    hbar[k],
-                    at(&ebar, k),
-                    at(&nbar, k)
+        for p in pairs {
+            let gid = format!("{}/{}", p.grower, p.slot);
+            l.links.push((p.seeding.clone(), gid.clone()));
+            let Some(m) = growth.rafts.get(&gid) else {
+                continue;
+            };
+            let link = Link {
+                seeding: &p.seeding,
+                grow: &gid,
+                measured: m,
+                detected: seeds.detected_in(&p.seeding),
+                mog2: mean_over(&m.mog2),
+                excess_green: mean_over(&m.excess_green),
+                plant_net: mean_over(&m.plant_net),
+            };
+            l.add_estimate(grid, &link);
+            if let Some(t) = truth
+                && let Some(&gi) = t.ids.get(&gid)
+            {
+                let true_seeds = seeds.truth.get(&p.seeding).map_or(&[][..], Vec::as_slice);
+                l.add_truth(
+                    grid,
+                    &link,
+                    &t.coverage[gi],
+                    true_seeds,
+                    crops.get(&p.seeding),
                 );
             }
         }
-        if let Some(t) = &truth
-            && let Some(&gi) = t.ids.get(&gid)
-        {
-            let cov = &t.coverage[gi];
-            let tbar = mean_over(cov);
-            for &(u, v) in true_seeds.get(&p.seeding).into_iter().flatten() {
-                if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
-                    tru.push((r, tbar[cell * SUB * SUB + i * SUB + j]));
+        l
+    }
+
+    /// The measured growth at the link's detected seeds, and their seeds.csv rows.
+    fn add_estimate(&mut self, grid: &RaftGrid, link: &Link) {
+        for &(u, v) in link.detected {
+            if let Some((cell, i, j, r)) = seed_subpatch(u, v, grid) {
+                let k = subpatch_index(cell, i, j);
+                let (exg, net) = link.others_at(k);
+                self.mog2.push((r, link.mog2[k]));
+                self.excess_green.push((r, exg));
+                if !link.plant_net.is_empty() {
+                    self.plant_net.push((r, link.plant_net[k]));
                 }
-            }
-            let crop = crops.get(&p.seeding);
-            for &(u, v) in detected.get(&p.seeding).into_iter().flatten() {
-                if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
-                    let k = cell * SUB * SUB + i * SUB + j;
-                    tru_detected.push((r, tbar[k]));
-                    if let Some(c) = crop {
-                        by_crop
-                            .entry(c.clone())
-                            .or_default()
-                            .push((r, [hbar[k], at(&ebar, k), at(&nbar, k), tbar[k]]));
-                    }
-                }
-            }
-            for (t_, (h, e)) in cov.iter().zip(m.mog2.iter().zip(&m.excess_green)) {
-                for k in 0..t_.len() {
-                    err[0] += f64::from((h[k] - t_[k]).abs());
-                    err[1] += f64::from((e[k] - t_[k]).abs());
-                    n_err += 1;
-                }
-            }
-            for (t_, q) in cov.iter().zip(&m.plant_net) {
-                for k in 0..t_.len() {
-                    err[2] += f64::from((q[k] - t_[k]).abs());
-                    n_err_net += 1;
-                }
+                self.csv += &format!(
+                    "{},{},{cell},{i},{j},{r},{:.4},{exg:.4},{net:.4}\n",
+                    link.seeding, link.grow, link.mog2[k]
+                );
             }
         }
     }
-    // Wrong correspondences: a share of the links shuffled among themselves.
-    let mut degraded = vec![];
-    for share in [0.0, 0.05, 0.1, 0.25, 0.5] {
-        let n = ((links.len() as f64) * share).round() as usize;
-        let mut targets: Vec<String> = links.iter().map(|l| l.1.clone()).collect();
-        if n >= 2 {
-            targets[..n].rotate_left(1); // the first n seeding rafts take each other's grow rafts
+
+    /// The true cover `cov` ([capture][sub-patch]) at the true and the detected seeds,
+    /// per crop, and each measure's error against it.
+    fn add_truth(
+        &mut self,
+        grid: &RaftGrid,
+        link: &Link,
+        cov: &[Vec<f32>],
+        true_seeds: &[(f64, f64)],
+        crop: Option<&String>,
+    ) {
+        let tbar = mean_over(cov);
+        for &(u, v) in true_seeds {
+            if let Some((cell, i, j, r)) = seed_subpatch(u, v, grid) {
+                self.truth.push((r, tbar[subpatch_index(cell, i, j)]));
+            }
         }
-        let mut s = vec![];
-        for ((seeding, _), gid) in links.iter().zip(&targets) {
-            let Some(m) = measured.get(gid) else {
-                continue;
-            };
-            let hbar = mean_over(&m.mog2);
-            for &(u, v) in detected.get(seeding).into_iter().flatten() {
-                if let Some((cell, i, j, r)) = seed_subpatch(u, v, &grid) {
-                    s.push((r, hbar[cell * SUB * SUB + i * SUB + j]));
+        for &(u, v) in link.detected {
+            if let Some((cell, i, j, r)) = seed_subpatch(u, v, grid) {
+                let k = subpatch_index(cell, i, j);
+                self.truth_detected.push((r, tbar[k]));
+                if let Some(c) = crop {
+                    let (exg, net) = link.others_at(k);
+                    self.by_crop
+                        .entry(c.clone())
+                        .or_default()
+                        .push((r, [link.mog2[k], exg, net, tbar[k]]));
                 }
             }
         }
-        let st = stats(&s);
-        degraded.push(WrongLinks {
-            wrong_share: share,
-            center_mean_growth: st.center_mean_growth,
-            edge_mean_growth: st.edge_mean_growth,
-        });
+        let m = link.measured;
+        for (t_, (h, e)) in cov.iter().zip(m.mog2.iter().zip(&m.excess_green)) {
+            for k in 0..t_.len() {
+                self.err[0] += f64::from((h[k] - t_[k]).abs());
+                self.err[1] += f64::from((e[k] - t_[k]).abs());
+                self.n_err += 1;
+            }
+        }
+        for (t_, q) in cov.iter().zip(&m.plant_net) {
+            for k in 0..t_.len() {
+                self.err[2] += f64::from((q[k] - t_[k]).abs());
+                self.n_err_net += 1;
+            }
+        }
     }
-    let e = stats(&est);
-    let grow_aligned = pairs_wanted
-        .iter()
-        .filter(|p| measured.contains_key(&format!("{}/{}", p.grower, p.slot)))
-        .count();
-    // What only the simulator's truth gives: true cover at the true and the detected
-    // seeds, per crop, and the measures' error against it.
-    let truth_figures = truth.is_some().then(|| {
-        // Where the measurement goes wrong: per crop, MOG2 and excess green against the
-        // true cover at the same (detected) seeds.
+
+    /// What only the simulator's truth gives: true cover at the true and the detected
+    /// seeds, per crop (where the measurement goes wrong: each measure against the true
+    /// cover at the same detected seeds), and the measures' error.
+    fn truth_figures(&self) -> TruthFigures {
         let pick = |v: &[(usize, [f64; 4])], k: usize| {
             stats(&v.iter().map(|x| (x.0, x.1[k])).collect::<Vec<_>>())
         };
-        let crops = by_crop
+        let by_crop = self
+            .by_crop
             .iter()
             .map(|(c, v)| {
                 let s = CropStats {
@@ -914,82 +1012,171 @@ pub fn analyse(
                 };
                 (c.clone(), s)
             })
-            .collect::<BTreeMap<_, _>>();
+            .collect();
         let r4 = |e: f64, n: usize| (e / n.max(1) as f64 * 1e4).round() / 1e4;
-        let error = GrowthError {
-            mog2: r4(err[0], n_err),
-            excess_green: r4(err[1], n_err),
-            plant_net: (n_err_net > 0).then(|| r4(err[2], n_err_net)),
-            subpatch_captures: n_err,
-        };
-        (stats(&tru), stats(&tru_detected), crops, error)
-    });
-    let (truth_all, truth_detected, by_crop, error) = match truth_figures {
-        Some((t, td, c, e)) => (Some(t), Some(td), Some(c), Some(e)),
-        None => (None, None, None, None),
+        TruthFigures {
+            truth: stats(&self.truth),
+            at_detected: stats(&self.truth_detected),
+            by_crop,
+            error: GrowthError {
+                mog2: r4(self.err[0], self.n_err),
+                excess_green: r4(self.err[1], self.n_err),
+                plant_net: (self.n_err_net > 0).then(|| r4(self.err[2], self.n_err_net)),
+                subpatch_captures: self.n_err,
+            },
+        }
+    }
+}
+
+struct TruthFigures {
+    truth: SeedStats,
+    at_detected: SeedStats,
+    by_crop: BTreeMap<String, CropStats>,
+    error: GrowthError,
+}
+
+/// The estimate's centre and edge growth with wrong correspondences: a share of the
+/// links shuffled among themselves.
+fn wrong_links(
+    grid: &RaftGrid,
+    links: &[(String, String)],
+    growth: &MeasuredGrowth,
+    seeds: &FoundSeeds,
+) -> Vec<WrongLinks> {
+    let mut degraded = vec![];
+    for share in [0.0, 0.05, 0.1, 0.25, 0.5] {
+        let n = ((links.len() as f64) * share).round() as usize;
+        let mut targets: Vec<&String> = links.iter().map(|l| &l.1).collect();
+        if n >= 2 {
+            targets[..n].rotate_left(1); // the first n seeding rafts take each other's grow rafts
+        }
+        let mut s = vec![];
+        for ((seeding, _), gid) in links.iter().zip(targets) {
+            let Some(m) = growth.rafts.get(gid) else {
+                continue;
+            };
+            let hbar = mean_over(&m.mog2);
+            for &(u, v) in seeds.detected_in(seeding) {
+                if let Some((cell, i, j, r)) = seed_subpatch(u, v, grid) {
+                    s.push((r, hbar[subpatch_index(cell, i, j)]));
+                }
+            }
+        }
+        let st = stats(&s);
+        degraded.push(WrongLinks {
+            wrong_share: share,
+            center_mean_growth: st.center_mean_growth,
+            edge_mean_growth: st.edge_mean_growth,
+        });
+    }
+    degraded
+}
+
+/// Run the analysis; writes growth.json, seeds.csv, growth.md and growth.png into `out`.
+pub fn analyse(
+    data: &Path,
+    models: &Path,
+    out: &Path,
+    limit: Option<usize>,
+    workers: usize,
+) -> anyhow::Result<GrowthReport> {
+    let t0 = Instant::now();
+    let farm = Farm::open(data)?;
+    let rt = runtime::init(None)?;
+    let manifest = Manifest::load(models)?;
+    let workers = workers.max(1);
+    // Each worker runs its own models; ONNX Runtime threads share the cores among them.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let setup = Setup {
+        farm: &farm,
+        grid: farm.grid(),
+        rt,
+        manifest: &manifest,
+        has_plants: PlantNet::listed(&manifest),
+        workers,
+        threads: (cores / workers).max(1),
     };
+    let counter_threshold = SeedDetector::counter_threshold(&manifest)?;
+    let pile_bias = counter_threshold
+        .map(|_| SeedDetector::pile_bias(&manifest))
+        .transpose()?;
+    std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
+    let corr = farm.correspondence()?;
+
+    let mut seeding_labels = farm.seeding_labels()?;
+    if let Some(n) = limit {
+        seeding_labels.truncate(n);
+    }
+    let seeds = find_seeds(&setup, &seeding_labels)?;
+    let wanted: std::collections::HashSet<&str> =
+        seeding_labels.iter().map(|l| l.raft.as_str()).collect();
+    let pairs: Vec<&Pair> = corr
+        .pairs
+        .iter()
+        .filter(|p| wanted.contains(p.seeding.as_str()))
+        .collect();
+    let growth = measure_growth(&setup, &pairs)?;
+
+    // Link seeds to growth (the truth's correspondences) and score.
+    let truth = read_truth(&farm.root.join("truth").join("growth.npz")).ok();
+    let crops = simulated_crops(&farm);
+    let linked = Linked::new(&setup.grid, &pairs, &growth, &seeds, truth.as_ref(), &crops);
+    let wrong = wrong_links(&setup.grid, &linked.links, &growth, &seeds);
+    let truth = truth.map(|_| linked.truth_figures());
+    let e = stats(&linked.mog2);
+    let grow_aligned = pairs
+        .iter()
+        .filter(|p| {
+            growth
+                .rafts
+                .contains_key(&format!("{}/{}", p.grower, p.slot))
+        })
+        .count();
     let res = GrowthReport {
         alignment: Alignment {
-            seeding: SideAligned::new(seeding_aligned, seeding_labels.len()),
-            growing: SideAligned::new(grow_aligned, pairs_wanted.len()),
+            seeding: SideAligned::new(seeds.aligned, seeding_labels.len()),
+            growing: SideAligned::new(grow_aligned, pairs.len()),
         },
         data: data.to_path_buf(),
         models: models.to_path_buf(),
         seeding_rafts: seeding_labels.len(),
-        grow_rafts: measured.len(),
-        bench_images: images,
+        grow_rafts: growth.rafts.len(),
+        bench_images: growth.images,
         center_mean_growth: e.center_mean_growth,
         edge_mean_growth: e.edge_mean_growth,
         edge_seed_share: e.edge_seed_share,
         edge_growth_share: e.edge_growth_share,
         estimate: e,
-        excess_green: stats(&est_exg),
-        plant_net: (!est_net.is_empty()).then(|| stats(&est_net)),
-        measure: if has_plants {
+        excess_green: stats(&linked.excess_green),
+        plant_net: (!linked.plant_net.is_empty()).then(|| stats(&linked.plant_net)),
+        measure: if setup.has_plants {
             "MOG2 gated by plant pixels (plants.onnx or excess green)"
         } else {
             "MOG2, first capture by excess green"
         },
-        seed_detector: SeedDetectorReport {
-            precision: health::pct(tp, tp + fp),
-            recall: health::pct(tp, tp + fn_),
-            tolerance_cells: SEED_TOL,
-            true_seeds: tp + fn_,
-            counter: counter_threshold.is_some(),
-            threshold: counter_threshold.unwrap_or(nqr_vision::seeds::SEED_THRESHOLD),
-            pile_bias: pile_bias.map(f64::from),
-            looser: LOOSER_TOL
-                .iter()
-                .zip(looser)
-                .map(|(t, h)| SeedAccuracy {
-                    tolerance_cells: *t,
-                    precision: health::pct(h, tp + fp),
-                    recall: health::pct(h, tp + fn_),
-                })
-                .collect(),
-        },
-        rejected_captures: measured.values().map(|m| m.rejected).sum::<u32>(),
-        wrong_links: degraded,
+        seed_detector: seeds.report(counter_threshold, pile_bias),
+        rejected_captures: growth.rafts.values().map(|m| m.rejected).sum::<u32>(),
+        wrong_links: wrong,
         links: "simulator truth",
         seconds: Seconds {
-            seeds: Some(seconds_seeds),
-            growth: Some(seconds_growth),
+            seeds: Some(seeds.seconds),
+            growth: Some(growth.seconds),
             total: t0.elapsed().as_secs_f64(),
         },
-        truth_center_mean_growth: truth_all.map(|t| t.center_mean_growth),
-        truth_edge_mean_growth: truth_all.map(|t| t.edge_mean_growth),
-        truth: truth_all,
-        truth_at_detected_seeds: truth_detected,
-        by_crop,
-        growth_mean_abs_error: error,
+        truth_center_mean_growth: truth.as_ref().map(|t| t.truth.center_mean_growth),
+        truth_edge_mean_growth: truth.as_ref().map(|t| t.truth.edge_mean_growth),
+        truth_at_detected_seeds: truth.as_ref().map(|t| t.at_detected),
+        growth_mean_abs_error: truth.as_ref().map(|t| t.error),
+        truth: truth.as_ref().map(|t| t.truth),
+        by_crop: truth.map(|t| t.by_crop),
     };
-    std::fs::write(out.join("seeds.csv"), csv)?;
+    std::fs::write(out.join("seeds.csv"), &linked.csv)?;
     std::fs::write(
         out.join("growth.json"),
         serde_json::to_string_pretty(&res)? + "\n",
     )?;
     std::fs::write(out.join("growth.md"), markdown(&res))?;
-    plot(&est, &out.join("growth.png"))?;
+    plot(&linked.mog2, &out.join("growth.png"))?;
     Ok(res)
 }
 
