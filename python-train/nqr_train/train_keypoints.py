@@ -193,12 +193,22 @@ def train_net(
 
 def drawer(samples: list[Sample] | dict[str, list[Sample]], batch: int, sigma: float, flips: bool,
            density: bool = False):  # fmt: skip
-    """A batch sampler over one list of same-size samples, or over several lists (one kind per batch)."""
-    groups = list(samples.values()) if isinstance(samples, dict) else [samples]
-    groups = [g for g in groups if g]
+    """A batch sampler over one list of samples, or over several lists (one kind per batch)."""
+    kinds = list(samples.values()) if isinstance(samples, dict) else [samples]
+    # One image size per batch: within a kind, samples by size (cameras differ), each
+    # size drawn in proportion to its samples.
+    by_size = []
+    for kind in kinds:
+        sizes: dict[tuple, list[Sample]] = {}
+        for s in kind:
+            sizes.setdefault(s.image.shape, []).append(s)
+        if sizes:
+            groups = list(sizes.values())
+            by_size.append((groups, np.array([len(g) for g in groups], np.float64) / len(kind)))
 
     def draw(rng: np.random.Generator):
-        g = groups[int(rng.integers(len(groups)))]
+        groups, weights = by_size[int(rng.integers(len(by_size)))]
+        g = groups[int(rng.choice(len(groups), p=weights))] if len(groups) > 1 else groups[0]
         picked = [g[int(i)] for i in rng.integers(len(g), size=batch)]
         if flips:
             picked = [_flip(s, rng) for s in picked]
