@@ -52,6 +52,7 @@ def main(model_sets: list[Path], scoring: list[Path], base: Path | None, base_mo
             row = score(d, m, out)
             print(json.dumps(row), flush=True)
             res["zero_shot"].append(row)
+            _write(res, out)
     if adapt_farm is not None and base is not None and base_models is not None:
         for n in labels:
             dst = out / f"adapted-{n}"
