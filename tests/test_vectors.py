@@ -6,10 +6,15 @@ from pathlib import Path
 
 import numpy as np
 
-from nqr_train.align import group_corners
+from nqr_train import seeds
+from nqr_train.align import Lens, apply_h, decode, grid_points, group_corners, raft_from_label_vertices
 from nqr_train.vectors import VECTORS
 
 VECTORS_DIR = Path(__file__).resolve().parent / "vectors"
+
+
+def _cases(name: str) -> list[dict]:
+    return json.loads((VECTORS_DIR / f"{name}.json").read_text())["cases"]
 
 
 def test_every_algorithm_has_committed_vectors():
@@ -29,3 +34,29 @@ def test_corners_group_as_the_vectors_say():
         for (q, s), w in zip(got, c["rafts"], strict=True):
             assert abs(s - w["score"]) < 1e-9, n
             np.testing.assert_allclose(np.asarray(q, float), w["corners"], atol=1e-6, err_msg=str(n))
+
+
+def test_labelled_grids_fit_as_the_vectors_say():
+    cases = _cases("fit_grid")
+    assert len(cases) >= 20
+    for n, c in enumerate(cases):
+        lens = Lens.from_calibration(c["calibration"])
+        raw = np.array(c["vertices"], np.float64)
+        np.testing.assert_allclose(lens.undistort_points(raw), c["undistorted"], atol=1e-6, err_msg=str(n))
+        H = raft_from_label_vertices(lens, raw, c["rows"], c["cols"])
+        got = apply_h(H, grid_points(c["rows"], c["cols"]))
+        np.testing.assert_allclose(got, c["fitted_vertices"], atol=1e-6, err_msg=str(n))
+
+
+def test_seeds_read_off_the_detector_as_the_vectors_say():
+    cases = _cases("seed_points")
+    assert len(cases) >= 20
+    for n, c in enumerate(cases):
+        out = np.array(c["output"], np.float32)
+        got = seeds.seed_points(out, c["threshold"])
+        np.testing.assert_allclose(got.reshape(-1, 2), np.reshape(c["seeds"], (-1, 2)), atol=1e-6, err_msg=str(n))
+        det, rc = decode(out, 0, 1, c["counter_threshold"])
+        logits = np.array(c["logits"], np.float32).reshape(len(rc), seeds.MAX_COUNT + 1)
+        got = seeds.counted_points(out, det[:, :2], rc, logits, c["pile_bias"])
+        want = np.reshape(c["counted_seeds"], (-1, 2))
+        np.testing.assert_allclose(got.reshape(-1, 2), want, atol=1e-6, err_msg=str(n))

@@ -10,9 +10,11 @@ import argparse
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from .align import group_corners
+from . import seeds
+from .align import Lens, apply_h, grid_points, group_corners, raft_from_label_vertices
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -67,7 +69,123 @@ def group_corners_cases(n: int = 60, seed: int = 1) -> list[dict]:
     return cases
 
 
-VECTORS = {"group_corners": group_corners_cases}
+def _calibration(rng: np.random.Generator) -> dict:
+    """A camera like the simulator's (1280 x 720), a third of them without distortion."""
+    f = float(rng.uniform(680, 760))
+    k1, k2 = (0.0, 0.0) if rng.random() < 1 / 3 else (float(rng.uniform(-0.25, 0.05)), float(rng.uniform(-0.05, 0.05)))
+    p1, p2 = (float(x) for x in rng.normal(0, 2e-4, 2))
+    return {"model": "opencv-pinhole", "width": 1280, "height": 720,
+            "K": [[f, 0.0, float(rng.uniform(600, 680))], [0.0, f * float(rng.uniform(0.995, 1.005)),
+                  float(rng.uniform(330, 390))], [0.0, 0.0, 1.0]],
+            "dist": [k1, k2, p1, p2, 0.0]}  # fmt: skip
+
+
+def _short(a: np.ndarray, decimals: int) -> list:
+    """`a` rounded for the file: what is written is exactly what both sides read."""
+    return np.round(np.asarray(a, np.float64), decimals).tolist()
+
+
+def fit_grid_cases(n: int = 30, seed: int = 2) -> list[dict]:
+    """Labelled raft vertices (raw pixels, raft order) of a raft seen in perspective through
+    a lens, with sub-pixel noise or none, and the homography Python fits to them
+    (`raft_from_label_vertices`: undistort, then `fit_grid`)."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    for _ in range(n):
+        rows, cols = int(rng.integers(3, 10)), int(rng.integers(4, 14))
+        cal = _calibration(rng)
+        lens = Lens.from_calibration(cal)
+        # The raft's corners in the undistorted image: a cell of 12-45 px, turned, in perspective.
+        cell, angle = float(rng.uniform(12, 45)), float(rng.uniform(-np.pi, np.pi))
+        c, s = np.cos(angle), np.sin(angle)
+        frame = np.array([[0, 0], [cols, 0], [cols, rows], [0, rows]], np.float64)
+        quad = (frame - [cols / 2, rows / 2]) * cell @ np.array([[c, -s], [s, c]]).T
+        quad += rng.normal(0, 0.04 * cell * max(rows, cols), (4, 2))
+        quad += [float(rng.uniform(400, 880)), float(rng.uniform(250, 470))]
+        H_true = cv2.getPerspectiveTransform(frame.astype(np.float32), quad.astype(np.float32)).astype(np.float64)
+        noise = float(rng.choice([0.0, 0.3, 1.0]))
+        und = apply_h(H_true, grid_points(rows, cols)) + rng.normal(0, noise, ((rows + 1) * (cols + 1), 2))
+        raw = np.array(_short(lens.distort_points(und), 4))
+        H = raft_from_label_vertices(lens, raw, rows, cols)
+        cases.append({
+            "rows": rows, "cols": cols, "calibration": cal, "noise_px": noise,
+            "vertices": raw.tolist(),
+            "undistorted": _short(lens.undistort_points(raw), 8),
+            "homography": (H / H[2, 2]).tolist(),
+            "fitted_vertices": _short(apply_h(H, grid_points(rows, cols)), 8),
+        })  # fmt: skip
+    return cases
+
+
+def _sigmoid64(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
+
+
+def _detector_output(rng: np.random.Generator) -> np.ndarray:
+    """A seed detector's output [4 x h x w] float32 (logits, x and y offsets, density) over
+    scattered seeds and piles of two to five in one place, with faint seeds among them."""
+    h, w = int(rng.integers(12, 26)), int(rng.integers(12, 26))
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    logits = rng.normal(-6.0, 0.7, (h, w))
+    density = np.abs(rng.normal(0, 0.01, (h, w)))
+    for _ in range(int(rng.integers(3, 16))):
+        y, x = rng.uniform(-1, h), rng.uniform(-1, w)  # some centred just past the border
+        pile = int(rng.choice([1, 1, 1, 2, 3, 5]))
+        # Most clear of both thresholds, some between them (only the counter sees those).
+        height = float(rng.uniform(6.0, 12.0)) if rng.random() < 0.75 else float(rng.uniform(4.9, 5.6))
+        for _ in range(pile):
+            sy, sx = y + rng.normal(0, 0.8 if pile > 1 else 0), x + rng.normal(0, 0.8 if pile > 1 else 0)
+            g = np.exp(-((ys - sy) ** 2 + (xs - sx) ** 2) / (2 * 0.9**2))
+            logits = np.maximum(logits, -6.0 + height * g)
+            density += g / (2 * np.pi * 0.9**2)
+    off = rng.uniform(-0.5, 0.5, (2, h, w))
+    return np.array(_short(np.concatenate([logits[None], off, density[None]]), 4), np.float32)
+
+
+def _well_posed(out: np.ndarray, thresholds: list[float]) -> bool:
+    """Rust decodes with f64 sigmoids, Python with float32: keep only outputs where the
+    two find the same peaks in the same order, none of them near a threshold."""
+    for t in thresholds:
+        a, b = seeds.align.peaks(seeds.align.sigmoid(out[0]), t), seeds.align.peaks(_sigmoid64(out[0]), t)
+        if len(a) != len(b) or not np.array_equal(a[:, :2], b[:, :2]) or len(np.unique(a[:, 2])) != len(a):
+            return False
+        if np.any(np.abs(_sigmoid64(out[0]) - t) < 1e-4):
+            return False
+    return True
+
+
+def seed_points_cases(n: int = 30, seed: int = 3) -> list[dict]:
+    """Detector outputs and the seeds Python reads off them: each peak counted by its
+    density (`seed_points`) and, at the counter's lower threshold, by a seed counter's
+    logits with a pile bias (`counted_points`)."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    while len(cases) < n:
+        out = _detector_output(rng)
+        threshold, counter_threshold = seeds.SEED_THRESHOLD, float(rng.choice([0.25, 0.3]))
+        if not _well_posed(out, [threshold, counter_threshold]):
+            continue
+        det, rc, _ = seeds.candidates(out, np.zeros((2 * out.shape[1], 2 * out.shape[2], 3), np.uint8),
+                                      lambda x: np.zeros((len(x), seeds.MAX_COUNT + 1)), counter_threshold)  # fmt: skip
+        logits = np.array(_short(rng.normal(0, 2.0, (len(rc), seeds.MAX_COUNT + 1)), 3), np.float32)
+        logits = logits.reshape(len(rc), seeds.MAX_COUNT + 1)
+        pile_bias = float(rng.choice([0.0, 0.75, 1.25]))
+        z = np.sort(logits.astype(np.float64) + np.r_[0, 0, [pile_bias] * (seeds.MAX_COUNT - 1)], 1)
+        if len(z) and np.min(z[:, -1] - z[:, -2]) < 1e-3:
+            continue  # f32 (Rust) and f64 (Python) sums could pick different counts
+        cases.append({
+            "output": _short(out, 4),
+            "threshold": threshold,
+            "seeds": seeds.seed_points(out, threshold).tolist(),
+            "counter_threshold": counter_threshold,
+            "logits": _short(logits, 3),
+            "pile_bias": pile_bias,
+            "counted_seeds": seeds.counted_points(out, det, rc, logits, pile_bias).tolist(),
+        })  # fmt: skip
+    return cases
+
+
+VECTORS = {"group_corners": group_corners_cases, "fit_grid": fit_grid_cases, "seed_points": seed_points_cases}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         cases = make()
         (a.out / f"{name}.json").write_text(json.dumps({"algorithm": name, "made_by": "python -m nqr_train.vectors",
                                                         "cases": cases}, indent=None) + "\n")  # fmt: skip
-        print(f"{name}: {len(cases)} cases, {sum(len(c['rafts']) for c in cases)} rafts")
+        print(f"{name}: {len(cases)} cases")
     return 0
 
 

@@ -12,7 +12,7 @@
 use crate::align::{self, Peak};
 use crate::models::{Manifest, Model};
 use crate::{camera, runtime};
-use ndarray::{Array4, ArrayView3, Axis};
+use ndarray::{Array4, ArrayView2, ArrayView3, Axis};
 use nqr_core::RaftGrid;
 use opencv::core::Mat;
 
@@ -115,12 +115,13 @@ impl SeedDetector {
         }
         let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
         let logits = counter.run(crops(&image, &heat.view(), &at).view().into_dyn())?;
-        let counts = most_likely(
-            &logits.into_dimensionality::<ndarray::Ix2>()?.view(),
+        let logits = logits.into_dimensionality::<ndarray::Ix2>()?;
+        Ok(counted_points(
+            &heat.view(),
+            &peaks,
+            &logits.view(),
             *pile_bias,
-        );
-        let owned = owned_pixels(heat.shape()[1] as i64, heat.shape()[2] as i64, &at);
-        Ok(place(&heat.view(), &peaks, &at, &owned, &counts))
+        ))
     }
 
     /// The seeding raft of an image and its seeds (u, v) in the raft frame of that reading.
@@ -147,10 +148,26 @@ impl SeedDetector {
     }
 }
 
+/// Seeds (x, y, input pixels) of the detector's output `heat` `[C, h, w]` (with a density
+/// channel) at its `peaks` (`align::decode`), each counted by the seed counter's `logits`
+/// `[peaks, 5]` (`most_likely` with `pile_bias`). `nqr_train.seeds.counted_points` is
+/// the same rule.
+pub fn counted_points(
+    heat: &ArrayView3<'_, f32>,
+    peaks: &[Peak],
+    logits: &ArrayView2<'_, f32>,
+    pile_bias: f32,
+) -> Vec<(f64, f64)> {
+    let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
+    let counts = most_likely(logits, pile_bias);
+    let owned = owned_pixels(heat.shape()[1] as i64, heat.shape()[2] as i64, &at);
+    place(heat, peaks, &at, &owned, &counts)
+}
+
 /// Each row's most likely count (ties to the smaller), `pile_bias` added to the logits of
 /// two seeds and more: the counter undercounts piles more often than it overcounts single
 /// seeds. `nqr_train.seeds.most_likely` is the same.
-fn most_likely(logits: &ndarray::ArrayView2<'_, f32>, pile_bias: f32) -> Vec<usize> {
+fn most_likely(logits: &ArrayView2<'_, f32>, pile_bias: f32) -> Vec<usize> {
     logits
         .rows()
         .into_iter()
@@ -355,8 +372,9 @@ fn place(
 }
 
 /// The seed detector's output `[C, h, w]` -> seeds (x, y) in input pixels, each peak
-/// counted by its density (`count_seeds`). `nqr_train.seeds.seed_points` is the same rule.
-fn seed_points(heat: &ArrayView3<'_, f32>, threshold: f64) -> Vec<(f64, f64)> {
+/// counted by its density (`count_seeds`). `nqr_train.seeds.seed_points` is the same rule
+/// with a density channel; without one, Python gives one point per peak.
+pub fn seed_points(heat: &ArrayView3<'_, f32>, threshold: f64) -> Vec<(f64, f64)> {
     let peaks = align::decode(heat, 0, 1, threshold);
     let at: Vec<(i64, i64)> = peaks.iter().map(output_pixel).collect();
     let owned = owned_if_density(heat, &at);

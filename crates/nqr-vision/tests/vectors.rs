@@ -4,7 +4,14 @@
 
 use std::path::PathBuf;
 
-use nqr_vision::align::{Peak, group_corners};
+use nalgebra::Point2;
+use ndarray::{Array2, Array3};
+use nqr_core::RaftGrid;
+use nqr_core::dataset::CameraCalibration;
+use nqr_core::grid;
+use nqr_vision::align::{self, Peak, group_corners};
+use nqr_vision::camera::Lens;
+use nqr_vision::seeds;
 use serde_json::Value;
 
 fn vectors(name: &str) -> Vec<Value> {
@@ -16,6 +23,30 @@ fn vectors(name: &str) -> Vec<Value> {
 
 fn f(v: &Value) -> f64 {
     v.as_f64().unwrap()
+}
+
+fn rows(v: &Value) -> &Vec<Value> {
+    v.as_array().unwrap()
+}
+
+fn points(v: &Value) -> Vec<Point2<f64>> {
+    rows(v)
+        .iter()
+        .map(|p| Point2::new(f(&p[0]), f(&p[1])))
+        .collect()
+}
+
+/// The largest distance between two lists of points of the same length.
+fn worst(got: &[Point2<f64>], want: &[Point2<f64>]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    got.iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).norm())
+        .fold(0.0, f64::max)
+}
+
+fn seed_list(v: &[(f64, f64)]) -> Vec<Point2<f64>> {
+    v.iter().map(|&(x, y)| Point2::new(x, y)).collect()
 }
 
 #[test]
@@ -56,4 +87,72 @@ fn corners_group_into_the_same_rafts_as_in_python() {
             }
         }
     }
+}
+
+#[test]
+fn labelled_grids_fit_the_same_homography_as_in_python() {
+    let cases = vectors("fit_grid");
+    assert!(cases.len() >= 20);
+    for (n, c) in cases.iter().enumerate() {
+        let size = |k: &str| c[k].as_u64().unwrap() as usize;
+        let grid = RaftGrid::new(size("rows"), size("cols")).unwrap();
+        let frame: Vec<Point2<f64>> = (0..grid.vertex_count())
+            .map(|i| grid.vertex_position(i))
+            .collect();
+        let want = points(&c["fitted_vertices"]);
+        let fitted = |h: &nalgebra::Matrix3<f64>| -> Vec<Point2<f64>> {
+            frame.iter().map(|p| grid::apply(h, *p)).collect()
+        };
+        // The fit alone, on the vertices as Python undistorted them.
+        let h = grid::fit_homography(&frame, &points(&c["undistorted"])).unwrap();
+        let e = worst(&fitted(&h), &want);
+        // The lens too, from the raw labelled vertices.
+        let cal: CameraCalibration = serde_json::from_value(c["calibration"].clone()).unwrap();
+        let lens = Lens::new(&cal).unwrap();
+        let raw: Vec<[f64; 2]> = rows(&c["vertices"])
+            .iter()
+            .map(|p| [f(&p[0]), f(&p[1])])
+            .collect();
+        let h = align::raft_from_label_vertices(&lens, &raw, &grid).unwrap();
+        let e_lens = worst(&fitted(&h), &want);
+        // Python's cv2.findHomography refines the least-squares fit on the reprojection
+        // error; nqr_core's is the normalized DLT alone. They agree on exact vertices (the
+        // simulator's labels; these are rounded to 1e-4 px) and part by up to ~0.15 of the
+        // vertices' noise with it (0.1 px at 1 px, on the smallest grids).
+        let tol = 1e-4 + 0.2 * f(&c["noise_px"]);
+        assert!(
+            e < tol && e_lens < tol,
+            "case {n}: fitted vertices {e} px (fit alone), {e_lens} px (with the lens) from Python's"
+        );
+    }
+}
+
+#[test]
+fn seeds_read_off_the_detector_as_in_python() {
+    let cases = vectors("seed_points");
+    assert!(cases.len() >= 20);
+    let (mut n_seeds, mut n_counted) = (0, 0);
+    for (n, c) in cases.iter().enumerate() {
+        let o = rows(&c["output"]);
+        let (ch, h, w) = (o.len(), rows(&o[0]).len(), rows(&o[0][0]).len());
+        let out = Array3::from_shape_fn((ch, h, w), |(k, i, j)| f(&o[k][i][j]) as f32);
+        // Each peak counted by its density.
+        let got = seeds::seed_points(&out.view(), f(&c["threshold"]));
+        let want = points(&c["seeds"]);
+        assert_eq!(got.len(), want.len(), "case {n}: {got:?}");
+        assert!(worst(&seed_list(&got), &want) < 1e-6, "case {n}: {got:?}");
+        n_seeds += got.len();
+        // Each candidate peak counted by the seed counter's logits.
+        let peaks = align::decode(&out.view(), 0, 1, f(&c["counter_threshold"]));
+        let l = rows(&c["logits"]);
+        assert_eq!(l.len(), peaks.len(), "case {n}: candidate peaks");
+        let logits = Array2::from_shape_fn((l.len(), 5), |(i, k)| f(&l[i][k]) as f32);
+        let pile_bias = f(&c["pile_bias"]) as f32;
+        let got = seeds::counted_points(&out.view(), &peaks, &logits.view(), pile_bias);
+        let want = points(&c["counted_seeds"]);
+        assert_eq!(got.len(), want.len(), "case {n}: {got:?}");
+        assert!(worst(&seed_list(&got), &want) < 1e-6, "case {n}: {got:?}");
+        n_counted += got.len();
+    }
+    assert!(n_seeds > 100 && n_counted > 100, "{n_seeds} {n_counted}");
 }
