@@ -404,12 +404,63 @@ def pool(parts: list[dict]) -> dict:
     return out
 
 
-def policy(f: Features, models: Models, settings: list[tuple[float, float | None]]) -> list[dict]:
-    """Simulate the transmission policy per query for each (alpha, contention) setting.
+def replay_policy(per_pass: list[np.ndarray], alpha: float, contention: float | None,
+                  dims: list[int] = POLICY_DIMS) -> dict:  # fmt: skip
+    """The transmission policy of `nqr_core::policy` replayed per query over recorded distances.
 
-    Mirrors `nqr_core::policy`: a pass is asked of every candidate (contention None,
-    the paper) or only of those whose running distance is within `contention` of the
-    best; a candidate's running distance is the mean over the passes it answered.
+    per_pass: one [2 x S x G] array per pass (seeding raft as aligned / turned), inf where no
+    answer came (a raft that was not aligned); dims: the floats of each pass's codes.
+    Returns `passes` [S] asked, `floats` [S] code floats sent (summed over candidates),
+    `distance` [S x G] running distances when the query stopped (inf: never answered) and
+    `asked` [passes x S x G] who each pass was asked of.
+
+    Kept step for step with the Rust state machine, which is what robots run: a non-finite
+    answer is no answer (`on_codes`); only candidates that answered some pass are ranked and
+    asked again; a query nobody answered stops (no match); sums are f64, running means,
+    margins and thresholds f32, so both sides make the same decisions on the same inputs.
+    """
+    S, G = per_pass[0].shape[1:]
+    a32 = np.float32(alpha)
+    c32 = None if contention is None else np.float32(contention)
+    acc = np.zeros((2, S, G))
+    count = np.zeros((S, G))
+    asked = np.ones((S, G), bool)
+    done = np.full(S, G == 0)  # no candidates: nothing to ask (`QueryPolicy::start`)
+    used = np.zeros(S, int)
+    floats = np.zeros(S)
+    final = np.full((S, G), np.inf, np.float32)
+    log = []
+    for d, dim in zip(per_pass, dims, strict=True):
+        live = ~done
+        ask = asked & live[:, None]
+        got = ask & np.isfinite(d).all(0)
+        acc += np.where(got[None], d, 0.0)
+        count += got
+        with np.errstate(invalid="ignore", divide="ignore"):
+            means = (acc / np.maximum(count, 1)).astype(np.float32).min(0)
+        avg = np.where(count > 0, means, np.float32(np.inf))
+        used[live] += 1
+        floats[live] += dim * ask[live].sum(1)
+        final[live] = avg[live]
+        log.append(ask)
+        srt = np.sort(avg, axis=1)
+        with np.errstate(invalid="ignore"):  # inf - inf: nobody answered, which stops the query anyway
+            delta = srt[:, 1] - srt[:, 0] if G > 1 else np.full(S, np.inf, np.float32)
+        done |= live & ((delta >= a32) | (count.sum(1) == 0))
+        asked = count > 0
+        if c32 is not None:
+            asked &= avg <= srt[:, :1] + c32
+    asked_log = np.array(log, bool).reshape(len(log), S, G)
+    return {"passes": used, "floats": floats, "distance": final, "asked": asked_log}
+
+
+def policy(f: Features, models: Models, settings: list[tuple[float, float | None]]) -> list[dict]:
+    """Simulate the transmission policy per query for each (alpha, contention) setting
+    (`replay_policy`): a pass is asked of every candidate (contention None, the paper) or
+    only of those whose running distance is within `contention` of the best.
+
+    A farm with no candidates counts one pass per query here, none in the Rust eval; it
+    sends nothing either way.
     """
     P = models.patches
     embeds = {d: (models.embedder("S", d), models.embedder("G", d)) for d in set(POLICY_DIMS)}
@@ -417,33 +468,12 @@ def policy(f: Features, models: Models, settings: list[tuple[float, float | None
     S, G = per_pass[0].shape[1:]
     out = []
     for alpha, contention in settings:
-        acc = np.zeros_like(per_pass[0])
-        count = np.zeros((S, G))
-        asked = np.ones((S, G), bool)
-        done = np.zeros(S, bool)
-        used = np.zeros(S, int)
-        floats = np.zeros(S)  # code floats sent per query, summed over its candidates
-        final = np.full((S, G), np.inf)
-        for c, dim in enumerate(POLICY_DIMS):
-            live = ~done
-            ask = asked & live[:, None]
-            acc += np.where(ask[None], per_pass[c], 0.0)
-            count += ask
-            with np.errstate(invalid="ignore", divide="ignore"):
-                avg = np.where(count > 0, (acc / np.maximum(count, 1)).min(0), np.inf)
-            used[live] += 1
-            floats[live] += dim * ask[live].sum(1)
-            final[live] = avg[live]
-            srt = np.sort(avg, axis=1)
-            with np.errstate(invalid="ignore"):  # inf - inf: a query with no aligned candidate
-                delta = srt[:, 1] - srt[:, 0] if G > 1 else np.full(S, np.inf)
-            delta = np.where(np.isnan(delta), 0.0, delta)
-            done |= live & (delta >= alpha)
-            if contention is not None:
-                asked = avg <= srt[:, :1] + contention
-        per_raft = floats / G if G else np.full(S, np.nan)  # NaN: no candidates, nothing per grow raft
-        out.append({"alpha": alpha, "contention": contention, "passes": used, "floats": per_raft,
-                    "rank": ranks(final, f.match)})  # fmt: skip
+        r = replay_policy(per_pass, alpha, contention)
+        if G == 0:
+            r["passes"] = np.ones(S, int)  # Table IV's convention (Rust: none asked)
+        per_raft = r["floats"] / G if G else np.full(S, np.nan)  # NaN: no candidates, nothing per grow raft
+        out.append({"alpha": alpha, "contention": contention, "passes": r["passes"], "floats": per_raft,
+                    "rank": ranks(r["distance"], f.match)})  # fmt: skip
     return out
 
 
