@@ -15,6 +15,7 @@ import numpy as np
 
 from . import seeds
 from .align import Lens, apply_h, grid_points, group_corners, raft_from_label_vertices
+from .evaluate import replay_policy
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -185,7 +186,102 @@ def seed_points_cases(n: int = 30, seed: int = 3) -> list[dict]:
     return cases
 
 
-VECTORS = {"group_corners": group_corners_cases, "fit_grid": fit_grid_cases, "seed_points": seed_points_cases}
+def _inf_or(x: float | None):
+    """A setting for the file: JSON has no infinities, so they are written as strings."""
+    return x if x is None or np.isfinite(x) else ("inf" if x > 0 else "-inf")
+
+
+def _policy_distances(rng: np.random.Generator, S: int, G: int, passes: int) -> np.ndarray:
+    """Distances [passes x 2 x S x G] (seeding raft as aligned / turned) that the policy has
+    to work on: each query's own grow raft a little nearer, in one orientation, than the
+    others, every pass noisy; some grow rafts or seeding rafts never aligned (inf in every
+    pass) and a few single answers lost (inf in one pass and orientation)."""
+    base = rng.uniform(0.6, 1.0, (S, G))
+    own = rng.permutation(G)[: min(S, G)]
+    base[np.arange(len(own)), own] = rng.uniform(0.5, 0.8, len(own))
+    turned = rng.random((S, G)) < 0.5
+    d = base[None, None] + rng.normal(0, 0.2, (passes, 2, S, G))
+    d[:, 1] += np.where(turned, 0.0, 0.4)[None]
+    d[:, 0] += np.where(turned, 0.4, 0.0)[None]
+    d = np.round(np.clip(d, 0.0, 2.0), 3)
+    if rng.random() < 0.2:
+        d[..., int(rng.integers(G))] = np.inf  # a grow raft not aligned
+    if rng.random() < 0.1:
+        d[:, :, int(rng.integers(S))] = np.inf  # a seeding raft not aligned
+    if rng.random() < 0.2:
+        lost = rng.random(d.shape) < 0.08
+        d[lost] = np.inf
+    return d.astype(np.float32)
+
+
+def _replay_fingerprint(r: dict) -> tuple:
+    best = [int(np.argmin(row)) if np.isfinite(row).any() else None for row in r["distance"]]
+    return tuple(r["passes"]), tuple(r["floats"]), r["asked"].tobytes(), tuple(best)
+
+
+def _policy_well_posed(d: np.ndarray, dims: list[int], alpha: float, contention: float | None) -> bool:
+    """Both sides do the same f32 arithmetic, but keep only cases no threshold or tie is
+    near: the same decisions with alpha and contention moved by 1e-3, and a clear best."""
+    per_pass = list(d)
+    r = replay_policy(per_pass, alpha, contention, dims)
+    want = _replay_fingerprint(r)
+    for da, dc in [(1e-3, 0), (-1e-3, 0), (0, 1e-3), (0, -1e-3)]:
+        c = None if contention is None else contention + dc
+        if _replay_fingerprint(replay_policy(per_pass, alpha + da, c, dims)) != want:
+            return False
+    srt = np.sort(r["distance"], axis=1)
+    with np.errstate(invalid="ignore"):  # inf - inf: nobody answered
+        gap = srt[:, 1] - srt[:, 0] if srt.shape[1] > 1 else np.full(len(srt), np.inf)
+    return bool(np.all(np.isnan(gap) | (gap > 1e-3)))
+
+
+def policy_cases(n: int = 30, seed: int = 4) -> list[dict]:
+    """Per-pass distances of a few queries to a few candidates, an (alpha, contention)
+    setting and what the Python replay (`evaluate.replay_policy`) decides per query: the
+    passes asked and of whom, the floats sent, the best candidate and its running distance
+    (None: nobody answered, no match)."""
+    rng = np.random.default_rng(seed)
+    alphas = [np.inf, -np.inf, 0.3, 0.3, 0.15, 0.15, 0.075]
+    contentions = [None, None, np.inf, 0.3, 0.15, 0.05]
+    cases = []
+    while len(cases) < n:
+        S, G = int(rng.integers(1, 5)), int(rng.choice([1, 2, 3, 3, 4, 4, 5, 5]))
+        # Mostly short schedules (a small file); every fifth the paper's 10 + 10.
+        p16, p128 = (10, 10) if len(cases) % 5 == 4 else (int(rng.integers(1, 5)), int(rng.integers(0, 4)))
+        dims = [16] * p16 + [128] * p128
+        alpha, contention = float(rng.choice(alphas)), contentions[int(rng.integers(len(contentions)))]
+        d = _policy_distances(rng, S, G, len(dims))
+        if not _policy_well_posed(d, dims, alpha, contention):
+            continue
+        r = replay_policy(list(d), alpha, contention, dims)
+        queries = []
+        for s in range(S):
+            row = r["distance"][s]
+            best = int(np.argmin(row)) if np.isfinite(row).any() else None
+            queries.append({
+                "passes": int(r["passes"][s]),
+                "asked": [np.flatnonzero(a[s]).tolist() for a in r["asked"][: r["passes"][s]]],
+                "floats": int(r["floats"][s]),
+                "floats_per_candidate": float(r["floats"][s]) / G,
+                "best": best,
+                "distance": None if best is None else float(row[best]),
+            })  # fmt: skip
+        cases.append({
+            "queries": S, "candidates": G, "passes_16": p16, "passes_128": p128,
+            "alpha": _inf_or(alpha), "contention": _inf_or(contention),
+            # [pass][as aligned, turned][query][candidate], null where no answer came
+            "distances": [[[[None if not np.isfinite(x) else float(x) for x in q] for q in o] for o in p] for p in d],
+            "decisions": queries,
+        })  # fmt: skip
+    return cases
+
+
+VECTORS = {
+    "group_corners": group_corners_cases,
+    "fit_grid": fit_grid_cases,
+    "seed_points": seed_points_cases,
+    "policy": policy_cases,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
