@@ -1,5 +1,6 @@
 """The shared test vectors (tests/vectors/): Python still answers every case as when
-they were made; `cargo test` (crates/nqr-vision/tests/vectors.rs) checks Rust does too."""
+they were made; `cargo test` (crates/nqr-vision/tests/vectors.rs, and for the policy
+crates/nqr-core/tests/policy_vectors.rs) checks Rust does too."""
 
 import json
 from pathlib import Path
@@ -8,6 +9,7 @@ import numpy as np
 
 from nqr_train import seeds
 from nqr_train.align import Lens, apply_h, decode, grid_points, group_corners, raft_from_label_vertices
+from nqr_train.evaluate import replay_policy
 from nqr_train.vectors import VECTORS
 
 VECTORS_DIR = Path(__file__).resolve().parent / "vectors"
@@ -60,3 +62,27 @@ def test_seeds_read_off_the_detector_as_the_vectors_say():
         got = seeds.counted_points(out, det[:, :2], rc, logits, c["pile_bias"])
         want = np.reshape(c["counted_seeds"], (-1, 2))
         np.testing.assert_allclose(got.reshape(-1, 2), want, atol=1e-6, err_msg=str(n))
+
+
+def _setting(v):
+    return float(v) if isinstance(v, str) else v  # "inf" / "-inf": JSON has no infinities
+
+
+def test_the_policy_replay_decides_as_the_vectors_say():
+    cases = _cases("policy")
+    assert len(cases) >= 20
+    for n, c in enumerate(cases):
+        d = np.array(c["distances"], np.float64)  # null -> nan: no answer, as inf
+        d = np.where(np.isnan(d), np.inf, d).astype(np.float32)
+        dims = [16] * c["passes_16"] + [128] * c["passes_128"]
+        r = replay_policy(list(d), _setting(c["alpha"]), _setting(c["contention"]), dims)
+        for s, want in enumerate(c["decisions"]):
+            assert r["passes"][s] == want["passes"], (n, s)
+            asked = [np.flatnonzero(a[s]).tolist() for a in r["asked"][: r["passes"][s]]]
+            assert asked == want["asked"], (n, s)
+            assert r["floats"][s] == want["floats"], (n, s)
+            row = r["distance"][s]
+            best = int(np.argmin(row)) if np.isfinite(row).any() else None
+            assert best == want["best"], (n, s)
+            if best is not None:
+                assert abs(float(row[best]) - want["distance"]) < 1e-9, (n, s)
