@@ -94,7 +94,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if files {
                 cfg.check_files()?;
             }
-            println!("{}", serde_json::to_string_pretty(&cfg)?);
+            nqr_node::logging::print(&serde_json::to_string_pretty(&cfg)?)?;
             Ok(())
         }
         Command::Encode {
@@ -109,7 +109,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 cfg.threads = t;
             }
             let report = nqr_grower::encode::encode(&cfg, &images, passes, repeat)?;
-            println!("{}", serde_json::to_string_pretty(&report)?);
+            nqr_node::logging::print(&serde_json::to_string_pretty(&report)?)?;
             Ok(())
         }
         Command::Run { config } => {

@@ -52,3 +52,14 @@ pub fn write_status<T: serde::Serialize>(path: &std::path::Path, status: &T) {
         tracing::warn!(file = %path.display(), "cannot write the status file: {e}");
     }
 }
+
+/// Print a command's result on standard output. A reader that went away (`| head`)
+/// ends the output quietly instead of panicking as `println!` does.
+pub fn print(text: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match writeln!(out, "{text}").and_then(|()| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r,
+    }
+}

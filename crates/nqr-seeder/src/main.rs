@@ -187,7 +187,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         std::thread::available_parallelism().map_or(1, |n| n.get())
                     });
                     let res = nqr_seeder::growth::analyse(&data, &models, &out, limit, workers)?;
-                    println!("{}", std::fs::read_to_string(out.join("growth.md"))?);
+                    nqr_node::logging::print(&std::fs::read_to_string(out.join("growth.md"))?)?;
                     return res
                         .check_aligned(&data, min_aligned)
                         .map_err(anyhow::Error::msg);
@@ -204,6 +204,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             std::fs::read_to_string(out.join("growth.md"))?
         }
     };
-    println!("{json}");
+    nqr_node::logging::print(&json)?;
     Ok(())
 }

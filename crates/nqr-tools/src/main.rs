@@ -107,7 +107,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
                 None => nqr_tools::eval::markdown(&res),
             };
-            println!("{shown}");
+            nqr_node::logging::print(&shown)?;
             // The figures are out first: a failing farm is still looked at.
             return res
                 .check_aligned(&data, min_aligned)
@@ -125,6 +125,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             bench_captures,
         )?)?,
     };
-    println!("{json}");
+    nqr_node::logging::print(&json)?;
     Ok(())
 }
