@@ -248,7 +248,8 @@ impl QueryPolicy {
         }
         let candidates: Vec<usize> = ranking
             .iter()
-            .filter(|(_, d)| self.cfg.contention.is_none_or(|c| *d <= d0 + c))
+            // A negative (or NaN) contention would ask no one and never finish: the best is always asked.
+            .filter(|(_, d)| self.cfg.contention.is_none_or(|c| *d <= d0 + c.max(0.0)))
             .map(|&(c, _)| c)
             .collect();
         self.pass = done;
@@ -345,6 +346,22 @@ mod tests {
         match answer(&mut q, &[0.5, 0.6, 1.4, 0.75]) {
             Some(Action::Request { candidates, .. }) => assert_eq!(candidates, vec![0, 1, 3]),
             other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_negative_contention_still_asks_the_best_so_the_query_ends() {
+        for c in [f32::NEG_INFINITY, -0.1, f32::NAN] {
+            let cfg = PolicyConfig {
+                alpha: 0.5,
+                contention: Some(c),
+                ..Default::default()
+            };
+            let (mut q, _) = QueryPolicy::start(cfg, 3);
+            match answer(&mut q, &[0.5, 0.6, 1.4]) {
+                Some(Action::Request { candidates, .. }) => assert_eq!(candidates, vec![0], "{c}"),
+                other => panic!("{c}: {other:?}"),
+            }
         }
     }
 

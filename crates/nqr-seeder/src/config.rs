@@ -172,6 +172,14 @@ impl SeederConfig {
                 "must be a number (inf and -inf are allowed)".into(),
             );
         }
+        if let Some(c) = p.contention
+            && !(c >= 0.0)
+        {
+            return bad(
+                "policy.contention",
+                format!("{c} must be a distance >= 0 (absent: ask every candidate)"),
+            );
+        }
         if p.passes_16 + p.passes_128 == 0 {
             return bad("policy.passes_16", "at least one pass is needed".into());
         }
@@ -233,6 +241,14 @@ mod tests {
         cfg.policy.germination_days = [14.0, 7.0];
         let e = cfg.validate().unwrap_err().to_string();
         assert!(e.contains("policy.germination_days"), "{e}");
+    }
+
+    #[test]
+    fn negative_contention_is_rejected_naming_the_key() {
+        let mut cfg = example();
+        cfg.policy.contention = Some(-0.1);
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("policy.contention"), "{e}");
     }
 
     #[test]
