@@ -230,7 +230,7 @@ def parser() -> argparse.ArgumentParser:
     ad.set_defaults(func=_adapt)
 
     af = sub.add_parser("any-farm", help="zero-shot and adapted figures on held-out farms (docs/results.md)")
-    af.add_argument("--models", type=Path, nargs="+", required=True, help="model sets scored zero-shot")
+    af.add_argument("--models", type=Path, nargs="*", default=[], help="model sets scored zero-shot")
     af.add_argument("--score", type=Path, nargs="+", required=True, help="scoring farms (the first scores adaptation)")
     af.add_argument("--base", type=Path, default=None, help="checkpoints to adapt (nqr-train train --out)")
     af.add_argument("--base-models", type=Path, default=None, help="the model set of --base")
