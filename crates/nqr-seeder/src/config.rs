@@ -173,7 +173,7 @@ impl SeederConfig {
             );
         }
         if let Some(c) = p.contention
-            && !(c >= 0.0)
+            && (c.is_nan() || c < 0.0)
         {
             return bad(
                 "policy.contention",
