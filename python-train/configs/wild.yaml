@@ -1,6 +1,6 @@
 # Domain-randomized alignment and matching networks (docs/models.md, "Any farm"):
 # `nqr-train train --config python-train/configs/wild.yaml --out runs/wild`.
-# Three `wild` farms: every style family of sim/style.py but the held-out ones, which
+# Two `wild` farms: every style family of sim/style.py but the held-out ones, which
 # this config promises never to train on (`held_out: true` makes train refuse a farm
 # that shows one). Their zero-shot figures are scored on `heldout` farms (seeds 3000+).
 seed: 0
@@ -10,7 +10,6 @@ data:
   train:
     - {preset: wild, growers: 100, seed: 21, captures: 2}
     - {preset: wild, growers: 100, seed: 22, captures: 2}
-    - {preset: wild, growers: 100, seed: 23, captures: 2}
 models:
   box:
     widths: [12, 24, 48]

@@ -78,3 +78,13 @@ def test_train_refuses_a_farm_with_a_held_out_family(styled_farms):
     train.check_held_out([styled_farms["wild"][1]])
     with pytest.raises(DatasetError, match="held-out style famil"):
         train.check_held_out([styled_farms["heldout"][1]])
+
+
+def test_a_raft_s_colours_are_no_identity_code():
+    # Drawn per view: a raft's seeding colours say nothing of its bench colours (a real farm's
+    # rafts are of one or two tray types; per-raft colours kept across views would be a code).
+    cfg = config.preset("wild", seed=9)
+    seed = np.array([style.raft_look(cfg, i, False).foam.mean() for i in range(300)])
+    grow = np.array([style.raft_look(cfg, i, True).foam.mean() for i in range(300)])
+    assert abs(np.corrcoef(seed, grow)[0, 1]) < 0.2
+    assert style.raft_cfg(cfg).wall == style.raft_cfg(cfg.replace(seed=9)).wall  # one tray per farm

@@ -301,7 +301,7 @@ def raft_look(cfg: FarmConfig, raft: int, wetness: float, month: int, growing: b
     """Soil and foam colours of one view of a raft."""
     if not cfg.style:
         return rafts.Look(_soil(cfg, month, wetness), FOAM * 0.97 if growing else FOAM, wetness)
-    look = style.raft_look(cfg, raft)
+    look = style.raft_look(cfg, raft, growing)
     return rafts.Look(_soil(cfg, month, wetness, look.soil), look.foam * (0.97 if growing else 1.0), wetness)
 
 
@@ -327,7 +327,7 @@ def render_seeding(cfg: FarmConfig, p: Plan, shot: SeedingShot, out: Path | None
     cam = seeder_camera(cfg, shot.seeder)
     scene = seeder_scene(cfg, shot.seeder)
     comp = _composer(("S", shot.seeder), cam, scene.background)
-    rcfg = style.raft_cfg(cfg, shot.raft)
+    rcfg = style.raft_cfg(cfg)
     identity = rafts.make_raft(rcfg, shot.raft, PLANT_TYPES[p.plant_of[shot.raft]])
     month = month_of(shot.day)
     look = raft_look(cfg, shot.raft, 0.15, month, growing=False)
@@ -376,10 +376,8 @@ def render_grower(cfg: FarmConfig, p: Plan, g: int, out: Path | None) -> dict:
     comp = _composer(("G", g), cam, scene.background)
     bench = p.benches[g]
     rng = np.random.default_rng([cfg.seed, _GROW_SHOT, g])
-    rcfgs = [style.raft_cfg(cfg, r.raft) for r in bench]
-    identities = [
-        rafts.make_raft(c, r.raft, PLANT_TYPES[p.plant_of[r.raft]]) for c, r in zip(rcfgs, bench, strict=True)
-    ]
+    rcfg = style.raft_cfg(cfg)
+    identities = [rafts.make_raft(rcfg, r.raft, PLANT_TYPES[p.plant_of[r.raft]]) for r in bench]
     poses = bench_poses(cfg, p, g)
     jostles = [rng.normal(0, cfg.jostle_sigma, (len(i.seeds_uv), 2)) for i in identities]
     fresh = [rng.normal(0, 1, i.moisture.shape).astype(np.float32) for i in identities]
@@ -389,10 +387,10 @@ def render_grower(cfg: FarmConfig, p: Plan, g: int, out: Path | None) -> dict:
         month = month_of(day)
         wet = float(np.clip(0.75 + rng.normal(0, 0.12), 0.4, 1.0))
         layers, cov = [], []
-        for r, rc, ident, pose, jos, fr in zip(bench, rcfgs, identities, poses, jostles, fresh, strict=True):
+        for r, ident, pose, jos, fr in zip(bench, identities, poses, jostles, fresh, strict=True):
             age = day - p.seeded_day[r.raft]
             look = raft_look(cfg, r.raft, wet, month, growing=True)
-            tex, mask = rafts.render(rc, ident, ppc, look, rng, age=age, moisture_fresh=fr, jostle=jos)
+            tex, mask = rafts.render(rcfg, ident, ppc, look, rng, age=age, moisture_fresh=fr, jostle=jos)
             layers.append((tex, pose, ppc))
             cov.append(rafts.subpatch_coverage(cfg, ppc, mask))
             if cfg.plant_masks and out is not None:
@@ -571,7 +569,7 @@ def _write_metadata(cfg: FarmConfig, p: Plan, out: Path, seed_labels: dict, grow
     cols = {k: [] for k in ("raft", "u", "v", "hole_distance", "germinated", "rate")}
     raft_ids = []
     for r in sorted(set(shot_of) | placed):
-        ident = rafts.make_raft(style.raft_cfg(cfg, r), r, PLANT_TYPES[p.plant_of[r]])
+        ident = rafts.make_raft(style.raft_cfg(cfg), r, PLANT_TYPES[p.plant_of[r]])
         n = len(ident.seeds_uv)
         cols["raft"].append(np.full(n, len(raft_ids)))
         cols["u"].append(ident.seeds_uv[:, 0])

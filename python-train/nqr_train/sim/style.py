@@ -144,12 +144,10 @@ def _pick(rng: np.random.Generator, items: list):
 
 @dataclass(frozen=True)
 class RaftLook:
-    """What a styled raft looks like, the same at seeding and on the bench."""
+    """The colours of one view of a styled raft."""
 
     foam: np.ndarray  # RGB
     soil: np.ndarray  # dry RGB
-    wall: float  # cell wall thickness, cells
-    hole_radius: float
 
 
 @dataclass(frozen=True)
@@ -173,24 +171,28 @@ def _families(cfg: FarmConfig, axis: str) -> list[str]:
     return list(cfg.style.get(axis, CLASSIC.get(axis, [])))
 
 
-def raft_look(cfg: FarmConfig, index: int) -> RaftLook:
-    rng = np.random.default_rng([cfg.seed, STREAM, 0, index])
+def raft_look(cfg: FarmConfig, index: int, growing: bool) -> RaftLook:
+    """Drawn for each view of a raft on its own: a colour that a raft kept from seeding to
+    bench, while its neighbours differ, would be an identity code no real farm has (its
+    rafts are of one or two tray types) and the matching networks would learn it."""
+    rng = np.random.default_rng([cfg.seed, STREAM, 0, index, int(growing)])
     foam = np.array(_pick(rng, WALLS[_pick(rng, _families(cfg, "walls"))]), np.float32)
     foam = np.clip(foam * rng.uniform(0.94, 1.06, 3), 0, 1).astype(np.float32)
     soil = np.array(_pick(rng, SOILS[_pick(rng, _families(cfg, "soils"))]), np.float32)
     soil = (soil * rng.uniform(0.9, 1.1, 3)).astype(np.float32)
-    # Quantized so that the per-geometry texture cache stays small.
-    wall = round(float(rng.uniform(0.06, 0.16)) * 50) / 50
-    hole = round(float(rng.uniform(0.07, 0.15)) * 50) / 50
-    return RaftLook(foam, soil, wall, hole)
+    return RaftLook(foam, soil)
 
 
-def raft_cfg(cfg: FarmConfig, index: int) -> FarmConfig:
-    """The farm's config with this raft's wall and hole sizes (itself for a classic farm)."""
+def raft_cfg(cfg: FarmConfig) -> FarmConfig:
+    """The farm's config with its tray's wall and hole sizes (itself for a classic farm):
+    one tray model per farm, so that the geometry is no identity code either."""
     if not cfg.style:
         return cfg
-    look = raft_look(cfg, index)
-    return cfg.replace(wall=look.wall, hole_radius=look.hole_radius)
+    rng = np.random.default_rng([cfg.seed, STREAM, 5])
+    # Quantized: the per-geometry texture cache stays small.
+    wall = round(float(rng.uniform(0.06, 0.16)) * 50) / 50
+    hole = round(float(rng.uniform(0.07, 0.15)) * 50) / 50
+    return cfg.replace(wall=wall, hole_radius=hole)
 
 
 def layout(cfg: FarmConfig) -> str:
