@@ -171,9 +171,8 @@ def cut_farm(farm: Farm, models: Path, progress: bool) -> Cut:
             f"{farm.root}: the pipeline fitted {len(seeding)} seeding and {len(growing)} grow rafts: nothing to "
             "self-train on (the alignment networks do not fit this farm; label some images: --labels)"
         )
-    empty = np.zeros((0, rows * CELL_PX, cols * CELL_PX, 3), np.uint8)
-    return Cut(np.stack(seeding) if seeding else empty, s_img, np.array(s_t), np.stack(growing) if growing else empty,
-               g_ids, np.array(g_t), np.array(g_of), centres, found)  # fmt: skip
+    return Cut(np.stack(seeding), s_img, np.array(s_t), np.stack(growing), g_ids, np.array(g_t), np.array(g_of),
+               centres, found)  # fmt: skip
 
 
 def truth_of(farm: Farm, cut: Cut) -> np.ndarray | None:
