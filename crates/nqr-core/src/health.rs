@@ -64,16 +64,17 @@ pub fn check_aligned(
     }
 }
 
-/// [`check_aligned`] on each side of a report (`(side, aligned, rafts)`, as `eval` and
-/// `growth` count them): every side's problem, one line each.
+/// [`check_aligned`] on both sides of a report, each `(aligned, rafts)` as `eval` and
+/// `growth` count them: every side's problem, one line each.
 pub fn check_sides_aligned(
     farm: &std::path::Path,
-    sides: &[(&str, usize, usize)],
+    seeding: (usize, usize),
+    growing: (usize, usize),
     min: f64,
 ) -> Result<(), String> {
-    let problems: Vec<String> = sides
-        .iter()
-        .filter_map(|&(side, aligned, rafts)| check_aligned(farm, side, aligned, rafts, min).err())
+    let problems: Vec<String> = [("seeding", seeding), ("growing", growing)]
+        .into_iter()
+        .filter_map(|(side, (aligned, rafts))| check_aligned(farm, side, aligned, rafts, min).err())
         .collect();
     if problems.is_empty() {
         Ok(())
@@ -271,7 +272,7 @@ mod tests {
         );
         assert!(check_aligned(farm, "seeding", 0, 0, 0.8).is_err());
         assert!(check_aligned(farm, "seeding", 0, 0, 0.0).is_err());
-        let both = check_sides_aligned(farm, &[("seeding", 0, 4), ("growing", 1, 8)], 0.8);
+        let both = check_sides_aligned(farm, (0, 4), (1, 8), 0.8);
         assert_eq!(both.unwrap_err().lines().count(), 2);
     }
 

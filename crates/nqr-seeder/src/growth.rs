@@ -198,14 +198,7 @@ impl GrowthReport {
     /// Each side's alignment against `min` (`nqr_core::health::check_aligned`).
     pub fn check_aligned(&self, farm: &Path, min: f64) -> Result<(), String> {
         let (s, g) = (&self.alignment.seeding, &self.alignment.growing);
-        health::check_sides_aligned(
-            farm,
-            &[
-                ("seeding", s.aligned, s.rafts),
-                ("growing", g.aligned, g.rafts),
-            ],
-            min,
-        )
+        health::check_sides_aligned(farm, (s.aligned, s.rafts), (g.aligned, g.rafts), min)
     }
 }
 
