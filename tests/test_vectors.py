@@ -1,13 +1,13 @@
 """The shared test vectors (tests/vectors/): Python still answers every case as when
 they were made; `cargo test` (crates/nqr-vision/tests/vectors.rs, and for the policy
-crates/nqr-core/tests/policy_vectors.rs) checks Rust does too."""
+crates/nqr-core/tests/policy_vectors.rs and seedplant_vectors.rs) checks Rust does too."""
 
 import json
 from pathlib import Path
 
 import numpy as np
 
-from nqr_train import seeds
+from nqr_train import seedplant, seeds
 from nqr_train.align import Lens, apply_h, decode, grid_points, group_corners, raft_from_label_vertices
 from nqr_train.evaluate import replay_policy
 from nqr_train.vectors import VECTORS
@@ -86,3 +86,24 @@ def test_the_policy_replay_decides_as_the_vectors_say():
             assert best == want["best"], (n, s)
             if best is not None:
                 assert abs(float(row[best]) - want["distance"]) < 1e-9, (n, s)
+
+
+def test_seed_plant_patterns_and_distances_are_the_vectors():
+    cases = _cases("seedplant")
+    assert len(cases) >= 20
+    for n, c in enumerate(cases):
+        rows, cols = c["rows"], c["cols"]
+        sp = seedplant.seed_pattern(np.array(c["seeds"]).reshape(-1, 2), rows, cols)
+        assert (sp is None) == (c["seed_pattern"] is None), n
+        if sp is not None:
+            np.testing.assert_allclose(sp, c["seed_pattern"], atol=2e-6, err_msg=str(n))
+        pps = [seedplant.plant_pattern(np.array(s), rows, cols) for s in c["shares"]]
+        if c["first_plant_pattern"] is not None:
+            np.testing.assert_allclose(pps[0], c["first_plant_pattern"], atol=2e-6, err_msg=str(n))
+        for pp, want in zip(pps, c["distances"], strict=True):
+            if want is None:
+                assert sp is None or pp is None, n
+            else:
+                d, turned = seedplant.distance(sp, pp)
+                assert abs(d - want[0]) < 1e-9 and turned == want[1], n
+

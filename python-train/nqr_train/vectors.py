@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import seeds
+from . import seedplant, seeds
 from .align import Lens, apply_h, grid_points, group_corners, raft_from_label_vertices
 from .evaluate import replay_policy
 
@@ -276,11 +276,49 @@ def policy_cases(n: int = 30, seed: int = 4) -> list[dict]:
     return cases
 
 
+def seedplant_cases(n: int = 20, seed: int = 5) -> list[dict]:
+    """Seeds of a raft (u, v; some off the grid) and growth shares of four grow rafts:
+    that raft's plants (as it lies or turned), others', flat and short ones; the seed
+    pattern and the first grow raft's (or None), and every distance and reading
+    (`seedplant`)."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    for _ in range(n):
+        rows, cols = int(rng.integers(2, 7)), int(rng.integers(3, 10))
+        k = 0 if not cases else int(rng.integers(1, 3 * rows * cols))  # the first raft: no seeds found
+        seeds_uv = np.array(_short(rng.uniform(-0.3, 1.05, (k, 2)) * [cols, rows], 6)).reshape(-1, 2)
+        cands = []
+        for kind in rng.choice(["own", "turned", "other", "flat", "short"], 4):
+            s = np.zeros((rows, cols, seedplant.SUB, seedplant.SUB))
+            pts = seeds_uv if kind in ("own", "turned") else rng.uniform(0, 1, (k, 2)) * [cols, rows]
+            if kind == "turned":
+                pts = np.array([cols, rows]) - pts
+            for u, v in pts:
+                if 0 <= u < cols and 0 <= v < rows:
+                    s[int(v), int(u), int(v % 1 * 5), int(u % 1 * 5)] += rng.uniform(0.3, 1)
+            shares = np.clip(s.ravel() + rng.uniform(0, 0.05, s.size), 0, 1)
+            if kind == "flat":
+                shares = np.full(s.size, 0.25)
+            if kind == "short":
+                shares = shares[:-1]
+            cands.append(_short(shares, 4))
+        sp = seedplant.seed_pattern(seeds_uv, rows, cols)
+        pps = [seedplant.plant_pattern(np.array(c), rows, cols) for c in cands]
+        cases.append({
+            "rows": rows, "cols": cols, "seeds": seeds_uv.tolist(), "shares": cands,
+            "seed_pattern": None if sp is None else _short(sp, 6),
+            "first_plant_pattern": None if pps[0] is None else _short(pps[0], 6),
+            "distances": [None if sp is None or p is None else list(seedplant.distance(sp, p)) for p in pps],
+        })  # fmt: skip
+    return cases
+
+
 VECTORS = {
     "group_corners": group_corners_cases,
     "fit_grid": fit_grid_cases,
     "seed_points": seed_points_cases,
     "policy": policy_cases,
+    "seedplant": seedplant_cases,
 }
 
 

@@ -23,7 +23,7 @@ use crate::runtime::Runtime;
 use nqr_core::{Error, RaftGrid, Result};
 
 /// Sub-patches per cell side (the paper's 5 x 5).
-pub const SUB: usize = 5;
+pub use nqr_core::seedplant::SUB;
 /// Pixels per cell of the normalized rafts growth is measured on (8 per sub-patch).
 pub const CELL_PX: u32 = 40;
 /// Excess-green threshold (2G - R - B, 8-bit) for plant pixels, and the opening that

@@ -1,0 +1,205 @@
+//! Matching by what carries over from any farm's look: where the seeds fell in the
+//! seeding image against where plants stand in the grow image, both in the raft frame.
+//!
+//! A plant grows where its seed fell, whatever the colour of the crop, the foam or the
+//! light, so the pattern of seeds over a raft's sub-patches predicts the pattern of
+//! plant cover days later. Each side becomes a map of the raft's sub-patches (seeds
+//! counted per sub-patch; plant cover per sub-patch, the grower's growth shares),
+//! blurred by a Gaussian of [`SIGMA`] sub-patches (a seedling leans, a raft is cut a
+//! little off), then centred and scaled to unit length. The score of a pair is their
+//! correlation; the distance is 1 - correlation (0 the same pattern, 1 unrelated), the
+//! better of the grow raft as it lies and turned 180°. `nqr_train.seedplant` is the
+//! same rule (tests/vectors/seedplant.json holds both to it).
+
+use crate::RaftGrid;
+
+/// Sub-patches per cell side (the paper's 5 x 5 growth sub-patches).
+pub const SUB: usize = 5;
+/// Blur of both maps, in sub-patches.
+pub const SIGMA: f64 = 1.5;
+/// The blur kernel reaches `ceil(3 SIGMA)` sub-patches each way; past the raft is zero.
+const RADIUS: usize = 5;
+
+/// A side's map of a raft: rows*SUB x cols*SUB sub-patches, row-major over the raft
+/// (not cell-major), blurred, centred and of unit length.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pattern {
+    pub values: Vec<f32>,
+}
+
+fn kernel() -> [f64; 2 * RADIUS + 1] {
+    let mut k = [0.0; 2 * RADIUS + 1];
+    for (i, w) in k.iter_mut().enumerate() {
+        let x = i as f64 - RADIUS as f64;
+        *w = (-x * x / (2.0 * SIGMA * SIGMA)).exp();
+    }
+    let s: f64 = k.iter().sum();
+    k.map(|w| w / s)
+}
+
+/// Blur, centre and scale a map [h x w]; None when it is flat (no seeds, no plants, or
+/// the same everywhere): a pattern of nothing matches nothing.
+fn pattern(map: &[f64], h: usize, w: usize) -> Option<Pattern> {
+    let (lo, hi) = map
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
+    if hi <= lo {
+        return None;
+    }
+    let k = kernel();
+    let mut rows = vec![0.0; h * w];
+    for y in 0..h {
+        for x in 0..w {
+            let mut s = 0.0;
+            for (i, kw) in k.iter().enumerate() {
+                let xx = x as isize + i as isize - RADIUS as isize;
+                if xx >= 0 && (xx as usize) < w {
+                    s += kw * map[y * w + xx as usize];
+                }
+            }
+            rows[y * w + x] = s;
+        }
+    }
+    let mut out = vec![0.0; h * w];
+    for y in 0..h {
+        for x in 0..w {
+            let mut s = 0.0;
+            for (i, kw) in k.iter().enumerate() {
+                let yy = y as isize + i as isize - RADIUS as isize;
+                if yy >= 0 && (yy as usize) < h {
+                    s += kw * rows[yy as usize * w + x];
+                }
+            }
+            out[y * w + x] = s;
+        }
+    }
+    let mean = out.iter().sum::<f64>() / out.len() as f64;
+    out.iter_mut().for_each(|v| *v -= mean);
+    let norm = out.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !norm.is_finite() || norm < 1e-9 {
+        return None;
+    }
+    Some(Pattern {
+        values: out.iter().map(|v| (v / norm) as f32).collect(),
+    })
+}
+
+/// The seeding side: seeds (u, v) in the raft frame (cell widths; the grid spans
+/// [0, cols] x [0, rows]); seeds off the grid are left out.
+pub fn seed_pattern(seeds: &[(f64, f64)], grid: &RaftGrid) -> Option<Pattern> {
+    let (h, w) = (grid.rows * SUB, grid.cols * SUB);
+    let mut map = vec![0.0; h * w];
+    for &(u, v) in seeds {
+        let (x, y) = (u * SUB as f64, v * SUB as f64);
+        if x >= 0.0 && y >= 0.0 && x < w as f64 && y < h as f64 {
+            map[y as usize * w + x as usize] += 1.0;
+        }
+    }
+    pattern(&map, h, w)
+}
+
+/// The growing side: plant cover per sub-patch, cell-major as the grower's growth shares
+/// (cell * 25 + i * 5 + j); None when the shares are not a whole grid's or are flat.
+pub fn plant_pattern(shares: &[f32], grid: &RaftGrid) -> Option<Pattern> {
+    if shares.len() != grid.rows * grid.cols * SUB * SUB || shares.iter().any(|s| !s.is_finite()) {
+        return None;
+    }
+    let (h, w) = (grid.rows * SUB, grid.cols * SUB);
+    let mut map = vec![0.0; h * w];
+    for (n, s) in shares.iter().enumerate() {
+        let (cell, sub) = (n / (SUB * SUB), n % (SUB * SUB));
+        let y = cell / grid.cols * SUB + sub / SUB;
+        let x = cell % grid.cols * SUB + sub % SUB;
+        map[y * w + x] = f64::from(*s);
+    }
+    pattern(&map, h, w)
+}
+
+impl Pattern {
+    /// The same raft read turned 180°: the map read backwards.
+    pub fn turned(&self) -> Pattern {
+        Pattern {
+            values: self.values.iter().rev().copied().collect(),
+        }
+    }
+
+    fn correlation(&self, other: &Pattern) -> f64 {
+        self.values
+            .iter()
+            .zip(&other.values)
+            .map(|(a, b)| f64::from(*a) * f64::from(*b))
+            .sum()
+    }
+}
+
+/// Distance of a seeding raft's pattern to a grow raft's, and whether the grow raft
+/// reads turned 180°: the better of the two readings. Patterns of different grids are
+/// unrelated (distance 1).
+pub fn distance(seeds: &Pattern, plants: &Pattern) -> (f32, bool) {
+    if seeds.values.len() != plants.values.len() {
+        return (1.0, false);
+    }
+    let (a, b) = (
+        seeds.correlation(plants),
+        seeds.correlation(&plants.turned()),
+    );
+    if b > a {
+        ((1.0 - b) as f32, true)
+    } else {
+        ((1.0 - a) as f32, false)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid() -> RaftGrid {
+        RaftGrid::new(2, 3).unwrap()
+    }
+
+    #[test]
+    fn a_raft_matches_its_own_plants_better_than_another_rafts() {
+        let g = grid();
+        let seeds: [(f64, f64); 3] = [(0.5, 0.5), (1.3, 0.3), (2.9, 1.7)];
+        let other = [(0.1, 1.9), (1.5, 1.5), (2.2, 0.2)];
+        let mut shares = vec![0.0f32; g.rows * g.cols * 25];
+        for &(u, v) in &seeds {
+            let cell = (v as usize) * g.cols + u as usize;
+            let (i, j) = ((v.fract() * 5.0) as usize, (u.fract() * 5.0) as usize);
+            shares[cell * 25 + i * 5 + j] = 1.0;
+        }
+        let plants = plant_pattern(&shares, &g).unwrap();
+        let (d_own, turned) = distance(&seed_pattern(&seeds, &g).unwrap(), &plants);
+        let (d_other, _) = distance(&seed_pattern(&other, &g).unwrap(), &plants);
+        assert!(d_own < 1e-5, "{d_own}");
+        assert!(!turned);
+        assert!(d_other > 0.3, "{d_other}");
+    }
+
+    #[test]
+    fn a_turned_raft_is_found_turned() {
+        let g = grid();
+        let seeds = [(0.5, 0.5), (1.3, 0.3)];
+        let turned: Vec<(f64, f64)> = seeds.iter().map(|&(u, v)| (3.0 - u, 2.0 - v)).collect();
+        let (d, t) = distance(
+            &seed_pattern(&seeds, &g).unwrap(),
+            &seed_pattern(&turned, &g).unwrap(),
+        );
+        assert!(d < 1e-5 && t, "{d} {t}");
+    }
+
+    #[test]
+    fn nothing_gives_no_pattern_and_bad_shares_are_refused() {
+        let g = grid();
+        assert!(seed_pattern(&[], &g).is_none());
+        assert!(seed_pattern(&[(-1.0, 0.5), (9.0, 9.0), (f64::NAN, 0.0)], &g).is_none());
+        assert!(plant_pattern(&vec![0.4; g.rows * g.cols * 25], &g).is_none());
+        assert!(plant_pattern(&[0.5; 10], &g).is_none());
+        let mut s = vec![0.0; g.rows * g.cols * 25];
+        s[3] = f32::NAN;
+        assert!(plant_pattern(&s, &g).is_none());
+    }
+}
