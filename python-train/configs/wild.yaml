@@ -38,3 +38,23 @@ models:
     steps: 1500
     batch: 32
     model: {}
+  seeds:  # seed detector, colour-randomized: the seeding side of seed-plant matching
+    widths: [32, 32, 64]
+    density: true
+    cell_px: 64
+    window: 128
+    per_raft: 8
+    max_rafts: 500
+    recolour: 0.7  # share of windows hue-rotated (augment.recolour)
+    steps: 4000
+    batch: 16
+    lr: 0.003
+  plants:  # plant cover per sub-patch, colour-randomized: the growing side of seed-plant matching
+    width: 16
+    context: true
+    cell_px: 40
+    captures: 2
+    recolour: 0.7
+    steps: 3000
+    batch: 16
+    lr: 0.02

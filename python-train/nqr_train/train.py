@@ -99,7 +99,7 @@ def load_config(path: Path) -> dict:
 def _train_conf(m: dict, seed: int) -> tk.KeypointTrainConf:
     return tk.KeypointTrainConf(
         steps=int(m.get("steps", 1000)), batch=int(m.get("batch", 8)), lr=float(m.get("lr", 3e-3)),
-        sigma=float(m.get("sigma", 1.0)), seed=seed,
+        sigma=float(m.get("sigma", 1.0)), seed=seed, recolour=float(m.get("recolour", 0.0)),
     )  # fmt: skip
 
 
@@ -148,7 +148,7 @@ def train_plant_model(m: dict, dirs: list[Path], rows: int, cols: int, seed: int
     width, context = int(m.get("width", 16)), bool(m.get("context", True))
     net, seconds = train_plants.train(samples, width, context, cell_px, int(m.get("steps", 1500)),
                                       int(m.get("batch", 16)), float(m.get("lr", 3e-3)), seed,
-                                      log=out / "plants.log.json")  # fmt: skip
+                                      log=out / "plants.log.json", recolour=float(m.get("recolour", 0.0)))  # fmt: skip
     torch.save({"kind": "plants", "conf": {"width": width, "context": context,
                 "cell_px": cell_px, "rows": rows, "cols": cols},
                 "state": net.state_dict()}, out / "plants.pt")  # fmt: skip

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import align
+from . import align, augment
 from .dataset import Farm
 from .models.keypoints import KeypointNet, density_loss, density_target, focal_loss
 from .train_matching import one_cycle
@@ -32,6 +32,7 @@ class KeypointTrainConf:
     sigma: float = 1.0  # Gaussian of the heatmap targets, output pixels
     seed: int = 0
     threads: int = 2
+    recolour: float = 0.0  # share of images hue-rotated (augment.recolour)
 
 
 @dataclass
@@ -142,9 +143,10 @@ def _batch(samples: list[Sample], sigma: float, density: bool = False):
     return torch.from_numpy(np.stack([s.image for s in samples])), t
 
 
-def _photometric(x: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
-    """uint8 batch -> float batch with per-image channel gains, gamma and sensor noise."""
-    x = x.float() / 255.0
+def _photometric(x: torch.Tensor, rng: np.random.Generator, recolour: float = 0.0) -> torch.Tensor:
+    """uint8 batch -> float batch with per-image channel gains, gamma and sensor noise
+    (and a hue rotation of a `recolour` share of the images)."""
+    x = augment.recolour(x.float() / 255.0, rng, recolour)
     b = x.shape[0]
     gain = torch.from_numpy(rng.uniform(0.75, 1.25, (b, 1, 1, 3)).astype(np.float32))
     gamma = torch.from_numpy(rng.uniform(0.8, 1.25, (b, 1, 1, 1)).astype(np.float32))
@@ -169,7 +171,7 @@ def train_net(
     bar = tqdm(range(conf.steps), desc=desc, mininterval=5)
     for step in bar:
         x, t = draw(rng)
-        out = net(_photometric(x, rng))
+        out = net(_photometric(x, rng, conf.recolour))
         heat, off, mask = t[:3]
         l_heat = focal_loss(out[:, :nh], heat)
         m = mask[:, None]

@@ -23,7 +23,7 @@ import torch
 from torch.nn import functional as nnf
 from tqdm import tqdm
 
-from . import align
+from . import align, augment
 from .dataset import DatasetError, Farm
 from .models.plants import STRIDE, PlantNet
 from .train_matching import one_cycle
@@ -100,11 +100,13 @@ def _window(s: PlantSample, cells: int, cell_px: int, rng: np.random.Generator):
     return np.ascontiguousarray(img), np.ascontiguousarray(cov), np.ascontiguousarray(mask, np.float32)
 
 
-def photometric(x: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+def photometric(x: torch.Tensor, rng: np.random.Generator, recolour: float = 0.0) -> torch.Tensor:
     """uint8 batch -> float batch with exposure, a small white-balance drift, gamma and
     sensor noise. Milder per channel than the keypoint networks' augmentation: a 25%
-    gain per channel turns soil green, and colour is what tells plant from soil."""
-    x = x.float() / 255.0
+    gain per channel turns soil green, and colour is what tells plant from soil on a
+    farm of one look. `recolour` hue-rotates that share of the images, for models meant
+    for any look (augment.recolour)."""
+    x = augment.recolour(x.float() / 255.0, rng, recolour)
     b = x.shape[0]
     gain = rng.uniform(0.8, 1.2, (b, 1, 1, 1)) * rng.normal(1.0, 0.04, (b, 1, 1, 3))
     gamma = torch.from_numpy(rng.uniform(0.85, 1.15, (b, 1, 1, 1)).astype(np.float32))
@@ -120,7 +122,7 @@ def sub_patch_cover(logits: torch.Tensor, cell_px: int) -> torch.Tensor:
 
 
 def train(samples: list[PlantSample], width: int, context: bool, cell_px: int, steps: int, batch: int, lr: float,
-          seed: int, window_cells: int = 3, log: Path | None = None) -> tuple[PlantNet, float]:  # fmt: skip
+          seed: int, window_cells: int = 3, log: Path | None = None, recolour: float = 0.0) -> tuple[PlantNet, float]:  # fmt: skip
     torch.manual_seed(seed)
     torch.set_num_threads(2)
     rng = np.random.default_rng(seed)
@@ -132,7 +134,7 @@ def train(samples: list[PlantSample], width: int, context: bool, cell_px: int, s
     bar = tqdm(range(steps), desc="plants", mininterval=5)
     for step in bar:
         picked = [_window(samples[int(k)], window_cells, cell_px, rng) for k in rng.integers(len(samples), size=batch)]
-        x = photometric(torch.from_numpy(np.stack([p[0] for p in picked])), rng)
+        x = photometric(torch.from_numpy(np.stack([p[0] for p in picked])), rng, recolour)
         target = torch.from_numpy(np.stack([p[1] for p in picked]))
         logits = net(x)
         pred = sub_patch_cover(logits, cell_px).clamp(1e-4, 1 - 1e-4)
