@@ -9,7 +9,7 @@ import yaml
 
 from nqr_train import train
 from nqr_train.dataset import DatasetError, Farm
-from nqr_train.sim import config, farm, style
+from nqr_train.sim import config, farm, raft, style
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -88,3 +88,20 @@ def test_a_raft_s_colours_are_no_identity_code():
     grow = np.array([style.raft_look(cfg, i, True).foam.mean() for i in range(300)])
     assert abs(np.corrcoef(seed, grow)[0, 1]) < 0.2
     assert style.raft_cfg(cfg).wall == style.raft_cfg(cfg.replace(seed=9)).wall  # one tray per farm
+
+
+def test_robots_seed_draws_the_same_robots_and_tray_with_other_rafts():
+    # The same farm on other days: an adaptation farm whose robots are the scored farm's.
+    scored = config.preset("heldout", seed=3100)
+    later = config.preset("heldout", seed=3102).replace(robots_seed=3100)
+    assert later.robots == 3100 and scored.robots == 3100
+    cams = [(farm.seeder_camera(later, s), farm.seeder_camera(scored, s)) for s in range(4)]
+    for a, b in [*cams, (farm.grower_camera(later, 7), farm.grower_camera(scored, 7))]:
+        assert (a.width, a.height) == (b.width, b.height)
+        np.testing.assert_array_equal(a.K, b.K)
+        np.testing.assert_array_equal(a.rvec, b.rvec)
+    assert style.raft_cfg(later) == style.raft_cfg(scored).replace(seed=3102, robots_seed=3100)
+    assert style.layout(later) == style.layout(scored)
+    plant = config.PLANT_TYPES[0]
+    a, b = raft.make_raft(scored, 0, plant), raft.make_raft(later, 0, plant)
+    assert len(a.seeds_uv) != len(b.seeds_uv) or not np.allclose(a.seeds_uv, b.seeds_uv)

@@ -148,8 +148,16 @@ class FarmConfig:
 
     # Families per look axis (sim/style.py): empty is the classic look of the presets.
     style: dict = field(default_factory=dict)
+    # The robots (cameras, benches) and the tray come from this seed instead of `seed`:
+    # the same farm on other days, with other rafts (None: `seed`).
+    robots_seed: int | None = None
 
     extra: dict = field(default_factory=dict)
+
+    @property
+    def robots(self) -> int:
+        """The seed of the farm's robots and tray (`robots_seed`, else `seed`)."""
+        return self.seed if self.robots_seed is None else self.robots_seed
 
     @property
     def slots(self) -> int:

@@ -280,13 +280,13 @@ def growing_image(cfg: FarmConfig, g: int, k: int) -> str:
 
 
 def seeder_camera(cfg: FarmConfig, s: int) -> Camera:
-    rng = np.random.default_rng([cfg.seed, _SEEDER, s])
+    rng = np.random.default_rng([cfg.robots, _SEEDER, s])
     sc = seeder_scene(cfg, s)
     return make_camera(rng, sc.image, sc.ppc, sc.k1, sc.tilt_deg)
 
 
 def grower_camera(cfg: FarmConfig, g: int) -> Camera:
-    rng = np.random.default_rng([cfg.seed, _GROWER, g])
+    rng = np.random.default_rng([cfg.robots, _GROWER, g])
     sc = grower_scene(cfg, g)
     return make_camera(rng, sc.image, sc.ppc, sc.k1, sc.tilt_deg)
 

@@ -188,7 +188,7 @@ def raft_cfg(cfg: FarmConfig) -> FarmConfig:
     one tray model per farm, so that the geometry is no identity code either."""
     if not cfg.style:
         return cfg
-    rng = np.random.default_rng([cfg.seed, STREAM, 5])
+    rng = np.random.default_rng([cfg.robots, STREAM, 5])
     # Quantized: the per-geometry texture cache stays small.
     wall = round(float(rng.uniform(0.06, 0.16)) * 50) / 50
     hole = round(float(rng.uniform(0.07, 0.15)) * 50) / 50
@@ -197,7 +197,7 @@ def raft_cfg(cfg: FarmConfig) -> FarmConfig:
 
 def layout(cfg: FarmConfig) -> str:
     """The farm's bench orientation (one per farm: slots are numbered per farm)."""
-    rng = np.random.default_rng([cfg.seed, STREAM, 1])
+    rng = np.random.default_rng([cfg.robots, STREAM, 1])
     return _pick(rng, _families(cfg, "layouts"))
 
 
@@ -237,20 +237,20 @@ def _scene(cfg: FarmConfig, rng: np.random.Generator, images, extent: tuple[floa
 
 
 def grower_scene(cfg: FarmConfig, g: int) -> Scene:
-    rng = np.random.default_rng([cfg.seed, STREAM, 2, g])
+    rng = np.random.default_rng([cfg.robots, STREAM, 2, g])
     px, py = slot_pitch(cfg)
     return _scene(cfg, rng, GROW_IMAGES, (px * cfg.bench_cols, py * cfg.bench_rows), lights=True)
 
 
 def seeder_scene(cfg: FarmConfig, s: int) -> Scene:
-    rng = np.random.default_rng([cfg.seed, STREAM, 3, s])
+    rng = np.random.default_rng([cfg.robots, STREAM, 3, s])
     extent = (cfg.cols + 2 * cfg.border + 1.0, cfg.rows + 2 * cfg.border + 1.0)
     return _scene(cfg, rng, SEED_IMAGES, extent, lights=False)
 
 
 def slot_fill(cfg: FarmConfig, g: int) -> float:
     """Share of a bench's slots holding a raft: full and sparse benches."""
-    rng = np.random.default_rng([cfg.seed, STREAM, 4, g])
+    rng = np.random.default_rng([cfg.robots, STREAM, 4, g])
     return 1.0 if rng.random() < cfg.full_bench_share else float(rng.uniform(0.3, 1.0))
 
 
