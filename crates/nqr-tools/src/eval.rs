@@ -18,11 +18,13 @@ use nqr_core::ensemble::l2;
 use nqr_core::health::{self, na, pct};
 use nqr_core::policy::{Action, Dim, PolicyConfig, QueryPolicy};
 use nqr_core::quant::Quant;
+use nqr_core::seedplant::{self, Pattern};
 use nqr_vision::align::{self, Lenses, RaftFit};
 use nqr_vision::camera;
 use nqr_vision::models::Manifest;
 use nqr_vision::pipeline::{EncodedRaft, Pipeline, Side, StageTimes};
 use nqr_vision::runtime;
+use nqr_vision::seedplant::SeedPlant;
 use serde::Serialize;
 
 const PASSES: u32 = 10;
@@ -51,6 +53,8 @@ pub struct EvalReport {
     pub packets_per_grow_raft: Option<f64>,
     pub policy: &'static str,
     pub queries: usize,
+    /// Matching by seeds against plants (None: the models lack seeds.onnx or plants.onnx).
+    pub seed_plant: Option<SeedPlantReport>,
     pub stage_median_ms: StageMedians,
     /// As `formats["f32"]`.
     pub table2: Table2,
@@ -59,6 +63,19 @@ pub struct EvalReport {
     pub top1: Option<f64>,
     pub top3: Option<f64>,
     pub top5: Option<f64>,
+}
+
+/// Seed-plant matching (`nqr_core::seedplant`): each aligned seeding raft's seeds
+/// against each aligned grow raft's plant shares at the first capture.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedPlantReport {
+    /// Rafts whose side gave a pattern (seeds found; plants neither absent nor everywhere).
+    pub patterns: Sides<usize>,
+    pub ms_per_raft: Sides<Option<f64>>,
+    pub one_to_one_top1: Option<f64>,
+    pub one_vs_one: Option<f64>,
+    pub seeds_per_raft_median: Option<f64>,
+    pub top: TopK,
 }
 
 /// A figure per side of the farm.
@@ -333,6 +350,10 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
     let (mut t_code, mut t_policy) = (vec![], vec![]);
     let mut stages: [Vec<StageTimes>; 2] = [vec![], vec![]];
     let mut scores: [AlignScore; 2] = Default::default();
+    let mut sp = SeedPlant::open_if_listed(rt, &manifest, 2)?;
+    // Per seeding image and per accepted grow raft: the seed-plant pattern, its ms, seeds.
+    let (mut sp_seed, mut sp_grow) = (vec![], vec![]);
+    let (mut sp_ms, mut sp_counts): ([Vec<f64>; 2], Vec<f64>) = Default::default();
 
     // Seeding side: one raft per image, encoded as it lies and turned.
     let mut seeding: Vec<(String, Option<EncodedRaft>)> = vec![];
@@ -348,6 +369,19 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
         let raft = which
             .and_then(|n| rafts.into_iter().nth(n))
             .filter(EncodedRaft::accepted);
+        if let Some(sp) = sp.as_mut() {
+            let found = match raft.as_ref().and_then(|r| r.fit.homography) {
+                Some(h) => {
+                    let t = Instant::now();
+                    let (seeds, p) = sp.seeding(&img, lens, &h, &grid)?;
+                    sp_ms[0].push(t.elapsed().as_secs_f64() * 1e3);
+                    sp_counts.push(seeds.len() as f64);
+                    p
+                }
+                None => None,
+            };
+            sp_seed.push(found);
+        }
         seeding.push((lab.raft.clone(), raft));
     }
     // Growing side: the first capture of every bench.
@@ -374,6 +408,11 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
         }
         for (n, r) in rafts.into_iter().enumerate() {
             if r.accepted() {
+                if let (Some(sp), Some(h)) = (sp.as_mut(), r.fit.homography) {
+                    let t = Instant::now();
+                    sp_grow.push(sp.growing(&img, lens, &h, &grid)?.1);
+                    sp_ms[1].push(t.elapsed().as_secs_f64() * 1e3);
+                }
                 let id = paired
                     .iter()
                     .position(|p| *p == Some(n))
@@ -401,6 +440,12 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
     let queries: Vec<&(String, Option<EncodedRaft>)> = seeding
         .iter()
         .filter(|(id, _)| truth_of.get(id).is_some_and(|g| labelled_grow.contains(g)))
+        .collect();
+    let sp_queries: Vec<Option<&Pattern>> = seeding
+        .iter()
+        .zip(&sp_seed)
+        .filter(|((id, _), _)| truth_of.get(id).is_some_and(|g| labelled_grow.contains(g)))
+        .map(|(_, p)| p.as_ref())
         .collect();
     let truth: Vec<Option<usize>> = queries
         .iter()
@@ -482,6 +527,7 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
             seeding: scores[0].report(),
             growing: scores[1].report(),
         },
+        seed_plant: sp.map(|_| seed_plant_report(&sp_queries, &sp_grow, &truth, &sp_ms, sp_counts)),
         table2,
         table4,
         formats: by_format,
@@ -493,6 +539,55 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
             policy_per_query: median(t_policy),
         },
     })
+}
+
+/// Seed-plant figures: one distance per pair, the better reading of the grow raft; a
+/// side without a pattern is at infinite distance (a miss, as an unaligned raft).
+fn seed_plant_report(
+    queries: &[Option<&Pattern>],
+    candidates: &[Option<Pattern>],
+    truth: &[Option<usize>],
+    ms: &[Vec<f64>; 2],
+    seeds: Vec<f64>,
+) -> SeedPlantReport {
+    let d: Vec<Vec<f32>> = queries
+        .iter()
+        .map(|q| {
+            candidates
+                .iter()
+                .map(|c| match (q, c) {
+                    (Some(q), Some(c)) => seedplant::distance(q, c).0,
+                    _ => f32::INFINITY,
+                })
+                .collect()
+        })
+        .collect();
+    let r = ranks(&d, truth);
+    let assigned = nqr_core::ensemble::assign_one_to_one(&d);
+    let right = assigned
+        .iter()
+        .zip(truth)
+        .filter(|(a, t)| a.is_some() && a == t)
+        .count();
+    SeedPlantReport {
+        patterns: Sides {
+            seeding: queries.iter().filter(|p| p.is_some()).count(),
+            growing: candidates.iter().filter(|p| p.is_some()).count(),
+        },
+        ms_per_raft: Sides {
+            seeding: median(ms[0].clone()),
+            growing: median(ms[1].clone()),
+        },
+        one_to_one_top1: pct(right, truth.len()),
+        one_vs_one: mean_rank_share(&r, candidates.len())
+            .map(|m| ((100.0 - m) * 10.0).round() / 10.0),
+        seeds_per_raft_median: median(seeds),
+        top: TopK {
+            top1: topk(&r, 1),
+            top3: topk(&r, 3),
+            top5: topk(&r, 5),
+        },
+    }
 }
 
 fn stage_medians(t: &[StageTimes]) -> ImageStages {
@@ -683,6 +778,20 @@ pub fn markdown(res: &EvalReport) -> String {
             na(&m.top3),
             na(&m.top5),
             na(&r.one_to_one_top1),
+        ));
+    }
+    if let Some(sp) = &res.seed_plant {
+        l.push(String::new());
+        l.push(format!(
+            "Seed-plant matching (seeds against first-capture plants; patterns from {} seeding / {} grow rafts, median {} seeds): top1 {}, top3 {}, top5 {}, 1-vs-1 {}, one-to-one top1 {}",
+            sp.patterns.seeding,
+            sp.patterns.growing,
+            na(&sp.seeds_per_raft_median),
+            na(&sp.top.top1),
+            na(&sp.top.top3),
+            na(&sp.top.top5),
+            na(&sp.one_vs_one),
+            na(&sp.one_to_one_top1),
         ));
     }
     l.push(String::new());

@@ -4,7 +4,8 @@
 //! (`align`: box network peaks to rafts, vertex fitting, normalization), the exported
 //! models and ONNX Runtime (`models`, `runtime`), the matching network's features and
 //! codes (`encode`), the per-image pipeline with its stage timings (`pipeline`),
-//! growth measurement (`growth`) and the seed detector (`seeds`).
+//! growth measurement (`growth`), the seed detector (`seeds`) and both sides of
+//! seed-plant matching (`seedplant`).
 
 pub mod align;
 pub mod camera;
@@ -13,4 +14,5 @@ pub mod growth;
 pub mod models;
 pub mod pipeline;
 pub mod runtime;
+pub mod seedplant;
 pub mod seeds;
