@@ -39,6 +39,15 @@ pub struct SeederConfig {
     pub status_file: Option<PathBuf>,
     #[serde(default)]
     pub policy: PolicyConfig,
+    /// What the seeder matches by: "codes" or "seed-plant" (docs/deploy.md,
+    /// "Matching by seeds").
+    #[serde(default)]
+    pub matching: Matching,
+    /// Seed-plant matching decides when the second-best grow raft is this much farther
+    /// than the best (distances are 1 - correlation); otherwise "no match", tried again
+    /// when other grow rafts appear.
+    #[serde(default = "default_seed_plant_margin")]
+    pub seed_plant_margin: f32,
     /// When the seeder says its models do not fit the seeding images.
     #[serde(default)]
     pub alignment: AlignmentAlarm,
@@ -46,6 +55,23 @@ pub struct SeederConfig {
     pub retention: Retention,
     #[serde(default)]
     pub network: NetworkConfig,
+}
+
+/// What a seeder matches by.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Matching {
+    /// Grower codes under the transmission policy (the paper's).
+    #[default]
+    Codes,
+    /// The seeding raft's seeds against each grow raft's plants at its first capture
+    /// (the growth shares growers publish anyway: no codes are asked). The models must
+    /// have `seeds.onnx` and `plants.onnx`.
+    SeedPlant,
+}
+
+fn default_seed_plant_margin() -> f32 {
+    0.05
 }
 
 /// How long the seeder keeps what it may still need, counted back from its newest
@@ -180,6 +206,13 @@ impl SeederConfig {
                 format!("{c} must be a distance >= 0 (absent: ask every candidate)"),
             );
         }
+        let m = self.seed_plant_margin;
+        if !(m.is_finite() && m > 0.0 && m <= 2.0) {
+            return bad(
+                "seed_plant_margin",
+                format!("{m} must be a distance in (0, 2]"),
+            );
+        }
         if p.passes_16 + p.passes_128 == 0 {
             return bad("policy.passes_16", "at least one pass is needed".into());
         }
@@ -267,5 +300,25 @@ mod tests {
         cfg.policy.passes_16 = 0;
         cfg.policy.passes_128 = 0;
         assert!(cfg.validate().is_err());
+    }
+
+    #[test]
+    fn matching_by_seeds_is_named_in_the_config_and_its_margin_checked() {
+        let text = EXAMPLE
+            .replace("matching = \"codes\"", "matching = \"seed-plant\"")
+            .replace("seed_plant_margin = 0.05", "seed_plant_margin = 0.1");
+        let cfg: SeederConfig = nqr_node::config::parse_toml(&text).unwrap();
+        cfg.validate().unwrap();
+        assert_eq!(cfg.matching, Matching::SeedPlant);
+        assert_eq!(cfg.seed_plant_margin, 0.1);
+        assert_eq!(example().matching, Matching::Codes);
+        for bad in [0.0, -0.1, 3.0, f32::NAN] {
+            let mut c = cfg.clone();
+            c.seed_plant_margin = bad;
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("seed_plant_margin"), "{e}");
+        }
+        let unknown = EXAMPLE.replace("matching = \"codes\"", "matching = \"colours\"");
+        assert!(nqr_node::config::parse_toml::<SeederConfig>(&unknown).is_err());
     }
 }

@@ -27,8 +27,10 @@ use tracing::{info, warn};
 use zenoh::query::ConsolidationMode;
 
 use crate::SeederConfig;
+use crate::config::Matching;
 use crate::matcher::{Effect, Encoded, Event, Matcher, SeedCodes};
 use crate::store::Store;
+use nqr_vision::seedplant::SeedPlant;
 
 pub use crate::matcher::Stats;
 
@@ -40,40 +42,105 @@ enum Job {
     Codes(String, Box<[Array2<f32>; 2]>),
 }
 
-/// Align and encode one seeding image: the first raft whose grid was fitted, with its
-/// codes for every pass of the policy.
-fn encode_seeding(
-    pipeline: &mut Pipeline,
-    lens: &mut Lens,
-    encoder: &mut Encoder,
-    policy: &PolicyConfig,
-    path: &Path,
-) -> Result<Encoded, String> {
-    let (rafts, _) = pipeline
-        .process_file(path, lens)
-        .map_err(|e| e.to_string())?;
-    let seen = CaptureAlignment::from_scores(
-        &rafts
-            .iter()
-            .map(|r| r.accepted().then_some(r.fit.score))
-            .collect::<Vec<_>>(),
-    );
-    let raft = match rafts.into_iter().find(|r| r.accepted()) {
-        Some(r) => {
-            let score = r.fit.score;
-            let two: [Array2<f32>; 2] = r.features.try_into().map_err(|_| {
-                format!(
-                    "{}: expected two readings of the seeding raft",
-                    path.display()
-                )
-            })?;
-            let codes = seed_codes(encoder, policy, &two)
-                .map_err(|e| format!("{}: {e}", path.display()))?;
-            Some((two, codes, score))
+/// The encoding thread's networks: alignment and matching, and the seed detector when
+/// the seeder matches by seeds.
+struct Encoding {
+    pipeline: Pipeline,
+    lens: Lens,
+    encoder: Encoder,
+    policy: PolicyConfig,
+    seeds: Option<SeedPlant>,
+}
+
+impl Encoding {
+    fn open(
+        cfg: &SeederConfig,
+        rt: &runtime::Runtime,
+        manifest: &Manifest,
+    ) -> anyhow::Result<Self> {
+        let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
+        let grid = manifest.grid_for(cfg.grid)?;
+        let seeds = match cfg.matching {
+            Matching::Codes => None,
+            Matching::SeedPlant => Some(SeedPlant::open_if_listed(rt, manifest, cfg.threads)?.ok_or_else(
+                || anyhow::anyhow!(
+                    "{}: matching = \"seed-plant\" needs seeds.onnx and plants.onnx in the models",
+                    manifest.dir.display()
+                ),
+            )?),
+        };
+        Ok(Self {
+            pipeline: Pipeline::open(rt, manifest, &grid, Side::Seeding, cfg.threads)?,
+            lens: Lens::new(&cal)?,
+            encoder: Encoder::open(rt, manifest, Side::Seeding.letter(), 1)?,
+            policy: cfg.policy.core(),
+            seeds,
+        })
+    }
+
+    fn job(&mut self, job: Job) -> Event {
+        match job {
+            Job::Image(path) => Event::Seeding {
+                image: path
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .unwrap_or_default()
+                    .to_string(),
+                seeded_ms: modified_ms(&path),
+                encoded: self.seeding(&path),
+            },
+            Job::Codes(raft, f) => {
+                let codes = seed_codes(&mut self.encoder, &self.policy, &f);
+                Event::SeedCodes(raft, codes)
+            }
         }
-        None => None,
-    };
-    Ok(Encoded { seen, raft })
+    }
+
+    /// Align and encode one seeding image: the first raft whose grid was fitted, with
+    /// its codes for every pass of the policy (and its seeds, matching by seeds).
+    fn seeding(&mut self, path: &Path) -> Result<Encoded, String> {
+        let named = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+        let img = nqr_vision::camera::read_image(path).map_err(|e| e.to_string())?;
+        let (rafts, _) = self
+            .pipeline
+            .process(&img, &mut self.lens)
+            .map_err(|e| named(&e))?;
+        let seen = CaptureAlignment::from_scores(
+            &rafts
+                .iter()
+                .map(|r| r.accepted().then_some(r.fit.score))
+                .collect::<Vec<_>>(),
+        );
+        let Some(r) = rafts.into_iter().find(|r| r.accepted()) else {
+            return Ok(Encoded {
+                seen,
+                raft: None,
+                seeds: None,
+            });
+        };
+        let seeds = match (self.seeds.as_mut(), r.fit.homography) {
+            (Some(sp), Some(h)) => {
+                let grid = self.pipeline.grid;
+                Some(
+                    sp.seeding(&img, &self.lens, &h, &grid)
+                        .map_err(|e| named(&e))?
+                        .0,
+                )
+            }
+            _ => None,
+        };
+        let score = r.fit.score;
+        let two: [Array2<f32>; 2] = r
+            .features
+            .try_into()
+            .map_err(|_| named(&"expected two readings of the seeding raft"))?;
+        let codes = seed_codes(&mut self.encoder, &self.policy, &two).map_err(|e| named(&e))?;
+        Ok(Encoded {
+            seen,
+            raft: Some((two, codes, score)),
+            seeds,
+        })
+    }
 }
 
 /// Both readings' codes for every pass the policy may ask.
@@ -103,14 +170,10 @@ fn payload(sample: &zenoh::sample::Sample) -> Event {
 
 /// Run until `shutdown` completes; returns what was done.
 pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyhow::Result<Stats> {
-    let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
     let rt = runtime::init(cfg.onnxruntime.as_deref())?;
     let manifest = Manifest::load(&cfg.models)?;
     let grid = manifest.grid_for(cfg.grid)?;
-    let mut pipeline = Pipeline::open(rt, &manifest, &grid, Side::Seeding, cfg.threads)?;
-    let mut lens = Lens::new(&cal)?;
-    let mut encoder = Encoder::open(rt, &manifest, Side::Seeding.letter(), 1)?;
-    let policy = cfg.policy.core();
+    let mut encoding = Encoding::open(&cfg, rt, &manifest)?;
     let model = manifest.model_version.clone();
     let store = Store::open(&cfg.database, &model)?;
     let (matcher, taken) = Matcher::open(cfg.clone(), store, model.clone(), grid, Instant::now())?;
@@ -134,27 +197,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
         let events = events.clone();
         std::thread::spawn(move || {
             while let Ok(job) = job_rx.recv() {
-                let ev = match job {
-                    Job::Image(path) => Event::Seeding {
-                        image: path
-                            .file_name()
-                            .and_then(|n| n.to_str())
-                            .unwrap_or_default()
-                            .to_string(),
-                        seeded_ms: modified_ms(&path),
-                        encoded: encode_seeding(
-                            &mut pipeline,
-                            &mut lens,
-                            &mut encoder,
-                            &policy,
-                            &path,
-                        ),
-                    },
-                    Job::Codes(raft, f) => {
-                        let codes = seed_codes(&mut encoder, &policy, &f);
-                        Event::SeedCodes(raft, codes)
-                    }
-                };
+                let ev = encoding.job(job);
                 if events.blocking_send(ev).is_err() {
                     break;
                 }

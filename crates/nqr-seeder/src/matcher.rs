@@ -21,7 +21,10 @@ use serde::Serialize;
 use tracing::{error, info, warn};
 
 use crate::SeederConfig;
+use crate::config::Matching;
 use crate::store::{CandidateRow, DecisionRow, SeedingRow, Store};
+
+mod seed_plant;
 
 const DAY_MS: f64 = 86_400_000.0;
 /// Retention runs at most once per this much of the seeding clock.
@@ -112,6 +115,21 @@ struct GrowthWant {
     asked: u8,
 }
 
+/// How a query ended, whatever it matched by.
+enum Outcome {
+    Decide {
+        cand: Cand,
+        turned: bool,
+        distance: f32,
+        margin: f32,
+        passes: u32,
+    },
+    NoMatch {
+        reason: String,
+        passes: u32,
+    },
+}
+
 /// A seeding raft's codes, both readings, per pass (each pass at its policy size).
 pub type SeedCodes = HashMap<(u32, Dim), [Vec<f32>; 2]>;
 
@@ -124,6 +142,8 @@ struct Query {
     /// Candidates in the window when the last round ended without a match.
     tried_with: Option<usize>,
     decided: bool,
+    /// The seeds' pattern for seed-plant matching (None: no seeds found or stored).
+    seeds: Option<nqr_core::seedplant::Pattern>,
 }
 
 /// What the encoding thread made of a seeding image.
@@ -132,6 +152,8 @@ pub struct Encoded {
     /// The first raft whose grid was fitted: both readings' cell features, its codes,
     /// its fit score.
     pub raft: Option<([Array2<f32>; 2], SeedCodes, f64)>,
+    /// That raft's seeds (u, v, raft frame), when the seeder matches by seeds.
+    pub seeds: Option<Vec<(f64, f64)>>,
 }
 
 /// What the matcher is told.
@@ -301,6 +323,7 @@ impl Matcher {
             .map(|d| d.raft.clone())
             .collect();
         let mut images = vec![];
+        let seeds = self.store.seeds()?;
         for row in self.store.seeding()? {
             images.push(row.image.clone());
             self.stats.seeding_images += 1;
@@ -318,6 +341,9 @@ impl Matcher {
                 continue;
             }
             let tried_with = unmatched.contains(&row.raft).then_some(usize::MAX);
+            let pattern = seeds
+                .get(&row.raft)
+                .and_then(|s| nqr_core::seedplant::seed_pattern(s, &self.grid));
             self.out
                 .push(Effect::EncodeCodes(row.raft.clone(), Box::new(features)));
             self.queries.push(Query {
@@ -327,6 +353,7 @@ impl Matcher {
                 round: None,
                 tried_with,
                 decided: tried_with.is_some(),
+                seeds: pattern,
             });
         }
         for c in self.store.candidates()? {
@@ -478,10 +505,14 @@ impl Matcher {
             .unwrap_or("raft");
         let raft = format!("{}/{stem}", self.cfg.seeder);
         self.stats.seeding_images += 1;
-        let found = match encoded {
-            Ok(Encoded { seen, raft: found }) => {
+        let (found, seeds) = match encoded {
+            Ok(Encoded {
+                seen,
+                raft: found,
+                seeds,
+            }) => {
                 self.note_alignment(seen);
-                match found {
+                let found = match found {
                     Some((features, codes, score)) => {
                         info!(raft, score = format!("{score:.2}"), "seeding raft encoded");
                         Some((features, codes))
@@ -490,7 +521,8 @@ impl Matcher {
                         warn!(raft, image, "no raft could be aligned in the seeding image");
                         None
                     }
-                }
+                };
+                (found, seeds)
             }
             Err(e) => {
                 self.stats.bad_images += 1;
@@ -508,6 +540,12 @@ impl Matcher {
         if let Err(e) = self.store.add_seeding(&row) {
             warn!(raft, "database: {e}");
         }
+        let seeds = seeds.filter(|_| codes.is_some()).and_then(|s| {
+            if let Err(e) = self.store.add_seeds(&raft, &s) {
+                warn!(raft, "database: {e}");
+            }
+            nqr_core::seedplant::seed_pattern(&s, &self.grid)
+        });
         if let Some(codes) = codes {
             self.stats.queries += 1;
             self.queries.push(Query {
@@ -517,6 +555,7 @@ impl Matcher {
                 round: None,
                 tried_with: None,
                 decided: false,
+                seeds,
             });
         }
         if seeded_ms > self.clock_ms {
@@ -689,6 +728,14 @@ impl Matcher {
         }
         let settled =
             self.now.duration_since(self.last_change).as_secs_f64() >= self.cfg.policy.settle_s;
+        if self.cfg.matching == Matching::SeedPlant {
+            if settled {
+                self.step_seed_plant();
+            }
+            self.queries
+                .retain(|q| !q.decided || q.tried_with.is_some());
+            return vec![];
+        }
         let cfg = self.cfg.policy.core();
         let mut needs: HashMap<String, BTreeSet<CodeId>> = HashMap::new();
         let mut done: Vec<(usize, Action)> = vec![];
@@ -894,16 +941,47 @@ impl Matcher {
             .take(5)
             .map(|(c, d)| (cands[c].0.clone(), cands[c].1, d))
             .collect();
-        let q = &mut self.queries[qi];
-        let row = match action {
+        let outcome = match action {
             Action::Decide(PolicyDecision {
                 candidate,
                 turned,
                 distance,
                 margin,
                 passes,
-            }) => {
-                let (g, slot) = cands[candidate].clone();
+            }) => Outcome::Decide {
+                cand: cands[candidate].clone(),
+                turned,
+                distance,
+                margin,
+                passes,
+            },
+            Action::NoMatch { reason } => Outcome::NoMatch {
+                reason,
+                passes: round.policy.pass() + 1,
+            },
+            Action::Request { .. } => return None,
+        };
+        self.record(qi, n_in_window, ranking, outcome)
+    }
+
+    /// Store and publish a query's end; the grow raft it took, if it matched one.
+    fn record(
+        &mut self,
+        qi: usize,
+        n_in_window: usize,
+        ranking: Vec<(String, u8, f32)>,
+        outcome: Outcome,
+    ) -> Option<Cand> {
+        let q = &mut self.queries[qi];
+        let row = match outcome {
+            Outcome::Decide {
+                cand,
+                turned,
+                distance,
+                margin,
+                passes,
+            } => {
+                let (g, slot) = cand;
                 let capture = self
                     .candidates
                     .get(&(g.clone(), slot))
@@ -930,7 +1008,7 @@ impl Matcher {
                     ranking,
                 }
             }
-            Action::NoMatch { reason } => {
+            Outcome::NoMatch { reason, passes } => {
                 info!(
                     raft = q.raft,
                     reason, "no match; retried when other grow rafts appear"
@@ -940,13 +1018,12 @@ impl Matcher {
                     matched: None,
                     distance: ranking.first().map_or(f32::NAN, |r| r.2),
                     margin: f32::NAN,
-                    passes: round.policy.pass() + 1,
+                    passes,
                     reason,
                     decided_ms: now_ms(),
                     ranking,
                 }
             }
-            Action::Request { .. } => return None,
         };
         let key = keys::decision(&self.cfg.seeder, &row.raft);
         let msg = decision_message(&self.cfg.seeder, &row, q.seeded_ms).encode(&self.model);
@@ -968,9 +1045,9 @@ impl Matcher {
         self.stats.database_error = None;
         self.db_retry_at = None;
         q.decided = true;
-        if row.matched.is_none() {
-            q.tried_with = Some(n_in_window);
-        }
+        // A "no match" is tried again with other grow rafts; a match is final (a query
+        // that matched after a "no match" must not be reopened by its old count).
+        q.tried_with = row.matched.is_none().then_some(n_in_window);
         let taken = row.matched.as_ref().map(|(g, s, _, _)| (g.clone(), *s));
         if let Some(t) = &taken {
             self.claimed.insert(t.clone());

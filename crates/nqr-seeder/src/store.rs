@@ -1,5 +1,5 @@
-//! The seeder's database (SQLite, WAL): seeding rafts with their features, the grow
-//! rafts heard of, every code received, and decisions. A restart reloads it all, so
+//! The seeder's database (SQLite, WAL): seeding rafts with their features and seeds,
+//! the grow rafts heard of, every code and growth message received, and decisions. A restart reloads it all, so
 //! no decision is lost and open queries resume where they were: the running
 //! distances are the codes' distances, recomputed from what is stored.
 
@@ -29,6 +29,7 @@ CREATE TABLE IF NOT EXISTS outbox (key TEXT PRIMARY KEY, payload BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS growth (
     grower TEXT NOT NULL, slot INTEGER NOT NULL, capture INTEGER NOT NULL,
     captured_ms INTEGER NOT NULL, shares BLOB NOT NULL, PRIMARY KEY (grower, slot, capture));
+CREATE TABLE IF NOT EXISTS seeds (raft TEXT PRIMARY KEY, points BLOB NOT NULL);
 ";
 
 /// A seeding raft as stored: both readings' cell features, or why it was not aligned.
@@ -238,6 +239,11 @@ impl Store {
                  OR (d.matched = 0 AND seeding_rafts.seeded_ms < ?1))",
             [cutoff_ms],
         )?;
+        // Seeds go with the features: no round needs them again.
+        tx.execute(
+            "DELETE FROM seeds WHERE raft IN (SELECT raft FROM seeding_rafts WHERE features IS NULL)",
+            [],
+        )?;
         tx.commit()
     }
 
@@ -256,6 +262,33 @@ impl Store {
                 },
                 floats(&r.get::<_, Vec<u8>>(5)?),
             ))
+        })?;
+        rows.collect()
+    }
+
+    /// A seeding raft's seeds (u, v, raft frame) for seed-plant matching.
+    pub fn add_seeds(&self, raft: &str, seeds: &[(f64, f64)]) -> Sql<()> {
+        let v: Vec<f32> = seeds
+            .iter()
+            .flat_map(|&(u, v)| [u as f32, v as f32])
+            .collect();
+        self.db.execute(
+            "INSERT OR REPLACE INTO seeds (raft, points) VALUES (?1, ?2)",
+            params![raft, blob(&v)],
+        )?;
+        Ok(())
+    }
+
+    /// Every seeding raft's stored seeds.
+    pub fn seeds(&self) -> Sql<std::collections::HashMap<String, Vec<(f64, f64)>>> {
+        let mut st = self.db.prepare("SELECT raft, points FROM seeds")?;
+        let rows = st.query_map([], |r| {
+            let p = floats(&r.get::<_, Vec<u8>>(1)?);
+            let seeds = p
+                .chunks_exact(2)
+                .map(|c| (f64::from(c[0]), f64::from(c[1])))
+                .collect();
+            Ok((r.get(0)?, seeds))
         })?;
         rows.collect()
     }

@@ -62,6 +62,7 @@ fn seeding(cfg: &SeederConfig, image: &str, id: u32, seeded_ms: i64) -> Event {
         encoded: Ok(Encoded {
             seen: CaptureAlignment::from_scores(&[Some(0.9)]),
             raft: Some((features, codes, 0.9)),
+            seeds: None,
         }),
     }
 }
@@ -302,4 +303,134 @@ fn two_rafts_deciding_on_one_grow_raft_in_the_same_tick_do_not_both_get_it() {
         "one grow raft, two origins: {decided:?}"
     );
     assert!(matched.contains(&("G001".into(), 1)));
+}
+
+/// Seeds of raft `id`: 120 points over an 8 x 12 raft, its own.
+fn seeds_of(id: u32) -> Vec<(f64, f64)> {
+    (0..120u32)
+        .map(|k| {
+            let h = |s: u32| {
+                ((id.wrapping_mul(2_654_435_761) ^ (k * 40_503 + s)).wrapping_mul(2_246_822_519)
+                    % 10_000) as f64
+                    / 10_000.0
+            };
+            (12.0 * h(1), 8.0 * h(2))
+        })
+        .collect()
+}
+
+/// Growth of a grow raft whose plants stand where raft `id`'s seeds fell.
+fn growth_of(grower: &str, slot: u8, id: u32, captured_ms: i64) -> Event {
+    let mut shares = vec![0u8; 96 * 25];
+    for (u, v) in seeds_of(id) {
+        let cell = v as usize * 12 + u as usize;
+        let (i, j) = ((v.fract() * 5.0) as usize, (u.fract() * 5.0) as usize);
+        shares[cell * 25 + i * 5 + j] = 200;
+    }
+    let m = Message::Growth(Growth {
+        grower: grower.into(),
+        slot,
+        capture: 0,
+        captured_ms,
+        shares,
+    });
+    Event::Payload(keys::growth(grower), m.encode(MODEL))
+}
+
+fn seeding_with_seeds(cfg: &SeederConfig, image: &str, id: u32, seeded_ms: i64) -> Event {
+    let Event::Seeding {
+        image,
+        seeded_ms,
+        encoded: Ok(mut e),
+    } = seeding(cfg, image, id, seeded_ms)
+    else {
+        unreachable!()
+    };
+    e.seeds = Some(seeds_of(id));
+    Event::Seeding {
+        image,
+        seeded_ms,
+        encoded: Ok(e),
+    }
+}
+
+/// Tick for `secs`; the decisions published (no codes may be asked for).
+fn tick_seed_plant(m: &mut Matcher, now: &mut Instant, secs: u64) -> Vec<protocol::Decision> {
+    let mut out = vec![];
+    for _ in 0..secs * 2 {
+        *now += Duration::from_millis(500);
+        for e in m.handle(Event::Tick, *now) {
+            match e {
+                Effect::Publish(key, bytes) => {
+                    let Ok(Message::Decision(d)) = protocol::decode(&bytes, MODEL) else {
+                        panic!("not a decision");
+                    };
+                    m.handle(Event::Published(key, bytes), *now);
+                    out.push(d);
+                }
+                Effect::Request(..) => panic!("matching by seeds asks no codes"),
+                Effect::AskGrowth(..) | Effect::EncodeCodes(..) => {}
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn matching_by_seeds_finds_the_grow_raft_whose_plants_stand_where_the_seeds_fell() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    cfg.matching = nqr_seeder::config::Matching::SeedPlant;
+    let mut now = Instant::now();
+    let (mut m, _) = open(&cfg, now);
+    m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0), now);
+    // A seeding raft whose seeds were not found is never decided by seeds.
+    m.handle(seeding(&cfg, "0002.jpg", 43, T0), now);
+    let at = T0 + 10 * DAY;
+    m.handle(announce("G001", &[0, 1, 2], at), now);
+    // No growth yet: nothing to decide on.
+    assert!(tick_seed_plant(&mut m, &mut now, 12).is_empty());
+    for (slot, id) in [(0, 7), (1, 42), (2, 9)] {
+        m.handle(growth_of("G001", slot, id, at), now);
+    }
+    let d = tick_seed_plant(&mut m, &mut now, 3);
+    assert_eq!(d.len(), 1, "{d:?}");
+    let x = d[0].matched.as_ref().expect("matched");
+    assert_eq!((x.grower.as_str(), x.slot, x.passes), ("G001", 1, 1));
+    assert!(x.distance < 0.1 && x.margin > 0.3, "{x:?}");
+    assert!(
+        tick_seed_plant(&mut m, &mut now, 5).is_empty(),
+        "decided once"
+    );
+    assert_eq!(m.stats.requests_sent, 0);
+}
+
+#[test]
+fn matching_by_seeds_waits_when_unsure_and_resumes_from_the_database_after_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    cfg.matching = nqr_seeder::config::Matching::SeedPlant;
+    cfg.seed_plant_margin = 0.3;
+    let mut now = Instant::now();
+    {
+        let (mut m, _) = open(&cfg, now);
+        m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0), now);
+        let at = T0 + 10 * DAY;
+        m.handle(announce("G001", &[0, 1], at), now);
+        // Two grow rafts alike (both raft 5's plants), neither this raft's: no match.
+        m.handle(growth_of("G001", 0, 5, at), now);
+        m.handle(growth_of("G001", 1, 5, at), now);
+        let d = tick_seed_plant(&mut m, &mut now, 12);
+        assert_eq!(d.len(), 1);
+        assert!(d[0].matched.is_none(), "{d:?}");
+    }
+    // Restarted, the seeds come back from the database; a new grow raft is its own.
+    let (mut m, _) = open(&cfg, now);
+    let at = T0 + 11 * DAY;
+    m.handle(announce("G002", &[3], at), now);
+    m.handle(growth_of("G002", 3, 42, at), now);
+    let d = tick_seed_plant(&mut m, &mut now, 12);
+    assert_eq!(d.len(), 1, "{d:?}");
+    let x = d[0].matched.as_ref().expect("matched after the restart");
+    assert_eq!((x.grower.as_str(), x.slot), ("G002", 3));
 }
