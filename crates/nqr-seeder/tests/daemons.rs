@@ -37,6 +37,25 @@ fn free_port() -> u16 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_grower_and_a_seeder_match_a_raft_on_loopback_and_stop_cleanly() {
+    let (seeder, _) = match_on_loopback("codes").await;
+    assert!(
+        seeder.requests_sent + seeder.codes_received > 0,
+        "{seeder:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_seeder_matching_by_seeds_matches_the_raft_from_growth_alone() {
+    let (seeder, _) = match_on_loopback("seed-plant").await;
+    assert_eq!(seeder.requests_sent, 0, "{seeder:?}");
+    assert!(seeder.growth_received > 0, "{seeder:?}");
+}
+
+/// A grower and a seeder on loopback, matching by `matching`, until the seeder decides
+/// the fixture's raft (checked against its truth); both stopped by their signals.
+async fn match_on_loopback(
+    matching: &str,
+) -> (nqr_seeder::daemon::Stats, nqr_grower::daemon::Stats) {
     let fx = repo().join("tests/fixtures/two-robots");
     let meta: Value =
         serde_json::from_str(&std::fs::read_to_string(fx.join("fixture.json")).unwrap()).unwrap();
@@ -84,6 +103,7 @@ listen = ["tcp/127.0.0.1:{port}"]
     let db = dir.path().join("seeder.sqlite");
     let seeder: SeederConfig = nqr_node::config::parse_toml(&format!(
         r#"seeder = "S00"
+matching = "{matching}"
 camera_dir = "{scam}"
 calibration = "{scal}"
 models = "{models}"
@@ -174,4 +194,5 @@ connect = ["tcp/127.0.0.1:{port}"]
     assert_eq!(grower_stats.captures, 1, "{grower_stats:?}");
     assert!(grower_stats.rafts_announced >= 2, "{grower_stats:?}");
     assert!(seeder_stats.bytes_received > 0 && grower_stats.bytes_sent > 0);
+    (seeder_stats, grower_stats)
 }
