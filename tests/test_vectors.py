@@ -106,4 +106,3 @@ def test_seed_plant_patterns_and_distances_are_the_vectors():
             else:
                 d, turned = seedplant.distance(sp, pp)
                 assert abs(d - want[0]) < 1e-9 and turned == want[1], n
-

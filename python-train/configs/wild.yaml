@@ -50,6 +50,7 @@ models:
     batch: 16
     lr: 0.003
   plants:  # plant cover per sub-patch, colour-randomized: the growing side of seed-plant matching
+    # (6000 steps on a 6-capture wild farm with plant masks did worse: docs/results.md)
     width: 16
     context: true
     cell_px: 40

@@ -140,6 +140,26 @@ def _eval(args: argparse.Namespace) -> int:
     return 1 if problems else 0
 
 
+def _seed_plant(args: argparse.Namespace) -> int:
+    from . import seedplant
+
+    res = seedplant.measure(args.data, args.models, tuple(args.sigma), progress=not args.quiet)
+    print(f"{res['queries']} queries x {res['candidates']} candidates, rafts cut with their labelled grids")
+    print("| seeds | plants | top-1 % | top-5 % |\n|---|---|---|---|")
+    for k, v in res.items():
+        if isinstance(v, dict) and "top1" in v:
+            s, p = k.split(", ")
+            print(f"| {s} | {p} | {v['top1']} | {v['top5']} |")
+    for sigma, table in res["sigmas"].items():
+        print(f"blur {sigma} sub-patches: " + "; ".join(f"{k} {v['top1']}" for k, v in table.items()))
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2) + "\n")
+    if res["queries"] == 0:
+        print("nqr-train seed-plant: no seeding raft with a labelled match: nothing was scored", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _seed_bias(args: argparse.Namespace) -> int:
     from . import operating_point
 
@@ -268,6 +288,14 @@ def parser() -> argparse.ArgumentParser:
     sb.add_argument("--json", type=Path, default=None, help="the whole table as JSON")
     sb.add_argument("--quiet", action="store_true")
     sb.set_defaults(func=_seed_bias)
+
+    sp = sub.add_parser("seed-plant", help="seed-plant matching on labelled rafts: which side (seeds, plants) fails")
+    sp.add_argument("--data", type=Path, required=True, help="a farm with truth/ (simulated)")
+    sp.add_argument("--models", type=Path, default=Path("models"), help="exported models with seeds.onnx, plants.onnx")
+    sp.add_argument("--sigma", type=float, nargs="*", default=[], help="other blurs to score too (sub-patches)")
+    sp.add_argument("--json", type=Path, default=None)
+    sp.add_argument("--quiet", action="store_true")
+    sp.set_defaults(func=_seed_plant)
 
     e = sub.add_parser("export", help="export trained networks to ONNX with manifest and test vectors")
     e.add_argument("--checkpoints", type=Path, required=True, help="directory of <model>.pt (from train)")

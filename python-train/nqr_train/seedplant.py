@@ -10,27 +10,32 @@ and turned 180°.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 SUB = 5
 SIGMA = 1.5
-RADIUS = 5  # ceil(3 SIGMA)
 
 
-def _kernel() -> np.ndarray:
-    x = np.arange(-RADIUS, RADIUS + 1, dtype=np.float64)
-    k = np.exp(-x * x / (2 * SIGMA * SIGMA))
+def _kernel(sigma: float) -> np.ndarray:
+    radius = int(np.ceil(3 * sigma))
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    k = np.exp(-x * x / (2 * sigma * sigma))
     return k / k.sum()
 
 
-def pattern(m: np.ndarray) -> np.ndarray | None:
+def pattern(m: np.ndarray, sigma: float = SIGMA) -> np.ndarray | None:
     """A map [h x w] -> its pattern [h*w] float32, or None when flat."""
     m = np.asarray(m, np.float64)
     if not m.max() > m.min():
         return None
-    k = _kernel()
+    k = _kernel(sigma)
+    radius = len(k) // 2
+
     def blur(r):  # zero past the raft, for any length
-        return np.convolve(r, k, mode="full")[RADIUS : RADIUS + len(r)]
+        return np.convolve(r, k, mode="full")[radius : radius + len(r)]
 
     m = np.apply_along_axis(blur, 1, m)
     m = np.apply_along_axis(blur, 0, m)
@@ -86,3 +91,80 @@ def distances(seeds: list[np.ndarray | None], plants: list[np.ndarray | None]) -
             s = s.astype(np.float64)
             d[q, ok_p] = 1.0 - np.maximum(P @ s, P[:, ::-1] @ s)
     return d
+
+
+# --- Which side fails: seed-plant matching on rafts cut with the labelled grid -------------
+
+
+def _ranks(d: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Rank of each query's true candidate (0: first); inf rows rank last."""
+    true = d[q, t]
+    return np.where(np.isfinite(true), (d[q] < true[:, None]).sum(1), d.shape[1])
+
+
+def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool = True) -> dict:
+    """Seed-plant top-1 on `data`'s rafts cut with their labelled grids (so alignment is
+    not charged), with the models' detectors on both sides, and with the farm's truth in
+    place of either detector (truth/seeds.npz, truth/growth.npz): which side fails."""
+    import onnxruntime as ort
+    from tqdm import tqdm
+
+    from . import align, seeds
+    from .dataset import Farm
+
+    farm = Farm.open(data)
+    rows, cols = farm.rows, farm.cols
+    lenses = align.lenses(farm)
+    opt = ort.SessionOptions()
+    opt.intra_op_num_threads = 2
+    detector = ort.InferenceSession(str(models / "seeds.onnx"), opt)
+    plants = ort.InferenceSession(str(models / "plants.onnx"), opt)
+    manifest = {m["file"]: m for m in json.loads((models / "manifest.json").read_text())["models"]}
+    s_px, p_px = int(manifest["seeds.onnx"]["cell_px"]), int(manifest["plants.onnx"]["cell_px"])
+
+    def cut(img, robot, vertices, px):
+        H = align.raft_from_label_vertices(lenses[robot], np.array(vertices), rows, cols)
+        return align.normalize(img, lenses[robot], H, rows, cols, px).astype(np.float32)
+
+    truth = {p["seeding"]: f"{p['grower']}/{p['slot']}" for p in farm.correspondence()["pairs"]}
+    seed_maps, sids = [], []
+    for lab in tqdm(farm.seeding_labels(), desc="seeding rafts", disable=not progress):
+        if lab["raft"] not in truth:
+            continue
+        out = detector.run(None, {"image": cut(farm.image(lab["image"]), lab["robot"], lab["vertices"], s_px)[None]})
+        pts = seeds.seed_points(out[0][0])
+        seed_maps.append(seed_map((pts + 0.5) / s_px if len(pts) else np.zeros((0, 2)), rows, cols))
+        sids.append(lab["raft"])
+    plant_maps, gids = [], []
+    for lab in tqdm([g for g in farm.growing_labels() if g["capture"] == 0], desc="bench images", disable=not progress):
+        img = farm.image(lab["image"])
+        for r in lab["rafts"]:
+            logit = plants.run(None, {"raft": cut(img, lab["robot"], r["vertices"], p_px)[None]})[0][0, 0]
+            k = p_px // SUB // 2  # output pixels per sub-patch side (stride 2)
+            mask = (logit > 0).astype(np.float64)  # plant where p > 1/2 (the grower also ORs excess green)
+            plant_maps.append(mask.reshape(rows * SUB, k, cols * SUB, k).mean((1, 3)))
+            gids.append(f"{lab['robot']}/{r['slot']}")
+    t_seeds = np.load(Path(data) / "truth" / "seeds.npz", allow_pickle=True)
+    t_growth = np.load(Path(data) / "truth" / "growth.npz", allow_pickle=True)
+    raft_of = {str(s): i for i, s in enumerate(t_seeds["seeding_raft"])}
+    uv = np.stack([t_seeds["u"], t_seeds["v"]], 1)
+    true_seed = [seed_map(uv[t_seeds["raft"] == raft_of[s]], rows, cols) for s in sids]
+    cover = t_growth["coverage"].astype(np.float64)[:, 0]  # [G x rows x cols x 5 x 5], first capture
+    g_of = {str(g): i for i, g in enumerate(t_growth["grow_raft"])}
+    true_plant = [cover[g_of[g]].transpose(0, 2, 1, 3).reshape(rows * SUB, cols * SUB) for g in gids]
+    gi = {g: i for i, g in enumerate(gids)}
+    q = np.array([i for i, s in enumerate(sids) if truth[s] in gi])
+    t = np.array([gi[truth[sids[i]]] for i in q])
+    res = {"data": str(data), "models": str(models), "queries": int(len(q)), "candidates": len(gids),
+           "alignment": "labelled grid", "sigma_subpatches": SIGMA, "sigmas": {}}  # fmt: skip
+    sides = {"detected seeds, detected plants": (seed_maps, plant_maps), "true seeds, detected plants":
+             (true_seed, plant_maps), "detected seeds, true plants": (seed_maps, true_plant),
+             "true seeds, true plants": (true_seed, true_plant)}  # fmt: skip
+    for sigma in sorted({SIGMA, *sigmas}):
+        out = res if sigma == SIGMA else res["sigmas"].setdefault(str(sigma), {})
+        for name, (S, G) in sides.items():
+            r = _ranks(distances([pattern(m, sigma) for m in S], [pattern(m, sigma) for m in G]), q, t)
+            out[name] = {"top1": round(100 * float((r == 0).mean()), 1), "top5": round(100 * float((r < 5).mean()), 1)}
+    res["seeds_per_raft"] = {"detected": round(float(np.mean([m.sum() for m in seed_maps])), 1),
+                             "true": round(float(np.mean([m.sum() for m in true_seed])), 1)}  # fmt: skip
+    return res

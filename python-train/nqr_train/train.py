@@ -229,6 +229,10 @@ def main(
     dirs = [ensure_farm(spec, farms, progress) for spec in cfg["data"]["train"]]
     if cfg["data"].get("held_out", False):
         check_held_out(dirs)
+        # A network with farms of its own (plants, seed_count) keeps the promise too.
+        for name, m in cfg["models"].items():
+            if "data" in m and (only is None or name in only):
+                check_held_out([ensure_farm(spec, farms, progress) for spec in m["data"]])
     first = Farm.open(dirs[0])
     rows, cols = first.rows, first.cols
     for d in dirs[1:]:

@@ -122,7 +122,8 @@ def sub_patch_cover(logits: torch.Tensor, cell_px: int) -> torch.Tensor:
 
 
 def train(samples: list[PlantSample], width: int, context: bool, cell_px: int, steps: int, batch: int, lr: float,
-          seed: int, window_cells: int = 3, log: Path | None = None, recolour: float = 0.0) -> tuple[PlantNet, float]:  # fmt: skip
+          seed: int, window_cells: int = 3, log: Path | None = None,
+          recolour: float = 0.0) -> tuple[PlantNet, float]:  # fmt: skip
     torch.manual_seed(seed)
     torch.set_num_threads(2)
     rng = np.random.default_rng(seed)

@@ -40,5 +40,17 @@ def test_no_seeds_or_no_plants_is_no_pattern_and_an_infinite_distance():
     assert seedplant.plant_pattern(np.zeros(rows * cols * 25), rows, cols) is None
     assert seedplant.plant_pattern(np.ones(rows * cols * 25 - 1), rows, cols) is None
     s = seedplant.seed_pattern(np.array([[0.5, 0.5]]), rows, cols)
-    d = seedplant.distances([s, None], [None, seedplant.plant_pattern(_shares(np.array([[0.5, 0.5]]), rows, cols), rows, cols)])
+    own = seedplant.plant_pattern(_shares(np.array([[0.5, 0.5]]), rows, cols), rows, cols)
+    d = seedplant.distances([s, None], [None, own])
     assert np.isinf(d[0, 0]) and np.isinf(d[1]).all() and d[0, 1] < 1e-6
+
+
+def test_the_side_diagnostic_scores_a_farm_and_the_truth_matches_it(small_farm):
+    # The committed detectors on a paper-preset farm, rafts cut with their labelled grids.
+    from pathlib import Path
+
+    res = seedplant.measure(small_farm, Path(__file__).resolve().parents[2] / "models", progress=False)
+    assert res["queries"] >= 10 and res["candidates"] >= res["queries"]
+    assert res["true seeds, true plants"]["top1"] >= 90
+    assert res["detected seeds, detected plants"]["top1"] >= 80
+    assert res["seeds_per_raft"]["detected"] > 0

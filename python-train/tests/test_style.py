@@ -80,6 +80,17 @@ def test_train_refuses_a_farm_with_a_held_out_family(styled_farms):
         train.check_held_out([styled_farms["heldout"][1]])
 
 
+def test_a_network_with_farms_of_its_own_keeps_the_held_out_promise(styled_farms, tmp_path):
+    # The plant network's own farms are checked too, before anything trains.
+    cfg = {"data": {"held_out": True, "train": [{"path": str(styled_farms["wild"][1])}]},
+           "models": {"plants": {"data": [{"path": str(styled_farms["heldout"][1])}], "steps": 1}}}  # fmt: skip
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    with pytest.raises(DatasetError, match="held-out style famil"):
+        train.main(path, tmp_path / "run", tmp_path / "farms", progress=False)
+    assert not (tmp_path / "run" / "plants.pt").exists()
+
+
 def test_a_raft_s_colours_are_no_identity_code():
     # Drawn per view: a raft's seeding colours say nothing of its bench colours (a real farm's
     # rafts are of one or two tray types; per-raft colours kept across views would be a code).
