@@ -37,6 +37,32 @@ fn kernel() -> [f64; 2 * RADIUS + 1] {
     k.map(|w| w / s)
 }
 
+/// One pass of the kernel over a map [h x w], along its rows or its columns; zero past
+/// the raft.
+fn blur(map: &[f64], h: usize, w: usize, along_rows: bool) -> Vec<f64> {
+    let k = kernel();
+    let mut out = vec![0.0; h * w];
+    for y in 0..h {
+        for x in 0..w {
+            let (at, len) = if along_rows { (x, w) } else { (y, h) };
+            let mut s = 0.0;
+            for (i, kw) in k.iter().enumerate() {
+                let p = at as isize + i as isize - RADIUS as isize;
+                if p >= 0 && (p as usize) < len {
+                    let (yy, xx) = if along_rows {
+                        (y, p as usize)
+                    } else {
+                        (p as usize, x)
+                    };
+                    s += kw * map[yy * w + xx];
+                }
+            }
+            out[y * w + x] = s;
+        }
+    }
+    out
+}
+
 /// Blur, centre and scale a map [h x w]; None when it is flat (no seeds, no plants, or
 /// the same everywhere): a pattern of nothing matches nothing.
 fn pattern(map: &[f64], h: usize, w: usize) -> Option<Pattern> {
@@ -48,33 +74,7 @@ fn pattern(map: &[f64], h: usize, w: usize) -> Option<Pattern> {
     if hi <= lo {
         return None;
     }
-    let k = kernel();
-    let mut rows = vec![0.0; h * w];
-    for y in 0..h {
-        for x in 0..w {
-            let mut s = 0.0;
-            for (i, kw) in k.iter().enumerate() {
-                let xx = x as isize + i as isize - RADIUS as isize;
-                if xx >= 0 && (xx as usize) < w {
-                    s += kw * map[y * w + xx as usize];
-                }
-            }
-            rows[y * w + x] = s;
-        }
-    }
-    let mut out = vec![0.0; h * w];
-    for y in 0..h {
-        for x in 0..w {
-            let mut s = 0.0;
-            for (i, kw) in k.iter().enumerate() {
-                let yy = y as isize + i as isize - RADIUS as isize;
-                if yy >= 0 && (yy as usize) < h {
-                    s += kw * rows[yy as usize * w + x];
-                }
-            }
-            out[y * w + x] = s;
-        }
-    }
+    let mut out = blur(&blur(map, h, w, true), h, w, false);
     let mean = out.iter().sum::<f64>() / out.len() as f64;
     out.iter_mut().for_each(|v| *v -= mean);
     let norm = out.iter().map(|v| v * v).sum::<f64>().sqrt();

@@ -720,6 +720,18 @@ impl Matcher {
         (lo..=hi).contains(&days)
     }
 
+    /// The grow rafts a query may still match: in its window, not taken, sorted.
+    fn open_candidates(&self, q: &Query) -> Vec<Cand> {
+        let mut cands: Vec<Cand> = self
+            .candidates
+            .iter()
+            .filter(|(k, c)| self.in_window(q, c) && !self.claimed.contains(*k))
+            .map(|(k, _)| k.clone())
+            .collect();
+        cands.sort();
+        cands
+    }
+
     /// One tick: start rounds, feed them the codes that arrived, time them out, decide.
     /// Returns the requests to send, one per grower.
     fn step(&mut self) -> Vec<(String, Request)> {
@@ -758,16 +770,10 @@ impl Matcher {
                     continue;
                 }
                 let q = &self.queries[qi];
-                let mut cands: Vec<Cand> = self
-                    .candidates
-                    .iter()
-                    .filter(|(k, c)| self.in_window(q, c) && !self.claimed.contains(*k))
-                    .map(|(k, _)| k.clone())
-                    .collect();
+                let cands = self.open_candidates(q);
                 if cands.is_empty() || q.tried_with == Some(cands.len()) {
                     continue;
                 }
-                cands.sort();
                 let (policy, first) = QueryPolicy::start(cfg, cands.len());
                 let q = &mut self.queries[qi];
                 q.round = Some(Round {

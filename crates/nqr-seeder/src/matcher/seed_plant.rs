@@ -40,15 +40,8 @@ impl Matcher {
         for qi in 0..self.queries.len() {
             let q = &self.queries[qi];
             let Some(seeds) = &q.seeds else { continue };
-            let mut cands: Vec<Cand> = self
-                .candidates
-                .iter()
-                .filter(|(k, c)| self.in_window(q, c) && !self.claimed.contains(*k))
-                .map(|(k, _)| k.clone())
-                .collect();
-            cands.sort();
             let mut ranked: Ranked = vec![];
-            for c in cands {
+            for c in self.open_candidates(q) {
                 if !plants.contains_key(&c) {
                     let p = self.plant_pattern(&c);
                     plants.insert(c.clone(), p);
