@@ -106,3 +106,13 @@ def test_seed_plant_patterns_and_distances_are_the_vectors():
             else:
                 d, turned = seedplant.distance(sp, pp)
                 assert abs(d - want[0]) < 1e-9 and turned == want[1], n
+
+
+def test_soil_contrast_marks_the_plant_pixels_of_the_vectors():
+    cases = _cases("soil_contrast")
+    assert len(cases) >= 8
+    for n, c in enumerate(cases):
+        rows, cols, px = c["rows"], c["cols"], c["cell_px"]
+        img = np.frombuffer(bytes.fromhex(c["bgr_hex"]), np.uint8).reshape(rows * px, cols * px, 3)
+        got = seedplant.mask_shares(seedplant.soil_contrast_mask(img, px), rows, cols)
+        np.testing.assert_allclose(got, c["shares"], atol=1e-6, err_msg=str(n))

@@ -17,6 +17,7 @@ import numpy as np
 
 SUB = 5
 SIGMA = 1.5
+CELL_PX = 40  # pixels per cell of the rafts growth is measured on (nqr_vision::growth::CELL_PX)
 
 
 def _kernel(sigma: float) -> np.ndarray:
@@ -42,6 +43,40 @@ def pattern(m: np.ndarray, sigma: float = SIGMA) -> np.ndarray | None:
     m = m.ravel() - m.mean()
     n = np.sqrt((m * m).sum())
     return None if not np.isfinite(n) or n < 1e-9 else (m / n).astype(np.float32)
+
+
+# Plant pixels by soil contrast (nqr_vision::growth::soil_contrast_mask, the same rule).
+CONTRAST_THRESHOLD = np.float32(2.0)
+CONTRAST_L_WEIGHT = np.float32(0.2)
+
+
+def soil_contrast_mask(raft: np.ndarray, cell_px: int) -> np.ndarray:
+    """A normalized raft (uint8 BGR, `cell_px` per cell) -> bool [H x W]: pixels over
+    CONTRAST_THRESHOLD soil spreads from both the raft's soil (median Lab of the cell
+    interiors, lightness weighted by CONTRAST_L_WEIGHT) and its walls (median of each
+    cell's outer band, a tenth of the cell and at least 2 px)."""
+    import cv2
+
+    h, w = raft.shape[:2]
+    if raft.dtype != np.uint8 or raft.ndim != 3 or raft.shape[2] != 3 or h % cell_px or w % cell_px or not h:
+        raise ValueError(f"a {raft.shape} {raft.dtype} image is not a BGR raft at {cell_px} px per cell")
+    lab = cv2.cvtColor(raft, cv2.COLOR_BGR2LAB).astype(np.float32)
+    lab[..., 0] *= CONTRAST_L_WEIGHT
+    band = max(2, cell_px // 10)
+    ky, kx = np.arange(h) % cell_px, np.arange(w) % cell_px
+    inner = ((ky >= band) & (ky < cell_px - band))[:, None] & ((kx >= band) & (kx < cell_px - band))[None, :]
+    soil, wall = np.median(lab[inner], 0), np.median(lab[~inner], 0)
+    ds = np.sqrt(((lab - soil) ** 2).sum(-1))
+    dw = np.sqrt(((lab - wall) ** 2).sum(-1))
+    cut = CONTRAST_THRESHOLD * (np.median(ds[inner]) + np.float32(1e-3))
+    return (ds > cut) & (dw > cut)
+
+
+def mask_shares(mask: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """A mask [rows*px x cols*px] -> its share per sub-patch [rows*SUB x cols*SUB]
+    (px a multiple of SUB, as nqr_vision::growth::subpatch_shares for such px)."""
+    k = mask.shape[0] // rows // SUB
+    return np.asarray(mask, np.float64).reshape(rows * SUB, k, cols * SUB, k).mean((1, 3))
 
 
 def seed_map(seeds_uv: np.ndarray, rows: int, cols: int) -> np.ndarray:
@@ -104,7 +139,8 @@ def _ranks(d: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool = True) -> dict:
     """Seed-plant top-1 on `data`'s rafts cut with their labelled grids (so alignment is
-    not charged), with the models' detectors on both sides, and with the farm's truth in
+    not charged), with the models' detectors on both sides, with soil contrast for the
+    plants (the growers' `plant_cover = "soil-contrast"`), and with the farm's truth in
     place of either detector (truth/seeds.npz, truth/growth.npz): which side fails."""
     import onnxruntime as ort
     from tqdm import tqdm
@@ -135,11 +171,15 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
         pts = seeds.seed_points(out[0][0])
         seed_maps.append(seed_map((pts + 0.5) / s_px if len(pts) else np.zeros((0, 2)), rows, cols))
         sids.append(lab["raft"])
-    plant_maps, gids = [], []
+    plant_maps, contrast_maps, gids = [], [], []
     for lab in tqdm([g for g in farm.growing_labels() if g["capture"] == 0], desc="bench images", disable=not progress):
         img = farm.image(lab["image"])
         for r in lab["rafts"]:
-            logit = plants.run(None, {"raft": cut(img, lab["robot"], r["vertices"], p_px)[None]})[0][0, 0]
+            raft = cut(img, lab["robot"], r["vertices"], CELL_PX)
+            contrast_maps.append(mask_shares(soil_contrast_mask(raft.astype(np.uint8), CELL_PX), rows, cols))
+            if p_px != CELL_PX:
+                raft = cut(img, lab["robot"], r["vertices"], p_px)
+            logit = plants.run(None, {"raft": raft[None]})[0][0, 0]
             k = p_px // SUB // 2  # output pixels per sub-patch side (stride 2)
             mask = (logit > 0).astype(np.float64)  # plant where p > 1/2 (the grower also ORs excess green)
             plant_maps.append(mask.reshape(rows * SUB, k, cols * SUB, k).mean((1, 3)))
@@ -159,7 +199,9 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
            "alignment": "labelled grid", "sigma_subpatches": SIGMA, "sigmas": {}}  # fmt: skip
     sides = {"detected seeds, detected plants": (seed_maps, plant_maps), "true seeds, detected plants":
              (true_seed, plant_maps), "detected seeds, true plants": (seed_maps, true_plant),
-             "true seeds, true plants": (true_seed, true_plant)}  # fmt: skip
+             "true seeds, true plants": (true_seed, true_plant),
+             "detected seeds, soil-contrast plants": (seed_maps, contrast_maps),
+             "true seeds, soil-contrast plants": (true_seed, contrast_maps)}  # fmt: skip
     for sigma in sorted({SIGMA, *sigmas}):
         out = res if sigma == SIGMA else res["sigmas"].setdefault(str(sigma), {})
         for name, (S, G) in sides.items():

@@ -313,12 +313,40 @@ def seedplant_cases(n: int = 20, seed: int = 5) -> list[dict]:
     return cases
 
 
+def soil_contrast_cases(n: int = 8, seed: int = 6) -> list[dict]:
+    """Normalized rafts of 20 px cells (raw BGR bytes as hex): soil of a random colour
+    and grain, walls of another, round leaves of any hue on under a third of the cells;
+    the soil-contrast mask's share per sub-patch (`seedplant.soil_contrast_mask`)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    px, cases = 20, []
+    for _ in range(n):
+        rows, cols = int(rng.integers(2, 4)), int(rng.integers(2, 5))
+        h, w = rows * px, cols * px
+        soil, wall = rng.uniform(30, 200, 3), rng.uniform(10, 240, 3)
+        img = soil + rng.normal(0, rng.uniform(2, 8), (h, w, 3))
+        k = np.arange(h)[:, None] % px, np.arange(w)[None, :] % px
+        band = (k[0] < 2) | (k[0] >= px - 2) | (k[1] < 2) | (k[1] >= px - 2)
+        img[band] = wall + rng.normal(0, 3, (int(band.sum()), 3))
+        img = np.clip(img, 0, 255).astype(np.uint8)
+        for _ in range(int(rng.integers(0, rows * cols // 3 + 2))):
+            leaf = tuple(int(c) for c in rng.uniform(0, 255, 3))
+            centre = (int(rng.integers(3, w - 3)), int(rng.integers(3, h - 3)))
+            cv2.circle(img, centre, int(rng.integers(1, 5)), leaf, -1)
+        mask = seedplant.soil_contrast_mask(img, px)
+        cases.append({"rows": rows, "cols": cols, "cell_px": px, "bgr_hex": img.tobytes().hex(),
+                      "shares": _short(seedplant.mask_shares(mask, rows, cols), 6)})  # fmt: skip
+    return cases
+
+
 VECTORS = {
     "group_corners": group_corners_cases,
     "fit_grid": fit_grid_cases,
     "seed_points": seed_points_cases,
     "policy": policy_cases,
     "seedplant": seedplant_cases,
+    "soil_contrast": soil_contrast_cases,
 }
 
 

@@ -54,3 +54,26 @@ def test_the_side_diagnostic_scores_a_farm_and_the_truth_matches_it(small_farm):
     assert res["true seeds, true plants"]["top1"] >= 90
     assert res["detected seeds, detected plants"]["top1"] >= 80
     assert res["seeds_per_raft"]["detected"] > 0
+
+
+def test_soil_contrast_finds_leaves_of_any_colour_and_not_walls_or_soil():
+    import cv2
+
+    rng = np.random.default_rng(3)
+    px, rows, cols = 40, 3, 4
+    for soil, wall, leaf in [((40, 60, 90), (170, 150, 230), (40, 30, 150)),  # red leaf, pink walls
+                             ((60, 70, 80), (25, 25, 28), (60, 160, 70)),  # green leaf, black walls
+                             ((150, 160, 170), (230, 230, 225), (120, 40, 110))]:  # purple, white  # fmt: skip
+        img = np.clip(np.array(soil) + rng.normal(0, 4, (rows * px, cols * px, 3)), 0, 255)
+        k = np.arange(rows * px)[:, None] % px, np.arange(cols * px)[None, :] % px
+        img[(k[0] < 4) | (k[0] >= px - 4) | (k[1] < 4) | (k[1] >= px - 4)] = wall
+        img = img.astype(np.uint8)
+        truth = np.zeros(img.shape[:2], np.uint8)
+        for c in range(0, rows * cols, 2):  # a leaf in every other cell
+            centre = (int((c % cols + 0.5) * px), int((c // cols + 0.5) * px))
+            cv2.circle(img, centre, 8, leaf, -1)
+            cv2.circle(truth, centre, 8, 1, -1)
+        got = seedplant.soil_contrast_mask(img, px)
+        assert got[truth > 0].mean() > 0.95, (soil, leaf)
+        # The grain's tail past 2 spreads (a few % of soil pixels, scattered) is all.
+        assert got[truth == 0].mean() < 0.05, (soil, wall)

@@ -48,6 +48,11 @@ pub struct GrowerConfig {
     /// Measure each raft's growth over the captures and publish it (nqr/v1/growth/<bench>).
     #[serde(default = "yes")]
     pub publish_growth: bool,
+    /// What plant pixels are taken from: `network` (the models' plant network, for the
+    /// crops it was trained on) or `soil-contrast` (what stands out of the raft's own
+    /// soil and walls, for crops and light it never saw; docs/deploy.md).
+    #[serde(default)]
+    pub plant_cover: nqr_vision::growth::PlantCover,
     /// What the grower did and how its rafts align, as JSON, rewritten after every
     /// capture (unset: not written).
     #[serde(default)]
@@ -224,6 +229,22 @@ mod tests {
         let cfg: GrowerConfig = nqr_node::config::parse_toml(EXAMPLE).unwrap();
         cfg.validate().unwrap();
         assert_eq!(cfg.network.mode, "client");
+    }
+
+    #[test]
+    fn plant_cover_is_the_network_unless_set_and_unknown_sources_are_refused() {
+        use nqr_vision::growth::PlantCover;
+        let cfg: GrowerConfig = nqr_node::config::parse_toml(EXAMPLE).unwrap();
+        assert_eq!(cfg.plant_cover, PlantCover::Network);
+        let set = EXAMPLE.replace(
+            r#"plant_cover = "network""#,
+            r#"plant_cover = "soil-contrast""#,
+        );
+        let cfg: GrowerConfig = nqr_node::config::parse_toml(&set).unwrap();
+        assert_eq!(cfg.plant_cover, PlantCover::SoilContrast);
+        let bad = EXAMPLE.replace(r#"plant_cover = "network""#, r#"plant_cover = "green""#);
+        let e = nqr_node::config::parse_toml::<GrowerConfig>(&bad).unwrap_err();
+        assert!(e.to_string().contains("plant_cover"), "{e}");
     }
 
     #[test]

@@ -28,7 +28,7 @@ use nqr_node::watch::{DirWatch, modified_ms};
 use nqr_vision::align;
 use nqr_vision::camera::Lens;
 use nqr_vision::encode::Encoder;
-use nqr_vision::growth::{self, GrowthTracker, PlantNet};
+use nqr_vision::growth::{self, GrowthTracker, PlantCover, PlantNet};
 use nqr_vision::models::Manifest;
 use nqr_vision::pipeline::{Pipeline, Side};
 use nqr_vision::runtime;
@@ -92,6 +92,7 @@ struct Encoding {
     growth: BTreeMap<u8, GrowthTracker>,
     /// Plant pixels for growth (None: models without plants.onnx).
     plants: Option<PlantNet>,
+    plant_cover: PlantCover,
 }
 
 /// What requests, announcements and the status read: locked only to copy in or out,
@@ -146,7 +147,11 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         pipeline,
         lens: Lens::new(&cal)?,
         growth: BTreeMap::new(),
-        plants: PlantNet::open_if_listed(rt, &manifest, cfg.threads)?,
+        plants: match cfg.plant_cover {
+            PlantCover::Network => PlantNet::open_if_listed(rt, &manifest, cfg.threads)?,
+            PlantCover::SoilContrast => None,
+        },
+        plant_cover: cfg.plant_cover,
     };
     // A second copy of the matching network answers requests while a capture encodes.
     let coder = Arc::new(Mutex::new(Encoder::open(
@@ -671,9 +676,12 @@ impl Encoding {
         let grid = self.pipeline.grid;
         let raft =
             align::normalize(img, &self.lens, h, &grid, growth::CELL_PX).map_err(named(path))?;
-        let plants = match self.plants.as_mut() {
-            Some(n) => Some(n.segment(&raft, &grid)?),
-            None => None,
+        let plants = match (self.plant_cover, self.plants.as_mut()) {
+            (PlantCover::SoilContrast, _) => {
+                Some(growth::soil_contrast_mask(&raft, growth::CELL_PX as usize)?)
+            }
+            (PlantCover::Network, Some(n)) => Some(n.segment(&raft, &grid)?.mask),
+            (PlantCover::Network, None) => None,
         };
         let tracker = match self.growth.entry(slot) {
             std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
@@ -681,7 +689,7 @@ impl Encoding {
                 e.insert(GrowthTracker::standard(&grid)?)
             }
         };
-        let shares = tracker.add(&raft, plants.as_ref().map(|p| &p.mask))?;
+        let shares = tracker.add(&raft, plants.as_ref())?;
         if shares.is_none() {
             warn!(
                 slot,

@@ -21,6 +21,7 @@ use nqr_core::quant::Quant;
 use nqr_core::seedplant::{self, Pattern};
 use nqr_vision::align::{self, Lenses, RaftFit};
 use nqr_vision::camera;
+use nqr_vision::growth::PlantCover;
 use nqr_vision::models::Manifest;
 use nqr_vision::pipeline::{EncodedRaft, Pipeline, Side, StageTimes};
 use nqr_vision::runtime;
@@ -69,6 +70,8 @@ pub struct EvalReport {
 /// against each aligned grow raft's plant shares at the first capture.
 #[derive(Debug, Clone, Serialize)]
 pub struct SeedPlantReport {
+    /// Where the grow rafts' plant pixels came from.
+    pub plant_cover: PlantCover,
     /// Rafts whose side gave a pattern (seeds found; plants neither absent nor everywhere).
     pub patterns: Sides<usize>,
     pub ms_per_raft: Sides<Option<f64>>,
@@ -339,7 +342,7 @@ fn mean_rank_share(r: &[usize], n_c: usize) -> Option<f64> {
 }
 
 /// Run the pipeline on `data` with the models in `models`; every figure.
-pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
+pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<EvalReport> {
     let farm = Farm::open(data)?;
     let grid = farm.grid();
     let rt = runtime::init(None)?;
@@ -351,6 +354,9 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
     let mut stages: [Vec<StageTimes>; 2] = [vec![], vec![]];
     let mut scores: [AlignScore; 2] = Default::default();
     let mut sp = SeedPlant::open_if_listed(rt, &manifest, 2)?;
+    if let Some(sp) = sp.as_mut() {
+        sp.cover = cover;
+    }
     // Per seeding image and per accepted grow raft: the seed-plant pattern, its ms, seeds.
     let (mut sp_seed, mut sp_grow) = (vec![], vec![]);
     let (mut sp_ms, mut sp_counts): ([Vec<f64>; 2], Vec<f64>) = Default::default();
@@ -527,7 +533,8 @@ pub fn eval(data: &Path, models: &Path) -> anyhow::Result<EvalReport> {
             seeding: scores[0].report(),
             growing: scores[1].report(),
         },
-        seed_plant: sp.map(|_| seed_plant_report(&sp_queries, &sp_grow, &truth, &sp_ms, sp_counts)),
+        seed_plant: sp
+            .map(|_| seed_plant_report(&sp_queries, &sp_grow, &truth, &sp_ms, sp_counts, cover)),
         table2,
         table4,
         formats: by_format,
@@ -549,6 +556,7 @@ fn seed_plant_report(
     truth: &[Option<usize>],
     ms: &[Vec<f64>; 2],
     seeds: Vec<f64>,
+    plant_cover: PlantCover,
 ) -> SeedPlantReport {
     let d: Vec<Vec<f32>> = queries
         .iter()
@@ -570,6 +578,7 @@ fn seed_plant_report(
         .filter(|(a, t)| a.is_some() && a == t)
         .count();
     SeedPlantReport {
+        plant_cover,
         patterns: Sides {
             seeding: queries.iter().filter(|p| p.is_some()).count(),
             growing: candidates.iter().filter(|p| p.is_some()).count(),
@@ -783,7 +792,8 @@ pub fn markdown(res: &EvalReport) -> String {
     if let Some(sp) = &res.seed_plant {
         l.push(String::new());
         l.push(format!(
-            "Seed-plant matching (seeds against first-capture plants; patterns from {} seeding / {} grow rafts, median {} seeds): top1 {}, top3 {}, top5 {}, 1-vs-1 {}, one-to-one top1 {}",
+            "Seed-plant matching (seeds against first-capture plants by {:?}; patterns from {} seeding / {} grow rafts, median {} seeds): top1 {}, top3 {}, top5 {}, 1-vs-1 {}, one-to-one top1 {}",
+            sp.plant_cover,
             sp.patterns.seeding,
             sp.patterns.growing,
             na(&sp.seeds_per_raft_median),

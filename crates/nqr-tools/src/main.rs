@@ -5,6 +5,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use nqr_vision::growth::PlantCover;
+use serde::Deserialize;
 
 #[derive(Parser)]
 #[command(
@@ -50,6 +52,10 @@ enum Command {
         /// side's rafts is aligned; 0 turns the check off.
         #[arg(long, default_value_t = nqr_core::health::MIN_ALIGNED_SHARE)]
         min_aligned: f64,
+        /// The grow side of seed-plant matching: plant pixels as growers with this
+        /// `plant_cover` take them (`network` or `soil-contrast`).
+        #[arg(long, default_value = "network", value_parser = plant_cover)]
+        plant_cover: PlantCover,
     },
     /// Align a farm's images with the exported networks and print every raft found as JSON.
     Align {
@@ -64,6 +70,12 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         bench_captures: usize,
     },
+}
+
+/// `network` or `soil-contrast`, as the growers' `plant_cover` spells it.
+fn plant_cover(s: &str) -> Result<PlantCover, String> {
+    PlantCover::deserialize(serde::de::value::StrDeserializer::<serde::de::value::Error>::new(s))
+        .map_err(|_| format!("{s:?}: not a plant cover (network, soil-contrast)"))
 }
 
 fn main() -> ExitCode {
@@ -95,8 +107,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             models,
             json,
             min_aligned,
+            plant_cover,
         } => {
-            let res = nqr_tools::eval::eval(&data, &models)?;
+            let res = nqr_tools::eval::eval(&data, &models, plant_cover)?;
             let text = serde_json::to_string_pretty(&res)?;
             let shown = match json {
                 Some(p) if p.as_os_str() == "-" => text,

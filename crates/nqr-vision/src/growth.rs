@@ -124,6 +124,119 @@ pub fn excess_green_mask(img: &Mat, threshold: f64) -> Result<Mat> {
     Ok(out)
 }
 
+/// What a grow raft's plant pixels are taken from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlantCover {
+    /// The plant-pixel network (or excess green), trained on one look of crops.
+    #[default]
+    Network,
+    /// [`soil_contrast_mask`]: no training, any crop colour, coarser edges.
+    SoilContrast,
+}
+
+/// Soil contrast: a pixel is plant when it lies this many soil spreads from both the
+/// raft's soil and its walls. With [`CONTRAST_L_WEIGHT`], chosen on the 20-grower
+/// `wild` farm seed 22, a training look (docs/results.md, "Plant cover by soil contrast").
+pub const CONTRAST_THRESHOLD: f32 = 2.0;
+/// Lightness counts this much against the colour (Lab a, b): shadows and glare
+/// change lightness, a leaf changes colour.
+pub const CONTRAST_L_WEIGHT: f32 = 0.2;
+
+/// The median of `v` (the mean of the middle two for an even count, as numpy's).
+fn median(v: &mut [f32]) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let n = v.len();
+    let (_, hi, _) = v.select_nth_unstable_by(n / 2, f32::total_cmp);
+    let hi = *hi;
+    if n % 2 == 1 {
+        return hi;
+    }
+    let lo = v[..n / 2].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    (lo + hi) / 2.0
+}
+
+/// Plant pixels of a normalized raft (8-bit BGR, `cell_px` per cell) by contrast to
+/// the raft's own soil and walls, for crops no network was trained on. The soil is
+/// the median colour (Lab) of the cell interiors, the walls that of each cell's outer
+/// band (a tenth of the cell, at least 2 px); both are taken per raft, so a tinted
+/// light or another soil moves them along. Assumes plants cover under half of the
+/// cell interiors, as at a raft's first capture.
+pub fn soil_contrast_mask(raft: &Mat, cell_px: usize) -> Result<Mat> {
+    let (h, w) = (raft.rows() as usize, raft.cols() as usize);
+    if raft.typ() != core::CV_8UC3 || cell_px == 0 || h % cell_px != 0 || w % cell_px != 0 || h == 0
+    {
+        return Err(Error::Geometry(format!(
+            "soil contrast: a {w}x{h} image of type {} is not an 8-bit BGR raft at {cell_px} px per cell",
+            raft.typ()
+        )));
+    }
+    let mut lab = Mat::default();
+    opencv::imgproc::cvt_color_def(raft, &mut lab, opencv::imgproc::COLOR_BGR2Lab).map_err(cv)?;
+    let lab = if lab.is_continuous() {
+        lab
+    } else {
+        lab.try_clone().map_err(cv)?
+    };
+    let px: Vec<[f32; 3]> = lab
+        .data_bytes()
+        .map_err(cv)?
+        .chunks_exact(3)
+        .map(|c| {
+            [
+                f32::from(c[0]) * CONTRAST_L_WEIGHT,
+                f32::from(c[1]),
+                f32::from(c[2]),
+            ]
+        })
+        .collect();
+    let band = (cell_px / 10).max(2);
+    let edge = |k: usize| !(band..cell_px.saturating_sub(band)).contains(&(k % cell_px));
+    let inner: Vec<bool> = (0..h * w).map(|i| !edge(i / w) && !edge(i % w)).collect();
+    let reference = |want: bool| -> [f32; 3] {
+        let mut out = [0.0; 3];
+        for (c, o) in out.iter_mut().enumerate() {
+            let mut v: Vec<f32> = px
+                .iter()
+                .zip(&inner)
+                .filter(|(_, i)| **i == want)
+                .map(|(p, _)| p[c])
+                .collect();
+            *o = median(&mut v);
+        }
+        out
+    };
+    let (soil, wall) = (reference(true), reference(false));
+    let dist = |p: &[f32; 3], r: &[f32; 3]| {
+        ((p[0] - r[0]).powi(2) + (p[1] - r[1]).powi(2) + (p[2] - r[2]).powi(2)).sqrt()
+    };
+    let ds: Vec<f32> = px.iter().map(|p| dist(p, &soil)).collect();
+    let mut inner_ds: Vec<f32> = ds
+        .iter()
+        .zip(&inner)
+        .filter(|(_, i)| **i)
+        .map(|(d, _)| *d)
+        .collect();
+    let cut = CONTRAST_THRESHOLD * (median(&mut inner_ds) + 1e-3);
+    let mask: Vec<u8> = px
+        .iter()
+        .zip(&ds)
+        .map(|(p, d)| {
+            if *d > cut && dist(p, &wall) > cut {
+                255
+            } else {
+                0
+            }
+        })
+        .collect();
+    Mat::new_rows_cols_with_data(h as i32, w as i32, &mask)
+        .map_err(cv)?
+        .try_clone()
+        .map_err(cv)
+}
+
 /// The plant-pixel network: which pixels of a normalized grow raft are plant.
 pub struct PlantNet {
     model: Model,

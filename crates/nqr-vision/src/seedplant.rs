@@ -1,13 +1,14 @@
 //! The two sides of seed-plant matching (`nqr_core::seedplant`) on aligned rafts: the
-//! seed detector on a seeding raft, the plant-pixel network on a grow raft (the shares
-//! a grower publishes for its first capture).
+//! seed detector on a seeding raft, the grow raft's plant pixels as its grower takes
+//! them (the plant-pixel network or soil contrast) for the shares it publishes at its
+//! first capture.
 
 use nalgebra::Matrix3;
 use opencv::core::Mat;
 
 use crate::align;
 use crate::camera::Lens;
-use crate::growth::{self, PlantNet};
+use crate::growth::{self, PlantCover, PlantNet};
 use crate::models::Manifest;
 use crate::runtime::Runtime;
 use crate::seeds::{SeedDetector, Seeds};
@@ -18,6 +19,8 @@ use nqr_core::seedplant::{self, Pattern};
 pub struct SeedPlant {
     seeds: SeedDetector,
     plants: PlantNet,
+    /// Where the grow side's plant pixels come from, as the growers are configured.
+    pub cover: PlantCover,
 }
 
 impl SeedPlant {
@@ -33,6 +36,7 @@ impl SeedPlant {
         Ok(Some(Self {
             seeds: SeedDetector::open(rt, manifest, threads)?,
             plants: PlantNet::open(rt, manifest, threads)?,
+            cover: PlantCover::Network,
         }))
     }
 
@@ -66,8 +70,13 @@ impl SeedPlant {
         grid: &RaftGrid,
     ) -> anyhow::Result<(Vec<f32>, Option<Pattern>)> {
         let raft = align::normalize(img, lens, h, grid, growth::CELL_PX)?;
-        let plants = self.plants.segment(&raft, grid)?;
-        let shares = growth::subpatch_shares(&plants.mask, grid, growth::CELL_PX as usize)?;
+        let mask = match self.cover {
+            PlantCover::Network => self.plants.segment(&raft, grid)?.mask,
+            PlantCover::SoilContrast => {
+                growth::soil_contrast_mask(&raft, growth::CELL_PX as usize)?
+            }
+        };
+        let shares = growth::subpatch_shares(&mask, grid, growth::CELL_PX as usize)?;
         let p = seedplant::plant_pattern(&shares, grid);
         Ok((shares, p))
     }

@@ -12,6 +12,7 @@ use nqr_core::grid;
 use nqr_vision::align::{self, Peak, group_corners};
 use nqr_vision::camera::Lens;
 use nqr_vision::seeds;
+use opencv::prelude::MatTraitConst;
 use serde_json::Value;
 
 fn vectors(name: &str) -> Vec<Value> {
@@ -155,4 +156,55 @@ fn seeds_read_off_the_detector_as_in_python() {
         n_counted += got.len();
     }
     assert!(n_seeds > 100 && n_counted > 100, "{n_seeds} {n_counted}");
+}
+
+#[test]
+fn soil_contrast_marks_the_same_plant_pixels_as_in_python() {
+    use nqr_vision::growth::{SUB, soil_contrast_mask, subpatch_shares};
+    let cases = vectors("soil_contrast");
+    assert!(cases.len() >= 8);
+    for (n, c) in cases.iter().enumerate() {
+        let (r, k, px) = (
+            c["rows"].as_u64().unwrap() as usize,
+            c["cols"].as_u64().unwrap() as usize,
+            c["cell_px"].as_u64().unwrap() as usize,
+        );
+        let hex = c["bgr_hex"].as_str().unwrap();
+        let bytes: Vec<u8> = (0..hex.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap())
+            .collect();
+        let bgr: Vec<opencv::core::Vec3b> = bytes
+            .chunks_exact(3)
+            .map(|p| opencv::core::Vec3b::from([p[0], p[1], p[2]]))
+            .collect();
+        let img =
+            opencv::core::Mat::new_rows_cols_with_data((r * px) as i32, (k * px) as i32, &bgr)
+                .unwrap()
+                .try_clone()
+                .unwrap();
+        let grid = RaftGrid::new(r, k).unwrap();
+        let got = subpatch_shares(&soil_contrast_mask(&img, px).unwrap(), &grid, px).unwrap();
+        // Python's shares are a raster [rows*5 x cols*5]; Rust's cell-major.
+        let want = rows(&c["shares"]);
+        let (mut total, mut worst) = (0.0, 0.0f64);
+        for (y, line) in want.iter().enumerate() {
+            for (x, w) in rows(line).iter().enumerate() {
+                let i = ((y / SUB) * k + x / SUB) * SUB * SUB + (y % SUB) * SUB + x % SUB;
+                let d = (f64::from(got[i]) - f(w)).abs();
+                total += d;
+                worst = worst.max(d);
+            }
+        }
+        // One pixel of a 4 x 4 sub-patch may fall the other way (OpenCV builds round Lab
+        // differently by a unit).
+        assert!(
+            worst <= 1.0 / 16.0 + 1e-6,
+            "case {n}: a sub-patch off by {worst}"
+        );
+        assert!(
+            total / got.len() as f64 <= 0.005,
+            "case {n}: shares off by {total}"
+        );
+    }
 }
