@@ -60,6 +60,8 @@ pub struct Stats {
     pub bytes_sent: u64,
     /// How the last captures aligned; `alignment.problem` says when the models do not fit.
     pub alignment: AlignmentReport,
+    /// Where growth's plant pixels come from (the `plant_cover` setting).
+    pub plant_cover: PlantCover,
 }
 
 struct Capture {
@@ -166,6 +168,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         alignment: cfg.alignment.health(),
         stats: Stats {
             pid: std::process::id(),
+            plant_cover: cfg.plant_cover,
             ..Default::default()
         },
     }));

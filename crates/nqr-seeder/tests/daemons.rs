@@ -37,7 +37,7 @@ fn free_port() -> u16 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_grower_and_a_seeder_match_a_raft_on_loopback_and_stop_cleanly() {
-    let (seeder, _) = match_on_loopback("codes").await;
+    let (seeder, _) = match_on_loopback("codes", "network").await;
     assert!(
         seeder.requests_sent + seeder.codes_received > 0,
         "{seeder:?}"
@@ -46,15 +46,29 @@ async fn a_grower_and_a_seeder_match_a_raft_on_loopback_and_stop_cleanly() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_seeder_matching_by_seeds_matches_the_raft_from_growth_alone() {
-    let (seeder, _) = match_on_loopback("seed-plant").await;
+    let (seeder, _) = match_on_loopback("seed-plant", "network").await;
     assert_eq!(seeder.requests_sent, 0, "{seeder:?}");
     assert!(seeder.growth_received > 0, "{seeder:?}");
 }
 
-/// A grower and a seeder on loopback, matching by `matching`, until the seeder decides
-/// the fixture's raft (checked against its truth); both stopped by their signals.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn growers_taking_plants_by_soil_contrast_give_the_seeder_its_match_by_seeds() {
+    let (seeder, grower) = match_on_loopback("seed-plant", "soil-contrast").await;
+    assert_eq!(
+        grower.plant_cover,
+        nqr_vision::growth::PlantCover::SoilContrast
+    );
+    assert!(grower.growth_published > 0, "{grower:?}");
+    assert_eq!(seeder.requests_sent, 0, "{seeder:?}");
+    assert!(seeder.growth_received > 0, "{seeder:?}");
+}
+
+/// A grower taking plant pixels by `plant_cover` and a seeder matching by `matching`,
+/// on loopback, until the seeder decides the fixture's raft (checked against its
+/// truth); both stopped by their signals.
 async fn match_on_loopback(
     matching: &str,
+    plant_cover: &str,
 ) -> (nqr_seeder::daemon::Stats, nqr_grower::daemon::Stats) {
     let fx = repo().join("tests/fixtures/two-robots");
     let meta: Value =
@@ -80,6 +94,7 @@ models = "{models}"
 threads = 1
 poll_ms = 100
 status_file = "{gstatus}"
+plant_cover = "{plant_cover}"
 [bench_layout]
 rows = {rows}
 cols = {cols}

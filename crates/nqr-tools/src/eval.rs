@@ -792,8 +792,8 @@ pub fn markdown(res: &EvalReport) -> String {
     if let Some(sp) = &res.seed_plant {
         l.push(String::new());
         l.push(format!(
-            "Seed-plant matching (seeds against first-capture plants by {:?}; patterns from {} seeding / {} grow rafts, median {} seeds): top1 {}, top3 {}, top5 {}, 1-vs-1 {}, one-to-one top1 {}",
-            sp.plant_cover,
+            "Seed-plant matching (seeds against first-capture plants by {}; patterns from {} seeding / {} grow rafts, median {} seeds): top1 {}, top3 {}, top5 {}, 1-vs-1 {}, one-to-one top1 {}",
+            sp.plant_cover.name(),
             sp.patterns.seeding,
             sp.patterns.growing,
             na(&sp.seeds_per_raft_median),

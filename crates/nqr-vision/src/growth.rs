@@ -135,6 +135,16 @@ pub enum PlantCover {
     SoilContrast,
 }
 
+impl PlantCover {
+    /// As configuration files spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            PlantCover::Network => "network",
+            PlantCover::SoilContrast => "soil-contrast",
+        }
+    }
+}
+
 /// Soil contrast: a pixel is plant when it lies this many soil spreads from both the
 /// raft's soil and its walls. With [`CONTRAST_L_WEIGHT`], chosen on the 20-grower
 /// `wild` farm seed 22, a training look (docs/results.md, "Plant cover by soil contrast").
