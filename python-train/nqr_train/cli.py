@@ -152,6 +152,10 @@ def _seed_plant(args: argparse.Namespace) -> int:
             print(f"| {s} | {p} | {v['top1']} | {v['top5']} |")
     for sigma, table in res["sigmas"].items():
         print(f"blur {sigma} sub-patches: " + "; ".join(f"{k} {v['top1']}" for k, v in table.items()))
+    print("the seeder's seed_plant_margin, per query alone: margin: decided % / right % of those")
+    for k, v in res.items():
+        if isinstance(v, dict) and "margins" in v:
+            print(f"{k}: " + "; ".join(f"{m['margin']}: {m['decided']} / {m['right']}" for m in v["margins"]))
     if args.json:
         args.json.write_text(json.dumps(res, indent=2) + "\n")
     if res["queries"] == 0:

@@ -137,6 +137,30 @@ def _ranks(d: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(true), (d[q] < true[:, None]).sum(1), d.shape[1])
 
 
+MARGINS = (0.01, 0.02, 0.05, 0.1, 0.2)
+
+
+def margins(d: np.ndarray, q: np.ndarray, t: np.ndarray, levels: tuple[float, ...] = MARGINS) -> list[dict]:
+    """The seeder's decision rule at each margin, per query alone (the seeder also takes
+    each grow raft once, most certain first): decided when the second-best candidate is
+    `margin` farther than the best (1 - best with one candidate), and of those, the share
+    whose best is the true one; None over no decision."""
+    rows = np.sort(d[q], 1)
+    best = rows[:, 0]
+    second = rows[:, 1] if rows.shape[1] > 1 else np.full_like(best, np.inf)
+    with np.errstate(invalid="ignore"):
+        gap = np.where(np.isfinite(second), second - best, 1.0 - best)
+    found = np.isfinite(best)
+    right = found & (d[q].argmin(1) == t)
+    out = []
+    for m in levels:
+        dec = found & (gap >= m)
+        n = int(dec.sum())
+        out.append({"margin": m, "decided": round(100 * n / max(len(q), 1), 1) if len(q) else None,
+                    "right": round(100 * float((dec & right).sum()) / n, 1) if n else None})  # fmt: skip
+    return out
+
+
 def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool = True) -> dict:
     """Seed-plant top-1 on `data`'s rafts cut with their labelled grids (so alignment is
     not charged), with the models' detectors on both sides, with soil contrast for the
@@ -205,8 +229,11 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
     for sigma in sorted({SIGMA, *sigmas}):
         out = res if sigma == SIGMA else res["sigmas"].setdefault(str(sigma), {})
         for name, (S, G) in sides.items():
-            r = _ranks(distances([pattern(m, sigma) for m in S], [pattern(m, sigma) for m in G]), q, t)
+            d = distances([pattern(m, sigma) for m in S], [pattern(m, sigma) for m in G])
+            r = _ranks(d, q, t)
             out[name] = {"top1": round(100 * float((r == 0).mean()), 1), "top5": round(100 * float((r < 5).mean()), 1)}
+            if sigma == SIGMA:
+                out[name]["margins"] = margins(d, q, t)
     res["seeds_per_raft"] = {"detected": round(float(np.mean([m.sum() for m in seed_maps])), 1),
                              "true": round(float(np.mean([m.sum() for m in true_seed])), 1)}  # fmt: skip
     return res

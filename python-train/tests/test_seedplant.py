@@ -77,3 +77,15 @@ def test_soil_contrast_finds_leaves_of_any_colour_and_not_walls_or_soil():
         assert got[truth > 0].mean() > 0.95, (soil, leaf)
         # The grain's tail past 2 spreads (a few % of soil pixels, scattered) is all.
         assert got[truth == 0].mean() < 0.05, (soil, wall)
+
+
+def test_margins_decide_the_clear_queries_and_say_null_over_none():
+    inf = np.inf
+    d = np.array([[0.1, 0.5, 0.6], [0.30, 0.31, 0.9], [inf, inf, inf], [0.2, inf, inf]])
+    q, t = np.arange(4), np.array([0, 1, 0, 0])
+    got = {m["margin"]: m for m in seedplant.margins(d, q, t, (0.05, 0.5, 0.9))}
+    # 0.05: query 0 (gap 0.4, right) and 3 (one candidate: 1 - 0.2, right); query 1 is
+    # too close (0.01, and wrong), query 2 has nothing.
+    assert got[0.05] == {"margin": 0.05, "decided": 50.0, "right": 100.0}
+    assert got[0.5] == {"margin": 0.5, "decided": 25.0, "right": 100.0}
+    assert got[0.9]["decided"] == 0.0 and got[0.9]["right"] is None
