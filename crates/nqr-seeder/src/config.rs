@@ -70,8 +70,10 @@ pub enum Matching {
     SeedPlant,
 }
 
+/// Chosen on a training look (docs/results.md, "Seed-plant matching"): every decision
+/// right there, against 96.9% at 0.05.
 fn default_seed_plant_margin() -> f32 {
-    0.05
+    0.1
 }
 
 /// How long the seeder keeps what it may still need, counted back from its newest
@@ -306,12 +308,13 @@ mod tests {
     fn matching_by_seeds_is_named_in_the_config_and_its_margin_checked() {
         let text = EXAMPLE
             .replace("matching = \"codes\"", "matching = \"seed-plant\"")
-            .replace("seed_plant_margin = 0.05", "seed_plant_margin = 0.1");
+            .replace("seed_plant_margin = 0.1", "seed_plant_margin = 0.2");
         let cfg: SeederConfig = nqr_node::config::parse_toml(&text).unwrap();
         cfg.validate().unwrap();
         assert_eq!(cfg.matching, Matching::SeedPlant);
-        assert_eq!(cfg.seed_plant_margin, 0.1);
+        assert_eq!(cfg.seed_plant_margin, 0.2);
         assert_eq!(example().matching, Matching::Codes);
+        assert_eq!(example().seed_plant_margin, default_seed_plant_margin());
         for bad in [0.0, -0.1, 3.0, f32::NAN] {
             let mut c = cfg.clone();
             c.seed_plant_margin = bad;
