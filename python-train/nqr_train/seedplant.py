@@ -204,9 +204,8 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
             if p_px != CELL_PX:
                 raft = cut(img, lab["robot"], r["vertices"], p_px)
             logit = plants.run(None, {"raft": raft[None]})[0][0, 0]
-            k = p_px // SUB // 2  # output pixels per sub-patch side (stride 2)
-            mask = (logit > 0).astype(np.float64)  # plant where p > 1/2 (the grower also ORs excess green)
-            plant_maps.append(mask.reshape(rows * SUB, k, cols * SUB, k).mean((1, 3)))
+            # Plant where p > 1/2 (the grower also ORs excess green), at the output's stride.
+            plant_maps.append(mask_shares(logit > 0, rows, cols))
             gids.append(f"{lab['robot']}/{r['slot']}")
     t_seeds = np.load(Path(data) / "truth" / "seeds.npz", allow_pickle=True)
     t_growth = np.load(Path(data) / "truth" / "growth.npz", allow_pickle=True)

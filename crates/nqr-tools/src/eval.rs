@@ -548,6 +548,15 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
     })
 }
 
+/// Queries whose one-to-one assignment over `d` is their true candidate.
+fn one_to_one_right(d: &[Vec<f32>], truth: &[Option<usize>]) -> usize {
+    nqr_core::ensemble::assign_one_to_one(d)
+        .iter()
+        .zip(truth)
+        .filter(|(a, t)| a.is_some() && a == t)
+        .count()
+}
+
 /// Seed-plant figures: one distance per pair, the better reading of the grow raft; a
 /// side without a pattern is at infinite distance (a miss, as an unaligned raft).
 fn seed_plant_report(
@@ -571,12 +580,7 @@ fn seed_plant_report(
         })
         .collect();
     let r = ranks(&d, truth);
-    let assigned = nqr_core::ensemble::assign_one_to_one(&d);
-    let right = assigned
-        .iter()
-        .zip(truth)
-        .filter(|(a, t)| a.is_some() && a == t)
-        .count();
+    let right = one_to_one_right(&d, truth);
     SeedPlantReport {
         plant_cover,
         patterns: Sides {
@@ -649,12 +653,7 @@ fn score(
             .collect();
         let multi = ranks(&multi_d, truth);
         // One-to-one over all open queries against plain nearest neighbour (10-pass distances).
-        let assigned = nqr_core::ensemble::assign_one_to_one(&multi_d);
-        let right = assigned
-            .iter()
-            .zip(truth)
-            .filter(|(a, t)| a.is_some() && a == t)
-            .count();
+        let right = one_to_one_right(&multi_d, truth);
         let one_vs_one = mean_rank_share(&single, n_c).map(|m| ((100.0 - m) * 10.0).round() / 10.0);
         let percentile = mean_rank_share(&multi, n_c).map(|m| (m * 100.0).round() / 100.0);
         let top = |r: &[usize]| TopK {
