@@ -2,7 +2,9 @@
 hand-matched pairs (docs/models.md, "Any farm").
 
 1. Alignment: the box and vertex networks are fine-tuned from the base checkpoints on
-   `labels` labelled images of the farm (half seeding, half bench), when there are any.
+   `labels` labelled images of the farm (half seeding, half bench), when there are any;
+   the seed detector on the seeds of `seed_labels` of those seeding images (seed-plant
+   matching's seeding side), when the base has one.
 2. Cutting: the Rust pipeline (`nqr-tools align`, the code the robots run) aligns every
    seeding image and each grower's first bench capture with the (adapted) networks, and
    every fitted raft is cut to a normalized raft image.
@@ -10,7 +12,9 @@ hand-matched pairs (docs/models.md, "Any farm").
    raft in the germination window (capture times from farm.json); pairs that are each
    other's best, one to one, with the largest margins become training pairs; the networks
    are fine-tuned on them, and again for `rounds` rounds, each taking a larger share. No
-   hand-matched pair and no truth file is read for this.
+   hand-matched pair and no truth file is read for this. With 0 rounds the base set's
+   matching networks are kept and steps 2 and 3 are skipped (seed-plant matching needs
+   no matching network).
 4. Export: the adapted networks replace the base set's in a copy (`out`), whose manifest
    says what they were adapted on.
 
@@ -49,6 +53,7 @@ ALIGNMENT = ("box", "vertex_S", "vertex_G")
 @dataclass
 class AdaptConf:
     labels: int = 0  # labelled images for the alignment networks (half seeding, half bench)
+    seed_labels: int = 0  # of the labelled seeding images, how many have their seeds labelled
     align_steps: int = 400
     align_lr: float = 1e-3
     rounds: int = 3
@@ -63,15 +68,17 @@ class AdaptConf:
 # ---- 1. alignment from a few labels ---------------------------------------------------------------------
 
 
-def labelled_view(farm: Farm, n: int, seed: int, out: Path) -> dict:
+def labelled_view(farm: Farm, n: int, seed: int, out: Path, seed_labels: int = 0) -> dict:
     """A farm directory at `out` holding `n` of `farm`'s labelled images (its images linked,
-    no truth): what a farm that labelled n images has. Returns the counts used."""
+    no truth), the seeds kept on the first `seed_labels` seeding images only: what a farm
+    that labelled n images, and the seeds of some, has. Returns the counts used."""
     rng = np.random.default_rng(seed)
     seeding, growing = farm.seeding_labels(), [lab for lab in farm.growing_labels() if lab["capture"] == 0]
     k_s = min(n // 2, len(seeding))
     k_g = min(n - k_s, len(growing))
     pick_s = [seeding[i] for i in sorted(rng.choice(len(seeding), k_s, replace=False))]
     pick_g = [growing[i] for i in sorted(rng.choice(len(growing), k_g, replace=False))]
+    pick_s = [lab if i < seed_labels else {**lab, "seeds": []} for i, lab in enumerate(pick_s)]  # [] = not labelled
     out.mkdir(parents=True, exist_ok=True)
     for name in ("farm.json", "cameras", "seeding", "growing"):
         if not (out / name).exists():
@@ -79,7 +86,9 @@ def labelled_view(farm: Farm, n: int, seed: int, out: Path) -> dict:
     (out / "labels").mkdir(exist_ok=True)
     for name, picked in (("seeding", pick_s), ("growing", pick_g)):
         (out / "labels" / f"{name}.jsonl").write_text("".join(json.dumps(x) + "\n" for x in picked))
-    return {"seeding_images": k_s, "bench_images": k_g, "images": k_s + k_g}
+    with_seeds = [lab for lab in pick_s if lab.get("seeds")]
+    return {"seeding_images": k_s, "bench_images": k_g, "images": k_s + k_g,
+            "seed_images": len(with_seeds), "seeds": sum(len(lab["seeds"]) for lab in with_seeds)}  # fmt: skip
 
 
 def finetune_alignment(base: Path, view: Path, out: Path, conf: AdaptConf, progress: bool) -> dict:
@@ -107,6 +116,25 @@ def finetune_alignment(base: Path, view: Path, out: Path, conf: AdaptConf, progr
         torch.save({**ck, "state": net.state_dict()}, out / f"{kind}.pt")
         report[kind] = {"samples": n, "fine_tuned": True, "train_seconds": round(seconds, 1)}
     return report
+
+
+def finetune_seeds(base: Path, view: Path, out: Path, conf: AdaptConf, progress: bool) -> dict:
+    """The base seed detector fine-tuned on the view's seeding images that have seeds labelled."""
+    ck = torch.load(base / "seeds.pt", map_location="cpu", weights_only=False)
+    c = ck["conf"]
+    density = bool(c.get("density", False))
+    net = KeypointNet(tuple(c["widths"]), int(c["heatmaps"]), density)
+    net.load_state_dict(ck["state"])
+    # A few rafts: many windows of each (a 12 x 8 raft at 64 px holds about 24 of 128 px).
+    samples = tk.seed_samples([view], int(c.get("cell_px", 64)), int(c.get("window", 128)), 32, conf.seed_labels,
+                              conf.seed, progress)  # fmt: skip
+    if not samples:
+        return {"samples": 0, "fine_tuned": False}
+    tconf = tk.KeypointTrainConf(steps=conf.align_steps, batch=16, lr=conf.align_lr, seed=conf.seed,
+                                 recolour=float(c.get("recolour", 0.0)))  # fmt: skip
+    net, seconds = tk.train_net(net, tk.drawer(samples, tconf.batch, tconf.sigma, True, density), tconf, "adapt seeds")
+    torch.save({**ck, "state": net.state_dict()}, out / "seeds.pt")
+    return {"samples": len(samples), "fine_tuned": True, "train_seconds": round(seconds, 1)}
 
 
 # ---- 2. cutting with the robots' code ---------------------------------------------------------------------
@@ -300,9 +328,13 @@ def _score(d: np.ndarray, allowed: np.ndarray, truth: np.ndarray | None) -> dict
 def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progress: bool = True) -> dict:
     t0 = time.time()
     farm = Farm.open(data)
-    for kind in (ALIGNMENT if conf.labels > 0 else ()) + ("matching",):
+    needed = (ALIGNMENT if conf.labels > 0 else ()) + (("seeds",) if conf.seed_labels > 0 else ())
+    for kind in needed + (("matching",) if conf.rounds > 0 else ()):
         if not (base / f"{kind}.pt").exists():
             raise DatasetError(f"{base}: no {kind}.pt (the base checkpoints of `nqr-train train`)")
+    if conf.seed_labels > conf.labels // 2:
+        raise DatasetError(f"--seed-labels {conf.seed_labels}: more than the {conf.labels // 2} labelled seeding "
+                           "images (half of --labels)")  # fmt: skip
     if not (models / "manifest.json").exists():
         raise DatasetError(f"{models / 'manifest.json'}: file not found (the base model set)")
     from . import export
@@ -318,17 +350,26 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
     report: dict = {"data": str(data), "base": str(base), "base_models": str(models), "conf": conf.__dict__}
     if conf.labels > 0:
         view = out / "labelled-view"
-        report["labels"] = labelled_view(farm, conf.labels, conf.seed, view)
+        report["labels"] = labelled_view(farm, conf.labels, conf.seed, view, conf.seed_labels)
         report["alignment"] = finetune_alignment(base, view, ckpt, conf, progress)
-        export.export(ckpt, out, provenance=_provenance(data, report, ALIGNMENT), merge=True)
+        tuned = ALIGNMENT
+        if conf.seed_labels > 0:
+            report["alignment"]["seeds"] = finetune_seeds(base, view, ckpt, conf, progress)
+            tuned += ("seeds",) if report["alignment"]["seeds"]["fine_tuned"] else ()
+        export.export(ckpt, out, provenance=_provenance(data, report, tuned), merge=True)
+        for kind in tuned:  # exported; the matching export below must not repeat them
+            (ckpt / f"{kind}.pt").unlink(missing_ok=True)
     else:
-        report["labels"] = {"seeding_images": 0, "bench_images": 0, "images": 0}
+        report["labels"] = {"seeding_images": 0, "bench_images": 0, "images": 0, "seed_images": 0, "seeds": 0}
+    if conf.rounds == 0:  # the base set's matching networks stay
+        report["cut"], report["matching"] = None, None
+        report["seconds"] = round(time.time() - t0, 1)
+        (out / "adapt.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+        return report
     cut = cut_farm(farm, out, progress)
     report["cut"] = cut.found
     truth = truth_of(farm, cut)
     report["matching"] = self_train(base / "matching.pt", cut, farm.rows, farm.cols, conf, truth, ckpt)
-    for kind in ALIGNMENT:  # export only the matching networks now
-        (ckpt / f"{kind}.pt").unlink(missing_ok=True)
     export.export(ckpt, out, provenance=_provenance(data, report, ("matching",)), merge=True)
     report["seconds"] = round(time.time() - t0, 1)
     (out / "adapt.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
@@ -336,5 +377,7 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
 
 
 def _provenance(data: Path, report: dict, what: tuple[str, ...]) -> dict:
-    return {"adapted": {"networks": list(what), "on": str(data), "labelled_images": report["labels"]["images"],
-                        "hand_matched_pairs": 0, "base": report["base"]}}  # fmt: skip
+    lab = report["labels"]
+    return {"adapted": {"networks": list(what), "on": str(data), "labelled_images": lab["images"],
+                        "seed_labelled_images": lab["seed_images"], "hand_matched_pairs": 0,
+                        "base": report["base"]}}  # fmt: skip

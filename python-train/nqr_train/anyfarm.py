@@ -18,18 +18,20 @@ from . import adapt
 from .farmrun import PROFILE, binary
 
 
-def score(data: Path, models: Path, out_dir: Path) -> dict:
+def score(data: Path, models: Path, out_dir: Path, plant_cover: str = "network") -> dict:
     """`nqr-tools eval` figures of one model set on one farm (no minimum alignment: it is reported);
     its whole JSON goes to `out_dir`."""
     out = out_dir / f"eval-{models.parent.name}-{models.name}-{data.name}.json"
     res = subprocess.run([str(binary("nqr-tools", PROFILE)), "eval", "--data", str(data), "--models", str(models),
-                          "--json", str(out), "--min-aligned", "0"], capture_output=True, text=True)  # fmt: skip
+                          "--json", str(out), "--min-aligned", "0", "--plant-cover", plant_cover],
+                         capture_output=True, text=True)  # fmt: skip
     if res.returncode != 0:
         raise RuntimeError(f"nqr-tools eval {data} {models}: {res.stderr.strip()[-2000:]}")
     r = json.loads(out.read_text())
     paper = next(t for t in r["table4"] if t["alpha"] not in ("inf", "-inf") and abs(t["alpha"] - 0.3) < 1e-6
                  and t["contention"] is None)  # fmt: skip
     a = r["alignment"]
+    sp = r.get("seed_plant") or {}
     return {
         "farm": str(data), "models": str(models), "queries": r["queries"], "candidates": r["candidates"],
         "seeding_aligned": a["seeding"]["aligned_share"], "growing_aligned": a["growing"]["aligned_share"],
@@ -37,11 +39,14 @@ def score(data: Path, models: Path, out_dir: Path) -> dict:
         "top1_F128_multi": r["table2"]["F128"]["multi"]["top1"], "top1_F16_multi": r["table2"]["F16"]["multi"]["top1"],
         "one_vs_one_F128": r["table2"]["F128"]["one_vs_one"], "top1_policy": paper["top1"],
         "one_to_one_top1_F128": r["table2"]["F128"].get("one_to_one_top1"),
+        "plant_cover": sp.get("plant_cover"), "seed_plant_top1": (sp.get("top") or {}).get("top1"),
+        "seed_plant_one_to_one_top1": sp.get("one_to_one_top1"),
     }  # fmt: skip
 
 
 def main(model_sets: list[Path], scoring: list[Path], base: Path | None, base_models: Path | None,
-         adapt_farm: Path | None, labels: list[int], out: Path, conf: adapt.AdaptConf) -> dict:  # fmt: skip
+         adapt_farm: Path | None, labels: list[int], out: Path, conf: adapt.AdaptConf, seed_labels: int = 0,
+         plant_cover: str = "network") -> dict:  # fmt: skip
     if adapt_farm is not None and adapt_farm.resolve() in {d.resolve() for d in scoring}:
         raise ValueError(f"{adapt_farm}: the adaptation farm is also a scoring farm; score on another farm")
     out.mkdir(parents=True, exist_ok=True)
@@ -49,17 +54,18 @@ def main(model_sets: list[Path], scoring: list[Path], base: Path | None, base_mo
     res: dict = {"zero_shot": [], "adapted": []}
     for m in model_sets:
         for d in scoring:
-            row = score(d, m, out)
+            row = score(d, m, out, plant_cover)
             print(json.dumps(row), flush=True)
             res["zero_shot"].append(row)
             _write(res, out)
     if adapt_farm is not None and base is not None and base_models is not None:
         for n in labels:
             dst = out / f"adapted-{n}"
-            rep = adapt.main(adapt_farm, base, base_models, dst, adapt.AdaptConf(**{**conf.__dict__, "labels": n}),
-                             progress=False)  # fmt: skip
-            row = {"labels": n, "adapt_seconds": rep["seconds"], "rounds": rep["matching"]["rounds"],
-                   "cut": rep["cut"], **score(scoring[0], dst, out)}  # fmt: skip
+            c = adapt.AdaptConf(**{**conf.__dict__, "labels": n, "seed_labels": min(seed_labels, n // 2)})
+            rep = adapt.main(adapt_farm, base, base_models, dst, c, progress=False)
+            row = {"labels": n, "seed_labelled": rep["labels"]["seed_images"], "seeds_labelled": rep["labels"]["seeds"],
+                   "adapt_seconds": rep["seconds"], "rounds": (rep["matching"] or {}).get("rounds", []),
+                   "cut": rep["cut"], **score(scoring[0], dst, out, plant_cover)}  # fmt: skip
             print(json.dumps({k: v for k, v in row.items() if k != "rounds"}), flush=True)
             res["adapted"].append(row)
             _write(res, out)
@@ -75,22 +81,22 @@ def _na(x) -> str:
 def _write(res: dict, out: Path) -> None:
     (out / "any-farm.json").write_text(json.dumps(res, indent=2) + "\n")
     lines = ["| models | farm | seeding aligned % | growing aligned % | queries x candidates | top-1 F128 multi | "
-             "top-1 F16 multi | policy top-1 (α 0.3) |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "top-1 F16 multi | policy top-1 (α 0.3) | seed-plant top-1 |", "|---" * 9 + "|"]  # fmt: skip
     for r in res["zero_shot"]:
         lines.append(f"| {r['models']} | {r['farm']} | {_pct(r['seeding_aligned'])} | {_pct(r['growing_aligned'])} | "
                      f"{r['queries']} x {r['candidates']} | {_na(r['top1_F128_multi'])} | {_na(r['top1_F16_multi'])} | "
-                     f"{_na(r['top1_policy'])} |")  # fmt: skip
+                     f"{_na(r['top1_policy'])} | {_na(r['seed_plant_top1'])} |")  # fmt: skip
     if res["adapted"]:
-        lines += ["", "| labelled images | hand-matched pairs | seeding aligned % | growing aligned % | "
-                  "top-1 F128 multi | policy top-1 (α 0.3) | last round's pairs (precision) |",
-                  "|---|---|---|---|---|---|---|"]  # fmt: skip
-        for r in res["adapted"]:
+        lines += ["", "| labelled images (with seeds) | hand-matched pairs | seeding aligned % | growing aligned % | "
+                  "top-1 F128 multi | policy top-1 (α 0.3) | last round's pairs (precision) | seed-plant top-1 |",
+                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in sorted(res["adapted"], key=lambda r: r["labels"]):
             last = [x for x in r["rounds"] if "pairs" in x][-1:] or [{}]
             prec = last[0].get("pair_precision")
-            lines.append(f"| {r['labels']} | 0 | {_pct(r['seeding_aligned'])} | {_pct(r['growing_aligned'])} | "
-                         f"{_na(r['top1_F128_multi'])} | {_na(r['top1_policy'])} | {last[0].get('pairs', 'n/a')} "
-                         f"({_pct(prec)}) |")  # fmt: skip
-        _plot(res["adapted"], out / "adapt.png")
+            lines.append(f"| {r['labels']} ({r['seed_labelled']}) | 0 | {_pct(r['seeding_aligned'])} | "
+                         f"{_pct(r['growing_aligned'])} | {_na(r['top1_F128_multi'])} | {_na(r['top1_policy'])} | "
+                         f"{last[0].get('pairs', 'n/a')} ({_pct(prec)}) | {_na(r['seed_plant_top1'])} |")  # fmt: skip
+        _plot(sorted(res["adapted"], key=lambda r: r["labels"]), out / "adapt.png")
     (out / "any-farm.md").write_text("\n".join(lines) + "\n")
 
 
@@ -106,7 +112,9 @@ def _plot(rows: list[dict], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
     xs = [r["labels"] for r in rows]
-    ax.plot(xs, [r["top1_F128_multi"] for r in rows], "o-", label="multi-pass top-1 (F=128)")
+    ax.plot(xs, [r["top1_F128_multi"] for r in rows], "o-", label="codes: multi-pass top-1 (F=128)")
+    if any(r.get("seed_plant_top1") is not None for r in rows):
+        ax.plot(xs, [r.get("seed_plant_top1") for r in rows], "^-", label="seed-plant top-1")
     ax.plot(xs, [100 * (r["growing_aligned"] or 0) for r in rows], "s--", label="grow rafts aligned %")
     ax.set_xlabel("labelled images (0 hand-matched pairs)")
     ax.set_ylabel("%")

@@ -83,8 +83,9 @@ def _adapt(args: argparse.Namespace) -> int:
     if args.labels < 0 or args.rounds < 0:
         print("nqr-train adapt: --labels and --rounds must be 0 or more", file=sys.stderr)
         return 2
-    conf = adapt.AdaptConf(labels=args.labels, rounds=args.rounds, align_steps=args.align_steps,
-                           match_steps=args.match_steps, germination_days=tuple(args.germination_days))  # fmt: skip
+    conf = adapt.AdaptConf(labels=args.labels, seed_labels=args.seed_labels, rounds=args.rounds,
+                           align_steps=args.align_steps, match_steps=args.match_steps,
+                           germination_days=tuple(args.germination_days))  # fmt: skip
     rep = adapt.main(args.data, args.base, args.models, args.out, conf, progress=not args.quiet)
     print(json.dumps({k: rep[k] for k in ("labels", "cut", "matching", "seconds")}, indent=2))
     return 0
@@ -96,7 +97,8 @@ def _any_farm(args: argparse.Namespace) -> int:
     labels = [int(x) for x in args.labels.split(",") if x]
     conf = adapt.AdaptConf(rounds=args.rounds, match_steps=args.match_steps, align_steps=args.align_steps)
     try:
-        anyfarm.main(args.models, args.score, args.base, args.base_models, args.adapt_farm, labels, args.out, conf)
+        anyfarm.main(args.models, args.score, args.base, args.base_models, args.adapt_farm, labels, args.out, conf,
+                     seed_labels=args.seed_labels, plant_cover=args.plant_cover)  # fmt: skip
     except ValueError as e:
         print(f"nqr-train any-farm: {e}", file=sys.stderr)
         return 2
@@ -239,7 +241,15 @@ def parser() -> argparse.ArgumentParser:
     ad.add_argument("--models", type=Path, default=Path("models"), help="the base model set (manifest.json)")
     ad.add_argument("--out", type=Path, required=True, help="the adapted model set (a copy of --models)")
     ad.add_argument("--labels", type=int, default=0, help="labelled images to fine-tune alignment on (0: none)")
-    ad.add_argument("--rounds", type=int, default=3, help="self-training rounds of the matching networks")
+    ad.add_argument(
+        "--seed-labels",
+        type=int,
+        default=0,
+        help="of the labelled seeding images, how many have their seeds labelled (for the seed detector)",
+    )
+    ad.add_argument(
+        "--rounds", type=int, default=3, help="self-training rounds of the matching networks (0: keep the base set's)"
+    )
     ad.add_argument("--align-steps", type=int, default=400)
     ad.add_argument("--match-steps", type=int, default=500, help="training steps per round")
     ad.add_argument(
@@ -260,6 +270,18 @@ def parser() -> argparse.ArgumentParser:
     af.add_argument("--base-models", type=Path, default=None, help="the model set of --base")
     af.add_argument("--adapt-farm", type=Path, default=None, help="the farm adapted on (not a scoring farm)")
     af.add_argument("--labels", default="0,10,25,50,100", help="labelled-image counts to adapt with")
+    af.add_argument(
+        "--seed-labels",
+        type=int,
+        default=0,
+        help="seeding images with their seeds labelled, at most half of each label count",
+    )
+    af.add_argument(
+        "--plant-cover",
+        choices=["network", "soil-contrast"],
+        default="network",
+        help="the growers' plant cover for seed-plant matching (nqr-tools eval --plant-cover)",
+    )
     af.add_argument("--rounds", type=int, default=3)
     af.add_argument("--match-steps", type=int, default=500)
     af.add_argument("--align-steps", type=int, default=400)

@@ -97,13 +97,14 @@ def vertex_samples(
 def seed_samples(
     dirs: list[Path], cell_px: int, window: int, per_raft: int, max_rafts: int, seed: int, progress: bool = True
 ) -> list[Sample]:
-    """Windows of ground-truth normalized seeding rafts with their seeds."""
+    """Windows of ground-truth normalized seeding rafts with their seeds, from the first
+    `max_rafts` labels of each farm that have seeds (no seeds: not labelled, docs/dataset.md)."""
     rng = np.random.default_rng(seed)
     out = []
     for d in dirs:
         farm = Farm.open(d)
         lenses = align.lenses(farm)
-        labels = farm.seeding_labels()[:max_rafts]
+        labels = [lab for lab in farm.seeding_labels() if lab.get("seeds")][:max_rafts]
         for lab in tqdm(labels, desc=f"seed samples {d.name}", disable=not progress, mininterval=5):
             lens = lenses[lab["robot"]]
             H = align.raft_from_label_vertices(lens, np.array(lab["vertices"]), farm.rows, farm.cols)

@@ -99,3 +99,37 @@ def test_any_farm_scores_zero_shot_and_refuses_to_score_on_the_adaptation_farm(f
     assert main(["any-farm", "--models", str(MODELS), "--score", str(data), "--adapt-farm", str(data),
                  "--base", str(base), "--base-models", str(MODELS), "--out", str(out)]) == 2  # fmt: skip
     assert "also a scoring farm" in capsys.readouterr().err
+
+
+def _keypoint_checkpoint(path: Path, kind: str, heatmaps: int, density: bool = False, **conf) -> None:
+    from nqr_train.models.keypoints import KeypointNet
+
+    net = KeypointNet((4, 8, 8), heatmaps, density)
+    full = {"widths": [4, 8, 8], "heatmaps": heatmaps, "density": density, "rows": 8, "cols": 12, "border": 0.375}
+    torch.save({"kind": kind, "conf": {**full, **conf}, "state": net.state_dict()}, path / f"{kind}.pt")
+
+
+def test_adapt_with_seed_labels_tunes_the_seed_detector_on_those_images_only(farm_without_truth, tmp_path):
+    from nqr_train import align
+
+    data, _, _ = farm_without_truth
+    base = tmp_path / "base"
+    base.mkdir()
+    _keypoint_checkpoint(base, "box", align.BOX_HEATMAPS, box_scale=4)
+    for side, ppc in (("S", 24), ("G", 12)):
+        _keypoint_checkpoint(base, f"vertex_{side}", 1, crop_ppc=ppc)
+    _keypoint_checkpoint(base, "seeds", 1, density=True, cell_px=32, window=64)
+    out = tmp_path / "adapted"
+    args = ["adapt", "--data", str(data), "--base", str(base), "--models", str(MODELS), "--out", str(out),
+            "--labels", "4", "--seed-labels", "1", "--rounds", "0", "--align-steps", "2", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    rep = json.loads((out / "adapt.json").read_text())
+    assert rep["labels"]["seed_images"] == 1 and rep["labels"]["seeds"] > 0
+    assert rep["alignment"]["seeds"]["fine_tuned"] and rep["matching"] is None  # 0 rounds: no self-training
+    view = [json.loads(x) for x in (out / "labelled-view" / "labels" / "seeding.jsonl").read_text().splitlines()]
+    assert [bool(v["seeds"]) for v in view] == [True, False]  # the second seeding image's seeds are not labelled
+    update = json.loads((out / "manifest.json").read_text())["updates"][-1]
+    assert {"seeds.onnx", "box.onnx"} <= set(update["files"]) and "matching_G_patches.onnx" not in update["files"]
+    assert update["adapted"]["seed_labelled_images"] == 1 and update["adapted"]["hand_matched_pairs"] == 0
+    too_many = args[:-7] + ["--seed-labels", "3", "--rounds", "0", "--align-steps", "2", "--quiet"]
+    assert main(too_many) == 1  # 4 labels are 2 seeding images
