@@ -111,7 +111,9 @@ def finetune_alignment(base: Path, view: Path, out: Path, conf: AdaptConf, progr
             shutil.copy(base / f"{kind}.pt", out / f"{kind}.pt")
             report[kind] = {"samples": 0, "fine_tuned": False}
             continue
-        tconf = tk.KeypointTrainConf(steps=conf.align_steps, batch=8, lr=conf.align_lr, seed=conf.seed)
+        tconf = tk.KeypointTrainConf(
+            steps=conf.align_steps, batch=8, lr=conf.align_lr, seed=conf.seed, invert=float(c.get("invert", 0.0))
+        )  # the base's augmentation
         net, seconds = tk.train_net(net, tk.drawer(samples, tconf.batch, tconf.sigma, flips), tconf, f"adapt {kind}")
         torch.save({**ck, "state": net.state_dict()}, out / f"{kind}.pt")
         report[kind] = {"samples": n, "fine_tuned": True, "train_seconds": round(seconds, 1)}

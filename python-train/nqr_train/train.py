@@ -100,6 +100,7 @@ def _train_conf(m: dict, seed: int) -> tk.KeypointTrainConf:
     return tk.KeypointTrainConf(
         steps=int(m.get("steps", 1000)), batch=int(m.get("batch", 8)), lr=float(m.get("lr", 3e-3)),
         sigma=float(m.get("sigma", 1.0)), seed=seed, recolour=float(m.get("recolour", 0.0)),
+        invert=float(m.get("invert", 0.0)),
     )  # fmt: skip
 
 

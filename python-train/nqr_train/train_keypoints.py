@@ -33,6 +33,7 @@ class KeypointTrainConf:
     seed: int = 0
     threads: int = 2
     recolour: float = 0.0  # share of images hue-rotated (augment.recolour)
+    invert: float = 0.0  # share of images turned negative (augment.invert)
 
 
 @dataclass
@@ -144,10 +145,10 @@ def _batch(samples: list[Sample], sigma: float, density: bool = False):
     return torch.from_numpy(np.stack([s.image for s in samples])), t
 
 
-def _photometric(x: torch.Tensor, rng: np.random.Generator, recolour: float = 0.0) -> torch.Tensor:
+def _photometric(x: torch.Tensor, rng: np.random.Generator, recolour: float = 0.0, invert: float = 0.0) -> torch.Tensor:
     """uint8 batch -> float batch with per-image channel gains, gamma and sensor noise
-    (and a hue rotation of a `recolour` share of the images)."""
-    x = augment.recolour(x.float() / 255.0, rng, recolour)
+    (and a hue rotation of a `recolour` share of the images, the negative of an `invert` share)."""
+    x = augment.invert(augment.recolour(x.float() / 255.0, rng, recolour), rng, invert)
     b = x.shape[0]
     gain = torch.from_numpy(rng.uniform(0.75, 1.25, (b, 1, 1, 3)).astype(np.float32))
     gamma = torch.from_numpy(rng.uniform(0.8, 1.25, (b, 1, 1, 1)).astype(np.float32))
@@ -172,7 +173,7 @@ def train_net(
     bar = tqdm(range(conf.steps), desc=desc, mininterval=5)
     for step in bar:
         x, t = draw(rng)
-        out = net(_photometric(x, rng, conf.recolour))
+        out = net(_photometric(x, rng, conf.recolour, conf.invert))
         heat, off, mask = t[:3]
         l_heat = focal_loss(out[:, :nh], heat)
         m = mask[:, None]
