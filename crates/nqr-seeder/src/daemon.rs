@@ -62,12 +62,14 @@ impl Encoding {
         let grid = manifest.grid_for(cfg.grid)?;
         let seeds = match cfg.matching {
             Matching::Codes => None,
-            Matching::SeedPlant => Some(SeedPlant::open_if_listed(rt, manifest, cfg.threads)?.ok_or_else(
-                || anyhow::anyhow!(
-                    "{}: matching = \"seed-plant\" needs seeds.onnx and plants.onnx in the models",
-                    manifest.dir.display()
-                ),
-            )?),
+            Matching::SeedPlant => Some(
+                SeedPlant::open_if_listed(rt, manifest, cfg.threads, None)?.ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{}: matching = \"seed-plant\" needs seeds.onnx in the models",
+                        manifest.dir.display()
+                    )
+                })?,
+            ),
         };
         Ok(Self {
             pipeline: Pipeline::open(rt, manifest, &grid, Side::Seeding, cfg.threads)?,

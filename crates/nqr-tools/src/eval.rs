@@ -54,7 +54,8 @@ pub struct EvalReport {
     pub packets_per_grow_raft: Option<f64>,
     pub policy: &'static str,
     pub queries: usize,
-    /// Matching by seeds against plants (None: the models lack seeds.onnx or plants.onnx).
+    /// Matching by seeds against plants (None: the models lack seeds.onnx, or the
+    /// plants.onnx of the network cover).
     pub seed_plant: Option<SeedPlantReport>,
     pub stage_median_ms: StageMedians,
     /// As `formats["f32"]`.
@@ -353,10 +354,7 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
     let (mut t_code, mut t_policy) = (vec![], vec![]);
     let mut stages: [Vec<StageTimes>; 2] = [vec![], vec![]];
     let mut scores: [AlignScore; 2] = Default::default();
-    let mut sp = SeedPlant::open_if_listed(rt, &manifest, 2)?;
-    if let Some(sp) = sp.as_mut() {
-        sp.cover = cover;
-    }
+    let mut sp = SeedPlant::open_if_listed(rt, &manifest, 2, Some(cover))?;
     // Per seeding image and per accepted grow raft: the seed-plant pattern, its ms, seeds.
     let (mut sp_seed, mut sp_grow) = (vec![], vec![]);
     let (mut sp_ms, mut sp_counts): ([Vec<f64>; 2], Vec<f64>) = Default::default();

@@ -15,28 +15,37 @@ use crate::seeds::{SeedDetector, Seeds};
 use nqr_core::RaftGrid;
 use nqr_core::seedplant::{self, Pattern};
 
-/// The networks of both sides, loaded once.
+/// The networks of the sides asked for, loaded once.
 pub struct SeedPlant {
     seeds: SeedDetector,
-    plants: PlantNet,
-    /// Where the grow side's plant pixels come from, as the growers are configured.
-    pub cover: PlantCover,
+    /// The grow side's plant pixels, as the growers take them (None: seeding side only).
+    cover: Option<PlantCover>,
+    /// Loaded only for `PlantCover::Network`.
+    plants: Option<PlantNet>,
 }
 
 impl SeedPlant {
-    /// Both networks when the manifest lists `seeds.onnx` and `plants.onnx`; None otherwise.
+    /// The seed detector, and for the grow side taken by `cover` (None: the seeding side
+    /// only, which is all a seeder runs) the plant network when that cover needs it.
+    /// None when the manifest lacks seeds.onnx, or the plants.onnx the cover needs.
     pub fn open_if_listed(
         rt: &Runtime,
         manifest: &Manifest,
         threads: usize,
+        cover: Option<PlantCover>,
     ) -> anyhow::Result<Option<Self>> {
-        if manifest.entry("seeds.onnx").is_err() || !PlantNet::listed(manifest) {
+        if manifest.entry("seeds.onnx").is_err() {
             return Ok(None);
         }
+        let plants = match cover {
+            Some(PlantCover::Network) if !PlantNet::listed(manifest) => return Ok(None),
+            Some(PlantCover::Network) => Some(PlantNet::open(rt, manifest, threads)?),
+            Some(PlantCover::SoilContrast) | None => None,
+        };
         Ok(Some(Self {
             seeds: SeedDetector::open(rt, manifest, threads)?,
-            plants: PlantNet::open(rt, manifest, threads)?,
-            cover: PlantCover::Network,
+            cover,
+            plants,
         }))
     }
 
@@ -70,11 +79,12 @@ impl SeedPlant {
         grid: &RaftGrid,
     ) -> anyhow::Result<(Vec<f32>, Option<Pattern>)> {
         let raft = align::normalize(img, lens, h, grid, growth::CELL_PX)?;
-        let mask = match self.cover {
-            PlantCover::Network => self.plants.segment(&raft, grid)?.mask,
-            PlantCover::SoilContrast => {
+        let mask = match (self.cover, self.plants.as_mut()) {
+            (Some(PlantCover::Network), Some(net)) => net.segment(&raft, grid)?.mask,
+            (Some(PlantCover::SoilContrast), _) => {
                 growth::soil_contrast_mask(&raft, growth::CELL_PX as usize)?
             }
+            _ => anyhow::bail!("seed-plant matching was opened for its seeding side only"),
         };
         let shares = growth::subpatch_shares(&mask, grid, growth::CELL_PX as usize)?;
         let p = seedplant::plant_pattern(&shares, grid);
