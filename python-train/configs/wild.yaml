@@ -19,7 +19,6 @@ models:
     lr: 0.003
   vertex_S:
     widths: [10, 20, 40]
-    invert: 0.3  # share of crops turned negative: walls darker than the soil too (augment.invert)
     crop_ppc: 24
     corner_jitter_px: 6.0
     copies: 1
@@ -28,7 +27,6 @@ models:
     lr: 0.003
   vertex_G:
     widths: [10, 20, 40]
-    invert: 0.3
     crop_ppc: 12
     corner_jitter_px: 3.0
     copies: 1
