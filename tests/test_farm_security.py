@@ -3,6 +3,7 @@ passwords `nqr-seeder credentials` made, and the router (its router.json5) lets 
 say only what its role allows. Python's eclipse-zenoh client plays every robot."""
 
 import json
+import os
 import shutil
 import subprocess
 import time
@@ -33,7 +34,9 @@ def router(tmp_path, request):
     official `zenohd` (`cargo install --locked zenohd@1.10.2`), from the same router.json5."""
     zenohd = shutil.which("zenohd") or shutil.which(str(Path.home() / ".cargo" / "bin" / "zenohd"))
     if request.param == "zenohd" and zenohd is None:
-        pytest.skip("zenohd is not installed (cargo install --locked zenohd@1.10.2)")
+        if os.environ.get("CI"):  # scripts/setup builds it: CI must not pass without these tests
+            pytest.fail("zenohd is not installed: scripts/setup builds it (cargo install --locked zenohd@1.10.2)")
+        pytest.skip("zenohd is not installed (scripts/setup, or cargo install --locked zenohd@1.10.2)")
     creds = tmp_path / "credentials"
     port = _free_port()
     cli = [binary("nqr-seeder", PROFILE), "credentials", "--dir", creds]
