@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import align, locations
+from . import align, locations, train
 from . import train_keypoints as tk
 from . import train_matching as tm
 from .dataset import DatasetError, Farm
@@ -91,6 +91,11 @@ def labelled_view(farm: Farm, n: int, seed: int, out: Path, seed_labels: int = 0
             "seed_images": len(with_seeds), "seeds": sum(len(lab["seeds"]) for lab in with_seeds)}  # fmt: skip
 
 
+def _tune_conf(base_conf: dict, conf: AdaptConf, batch: int) -> tk.KeypointTrainConf:
+    """Fine-tuning settings: the adaptation's steps and rate, the base network's augmentation."""
+    return train.train_conf({**base_conf, "steps": conf.align_steps, "batch": batch, "lr": conf.align_lr}, conf.seed)
+
+
 def finetune_alignment(base: Path, view: Path, out: Path, conf: AdaptConf, progress: bool) -> dict:
     """Box and vertex checkpoints of `base`, fine-tuned on the labelled view, written to `out`."""
     report = {}
@@ -111,9 +116,7 @@ def finetune_alignment(base: Path, view: Path, out: Path, conf: AdaptConf, progr
             shutil.copy(base / f"{kind}.pt", out / f"{kind}.pt")
             report[kind] = {"samples": 0, "fine_tuned": False}
             continue
-        tconf = tk.KeypointTrainConf(
-            steps=conf.align_steps, batch=8, lr=conf.align_lr, seed=conf.seed, invert=float(c.get("invert", 0.0))
-        )  # the base's augmentation
+        tconf = _tune_conf(c, conf, batch=8)
         net, seconds = tk.train_net(net, tk.drawer(samples, tconf.batch, tconf.sigma, flips), tconf, f"adapt {kind}")
         torch.save({**ck, "state": net.state_dict()}, out / f"{kind}.pt")
         report[kind] = {"samples": n, "fine_tuned": True, "train_seconds": round(seconds, 1)}
@@ -132,8 +135,7 @@ def finetune_seeds(base: Path, view: Path, out: Path, conf: AdaptConf, progress:
                               conf.seed, progress)  # fmt: skip
     if not samples:
         return {"samples": 0, "fine_tuned": False}
-    tconf = tk.KeypointTrainConf(steps=conf.align_steps, batch=16, lr=conf.align_lr, seed=conf.seed,
-                                 recolour=float(c.get("recolour", 0.0)))  # fmt: skip
+    tconf = _tune_conf(c, conf, batch=16)
     net, seconds = tk.train_net(net, tk.drawer(samples, tconf.batch, tconf.sigma, True, density), tconf, "adapt seeds")
     torch.save({**ck, "state": net.state_dict()}, out / "seeds.pt")
     return {"samples": len(samples), "fine_tuned": True, "train_seconds": round(seconds, 1)}

@@ -90,13 +90,14 @@ def _write(res: dict, out: Path) -> None:
         lines += ["", "| labelled images (with seeds) | hand-matched pairs | seeding aligned % | growing aligned % | "
                   "top-1 F128 multi | policy top-1 (α 0.3) | last round's pairs (precision) | seed-plant top-1 |",
                   "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-        for r in sorted(res["adapted"], key=lambda r: r["labels"]):
+        rows = sorted(res["adapted"], key=lambda r: r["labels"])
+        for r in rows:
             last = [x for x in r["rounds"] if "pairs" in x][-1:] or [{}]
             prec = last[0].get("pair_precision")
             lines.append(f"| {r['labels']} ({r['seed_labelled']}) | 0 | {_pct(r['seeding_aligned'])} | "
                          f"{_pct(r['growing_aligned'])} | {_na(r['top1_F128_multi'])} | {_na(r['top1_policy'])} | "
                          f"{last[0].get('pairs', 'n/a')} ({_pct(prec)}) | {_na(r['seed_plant_top1'])} |")  # fmt: skip
-        _plot(sorted(res["adapted"], key=lambda r: r["labels"]), out / "adapt.png")
+        _plot(rows, out / "adapt.png")
     (out / "any-farm.md").write_text("\n".join(lines) + "\n")
 
 

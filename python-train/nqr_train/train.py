@@ -96,7 +96,8 @@ def load_config(path: Path) -> dict:
     return cfg
 
 
-def _train_conf(m: dict, seed: int) -> tk.KeypointTrainConf:
+def train_conf(m: dict, seed: int) -> tk.KeypointTrainConf:
+    """A keypoint network's training settings from its config entry (or a checkpoint's conf)."""
     return tk.KeypointTrainConf(
         steps=int(m.get("steps", 1000)), batch=int(m.get("batch", 8)), lr=float(m.get("lr", 3e-3)),
         sigma=float(m.get("sigma", 1.0)), seed=seed, recolour=float(m.get("recolour", 0.0)),
@@ -107,7 +108,7 @@ def _train_conf(m: dict, seed: int) -> tk.KeypointTrainConf:
 def train_keypoint_model(name: str, m: dict, dirs: list[Path], rows: int, cols: int, border: float, seed: int,
                          out: Path, progress: bool) -> dict:  # fmt: skip
     heatmaps = HEADS[name]
-    conf = _train_conf(m, seed)
+    conf = train_conf(m, seed)
     t0 = time.time()
     if name == "box":
         samples = tk.box_samples(dirs, int(m.get("box_scale", 5)), progress)

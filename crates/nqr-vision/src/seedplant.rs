@@ -19,9 +19,13 @@ use nqr_core::seedplant::{self, Pattern};
 pub struct SeedPlant {
     seeds: SeedDetector,
     /// The grow side's plant pixels, as the growers take them (None: seeding side only).
-    cover: Option<PlantCover>,
-    /// Loaded only for `PlantCover::Network`.
-    plants: Option<PlantNet>,
+    plants: Option<Plants>,
+}
+
+/// A `PlantCover` with what it runs.
+enum Plants {
+    Network(PlantNet),
+    SoilContrast,
 }
 
 impl SeedPlant {
@@ -39,12 +43,14 @@ impl SeedPlant {
         }
         let plants = match cover {
             Some(PlantCover::Network) if !PlantNet::listed(manifest) => return Ok(None),
-            Some(PlantCover::Network) => Some(PlantNet::open(rt, manifest, threads)?),
-            Some(PlantCover::SoilContrast) | None => None,
+            Some(PlantCover::Network) => {
+                Some(Plants::Network(PlantNet::open(rt, manifest, threads)?))
+            }
+            Some(PlantCover::SoilContrast) => Some(Plants::SoilContrast),
+            None => None,
         };
         Ok(Some(Self {
             seeds: SeedDetector::open(rt, manifest, threads)?,
-            cover,
             plants,
         }))
     }
@@ -79,12 +85,12 @@ impl SeedPlant {
         grid: &RaftGrid,
     ) -> anyhow::Result<(Vec<f32>, Option<Pattern>)> {
         let raft = align::normalize(img, lens, h, grid, growth::CELL_PX)?;
-        let mask = match (self.cover, self.plants.as_mut()) {
-            (Some(PlantCover::Network), Some(net)) => net.segment(&raft, grid)?.mask,
-            (Some(PlantCover::SoilContrast), _) => {
+        let mask = match self.plants.as_mut() {
+            Some(Plants::Network(net)) => net.segment(&raft, grid)?.mask,
+            Some(Plants::SoilContrast) => {
                 growth::soil_contrast_mask(&raft, growth::CELL_PX as usize)?
             }
-            _ => anyhow::bail!("seed-plant matching was opened for its seeding side only"),
+            None => anyhow::bail!("seed-plant matching was opened for its seeding side only"),
         };
         let shares = growth::subpatch_shares(&mask, grid, growth::CELL_PX as usize)?;
         let p = seedplant::plant_pattern(&shares, grid);
