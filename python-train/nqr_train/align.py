@@ -281,9 +281,15 @@ def box_input(und: np.ndarray, scale: int) -> tuple[np.ndarray, np.ndarray]:
     return cv2.resize(und, (iw, ih), interpolation=cv2.INTER_AREA), A
 
 
+# Corner peaks at least this sure group first, among themselves: weaker peaks inside a raft
+# (the junctions of dark cell walls look like a rim's corner) then neither block its sides
+# nor stand in for its far corners.
+STRONG_PEAK = 0.5
+
+
 def group_corners(
     corners: list[np.ndarray], aspect: float, aspect_tol: float = 1.35, max_side: float = np.inf,
-    size: tuple[float, float] | None = None,
+    size: tuple[float, float] | None = None, strong: float = STRONG_PEAK,
 ) -> list[tuple[np.ndarray, float]]:  # fmt: skip
     """Corner peaks by type (TL, TR, BR, BL; each [N x 3] x, y, score) -> rafts [(4 x 2 image-ordered, score)].
 
@@ -298,13 +304,18 @@ def group_corners(
     as a parallelogram. A group must have the raft's aspect ratio (either way
     round) within `aspect_tol`, and no side longer than `max_side`. Given the typical
     (long, short) side of the image's rafts, `size`, a raft of which only one side's
-    two corners were seen is completed with the other side's length.
+    two corners were seen is completed with the other side's length. With `strong` > 0
+    the four- and three-corner steps run first with the peaks of at least `strong` alone
+    (for starts, sides and clearance; a fourth corner may be any peak), then with every
+    peak left.
     """
     used = [np.zeros(len(c), bool) for c in corners]
-    every = np.concatenate([c[:, :2] for c in corners if len(c)]) if any(len(c) for c in corners) else np.zeros((0, 2))
+    every_all = np.concatenate([c for c in corners if len(c)]) if any(len(c) for c in corners) else np.zeros((0, 3))
+    floor = 0.0
 
     def clear(p: np.ndarray, q: np.ndarray) -> bool:
         """No other corner lies inside the side p -> q (it would belong to a raft in between)."""
+        every = every_all[every_all[:, 2] >= floor, :2]
         if not len(every):
             return True
         d = q - p
@@ -321,7 +332,7 @@ def group_corners(
         d = p[:, :2] - origin
         t = d @ along
         off = np.abs(d @ np.array([-along[1], along[0]]))
-        ok = (~used[k]) & (t > 4) & (t <= max_side) & (off < 0.36 * t)
+        ok = (~used[k]) & (p[:, 2] >= floor) & (t > 4) & (t <= max_side) & (off < 0.36 * t)
         if not ok.any():
             return None
         n = int(np.flatnonzero(ok)[np.argmin(t[ok])])
@@ -334,10 +345,12 @@ def group_corners(
         (2, 3, (-1, 0), 1, (0, -1), 0),  # BR: BL to the left, TR above
         (3, 2, (1, 0), 0, (0, -1), 1),  # BL: BR to the right, TL above
     )
-    for need_fourth in (True, False):  # rafts with all four corners seen claim their corners first
+    tiers = ((strong, True), (strong, False)) if strong > 0 else ()
+    for floor, need_fourth in (*tiers, (0.0, True), (0.0, False)):
+        # Rafts with all four corners seen claim their corners first, sure corners before faint ones.
         for start, a, sa, b, sb, c_ in starts:
             for n in np.argsort(-corners[start][:, 2]) if len(corners[start]) else []:
-                if used[start][n]:
+                if used[start][n] or corners[start][n, 2] < floor:
                     continue
                 o = corners[start][n, :2]
                 i, j = nearest(a, o, np.array(sa, float)), nearest(b, o, np.array(sb, float))
@@ -370,6 +383,7 @@ def group_corners(
                 if m is not None:
                     used[c_][m] = True
                 rafts.append((q, float(np.mean(scores)) * len(scores) / 4))
+    floor = 0.0
     if size is not None:
         long, short = size
         sides = (  # first corner, second, direction along the side, toward the raft, the other two (from 1st, 2nd)
@@ -403,6 +417,20 @@ def group_corners(
     return sorted(rafts, key=lambda x: -x[1])
 
 
+def group_rafts(peaks_by_type: list[np.ndarray], aspect: float) -> list[tuple[np.ndarray, float]]:
+    """One image's corner peaks -> its rafts, as the robots group them (nqr_vision::align::detect)."""
+    groups = group_corners(peaks_by_type, aspect, strong=0.0)
+    if len(groups) < 3:
+        return group_corners(peaks_by_type, aspect)
+    # Rafts of one image are about the same size: a group spanning two rafts (whose shared
+    # corners were missed) is too long. Regroup with sides at most 1.2 x the median, which
+    # comes from grouping without STRONG_PEAK: rafts touch on a bench, and a raft whose shared
+    # corner is faint would take its neighbour's sure one.
+    sides = np.array([sorted([np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[3] - q[0])]) for q, _ in groups])
+    short, long = np.median(sides, axis=0)
+    return group_corners(peaks_by_type, aspect, max_side=1.2 * long, size=(long, short))
+
+
 def detect_rafts(
     img: np.ndarray, lens: Lens, box_net, conf: AlignConf, aspect: float, heatmaps: int = BOX_HEATMAPS
 ) -> list[tuple[np.ndarray, float]]:
@@ -410,14 +438,7 @@ def detect_rafts(
     small, A = box_input(lens.undistort(img), conf.box_scale)
     out = np.asarray(box_net(small[None].astype(np.float32)))[0]
     peaks_by_type = [decode(out, k, heatmaps, conf.box_threshold)[0] for k in range(4)]
-    groups = group_corners(peaks_by_type, aspect)
-    if len(groups) >= 3:
-        # Rafts of one image are about the same size: a group spanning two rafts (whose shared
-        # corners were missed) is too long. Regroup with sides at most 1.2 x the median.
-        sides = np.array([sorted([np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[3] - q[0])]) for q, _ in groups])
-        short, long = np.median(sides, axis=0)
-        groups = group_corners(peaks_by_type, aspect, max_side=1.2 * long, size=(long, short))
-    return [(apply_h(A, q), s) for q, s in groups]
+    return [(apply_h(A, q), s) for q, s in group_rafts(peaks_by_type, aspect)]
 
 
 def crop_for(img: np.ndarray, lens: Lens, corners_raft_order: np.ndarray, geo: CropGeometry, border: float):

@@ -68,13 +68,7 @@ def pipeline(data: Path, models_dir: Path, threads: int = 2, repeats: int = 10) 
             small, A = align.box_input(und, conf.box_scale)
             heat = box(small[None].astype(np.float32))[0]
             peaks = [align.decode(heat, k, align.BOX_HEATMAPS, conf.box_threshold)[0] for k in range(4)]
-            groups = align.group_corners(peaks, aspect)
-            if len(groups) >= 3:
-                sides = np.array(
-                    [sorted([np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[3] - q[0])]) for q, _ in groups]
-                )
-                short, long = np.median(sides, axis=0)
-                groups = align.group_corners(peaks, aspect, max_side=1.2 * long, size=(long, short))
+            groups = align.group_rafts(peaks, aspect)
             found = [align.apply_h(A, q) for q, _ in groups][: 1 if side == "S" else 10]
             t["bbox_nn"] = time.perf_counter() - t0
             t0 = time.perf_counter()

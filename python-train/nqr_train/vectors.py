@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from . import seedplant, seeds
-from .align import Lens, apply_h, grid_points, group_corners, raft_from_label_vertices
+from .align import STRONG_PEAK, Lens, apply_h, grid_points, group_corners, raft_from_label_vertices
 from .evaluate import replay_policy
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -51,6 +51,7 @@ def _bench(rng: np.random.Generator) -> tuple[list[np.ndarray], dict]:
         "aspect_tol": 1.35,
         "max_side": float(rng.choice([np.inf, 1.3 * long])),
         "size": [long, short] if rng.random() < 0.5 else None,
+        "strong": float(rng.choice([0.0, STRONG_PEAK])),
     }
     return peaks, settings
 
@@ -61,7 +62,7 @@ def group_corners_cases(n: int = 60, seed: int = 1) -> list[dict]:
     for _ in range(n):
         peaks, st = _bench(rng)
         size = tuple(st["size"]) if st["size"] else None
-        rafts = group_corners(peaks, st["aspect"], st["aspect_tol"], st["max_side"], size)
+        rafts = group_corners(peaks, st["aspect"], st["aspect_tol"], st["max_side"], size, st["strong"])
         cases.append({
             "corners": [p.tolist() for p in peaks],
             **{k: (None if v == np.inf else v) for k, v in st.items()},

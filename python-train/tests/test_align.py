@@ -57,6 +57,33 @@ def test_touching_rafts_group_when_each_lost_a_shared_corner():
         assert min(np.abs(g - r).max() for g, _ in groups) < 1.0
 
 
+def test_faint_corners_inside_a_raft_neither_block_nor_replace_its_sure_corners():
+    # Dark cell walls: their junctions inside the raft look like the rim's corners, fainter.
+    raft = np.array([[0, 0], [120, 0], [120, 80], [0, 80]], float)
+    by_type = [np.array([[*raft[k], 0.8]]) for k in range(4)]
+    by_type[1] = np.concatenate([by_type[1], [[50.0, 3.0, 0.3]]])  # wall junctions halfway along
+    by_type[2] = np.concatenate([by_type[2], [[50.0, 78.0, 0.35]]])
+    groups = align.group_corners(by_type, aspect=12.75 / 8.75)
+    assert np.abs(groups[0][0] - raft).max() < 1e-9
+    faint = [np.array([[*raft[k], 0.3]]) for k in range(4)]  # a raft seen faintly still groups
+    assert np.abs(align.group_corners(faint, aspect=12.75 / 8.75)[0][0] - raft).max() < 1e-9
+
+
+def test_touching_rafts_with_faint_shared_corners_do_not_merge():
+    # Two rows of rafts touching along their long sides: the shared corners are faint, the outer
+    # ones sure. Sure corners alone would make one raft of two stacked ones.
+    rafts = [np.array([[x, y], [x + 60, y], [x + 60, y + 42], [x, y + 42]], float)
+             for y in (10.0, 52.0) for x in (10.0 + 70 * k for k in range(5))]  # fmt: skip
+    by_type = [np.array([[*r[k], 0.3 if (i < 5) == (k >= 2) else 0.8] for i, r in enumerate(rafts)])
+               for k in range(4)]  # fmt: skip
+    groups = align.group_rafts(by_type, aspect=12.75 / 8.75)
+    assert len(groups) == 10
+    for r in rafts:
+        assert min(np.abs(g - r).max() for g, _ in groups) < 1e-9
+    merged = align.group_corners(by_type, aspect=12.75 / 8.75)  # sure corners first, no size prior
+    assert any(np.abs(g[3] - rafts[5][3]).max() < 1e-9 and np.abs(g[0] - rafts[0][0]).max() < 1e-9 for g, _ in merged)
+
+
 def test_raft_order_keeps_handedness():
     landscape = np.array([[0, 0], [120, 0], [120, 80], [0, 80]], float)
     portrait = np.array([[0, 0], [80, 0], [80, 120], [0, 120]], float)

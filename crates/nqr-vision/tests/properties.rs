@@ -2,7 +2,7 @@
 //! answer (no panic) and keep their invariants.
 
 use ndarray::Array3;
-use nqr_vision::align::{Peak, decode, group_corners};
+use nqr_vision::align::{Peak, STRONG_PEAK, decode, group_corners};
 use proptest::prelude::*;
 
 proptest! {
@@ -20,7 +20,7 @@ proptest! {
         for (n, &(x, y, score)) in pts.iter().enumerate() {
             corners[n % 4].push(Peak { x, y, score });
         }
-        let groups = group_corners(&corners, 1.45, 1.35, f64::INFINITY, None);
+        let groups = group_corners(&corners, 1.45, 1.35, f64::INFINITY, None, STRONG_PEAK);
         let mut seen = std::collections::HashSet::new();
         for (q, _) in &groups {
             for p in q {

@@ -69,7 +69,15 @@ fn corners_group_into_the_same_rafts_as_in_python() {
         });
         let size = c["size"].as_array().map(|s| (f(&s[0]), f(&s[1])));
         let max_side = c["max_side"].as_f64().unwrap_or(f64::INFINITY);
-        let got = group_corners(&peaks, f(&c["aspect"]), f(&c["aspect_tol"]), max_side, size);
+        let strong = f(&c["strong"]);
+        let got = group_corners(
+            &peaks,
+            f(&c["aspect"]),
+            f(&c["aspect_tol"]),
+            max_side,
+            size,
+            strong,
+        );
         let want = c["rafts"].as_array().unwrap();
         assert_eq!(got.len(), want.len(), "case {n}: {got:?}");
         for (g, w) in got.iter().zip(want) {

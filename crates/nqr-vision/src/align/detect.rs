@@ -108,11 +108,17 @@ type Start = (usize, usize, Dir, usize, Dir, usize);
 /// direction toward the raft, and the types of the two corners to add.
 type Side = (usize, usize, Dir, Dir, usize, usize);
 
+/// Corner peaks at least this sure group first, among themselves: weaker peaks inside a
+/// raft (the junctions of dark cell walls look like a rim's corner) then neither block
+/// its sides nor stand in for its far corners.
+pub const STRONG_PEAK: f64 = 0.5;
+
 /// Corner peaks by type (TL, TR, BR, BL) -> rafts (image-ordered corners, score), best first.
 ///
 /// The same rules as `nqr_train.align.group_corners` (docs/models.md, "Corners to
 /// rafts"): neighbours along clear sides within 20°, four-corner groups first, then
-/// parallelogram completion, then (with the image's typical `size` = (long, short))
+/// parallelogram completion, both first among the peaks of at least `strong` (when
+/// above 0) and then among all; then (with the image's typical `size` = (long, short))
 /// two-corner sides; aspect within `aspect_tol`, sides at most `max_side`.
 pub fn group_corners(
     corners: &[Vec<Peak>; 4],
@@ -120,39 +126,45 @@ pub fn group_corners(
     aspect_tol: f64,
     max_side: f64,
     size: Option<(f64, f64)>,
+    strong: f64,
 ) -> Vec<([Point2<f64>; 4], f64)> {
     let pt = |p: &Peak| Point2::new(p.x, p.y);
-    let every: Vec<Point2<f64>> = corners.iter().flatten().map(pt).collect();
+    let every: Vec<Peak> = corners.iter().flatten().copied().collect();
     let mut used: Vec<Vec<bool>> = corners.iter().map(|c| vec![false; c.len()]).collect();
-    let clear = |p: Point2<f64>, q: Point2<f64>| {
+    let clear = |p: Point2<f64>, q: Point2<f64>, floor: f64| {
         let d = q - p;
         let len2 = d.norm_squared();
         let len = len2.sqrt();
-        !every.iter().any(|e| {
-            let r = e - p;
+        !every.iter().filter(|e| e.score >= floor).any(|e| {
+            let r = pt(e) - p;
             let t = r.dot(&d) / len2;
             let off = (r.x * -d.y + r.y * d.x).abs() / len;
             t > 0.15 && t < 0.85 && off < 0.15 * len
         })
     };
-    let nearest =
-        |used: &Vec<Vec<bool>>, k: usize, o: Point2<f64>, along: (f64, f64)| -> Option<usize> {
-            let mut best: Option<(usize, f64)> = None;
-            for (n, p) in corners[k].iter().enumerate() {
-                let d = pt(p) - o;
-                let t = d.x * along.0 + d.y * along.1;
-                let off = (d.x * -along.1 + d.y * along.0).abs();
-                if !used[k][n]
-                    && t > 4.0
-                    && t <= max_side
-                    && off < 0.36 * t
-                    && best.is_none_or(|(_, bt)| t < bt)
-                {
-                    best = Some((n, t));
-                }
+    let nearest = |used: &Vec<Vec<bool>>,
+                   k: usize,
+                   o: Point2<f64>,
+                   along: (f64, f64),
+                   floor: f64|
+     -> Option<usize> {
+        let mut best: Option<(usize, f64)> = None;
+        for (n, p) in corners[k].iter().enumerate() {
+            let d = pt(p) - o;
+            let t = d.x * along.0 + d.y * along.1;
+            let off = (d.x * -along.1 + d.y * along.0).abs();
+            if !used[k][n]
+                && p.score >= floor
+                && t > 4.0
+                && t <= max_side
+                && off < 0.36 * t
+                && best.is_none_or(|(_, bt)| t < bt)
+            {
+                best = Some((n, t));
             }
-            best.and_then(|(n, _)| clear(o, pt(&corners[k][n])).then_some(n))
-        };
+        }
+        best.and_then(|(n, _)| clear(o, pt(&corners[k][n]), floor).then_some(n))
+    };
     // Start type, neighbour along the row and its direction, along the column, opposite.
     const STARTS: [Start; 4] = [
         (0, 1, (1.0, 0.0), 3, (0.0, 1.0), 2),
@@ -166,15 +178,19 @@ pub fn group_corners(
         idx
     };
     let mut rafts = Vec::new();
-    for need_fourth in [true, false] {
+    // Rafts with all four corners seen claim their corners first, sure corners before faint ones.
+    let tiers = [(strong, true), (strong, false), (0.0, true), (0.0, false)];
+    for &(floor, need_fourth) in &tiers[if strong > 0.0 { 0 } else { 2 }..] {
         for &(start, a, sa, b, sb, opp) in &STARTS {
             for n in by_score(start) {
-                if used[start][n] {
+                if used[start][n] || corners[start][n].score < floor {
                     continue;
                 }
                 let o = pt(&corners[start][n]);
-                let (Some(i), Some(j)) = (nearest(&used, a, o, sa), nearest(&used, b, o, sb))
-                else {
+                let (Some(i), Some(j)) = (
+                    nearest(&used, a, o, sa, floor),
+                    nearest(&used, b, o, sb, floor),
+                ) else {
                     continue;
                 };
                 let (pa, pb) = (pt(&corners[a][i]), pt(&corners[b][j]));
@@ -235,7 +251,7 @@ pub fn group_corners(
                     continue;
                 }
                 let o = pt(&corners[a][n]);
-                let Some(j) = nearest(&used, b, o, along) else {
+                let Some(j) = nearest(&used, b, o, along, 0.0) else {
                     continue;
                 };
                 let pb = pt(&corners[b][j]);
@@ -320,9 +336,10 @@ pub fn detect_in_undistorted(
     let out = run3(box_model, &to_input(&small)?)?;
     let peaks: [Vec<Peak>; 4] =
         std::array::from_fn(|k| decode(&out.view(), k, 4, conf.box_threshold));
-    let mut groups = group_corners(&peaks, aspect, 1.35, f64::INFINITY, None);
+    let mut groups = group_corners(&peaks, aspect, 1.35, f64::INFINITY, None, 0.0);
     if groups.len() >= 3 {
-        // Rafts of one image are about the same size (see the Python reference).
+        // Rafts of one image are about the same size (see the Python reference, `group_rafts`);
+        // the median comes from grouping without STRONG_PEAK (touching rafts' faint shared corners).
         let (mut short, mut long): (Vec<f64>, Vec<f64>) = groups
             .iter()
             .map(|(q, _)| {
@@ -331,7 +348,16 @@ pub fn detect_in_undistorted(
             })
             .unzip();
         let (short, long) = (median(&mut short), median(&mut long));
-        groups = group_corners(&peaks, aspect, 1.35, 1.2 * long, Some((long, short)));
+        groups = group_corners(
+            &peaks,
+            aspect,
+            1.35,
+            1.2 * long,
+            Some((long, short)),
+            STRONG_PEAK,
+        );
+    } else {
+        groups = group_corners(&peaks, aspect, 1.35, f64::INFINITY, None, STRONG_PEAK);
     }
     let to_und = |p: Point2<f64>| Point2::new(p.x * sx + 0.5 * sx - 0.5, p.y * sy + 0.5 * sy - 0.5);
     Ok(groups
@@ -395,11 +421,36 @@ mod tests {
             y: 150.0,
             score: 0.5,
         });
-        let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, None);
+        let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, None, STRONG_PEAK);
         assert_eq!(groups.len(), 10);
         for r in &rafts {
             assert!(closest(&groups, r) < 4.0);
         }
+    }
+
+    #[test]
+    fn faint_corners_inside_a_raft_neither_block_nor_replace_its_sure_corners() {
+        let raft = [[0.0, 0.0], [120.0, 0.0], [120.0, 80.0], [0.0, 80.0]];
+        let mut c: [Vec<Peak>; 4] = std::array::from_fn(|k| {
+            vec![Peak {
+                x: raft[k][0],
+                y: raft[k][1],
+                score: 0.8,
+            }]
+        });
+        // Dark cell walls: junctions inside the raft look like the rim's corners, fainter.
+        c[1].push(Peak {
+            x: 50.0,
+            y: 3.0,
+            score: 0.3,
+        });
+        c[2].push(Peak {
+            x: 50.0,
+            y: 78.0,
+            score: 0.35,
+        });
+        let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, None, STRONG_PEAK);
+        assert!(closest(&groups[..1], &raft) < 1e-9);
     }
 
     #[test]
@@ -408,7 +459,7 @@ mod tests {
         let right = left.map(|p| [p[0] + 42.5, p[1]]);
         let mut c = by_type(&[left, right]);
         c[0].truncate(1); // the right raft lost its top-left corner
-        let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, None);
+        let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, None, STRONG_PEAK);
         assert_eq!(groups.len(), 2);
         assert!(closest(&groups, &left) < 1.0 && closest(&groups, &right) < 1.0);
     }
@@ -419,7 +470,14 @@ mod tests {
         let mut c = by_type(&rafts[..1]);
         c[0].clear();
         c[1].clear(); // only the bottom side of one raft is seen
-        let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, Some((60.0, 42.0)));
+        let groups = group_corners(
+            &c,
+            12.75 / 8.75,
+            1.35,
+            f64::INFINITY,
+            Some((60.0, 42.0)),
+            STRONG_PEAK,
+        );
         assert_eq!(groups.len(), 1);
         assert!(closest(&groups, &rafts[0]) < 2.5);
     }

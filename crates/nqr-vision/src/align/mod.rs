@@ -11,8 +11,8 @@ mod fit;
 mod normalize;
 
 pub use detect::{
-    Peak, STRIDE, box_input_size, decode, detect_in_undistorted, detect_rafts, group_corners,
-    image_order, raft_order,
+    Peak, STRIDE, STRONG_PEAK, box_input_size, decode, detect_in_undistorted, detect_rafts,
+    group_corners, image_order, raft_order,
 };
 pub use fit::{CropGeometry, RaftFit, fit_raft, outline};
 pub use normalize::{normalize, normalized_to_raft, raft_from_label_vertices};
