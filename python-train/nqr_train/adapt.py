@@ -11,8 +11,11 @@ hand-matched pairs (docs/models.md, "Any farm").
 3. Matching, self-trained: the matching networks rank every grow raft for every seeding
    raft in the germination window (capture times from farm.json); pairs that are each
    other's best, one to one, with the largest margins become training pairs; the networks
-   are fine-tuned on them, and again for `rounds` rounds, each taking a larger share. No
-   hand-matched pair and no truth file is read for this. With 0 rounds the base set's
+   are fine-tuned on them, and again for `rounds` rounds, each taking a larger share. With
+   `pairs_from = "seed-plant"` the first round's pairs come from seed-plant matching
+   instead (the seed detector against soil contrast, which needs no matching network and
+   carries over to new looks where a base's codes do not), and later rounds rank by the
+   two distances together. No hand-matched pair and no truth file is read for this. With 0 rounds the base set's
    matching networks are kept and steps 2 and 3 are skipped (seed-plant matching needs
    no matching network).
 4. Export: the adapted networks replace the base set's in a copy (`out`), whose manifest
@@ -62,6 +65,7 @@ class AdaptConf:
     max_share: float = 0.8  # share of aligned seeding rafts taken as pairs in the last round
     germination_days: tuple[float, float] = (7.0, 14.0)  # the seeder's default window
     passes: int = 10
+    pairs_from: str = "codes"  # who picks the first round's pairs: "codes" or "seed-plant"
     seed: int = 0
 
 
@@ -157,13 +161,18 @@ class Cut:
     grower_of: np.ndarray  # [G]
     centres: list[np.ndarray]  # [G] raft centre in the raw image (truth mapping for the report)
     found: dict  # counts: images, rafts found and fitted per side
+    seed_patterns: list | None = None  # [S] seed-plant patterns (seedplant.pattern), when asked for
+    plant_patterns: list | None = None  # [G] soil-contrast cover patterns, when asked for
 
 
 def _days(stamp: str) -> float:
     return dt.datetime.fromisoformat(stamp).timestamp() / 86400.0
 
 
-def cut_farm(farm: Farm, models: Path, progress: bool) -> Cut:
+def cut_farm(farm: Farm, models: Path, progress: bool, seed_plant: bool = False) -> Cut:
+    """Every raft the Rust pipeline fits, cut at CELL_PX; with `seed_plant`, also each seeding
+    raft's detected-seed pattern and each grow raft's soil-contrast pattern (seedplant.py, the
+    seeder's and growers' rule), each cut at its own resolution."""
     exe = binary("nqr-tools", PROFILE)
     res = subprocess.run([str(exe), "align", "--data", str(farm.root), "--models", str(models)],
                          capture_output=True, text=True)  # fmt: skip
@@ -174,6 +183,14 @@ def cut_farm(farm: Farm, models: Path, progress: bool) -> Cut:
     when = {c["image"]: (c["robot"], _days(c["time"])) for c in farm.meta["captures"]}
     lenses = align.lenses(farm)
     rows, cols = farm.rows, farm.cols
+    if seed_plant:
+        from . import seedplant, seeds
+        from .evaluate import Models
+
+        m = Models(models)
+        detector, s_px = m.keypoint("seeds"), int(m.conf("seeds")["cell_px"])
+    s_pat: list = []
+    g_pat: list = []
     seeding, s_img, s_t, growing, g_ids, g_t, g_of, centres = [], [], [], [], [], [], [], []
     growers: dict[str, int] = {}
     found = {"seeding": {"images": 0, "found": 0, "fitted": 0}, "growing": {"images": 0, "found": 0, "fitted": 0}}
@@ -192,6 +209,15 @@ def cut_farm(farm: Farm, models: Path, progress: bool) -> Cut:
             v = np.array(r["vertices"], np.float64)
             H = align.raft_from_label_vertices(lens, v, rows, cols)
             raft = align.normalize(img, lens, H, rows, cols, CELL_PX)
+            if seed_plant and side == "seeding":
+                big = align.normalize(img, lens, H, rows, cols, s_px).astype(np.float32)
+                pts = seeds.seed_points(detector(big[None])[0])
+                uv = (pts + 0.5) / s_px if len(pts) else np.zeros((0, 2))
+                s_pat.append(seedplant.pattern(seedplant.seed_map(uv, rows, cols)))
+            elif seed_plant:
+                r40 = align.normalize(img, lens, H, rows, cols, seedplant.CELL_PX).astype(np.uint8)
+                mask = seedplant.soil_contrast_mask(r40, seedplant.CELL_PX)
+                g_pat.append(seedplant.pattern(seedplant.mask_shares(mask, rows, cols)))
             if side == "seeding":
                 seeding.append(raft), s_img.append(image), s_t.append(t)
             else:
@@ -204,7 +230,7 @@ def cut_farm(farm: Farm, models: Path, progress: bool) -> Cut:
             "self-train on (the alignment networks do not fit this farm; label some images: --labels)"
         )
     return Cut(np.stack(seeding), s_img, np.array(s_t), np.stack(growing), g_ids, np.array(g_t), np.array(g_of),
-               centres, found)  # fmt: skip
+               centres, found, s_pat if seed_plant else None, g_pat if seed_plant else None)  # fmt: skip
 
 
 def truth_of(farm: Farm, cut: Cut) -> np.ndarray | None:
@@ -274,6 +300,22 @@ def select_pairs(d: np.ndarray, allowed: np.ndarray, share: float) -> tuple[np.n
     return s, best[s], margin[s]
 
 
+def _standard(d: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """A distance matrix on a common scale: (d - median) / spread over its finite, allowed entries."""
+    v = d[allowed & np.isfinite(d)]
+    if v.size < 2:
+        return d
+    spread = float(np.median(np.abs(v - np.median(v)))) or float(v.std()) or 1.0
+    return (d - float(np.median(v))) / spread
+
+
+def fused(codes: np.ndarray, seed_plant: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """Codes and seed-plant distances together: the sum of both on a common scale, the codes'
+    alone where a raft has no seed-plant pattern."""
+    c, sp = _standard(codes, allowed), _standard(seed_plant, allowed)
+    return np.where(np.isfinite(sp), c + sp, c)
+
+
 def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptConf, truth: np.ndarray | None,
                out: Path) -> dict:  # fmt: skip
     ck = torch.load(base_matching, map_location="cpu", weights_only=False)
@@ -283,15 +325,27 @@ def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptC
     lo, hi = conf.germination_days
     age = cut.growing_time[None, :] - cut.seeding_time[:, None]
     allowed = (age >= lo) & (age <= hi)
+    teacher = None
+    if conf.pairs_from == "seed-plant":
+        from . import seedplant
+
+        # Seed-plant turns the grow raft's map, the codes the seeding raft: the same turn.
+        teacher, turned = seedplant.readings(cut.seed_patterns, cut.plant_patterns)
     rounds = []
     for r in range(conf.rounds + 1):
         d, reading = distances(seed_side, grow_side, cut, rows, cols, conf.passes)
         row = {"round": r, **_score(d, allowed, truth)}
+        pick = d
+        if teacher is not None:
+            pick = teacher if r == 0 else fused(d, teacher, allowed)
+            reading = np.where(np.isfinite(teacher), turned, reading)
+            row["seed_plant"] = _score(teacher, allowed, truth)
+            row["fused"] = _score(fused(d, teacher, allowed), allowed, truth)
         if r == conf.rounds:  # the last ranking: how the adapted networks do
             rounds.append(row)
             break
         share = conf.max_share * (r + 1) / conf.rounds
-        s, g, margin = select_pairs(d, allowed, share)
+        s, g, margin = select_pairs(pick, allowed, share)
         row.update(pairs=int(len(s)), share=round(share, 3), median_margin=round(float(np.median(margin)), 4)
                    if len(s) else None)  # fmt: skip
         if truth is not None and len(s):
@@ -300,8 +354,8 @@ def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptC
         print(f"adapt round {r}: {json.dumps(row)}", file=sys.stderr)
         if len(s) < 2:
             break
-        turned = reading[s, g] == 1
-        seeds = np.where(turned[:, None, None, None], cut.seeding[s, ::-1, ::-1], cut.seeding[s])
+        turned_s = reading[s, g] == 1
+        seeds = np.where(turned_s[:, None, None, None], cut.seeding[s, ::-1, ::-1], cut.seeding[s])
         rs = RaftSet(np.ascontiguousarray(seeds), [cut.seeding_images[i] for i in s], cut.growing[:, None],
                      cut.growing_ids, cut.grower_of, g, rows, cols)  # fmt: skip
         tconf = tm.TrainConf(steps=conf.match_steps, batch=min(32, len(s)), lr=conf.match_lr, seed=conf.seed + r)
@@ -370,7 +424,11 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
         report["seconds"] = round(time.time() - t0, 1)
         (out / "adapt.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
         return report
-    cut = cut_farm(farm, out, progress)
+    if conf.pairs_from not in ("codes", "seed-plant"):
+        raise DatasetError(f"pairs from {conf.pairs_from!r}: not codes or seed-plant")
+    if conf.pairs_from == "seed-plant" and not (out / "seeds.onnx").exists():
+        raise DatasetError(f"{models}: no seeds.onnx, which pairs from seed-plant matching need")
+    cut = cut_farm(farm, out, progress, seed_plant=conf.pairs_from == "seed-plant")
     report["cut"] = cut.found
     truth = truth_of(farm, cut)
     report["matching"] = self_train(base / "matching.pt", cut, farm.rows, farm.cols, conf, truth, ckpt)

@@ -84,7 +84,7 @@ def _adapt(args: argparse.Namespace) -> int:
         print("nqr-train adapt: --labels and --rounds must be 0 or more", file=sys.stderr)
         return 2
     conf = adapt.AdaptConf(labels=args.labels, seed_labels=args.seed_labels, rounds=args.rounds,
-                           align_steps=args.align_steps, match_steps=args.match_steps,
+                           align_steps=args.align_steps, match_steps=args.match_steps, pairs_from=args.pairs_from,
                            germination_days=tuple(args.germination_days))  # fmt: skip
     rep = adapt.main(args.data, args.base, args.models, args.out, conf, progress=not args.quiet)
     print(json.dumps({k: rep[k] for k in ("labels", "cut", "matching", "seconds")}, indent=2))
@@ -95,7 +95,8 @@ def _any_farm(args: argparse.Namespace) -> int:
     from . import adapt, anyfarm
 
     labels = [int(x) for x in args.labels.split(",") if x]
-    conf = adapt.AdaptConf(rounds=args.rounds, match_steps=args.match_steps, align_steps=args.align_steps)
+    conf = adapt.AdaptConf(rounds=args.rounds, match_steps=args.match_steps, align_steps=args.align_steps,
+                           pairs_from=args.pairs_from)  # fmt: skip
     try:
         anyfarm.main(args.models, args.score, args.base, args.base_models, args.adapt_farm, labels, args.out, conf,
                      seed_labels=args.seed_labels, plant_cover=args.plant_cover)  # fmt: skip
@@ -182,6 +183,14 @@ def _seed_bias(args: argparse.Namespace) -> int:
     return 0
 
 
+PAIRS_FROM = dict(
+    choices=["codes", "seed-plant"],
+    default="codes",
+    help="who picks the first self-training round's pairs: the base codes, or seed-plant matching "
+    "(seed detector against soil contrast; later rounds rank by both)",
+)
+
+
 def parser() -> argparse.ArgumentParser:
     from .sim.config import PRESETS
 
@@ -250,6 +259,7 @@ def parser() -> argparse.ArgumentParser:
     ad.add_argument(
         "--rounds", type=int, default=3, help="self-training rounds of the matching networks (0: keep the base set's)"
     )
+    ad.add_argument("--pairs-from", **PAIRS_FROM)
     ad.add_argument("--align-steps", type=int, default=400)
     ad.add_argument("--match-steps", type=int, default=500, help="training steps per round")
     ad.add_argument(
@@ -283,6 +293,7 @@ def parser() -> argparse.ArgumentParser:
         help="the growers' plant cover for seed-plant matching (nqr-tools eval --plant-cover)",
     )
     af.add_argument("--rounds", type=int, default=3)
+    af.add_argument("--pairs-from", **PAIRS_FROM)
     af.add_argument("--match-steps", type=int, default=500)
     af.add_argument("--align-steps", type=int, default=400)
     af.add_argument("--out", type=Path, required=True)

@@ -114,18 +114,27 @@ def distance(seeds: np.ndarray, plants: np.ndarray) -> tuple[float, bool]:
     return (1.0 - b, True) if b > a else (1.0 - a, False)
 
 
-def distances(seeds: list[np.ndarray | None], plants: list[np.ndarray | None]) -> np.ndarray:
-    """[queries x candidates] distances, the better reading; inf where a side has no pattern."""
+def readings(seeds: list[np.ndarray | None], plants: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+    """[queries x candidates] distances, the better reading (inf where a side has no pattern),
+    and whether that reading is the grow raft turned 180°."""
     d = np.full((len(seeds), len(plants)), np.inf)
+    turned = np.zeros(d.shape, bool)
     ok_p = [i for i, p in enumerate(plants) if p is not None]
     if not ok_p:
-        return d
+        return d, turned
     P = np.stack([plants[i] for i in ok_p]).astype(np.float64)
     for q, s in enumerate(seeds):
         if s is not None:
             s = s.astype(np.float64)
-            d[q, ok_p] = 1.0 - np.maximum(P @ s, P[:, ::-1] @ s)
-    return d
+            a, b = P @ s, P[:, ::-1] @ s
+            d[q, ok_p] = 1.0 - np.maximum(a, b)
+            turned[q, ok_p] = b > a
+    return d, turned
+
+
+def distances(seeds: list[np.ndarray | None], plants: list[np.ndarray | None]) -> np.ndarray:
+    """[queries x candidates] distances, the better reading; inf where a side has no pattern."""
+    return readings(seeds, plants)[0]
 
 
 # --- Which side fails: seed-plant matching on rafts cut with the labelled grid -------------

@@ -133,3 +133,32 @@ def test_adapt_with_seed_labels_tunes_the_seed_detector_on_those_images_only(far
     assert update["adapted"]["seed_labelled_images"] == 1 and update["adapted"]["hand_matched_pairs"] == 0
     too_many = args[:-7] + ["--seed-labels", "3", "--rounds", "0", "--align-steps", "2", "--quiet"]
     assert main(too_many) == 1  # 4 labels are 2 seeding images
+
+
+def test_fused_distance_puts_both_on_one_scale_and_falls_back_to_the_codes():
+    from nqr_train.adapt import fused
+
+    codes = np.array([[1.0, 2.0, 3.0], [10.0, 20.0, 30.0]])  # codes' scale: tens
+    sp = np.array([[0.3, 0.1, 0.2], [np.inf, np.inf, np.inf]])  # the second raft has no seed pattern
+    allowed = np.ones_like(codes, bool)
+    f = fused(codes, sp, allowed)
+    assert np.isfinite(f).all()
+    assert f[1].argmin() == 0  # no seed-plant pattern: the codes decide
+    assert f[0].argmin() == 1 or f[0].argmin() == 0  # both counted, neither swamped
+    assert fused(codes, np.full_like(codes, np.inf), allowed).argmin(1).tolist() == [0, 0]
+
+
+def test_adapt_pairs_from_seed_plant_are_right_where_seed_plant_matching_is(farm_without_truth, tmp_path):
+    data, _, base = farm_without_truth  # a paper farm: the committed seed detector's own look
+    out = tmp_path / "adapted"
+    args = ["adapt", "--data", str(data), "--base", str(base), "--models", str(MODELS), "--out", str(out),
+            "--rounds", "1", "--match-steps", "2", "--pairs-from", "seed-plant", "--germination-days", "0", "30",
+            "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    rep = json.loads((out / "adapt.json").read_text())
+    first, last = rep["matching"]["rounds"]
+    assert first["seed_plant"]["top1"] >= 80.0 and first["pairs"] > 0
+    assert first["pair_precision"] >= 0.8  # a random base's codes would be right about 1 time in 30
+    assert "fused" in last and rep["conf"]["pairs_from"] == "seed-plant"
+    with pytest.raises(SystemExit):  # argparse: not a choice
+        main(args[:-3] + ["--pairs-from", "plants", "--quiet"])
