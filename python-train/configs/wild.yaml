@@ -14,11 +14,13 @@ models:
   box:
     widths: [12, 24, 48]
     box_scale: 4
+    invert: 0.3  # share of images turned negative: walls darker than the soil too (augment.invert)
     steps: 3000
     batch: 8
     lr: 0.003
   vertex_S:
     widths: [10, 20, 40]
+    invert: 0.3
     crop_ppc: 24
     corner_jitter_px: 6.0
     copies: 1
@@ -27,6 +29,7 @@ models:
     lr: 0.003
   vertex_G:
     widths: [10, 20, 40]
+    invert: 0.3
     crop_ppc: 12
     corner_jitter_px: 3.0
     copies: 1
