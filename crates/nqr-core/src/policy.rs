@@ -18,6 +18,10 @@ use crate::ensemble::RunningDistances;
 /// Passes after which a query whose best candidate is beyond `max_distance` stops.
 pub const HOPELESS_AFTER: u32 = 5;
 
+/// Days from seeding to a grow raft's capture within which the seeder looks for it by
+/// default (seeder.toml's `policy.germination_days`; `nqr-tools eval`'s in-window figures).
+pub const GERMINATION_DAYS: [f64; 2] = [7.0, 14.0];
+
 /// Code size of a pass.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Dim {

@@ -166,7 +166,7 @@ impl Default for PolicyConfig {
             alpha: 0.2,
             passes_16: 10,
             passes_128: 10,
-            germination_days: [7.0, 14.0],
+            germination_days: nqr_core::policy::GERMINATION_DAYS,
             contention: default_contention(),
             max_distance: None,
             settle_s: default_settle_s(),

@@ -16,7 +16,7 @@ use nalgebra::Point2;
 use nqr_core::dataset::Farm;
 use nqr_core::ensemble::l2;
 use nqr_core::health::{self, na, pct};
-use nqr_core::policy::{Action, Dim, PolicyConfig, QueryPolicy};
+use nqr_core::policy::{Action, Dim, GERMINATION_DAYS, PolicyConfig, QueryPolicy};
 use nqr_core::quant::Quant;
 use nqr_core::seedplant::{self, Pattern};
 use nqr_vision::align::{self, Lenses, RaftFit};
@@ -80,6 +80,19 @@ pub struct SeedPlantReport {
     pub one_vs_one: Option<f64>,
     pub seeds_per_raft_median: Option<f64>,
     pub top: TopK,
+    /// As the seeder ranks: only the grow rafts captured `germination_days` after the
+    /// seeding raft (the seeder's default window); a true match outside it is a miss.
+    pub in_window: WindowTopK,
+}
+
+/// Seed-plant figures within the germination window.
+#[derive(Debug, Clone, Serialize)]
+pub struct WindowTopK {
+    pub germination_days: [f64; 2],
+    /// Mean grow rafts in a query's window.
+    pub mean_candidates: Option<f64>,
+    pub top1: Option<f64>,
+    pub one_to_one_top1: Option<f64>,
 }
 
 /// A figure per side of the farm.
@@ -361,7 +374,10 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
 
     // Seeding side: one raft per image, encoded as it lies and turned.
     let mut seeding: Vec<(String, Option<EncodedRaft>)> = vec![];
+    let mut seeded: Vec<f64> = vec![];
+    let seeding_file = farm.root.join("labels/seeding.jsonl");
     for lab in farm.seeding_labels()? {
+        seeded.push(days(&lab.time, &seeding_file)?);
         let lens = lenses.get(&farm, &lab.robot)?;
         let img = camera::read_image(&farm.root.join(&lab.image))?;
         let (rafts, times) = seeder.process(&img, lens)?;
@@ -391,11 +407,14 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
     // Growing side: the first capture of every bench.
     let mut grow_ids: Vec<Option<String>> = vec![];
     let mut growing: Vec<EncodedRaft> = vec![];
+    let mut captured: Vec<f64> = vec![];
+    let growing_file = farm.root.join("labels/growing.jsonl");
     for lab in farm
         .growing_labels()?
         .into_iter()
         .filter(|l| l.capture == 0)
     {
+        let t = days(&lab.time, &growing_file)?;
         let lens = lenses.get(&farm, &lab.robot)?;
         let img = camera::read_image(&farm.root.join(&lab.image))?;
         let (rafts, times) = grower.process(&img, lens)?;
@@ -423,6 +442,7 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
                     .map(|k| format!("{}/{}", lab.robot, lab.rafts[k].slot));
                 grow_ids.push(id);
                 growing.push(r);
+                captured.push(t);
             }
         }
     }
@@ -450,6 +470,12 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
         .zip(&sp_seed)
         .filter(|((id, _), _)| truth_of.get(id).is_some_and(|g| labelled_grow.contains(g)))
         .map(|(_, p)| p.as_ref())
+        .collect();
+    let query_seeded: Vec<f64> = seeding
+        .iter()
+        .zip(&seeded)
+        .filter(|((id, _), _)| truth_of.get(id).is_some_and(|g| labelled_grow.contains(g)))
+        .map(|(_, t)| *t)
         .collect();
     let truth: Vec<Option<usize>> = queries
         .iter()
@@ -531,8 +557,21 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
             seeding: scores[0].report(),
             growing: scores[1].report(),
         },
-        seed_plant: sp
-            .map(|_| seed_plant_report(&sp_queries, &sp_grow, &truth, &sp_ms, sp_counts, cover)),
+        seed_plant: sp.map(|_| {
+            let window = Window {
+                seeded: &query_seeded,
+                captured: &captured,
+            };
+            seed_plant_report(
+                &sp_queries,
+                &sp_grow,
+                &truth,
+                window,
+                &sp_ms,
+                sp_counts,
+                cover,
+            )
+        }),
         table2,
         table4,
         formats: by_format,
@@ -544,6 +583,24 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
             policy_per_query: median(t_policy),
         },
     })
+}
+
+/// Capture times in days: each query's seeding, each candidate's first bench capture.
+#[derive(Clone, Copy)]
+struct Window<'a> {
+    seeded: &'a [f64],
+    captured: &'a [f64],
+}
+
+/// A label's RFC 3339 capture time in days since the epoch.
+fn days(time: &str, file: &Path) -> anyhow::Result<f64> {
+    let t: jiff::Timestamp = time.parse().map_err(|e| {
+        anyhow::anyhow!(
+            "{}: time {time:?} is not an RFC 3339 time: {e}",
+            file.display()
+        )
+    })?;
+    Ok(t.as_millisecond() as f64 / 86_400_000.0)
 }
 
 /// Queries whose one-to-one assignment over `d` is their true candidate.
@@ -561,6 +618,7 @@ fn seed_plant_report(
     queries: &[Option<&Pattern>],
     candidates: &[Option<Pattern>],
     truth: &[Option<usize>],
+    window: Window<'_>,
     ms: &[Vec<f64>; 2],
     seeds: Vec<f64>,
     plant_cover: PlantCover,
@@ -579,7 +637,36 @@ fn seed_plant_report(
         .collect();
     let r = ranks(&d, truth);
     let right = one_to_one_right(&d, truth);
+    let [lo, hi] = GERMINATION_DAYS;
+    let mut sizes = vec![];
+    let dw: Vec<Vec<f32>> = d
+        .iter()
+        .zip(window.seeded)
+        .map(|(row, s)| {
+            let row: Vec<f32> = row
+                .iter()
+                .zip(window.captured)
+                .map(|(d, c)| {
+                    if (lo..=hi).contains(&(c - s)) {
+                        *d
+                    } else {
+                        f32::INFINITY
+                    }
+                })
+                .collect();
+            sizes.push(row.iter().filter(|d| d.is_finite()).count() as f64);
+            row
+        })
+        .collect();
+    // A true match outside the window is at infinite distance: a miss, as for the seeder.
+    let rw = ranks(&dw, truth);
     SeedPlantReport {
+        in_window: WindowTopK {
+            germination_days: GERMINATION_DAYS,
+            mean_candidates: health::mean(&sizes).map(|m| (m * 10.0).round() / 10.0),
+            top1: topk(&rw, 1),
+            one_to_one_top1: pct(one_to_one_right(&dw, truth), truth.len()),
+        },
         plant_cover,
         patterns: Sides {
             seeding: queries.iter().filter(|p| p.is_some()).count(),
@@ -800,6 +887,15 @@ pub fn markdown(res: &EvalReport) -> String {
             na(&sp.one_vs_one),
             na(&sp.one_to_one_top1),
         ));
+        let w = &sp.in_window;
+        l.push(format!(
+            "In the seeder's germination window ({}-{} days after seeding; {} grow rafts per query on average): top1 {}, one-to-one top1 {}",
+            w.germination_days[0],
+            w.germination_days[1],
+            na(&w.mean_candidates),
+            na(&w.top1),
+            na(&w.one_to_one_top1),
+        ));
     }
     l.push(String::new());
     l.push("Table IV (the policy replayed; bytes as float32):".into());
@@ -866,6 +962,50 @@ mod tests {
         assert_eq!(alpha(f32::INFINITY), "\"inf\"");
         assert_eq!(alpha(f32::NEG_INFINITY), "\"-inf\"");
         assert_eq!(alpha(0.3), "0.30000001192092896");
+    }
+
+    #[test]
+    fn in_the_window_a_raft_captured_too_early_or_late_is_no_candidate() {
+        let grid = nqr_core::grid::RaftGrid::new(4, 6).unwrap();
+        let at = |pts: &[(f64, f64)]| seedplant::seed_pattern(pts, &grid).unwrap();
+        let (a, b) = (at(&[(0.5, 0.5), (1.5, 2.5)]), at(&[(4.5, 3.5), (5.2, 0.4)]));
+        // Candidate 0 has plants where the queries have seeds, candidate 1 elsewhere; the
+        // queries' true raft is candidate 1, and candidate 0 was captured 3 days after
+        // seeding, too early to be theirs.
+        let queries = [Some(&a), Some(&a)];
+        let candidates = [Some(a.clone()), Some(b.clone())];
+        let truth = [Some(1), Some(1)];
+        let window = Window {
+            seeded: &[0.0, 0.0],
+            captured: &[3.0, 10.0],
+        };
+        let ms = [vec![], vec![]];
+        let cover = PlantCover::SoilContrast;
+        let r = seed_plant_report(&queries, &candidates, &truth, window, &ms, vec![], cover);
+        assert_eq!(
+            r.top.top1,
+            Some(0.0),
+            "among all rafts, candidate 0 looks best"
+        );
+        assert_eq!(
+            r.in_window.top1,
+            Some(100.0),
+            "in the window, only candidate 1 is left"
+        );
+        assert_eq!(r.in_window.mean_candidates, Some(1.0));
+        assert_eq!(r.in_window.germination_days, GERMINATION_DAYS);
+    }
+
+    #[test]
+    fn label_times_are_rfc_3339_or_an_error_naming_the_file() {
+        let f = Path::new("labels/seeding.jsonl");
+        assert_eq!(days("1970-01-02T12:00:00Z", f).unwrap(), 1.5);
+        assert_eq!(days("1970-01-02T13:00:00+01:00", f).unwrap(), 1.5);
+        let e = days("yesterday", f).unwrap_err().to_string();
+        assert!(
+            e.contains("labels/seeding.jsonl") && e.contains("yesterday"),
+            "{e}"
+        );
     }
 
     #[test]
