@@ -41,6 +41,7 @@ def score(data: Path, models: Path, out_dir: Path, plant_cover: str = "network")
         "one_to_one_top1_F128": r["table2"]["F128"].get("one_to_one_top1"),
         "plant_cover": sp.get("plant_cover"), "seed_plant_top1": (sp.get("top") or {}).get("top1"),
         "seed_plant_one_to_one_top1": sp.get("one_to_one_top1"),
+        "seed_plant_top1_in_window": (sp.get("in_window") or {}).get("top1"),
     }  # fmt: skip
 
 
@@ -81,14 +82,16 @@ def _na(x) -> str:
 def _write(res: dict, out: Path) -> None:
     (out / "any-farm.json").write_text(json.dumps(res, indent=2) + "\n")
     lines = ["| models | farm | seeding aligned % | growing aligned % | queries x candidates | top-1 F128 multi | "
-             "top-1 F16 multi | policy top-1 (α 0.3) | seed-plant top-1 |", "|---" * 9 + "|"]  # fmt: skip
+             "top-1 F16 multi | policy top-1 (α 0.3) | seed-plant top-1 (in the germination window) |",
+             "|---" * 9 + "|"]  # fmt: skip
     for r in res["zero_shot"]:
         lines.append(f"| {r['models']} | {r['farm']} | {_pct(r['seeding_aligned'])} | {_pct(r['growing_aligned'])} | "
                      f"{r['queries']} x {r['candidates']} | {_na(r['top1_F128_multi'])} | {_na(r['top1_F16_multi'])} | "
-                     f"{_na(r['top1_policy'])} | {_na(r['seed_plant_top1'])} |")  # fmt: skip
+                     f"{_na(r['top1_policy'])} | {_sp(r)} |")  # fmt: skip
     if res["adapted"]:
         lines += ["", "| labelled images (with seeds) | hand-matched pairs | seeding aligned % | growing aligned % | "
-                  "top-1 F128 multi | policy top-1 (α 0.3) | last round's pairs (precision) | seed-plant top-1 |",
+                  "top-1 F128 multi | policy top-1 (α 0.3) | last round's pairs (precision) | seed-plant top-1 (in the "
+                  "germination window) |",
                   "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         rows = sorted(res["adapted"], key=lambda r: r["labels"])
         for r in rows:
@@ -96,9 +99,13 @@ def _write(res: dict, out: Path) -> None:
             prec = last[0].get("pair_precision")
             lines.append(f"| {r['labels']} ({r['seed_labelled']}) | 0 | {_pct(r['seeding_aligned'])} | "
                          f"{_pct(r['growing_aligned'])} | {_na(r['top1_F128_multi'])} | {_na(r['top1_policy'])} | "
-                         f"{last[0].get('pairs', 'n/a')} ({_pct(prec)}) | {_na(r['seed_plant_top1'])} |")  # fmt: skip
+                         f"{last[0].get('pairs', 'n/a')} ({_pct(prec)}) | {_sp(r)} |")  # fmt: skip
         _plot(rows, out / "adapt.png")
     (out / "any-farm.md").write_text("\n".join(lines) + "\n")
+
+
+def _sp(r: dict) -> str:
+    return f"{_na(r.get('seed_plant_top1'))} ({_na(r.get('seed_plant_top1_in_window'))})"
 
 
 def _pct(x) -> str:
