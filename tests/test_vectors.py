@@ -31,7 +31,7 @@ def test_corners_group_as_the_vectors_say():
         peaks = [np.array(p, dtype=np.float64).reshape(-1, 3) for p in c["corners"]]
         max_side = np.inf if c["max_side"] is None else c["max_side"]
         size = tuple(c["size"]) if c["size"] else None
-        got = group_corners(peaks, c["aspect"], c["aspect_tol"], max_side, size)
+        got = group_corners(peaks, c["aspect"], c["aspect_tol"], max_side, size, c["strong"])
         assert len(got) == len(c["rafts"]), n
         for (q, s), w in zip(got, c["rafts"], strict=True):
             assert abs(s - w["score"]) < 1e-9, n
