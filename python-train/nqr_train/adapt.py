@@ -184,7 +184,7 @@ def cut_farm(farm: Farm, models: Path, progress: bool, seed_plant: bool = False)
     lenses = align.lenses(farm)
     rows, cols = farm.rows, farm.cols
     if seed_plant:
-        from . import seedplant, seeds
+        from . import seedplant
         from .evaluate import Models
 
         m = Models(models)
@@ -211,13 +211,10 @@ def cut_farm(farm: Farm, models: Path, progress: bool, seed_plant: bool = False)
             raft = align.normalize(img, lens, H, rows, cols, CELL_PX)
             if seed_plant and side == "seeding":
                 big = align.normalize(img, lens, H, rows, cols, s_px).astype(np.float32)
-                pts = seeds.seed_points(detector(big[None])[0])
-                uv = (pts + 0.5) / s_px if len(pts) else np.zeros((0, 2))
-                s_pat.append(seedplant.pattern(seedplant.seed_map(uv, rows, cols)))
+                s_pat.append(seedplant.pattern(seedplant.detected_seed_map(detector(big[None])[0], s_px, rows, cols)))
             elif seed_plant:
-                r40 = align.normalize(img, lens, H, rows, cols, seedplant.CELL_PX).astype(np.uint8)
-                mask = seedplant.soil_contrast_mask(r40, seedplant.CELL_PX)
-                g_pat.append(seedplant.pattern(seedplant.mask_shares(mask, rows, cols)))
+                r40 = align.normalize(img, lens, H, rows, cols, seedplant.CELL_PX)
+                g_pat.append(seedplant.pattern(seedplant.contrast_shares(r40, rows, cols)))
             if side == "seeding":
                 seeding.append(raft), s_img.append(image), s_t.append(t)
             else:
@@ -337,10 +334,11 @@ def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptC
         row = {"round": r, **_score(d, allowed, truth)}
         pick = d
         if teacher is not None:
-            pick = teacher if r == 0 else fused(d, teacher, allowed)
+            both = fused(d, teacher, allowed)
+            pick = teacher if r == 0 else both
             reading = np.where(np.isfinite(teacher), turned, reading)
             row["seed_plant"] = _score(teacher, allowed, truth)
-            row["fused"] = _score(fused(d, teacher, allowed), allowed, truth)
+            row["fused"] = _score(both, allowed, truth)
         if r == conf.rounds:  # the last ranking: how the adapted networks do
             rounds.append(row)
             break
@@ -395,6 +393,10 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
                            "images (half of --labels)")  # fmt: skip
     if not (models / "manifest.json").exists():
         raise DatasetError(f"{models / 'manifest.json'}: file not found (the base model set)")
+    if conf.pairs_from not in ("codes", "seed-plant"):
+        raise DatasetError(f"pairs from {conf.pairs_from!r}: not codes or seed-plant")
+    if conf.rounds > 0 and conf.pairs_from == "seed-plant" and not (models / "seeds.onnx").exists():
+        raise DatasetError(f"{models}: no seeds.onnx, which pairs from seed-plant matching need")
     from . import export
 
     ckpt = out / "checkpoints"
@@ -424,10 +426,6 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
         report["seconds"] = round(time.time() - t0, 1)
         (out / "adapt.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
         return report
-    if conf.pairs_from not in ("codes", "seed-plant"):
-        raise DatasetError(f"pairs from {conf.pairs_from!r}: not codes or seed-plant")
-    if conf.pairs_from == "seed-plant" and not (out / "seeds.onnx").exists():
-        raise DatasetError(f"{models}: no seeds.onnx, which pairs from seed-plant matching need")
     cut = cut_farm(farm, out, progress, seed_plant=conf.pairs_from == "seed-plant")
     report["cut"] = cut.found
     truth = truth_of(farm, cut)

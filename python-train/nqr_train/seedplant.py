@@ -95,6 +95,21 @@ def plant_map(shares: np.ndarray, rows: int, cols: int) -> np.ndarray:
     return s.transpose(0, 2, 1, 3).reshape(rows * SUB, cols * SUB)
 
 
+def detected_seed_map(heatmaps: np.ndarray, cell_px: int, rows: int, cols: int) -> np.ndarray:
+    """The seed detector's output [C x h x w] on a raft normalized at `cell_px` -> seeds per
+    sub-patch (the seeder's seeding side)."""
+    from . import seeds
+
+    pts = seeds.seed_points(heatmaps)
+    return seed_map((pts + 0.5) / cell_px if len(pts) else np.zeros((0, 2)), rows, cols)
+
+
+def contrast_shares(raft: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """A grow raft normalized at CELL_PX -> plant cover per sub-patch by soil contrast (the
+    growers' `plant_cover = "soil-contrast"`)."""
+    return mask_shares(soil_contrast_mask(raft.astype(np.uint8), CELL_PX), rows, cols)
+
+
 def seed_pattern(seeds_uv: np.ndarray, rows: int, cols: int) -> np.ndarray | None:
     return pattern(seed_map(seeds_uv, rows, cols))
 
@@ -178,7 +193,7 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
     import onnxruntime as ort
     from tqdm import tqdm
 
-    from . import align, seeds
+    from . import align
     from .dataset import Farm
 
     farm = Farm.open(data)
@@ -201,15 +216,14 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
         if lab["raft"] not in truth:
             continue
         out = detector.run(None, {"image": cut(farm.image(lab["image"]), lab["robot"], lab["vertices"], s_px)[None]})
-        pts = seeds.seed_points(out[0][0])
-        seed_maps.append(seed_map((pts + 0.5) / s_px if len(pts) else np.zeros((0, 2)), rows, cols))
+        seed_maps.append(detected_seed_map(out[0][0], s_px, rows, cols))
         sids.append(lab["raft"])
     plant_maps, contrast_maps, gids = [], [], []
     for lab in tqdm([g for g in farm.growing_labels() if g["capture"] == 0], desc="bench images", disable=not progress):
         img = farm.image(lab["image"])
         for r in lab["rafts"]:
             raft = cut(img, lab["robot"], r["vertices"], CELL_PX)
-            contrast_maps.append(mask_shares(soil_contrast_mask(raft.astype(np.uint8), CELL_PX), rows, cols))
+            contrast_maps.append(contrast_shares(raft, rows, cols))
             if p_px != CELL_PX:
                 raft = cut(img, lab["robot"], r["vertices"], p_px)
             logit = plants.run(None, {"raft": raft[None]})[0][0, 0]

@@ -461,22 +461,17 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
                 .map(move |r| format!("{}/{}", l.robot, r.slot))
         })
         .collect();
-    let queries: Vec<&(String, Option<EncodedRaft>)> = seeding
-        .iter()
-        .filter(|(id, _)| truth_of.get(id).is_some_and(|g| labelled_grow.contains(g)))
-        .collect();
-    let sp_queries: Vec<Option<&Pattern>> = seeding
+    // A query: a seeding raft whose true grow raft is labelled.
+    let is_query = |id: &String| truth_of.get(id).is_some_and(|g| labelled_grow.contains(g));
+    let queries: Vec<&(String, Option<EncodedRaft>)> =
+        seeding.iter().filter(|(id, _)| is_query(id)).collect();
+    let (sp_queries, query_seeded): (Vec<Option<&Pattern>>, Vec<f64>) = seeding
         .iter()
         .zip(&sp_seed)
-        .filter(|((id, _), _)| truth_of.get(id).is_some_and(|g| labelled_grow.contains(g)))
-        .map(|(_, p)| p.as_ref())
-        .collect();
-    let query_seeded: Vec<f64> = seeding
-        .iter()
         .zip(&seeded)
-        .filter(|((id, _), _)| truth_of.get(id).is_some_and(|g| labelled_grow.contains(g)))
-        .map(|(_, t)| *t)
-        .collect();
+        .filter(|(((id, _), _), _)| is_query(id))
+        .map(|((_, p), t)| (p.as_ref(), *t))
+        .unzip();
     let truth: Vec<Option<usize>> = queries
         .iter()
         .map(|(id, raft)| {

@@ -299,6 +299,33 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
+/// One image's corner peaks -> its rafts (the same steps as `nqr_train.align.group_rafts`).
+pub fn group_rafts(peaks: &[Vec<Peak>; 4], aspect: f64) -> Vec<([Point2<f64>; 4], f64)> {
+    let groups = group_corners(peaks, aspect, 1.35, f64::INFINITY, None, 0.0);
+    if groups.len() < 3 {
+        return group_corners(peaks, aspect, 1.35, f64::INFINITY, None, STRONG_PEAK);
+    }
+    // Rafts of one image are about the same size: a group spanning two rafts is too long.
+    // The median comes from grouping without STRONG_PEAK: on a bench, a raft whose corner
+    // shared with its neighbour is faint would take the neighbour's sure one.
+    let (mut short, mut long): (Vec<f64>, Vec<f64>) = groups
+        .iter()
+        .map(|(q, _)| {
+            let (a, b) = ((q[1] - q[0]).norm(), (q[3] - q[0]).norm());
+            (a.min(b), a.max(b))
+        })
+        .unzip();
+    let (short, long) = (median(&mut short), median(&mut long));
+    group_corners(
+        peaks,
+        aspect,
+        1.35,
+        1.2 * long,
+        Some((long, short)),
+        STRONG_PEAK,
+    )
+}
+
 /// Raw image -> rafts (image-ordered corners in undistorted pixels, score), best first.
 pub fn detect_rafts(
     img: &Mat,
@@ -336,29 +363,7 @@ pub fn detect_in_undistorted(
     let out = run3(box_model, &to_input(&small)?)?;
     let peaks: [Vec<Peak>; 4] =
         std::array::from_fn(|k| decode(&out.view(), k, 4, conf.box_threshold));
-    let mut groups = group_corners(&peaks, aspect, 1.35, f64::INFINITY, None, 0.0);
-    if groups.len() >= 3 {
-        // Rafts of one image are about the same size (see the Python reference, `group_rafts`);
-        // the median comes from grouping without STRONG_PEAK (touching rafts' faint shared corners).
-        let (mut short, mut long): (Vec<f64>, Vec<f64>) = groups
-            .iter()
-            .map(|(q, _)| {
-                let (a, b) = ((q[1] - q[0]).norm(), (q[3] - q[0]).norm());
-                (a.min(b), a.max(b))
-            })
-            .unzip();
-        let (short, long) = (median(&mut short), median(&mut long));
-        groups = group_corners(
-            &peaks,
-            aspect,
-            1.35,
-            1.2 * long,
-            Some((long, short)),
-            STRONG_PEAK,
-        );
-    } else {
-        groups = group_corners(&peaks, aspect, 1.35, f64::INFINITY, None, STRONG_PEAK);
-    }
+    let groups = group_rafts(&peaks, aspect);
     let to_und = |p: Point2<f64>| Point2::new(p.x * sx + 0.5 * sx - 0.5, p.y * sy + 0.5 * sy - 0.5);
     Ok(groups
         .into_iter()
