@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from nqr_train import seedplant, seeds
-from nqr_train.align import Lens, apply_h, decode, grid_points, group_corners, raft_from_label_vertices
+from nqr_train.align import Lens, apply_h, decode, grid_points, group_corners, largest_raft, raft_from_label_vertices
 from nqr_train.evaluate import replay_policy
 from nqr_train.vectors import VECTORS
 
@@ -36,6 +36,19 @@ def test_corners_group_as_the_vectors_say():
         for (q, s), w in zip(got, c["rafts"], strict=True):
             assert abs(s - w["score"]) < 1e-9, n
             np.testing.assert_allclose(np.asarray(q, float), w["corners"], atol=1e-6, err_msg=str(n))
+
+
+def test_a_lone_raft_is_found_as_the_vectors_say():
+    cases = _cases("largest_raft")
+    assert len(cases) >= 50 and sum(c["raft"] is None for c in cases) >= 3
+    for n, c in enumerate(cases):
+        peaks = [np.array(p, dtype=np.float64).reshape(-1, 3) for p in c["corners"]]
+        got = largest_raft(peaks, c["aspect"], c["aspect_tol"])
+        if c["raft"] is None:
+            assert got is None, n
+            continue
+        assert abs(got[1] - c["raft"]["score"]) < 1e-9, n
+        np.testing.assert_allclose(got[0], c["raft"]["corners"], atol=1e-6, err_msg=str(n))
 
 
 def test_labelled_grids_fit_as_the_vectors_say():

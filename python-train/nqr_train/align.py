@@ -27,6 +27,7 @@ a flat raft is exactly one homography.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import cv2
@@ -285,6 +286,11 @@ def box_input(und: np.ndarray, scale: int) -> tuple[np.ndarray, np.ndarray]:
 # (the junctions of dark cell walls look like a rim's corner) then neither block its sides
 # nor stand in for its far corners.
 STRONG_PEAK = 0.5
+# A seeding image's raft: the largest quadrilateral of the best ONE_RAFT_PEAKS corner peaks of
+# each type, down to ONE_RAFT_THRESHOLD (below the box threshold: one faint rim corner must not
+# lose the raft).
+ONE_RAFT_PEAKS = 6
+ONE_RAFT_THRESHOLD = 0.1
 
 
 def group_corners(
@@ -431,14 +437,64 @@ def group_rafts(peaks_by_type: list[np.ndarray], aspect: float) -> list[tuple[np
     return group_corners(peaks_by_type, aspect, max_side=1.2 * long, size=(long, short))
 
 
+def largest_raft(
+    peaks_by_type: list[np.ndarray], aspect: float, aspect_tol: float = 1.35, k: int = ONE_RAFT_PEAKS
+) -> tuple[np.ndarray, float] | None:  # fmt: skip
+    """The largest quadrilateral of one peak of each type among the `k` best of each: the raft
+    of an image that holds one (a seeding image), or None. Its corners must lie in image order
+    (TL left of TR, above BL, ...), opposite sides within `aspect_tol` of each other and the
+    shape within `aspect_tol` of the raft's aspect, either way round.
+
+    Dark cell walls meet like a raft's corners, so the box network also fires inside the raft;
+    those junctions can only span a smaller quadrilateral than the rim's corners."""
+    tops = [np.asarray(p, np.float64).reshape(-1, 3)[:k] for p in peaks_by_type]
+    if any(len(p) == 0 for p in tops):
+        return None
+    best, best_area = None, 0.0
+    for a, b, c, d in itertools.product(*tops):  # TL, TR, BR, BL
+        q = np.array([a[:2], b[:2], c[:2], d[:2]])
+        if not (q[1, 0] > q[0, 0] and q[2, 0] > q[3, 0] and q[3, 1] > q[0, 1] and q[2, 1] > q[1, 1]):
+            continue
+        top, right = np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[1])
+        bottom, left = np.linalg.norm(q[2] - q[3]), np.linalg.norm(q[3] - q[0])
+        if min(top, right, bottom, left) <= 0:
+            continue
+        if max(top, bottom) > aspect_tol * min(top, bottom) or max(left, right) > aspect_tol * min(left, right):
+            continue
+        w, h = (top + bottom) / 2, (left + right) / 2
+        r = max(w, h) / min(w, h)
+        if not (aspect / aspect_tol <= r <= aspect * aspect_tol):
+            continue
+        x, y = q[:, 0], q[:, 1]
+        area = 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+        if area > best_area:
+            best, best_area = (q, float(np.mean([a[2], b[2], c[2], d[2]]))), area
+    return best
+
+
+def rafts_from_box(out: np.ndarray, conf: AlignConf, aspect: float, one: bool,
+                   heatmaps: int = BOX_HEATMAPS) -> list[tuple[np.ndarray, float]]:  # fmt: skip
+    """The box network's output -> rafts [(image-ordered corners [4 x 2], score)] in its input
+    pixels, best first. `one`: the image holds one raft (a seeding image), the largest
+    quadrilateral of corner peaks down to ONE_RAFT_THRESHOLD when there is one (nqr_vision::align::detect)."""
+    if one:
+        low = [decode(out, k, heatmaps, min(ONE_RAFT_THRESHOLD, conf.box_threshold))[0] for k in range(4)]
+        found = largest_raft(low, aspect)
+        if found is not None:
+            return [found]
+    peaks_by_type = [decode(out, k, heatmaps, conf.box_threshold)[0] for k in range(4)]
+    return group_rafts(peaks_by_type, aspect)
+
+
 def detect_rafts(
-    img: np.ndarray, lens: Lens, box_net, conf: AlignConf, aspect: float, heatmaps: int = BOX_HEATMAPS
-) -> list[tuple[np.ndarray, float]]:
-    """Raw image -> [(image-ordered corners [4 x 2] in undistorted pixels, score)], best first."""
+    img: np.ndarray, lens: Lens, box_net, conf: AlignConf, aspect: float, one: bool = False,
+    heatmaps: int = BOX_HEATMAPS,
+) -> list[tuple[np.ndarray, float]]:  # fmt: skip
+    """Raw image -> [(image-ordered corners [4 x 2] in undistorted pixels, score)], best first;
+    `one`: the image holds one raft (`rafts_from_box`)."""
     small, A = box_input(lens.undistort(img), conf.box_scale)
     out = np.asarray(box_net(small[None].astype(np.float32)))[0]
-    peaks_by_type = [decode(out, k, heatmaps, conf.box_threshold)[0] for k in range(4)]
-    return [(apply_h(A, q), s) for q, s in group_rafts(peaks_by_type, aspect)]
+    return [(apply_h(A, q), s) for q, s in rafts_from_box(out, conf, aspect, one, heatmaps)]
 
 
 def crop_for(img: np.ndarray, lens: Lens, corners_raft_order: np.ndarray, geo: CropGeometry, border: float):
@@ -513,5 +569,5 @@ def align_image(
 ) -> list[RaftFit]:  # fmt: skip
     """Every raft in a raw image, at most `max_rafts` (10 on a bench, 1 in a seeding image)."""
     aspect = (geo.cols + 2 * border) / (geo.rows + 2 * border)
-    found = detect_rafts(img, lens, box_net, conf, aspect)[:max_rafts]
+    found = detect_rafts(img, lens, box_net, conf, aspect, one=max_rafts == 1)[:max_rafts]
     return [fit_raft(img, lens, c, vertex_net, geo, border, conf) for c, _ in found]

@@ -67,8 +67,7 @@ def pipeline(data: Path, models_dir: Path, threads: int = 2, repeats: int = 10) 
             t0 = time.perf_counter()
             small, A = align.box_input(und, conf.box_scale)
             heat = box(small[None].astype(np.float32))[0]
-            peaks = [align.decode(heat, k, align.BOX_HEATMAPS, conf.box_threshold)[0] for k in range(4)]
-            groups = align.group_rafts(peaks, aspect)
+            groups = align.rafts_from_box(heat, conf, aspect, one=side == "S")
             found = [align.apply_h(A, q) for q, _ in groups][: 1 if side == "S" else 10]
             t["bbox_nn"] = time.perf_counter() - t0
             t0 = time.perf_counter()

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from . import seedplant, seeds
-from .align import STRONG_PEAK, Lens, apply_h, grid_points, group_corners, raft_from_label_vertices
+from .align import STRONG_PEAK, Lens, apply_h, grid_points, group_corners, largest_raft, raft_from_label_vertices
 from .evaluate import replay_policy
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -68,6 +68,39 @@ def group_corners_cases(n: int = 60, seed: int = 1) -> list[dict]:
             **{k: (None if v == np.inf else v) for k, v in st.items()},
             "rafts": [{"corners": np.asarray(q, float).tolist(), "score": float(sc)} for q, sc in rafts],
         })  # fmt: skip
+    return cases
+
+
+def largest_raft_cases(n: int = 60, seed: int = 2) -> list[dict]:
+    """One raft's corner peaks (jittered, one sometimes missed) among wall junctions inside it
+    (peaks of every type at grid lines, some surer than the rim) and a few false peaks outside."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    for _ in range(n):
+        rows, cols = (int(x) for x in rng.choice([(6, 12), (8, 12), (8, 16), (10, 20)]))
+        aspect = (cols + 1.5) / (rows + 1.5)
+        long = float(rng.uniform(150, 400))
+        turned = bool(rng.random() < 0.3)
+        w, h = (long / aspect, long) if turned else (long, long / aspect)
+        x0, y0, angle = float(rng.uniform(10, 60)), float(rng.uniform(10, 60)), float(rng.normal(0, 0.08))
+        c, s = np.cos(angle), np.sin(angle)
+        rot = np.array([[c, -s], [s, c]])
+        unit = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+        peaks: list[list[list[float]]] = [[], [], [], []]
+        for t in range(4):
+            if rng.random() < 0.9:
+                p = (unit[t] * [w, h]) @ rot.T + [x0, y0] + rng.normal(0, 1.0, 2)
+                peaks[t].append([*p, float(rng.uniform(0.15, 0.95))])
+            for _ in range(int(rng.integers(0, 5))):  # junctions of the walls, inside the raft
+                u = (rng.integers(1, cols) / cols, rng.integers(1, rows) / rows)
+                p = (np.array(u) * [w, h]) @ rot.T + [x0, y0] + rng.normal(0, 1.0, 2)
+                peaks[t].append([*p, float(rng.uniform(0.1, 0.9))])
+            for _ in range(int(rng.integers(0, 2))):  # false peaks anywhere
+                peaks[t].append([float(rng.uniform(0, 500)), float(rng.uniform(0, 500)), float(rng.uniform(0.1, 0.4))])
+        arrs = [np.array(sorted(p, key=lambda q: -q[2]), float).reshape(-1, 3) for p in peaks]
+        got = largest_raft(arrs, aspect)
+        cases.append({"corners": [a.tolist() for a in arrs], "aspect": aspect, "aspect_tol": 1.35,
+                      "raft": None if got is None else {"corners": got[0].tolist(), "score": got[1]}})  # fmt: skip
     return cases
 
 
@@ -343,6 +376,7 @@ def soil_contrast_cases(n: int = 8, seed: int = 6) -> list[dict]:
 
 VECTORS = {
     "group_corners": group_corners_cases,
+    "largest_raft": largest_raft_cases,
     "fit_grid": fit_grid_cases,
     "seed_points": seed_points_cases,
     "policy": policy_cases,

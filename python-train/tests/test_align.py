@@ -69,6 +69,36 @@ def test_faint_corners_inside_a_raft_neither_block_nor_replace_its_sure_corners(
     assert np.abs(align.group_corners(faint, aspect=12.75 / 8.75)[0][0] - raft).max() < 1e-9
 
 
+def _dark_walled_raft():
+    """A black-walled seeding raft as the box network saw it (heldout farm 3102, S00): the rim's
+    corners and, inside, wall junctions of every type, some surer than a rim corner."""
+    rim = np.array([[71.2, 44.2], [356.7, 56.9], [346.9, 261.8], [57.7, 240.3]])
+    peaks = [np.array([[71.2, 44.2, 0.77], [324.1, 111.8, 0.73], [302.0, 88.3, 0.66], [228.1, 175.8, 0.64],
+                       [140.0, 147.7, 0.52]]),
+             np.array([[356.7, 56.9, 0.85], [203.0, 152.1, 0.59], [299.1, 64.7, 0.58]]),
+             np.array([[346.9, 261.8, 0.46], [226.5, 149.0, 0.21]]),
+             np.array([[57.7, 240.3, 0.74], [246.7, 243.8, 0.19]])]  # fmt: skip
+    return rim, peaks
+
+
+def test_a_lone_raft_is_its_rim_not_the_junctions_of_its_walls():
+    rim, peaks = _dark_walled_raft()
+    aspect = 12.75 / 8.75
+    assert np.abs(align.group_rafts(peaks, aspect)[0][0] - rim).max() > 20  # a junction as its top-right
+    q, score = align.largest_raft(peaks, aspect)
+    assert np.abs(q - rim).max() < 1e-9
+    assert abs(score - np.mean([0.77, 0.85, 0.46, 0.74])) < 1e-12
+
+
+def test_a_lone_raft_needs_a_peak_of_every_type_and_the_raft_shape():
+    _, peaks = _dark_walled_raft()
+    aspect = 12.75 / 8.75
+    assert align.largest_raft([*peaks[:3], np.zeros((0, 3))], aspect) is None
+    rims = [p[:1] for p in peaks]
+    assert align.largest_raft(rims, 1.0, 1.05) is None  # not a square raft: the grouping decides
+    assert align.largest_raft(rims, aspect) is not None
+
+
 def test_touching_rafts_with_faint_shared_corners_do_not_merge():
     # Two rows of rafts touching along their long sides: the shared corners are faint, the outer
     # ones sure. Sure corners alone would make one raft of two stacked ones.

@@ -166,7 +166,7 @@ impl Pipeline {
 
         let t = Instant::now();
         let aspect = (geo.cols as f64 + 2.0 * a.border) / (geo.rows as f64 + 2.0 * a.border);
-        let found = align::detect_in_undistorted(&und, &mut a.box_model, &a.conf, aspect)?;
+        let found = align::detect_in_undistorted(&und, &mut a.box_model, &a.conf, aspect, seeding)?;
         times.bbox_nn = ms(t);
 
         let t = Instant::now();

@@ -9,7 +9,7 @@ use ndarray::{Array2, Array3};
 use nqr_core::RaftGrid;
 use nqr_core::dataset::CameraCalibration;
 use nqr_core::grid;
-use nqr_vision::align::{self, Peak, group_corners};
+use nqr_vision::align::{self, Peak, group_corners, largest_raft};
 use nqr_vision::camera::Lens;
 use nqr_vision::seeds;
 use opencv::prelude::MatTraitConst;
@@ -50,23 +50,51 @@ fn seed_list(v: &[(f64, f64)]) -> Vec<Point2<f64>> {
     v.iter().map(|&(x, y)| Point2::new(x, y)).collect()
 }
 
+fn peaks_of(c: &Value) -> [Vec<Peak>; 4] {
+    std::array::from_fn(|t| {
+        c["corners"][t]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| Peak {
+                x: f(&p[0]),
+                y: f(&p[1]),
+                score: f(&p[2]),
+            })
+            .collect()
+    })
+}
+
+#[test]
+fn a_lone_raft_is_found_as_in_python() {
+    let cases = vectors("largest_raft");
+    assert!(cases.len() >= 50);
+    for (n, c) in cases.iter().enumerate() {
+        let got = largest_raft(&peaks_of(c), f(&c["aspect"]), f(&c["aspect_tol"]));
+        match (&got, c["raft"].is_null()) {
+            (None, true) => {}
+            (Some((q, score)), false) => {
+                let w = &c["raft"];
+                assert!((score - f(&w["score"])).abs() < 1e-9, "case {n}");
+                for (k, p) in q.iter().enumerate() {
+                    let e = &w["corners"][k];
+                    assert!(
+                        (p.x - f(&e[0])).abs() < 1e-6 && (p.y - f(&e[1])).abs() < 1e-6,
+                        "case {n}: corner {k} {p:?} vs {e}"
+                    );
+                }
+            }
+            _ => panic!("case {n}: {got:?} vs {}", c["raft"]),
+        }
+    }
+}
+
 #[test]
 fn corners_group_into_the_same_rafts_as_in_python() {
     let cases = vectors("group_corners");
     assert!(cases.len() >= 50);
     for (n, c) in cases.iter().enumerate() {
-        let peaks: [Vec<Peak>; 4] = std::array::from_fn(|t| {
-            c["corners"][t]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|p| Peak {
-                    x: f(&p[0]),
-                    y: f(&p[1]),
-                    score: f(&p[2]),
-                })
-                .collect()
-        });
+        let peaks = peaks_of(c);
         let size = c["size"].as_array().map(|s| (f(&s[0]), f(&s[1])));
         let max_side = c["max_side"].as_f64().unwrap_or(f64::INFINITY);
         let strong = f(&c["strong"]);

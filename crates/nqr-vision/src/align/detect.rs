@@ -112,6 +112,61 @@ type Side = (usize, usize, Dir, Dir, usize, usize);
 /// raft (the junctions of dark cell walls look like a rim's corner) then neither block
 /// its sides nor stand in for its far corners.
 pub const STRONG_PEAK: f64 = 0.5;
+/// A seeding image's raft: the largest quadrilateral of the best `ONE_RAFT_PEAKS` corner
+/// peaks of each type, down to `ONE_RAFT_THRESHOLD` (below the box threshold: one faint
+/// rim corner must not lose the raft).
+pub const ONE_RAFT_PEAKS: usize = 6;
+pub const ONE_RAFT_THRESHOLD: f64 = 0.1;
+
+/// The largest quadrilateral of one peak of each type among the best `ONE_RAFT_PEAKS` of
+/// each: the raft of an image that holds one, or None. The same rule as
+/// `nqr_train.align.largest_raft`: corners in image order, opposite sides within
+/// `aspect_tol` of each other, the shape within `aspect_tol` of the raft's aspect.
+///
+/// Dark cell walls meet like a raft's corners, so the box network also fires inside the
+/// raft; those junctions can only span a smaller quadrilateral than the rim's corners.
+pub fn largest_raft(
+    corners: &[Vec<Peak>; 4],
+    aspect: f64,
+    aspect_tol: f64,
+) -> Option<([Point2<f64>; 4], f64)> {
+    let top = |k: usize| &corners[k][..corners[k].len().min(ONE_RAFT_PEAKS)];
+    let mut best: Option<([Point2<f64>; 4], f64)> = None;
+    let mut best_area = 0.0;
+    for a in top(0) {
+        for b in top(1) {
+            for c in top(2) {
+                for d in top(3) {
+                    let q = [a, b, c, d].map(|p| Point2::new(p.x, p.y));
+                    if !(q[1].x > q[0].x && q[2].x > q[3].x && q[3].y > q[0].y && q[2].y > q[1].y) {
+                        continue;
+                    }
+                    let (t, r) = ((q[1] - q[0]).norm(), (q[2] - q[1]).norm());
+                    let (bo, l) = ((q[2] - q[3]).norm(), (q[3] - q[0]).norm());
+                    if t.min(r).min(bo).min(l) <= 0.0
+                        || t.max(bo) > aspect_tol * t.min(bo)
+                        || l.max(r) > aspect_tol * l.min(r)
+                    {
+                        continue;
+                    }
+                    let (w, h) = ((t + bo) / 2.0, (l + r) / 2.0);
+                    let ratio = w.max(h) / w.min(h);
+                    if !(aspect / aspect_tol <= ratio && ratio <= aspect * aspect_tol) {
+                        continue;
+                    }
+                    let xy: f64 = (0..4).map(|i| q[i].x * q[(i + 1) % 4].y).sum();
+                    let yx: f64 = (0..4).map(|i| q[i].y * q[(i + 1) % 4].x).sum();
+                    let area = 0.5 * (xy - yx).abs();
+                    if area > best_area {
+                        best_area = area;
+                        best = Some((q, (a.score + b.score + c.score + d.score) / 4.0));
+                    }
+                }
+            }
+        }
+    }
+    best
+}
 
 /// Corner peaks by type (TL, TR, BR, BL) -> rafts (image-ordered corners, score), best first.
 ///
@@ -326,16 +381,39 @@ pub fn group_rafts(peaks: &[Vec<Peak>; 4], aspect: f64) -> Vec<([Point2<f64>; 4]
     )
 }
 
-/// Raw image -> rafts (image-ordered corners in undistorted pixels, score), best first.
+/// The box network's output -> rafts (image-ordered corners in its input pixels, score),
+/// best first. `one`: the image holds one raft (a seeding image): the
+/// [`largest_raft`] of the peaks down to `ONE_RAFT_THRESHOLD` when there is one
+/// (`nqr_train.align.rafts_from_box`).
+pub fn rafts_from_box(
+    out: &ndarray::ArrayView3<'_, f32>,
+    conf: &AlignConf,
+    aspect: f64,
+    one: bool,
+) -> Vec<([Point2<f64>; 4], f64)> {
+    if one {
+        let low = ONE_RAFT_THRESHOLD.min(conf.box_threshold);
+        let peaks: [Vec<Peak>; 4] = std::array::from_fn(|k| decode(out, k, 4, low));
+        if let Some(found) = largest_raft(&peaks, aspect, 1.35) {
+            return vec![found];
+        }
+    }
+    let peaks: [Vec<Peak>; 4] = std::array::from_fn(|k| decode(out, k, 4, conf.box_threshold));
+    group_rafts(&peaks, aspect)
+}
+
+/// Raw image -> rafts (image-ordered corners in undistorted pixels, score), best first;
+/// `one`: the image holds one raft ([`rafts_from_box`]).
 pub fn detect_rafts(
     img: &Mat,
     lens: &mut Lens,
     box_model: &mut Model,
     conf: &AlignConf,
     aspect: f64,
+    one: bool,
 ) -> Result<Vec<([Point2<f64>; 4], f64)>> {
     let und = lens.undistort(img)?;
-    detect_in_undistorted(&und, box_model, conf, aspect)
+    detect_in_undistorted(&und, box_model, conf, aspect, one)
 }
 
 /// [`detect_rafts`] on an image already undistorted (the pipeline times the two apart).
@@ -344,6 +422,7 @@ pub fn detect_in_undistorted(
     box_model: &mut Model,
     conf: &AlignConf,
     aspect: f64,
+    one: bool,
 ) -> Result<Vec<([Point2<f64>; 4], f64)>> {
     let (iw, ih) = box_input_size(und.cols(), und.rows(), conf.box_scale);
     let mut small = Mat::default();
@@ -361,9 +440,7 @@ pub fn detect_in_undistorted(
         f64::from(und.rows()) / f64::from(ih),
     );
     let out = run3(box_model, &to_input(&small)?)?;
-    let peaks: [Vec<Peak>; 4] =
-        std::array::from_fn(|k| decode(&out.view(), k, 4, conf.box_threshold));
-    let groups = group_rafts(&peaks, aspect);
+    let groups = rafts_from_box(&out.view(), conf, aspect, one);
     let to_und = |p: Point2<f64>| Point2::new(p.x * sx + 0.5 * sx - 0.5, p.y * sy + 0.5 * sy - 0.5);
     Ok(groups
         .into_iter()
@@ -456,6 +533,57 @@ mod tests {
         });
         let groups = group_corners(&c, 12.75 / 8.75, 1.35, f64::INFINITY, None, STRONG_PEAK);
         assert!(closest(&groups[..1], &raft) < 1e-9);
+    }
+
+    /// A black-walled seeding raft as the box network saw it (heldout farm 3102, S00):
+    /// the rim's corners and, inside, wall junctions of every type, some surer than a
+    /// rim corner.
+    fn dark_walled_raft() -> ([[f64; 2]; 4], [Vec<Peak>; 4]) {
+        let rim = [[71.2, 44.2], [356.7, 56.9], [346.9, 261.8], [57.7, 240.3]];
+        let p = |x, y, score| Peak { x, y, score };
+        let c = [
+            vec![
+                p(71.2, 44.2, 0.77),
+                p(324.1, 111.8, 0.73),
+                p(302.0, 88.3, 0.66),
+                p(228.1, 175.8, 0.64),
+                p(140.0, 147.7, 0.52),
+            ],
+            vec![
+                p(356.7, 56.9, 0.85),
+                p(203.0, 152.1, 0.59),
+                p(299.1, 64.7, 0.58),
+            ],
+            vec![p(346.9, 261.8, 0.46), p(226.5, 149.0, 0.21)],
+            vec![p(57.7, 240.3, 0.74), p(246.7, 243.8, 0.19)],
+        ];
+        (rim, c)
+    }
+
+    #[test]
+    fn a_lone_raft_is_its_rim_not_the_junctions_of_its_walls() {
+        let (rim, c) = dark_walled_raft();
+        let aspect = 12.75 / 8.75;
+        // The bench grouping takes a wall junction for the top-right corner...
+        let grouped = group_rafts(&c, aspect);
+        assert!(closest(&grouped[..1], &rim) > 20.0);
+        // ...the largest quadrilateral is the rim.
+        let (q, score) = largest_raft(&c, aspect, 1.35).unwrap();
+        assert!(closest(&[(q, score)], &rim) < 1e-9);
+        assert!((score - (0.77 + 0.85 + 0.46 + 0.74) / 4.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_lone_raft_needs_a_peak_of_every_type_and_the_raft_shape() {
+        let (_, mut c) = dark_walled_raft();
+        let aspect = 12.75 / 8.75;
+        let mut square = c.clone();
+        square[3].clear();
+        assert!(largest_raft(&square, aspect, 1.35).is_none());
+        // A square raft is not of this aspect: nothing, and the grouping decides.
+        c.iter_mut().for_each(|t| t.truncate(1));
+        assert!(largest_raft(&c, 1.0, 1.05).is_none());
+        assert!(largest_raft(&c, aspect, 1.35).is_some());
     }
 
     #[test]

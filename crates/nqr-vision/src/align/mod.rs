@@ -11,8 +11,9 @@ mod fit;
 mod normalize;
 
 pub use detect::{
-    Peak, STRIDE, STRONG_PEAK, box_input_size, decode, detect_in_undistorted, detect_rafts,
-    group_corners, image_order, raft_order,
+    ONE_RAFT_PEAKS, ONE_RAFT_THRESHOLD, Peak, STRIDE, STRONG_PEAK, box_input_size, decode,
+    detect_in_undistorted, detect_rafts, group_corners, image_order, largest_raft, raft_order,
+    rafts_from_box,
 };
 pub use fit::{CropGeometry, RaftFit, fit_raft, outline};
 pub use normalize::{normalize, normalized_to_raft, raft_from_label_vertices};
@@ -102,7 +103,7 @@ pub fn align_image(
     max_rafts: usize,
 ) -> Result<Vec<RaftFit>> {
     let aspect = (geo.cols as f64 + 2.0 * border) / (geo.rows as f64 + 2.0 * border);
-    let found = detect_rafts(img, lens, box_model, conf, aspect)?;
+    let found = detect_rafts(img, lens, box_model, conf, aspect, max_rafts == 1)?;
     found
         .iter()
         .take(max_rafts)
