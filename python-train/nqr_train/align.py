@@ -505,6 +505,13 @@ def crop_for(img: np.ndarray, lens: Lens, corners_raft_order: np.ndarray, geo: C
     return warp_from_raw(img, lens, M, geo.size), H_box
 
 
+def ransac_cells(conf: AlignConf, geo: CropGeometry) -> float:
+    """The grid fit's RANSAC threshold in cells: `conf.ransac_px`, but at least one output pixel
+    of the vertex network. Its sub-pixel offsets are learned on the looks it was trained on; on
+    another farm's look its peaks are only as good as its output grid (docs/models.md)."""
+    return max(conf.ransac_px, STRIDE / geo.ppc)
+
+
 def fit_raft(
     img: np.ndarray, lens: Lens, corners_img_order: np.ndarray, vertex_net, geo: CropGeometry, border: float,
     conf: AlignConf,
@@ -538,7 +545,7 @@ def fit_raft(
             break
         keys = np.array(list(best.keys()), np.float64)
         seen = seen_all[list(best.values())]
-        H_new, mask = cv2.findHomography(keys, seen, cv2.RANSAC, max(conf.ransac_px * cell, 0.5))
+        H_new, mask = cv2.findHomography(keys, seen, cv2.RANSAC, max(ransac_cells(conf, geo) * cell, 0.5))
         if H_new is None:
             break
         inl = mask.ravel().astype(bool)

@@ -190,3 +190,37 @@ def test_perfect_networks_recover_the_labelled_grid(farm):
         lv = np.array(r["vertices"])
         err = min(np.abs(fit.vertices - lv).max(), np.abs(fit.vertices[::-1] - lv).max())
         assert err < 0.05
+
+
+def test_vertex_peaks_within_one_output_pixel_fit_the_grid(farm, monkeypatch):
+    """On another farm's look the vertex net's sub-pixel offsets are off by up to its output
+    pixel (2 crop pixels, 1/6 of a cell at 12 px a cell): the grid still fits, and well."""
+    rows, cols, border = farm.rows, farm.cols, 0.375
+    lab = next(g for g in farm.growing_labels() if g["rafts"])
+    r = lab["rafts"][0]
+    lens = align.Lens.from_calibration(farm.camera(lab["robot"]))
+    img = farm.image(lab["image"])
+    geo = align.CropGeometry(rows, cols, 12)
+    corners = align.image_order(lens.undistort_points(r["corners"]))
+    H_true = align.raft_from_label_vertices(lens, np.array(r["vertices"]), rows, cols)
+    jitter = np.random.default_rng(0).uniform(-0.12, 0.12, ((rows + 1) * (cols + 1), 2))  # cells
+
+    def vertex_net(x):
+        _, H_box = align.crop_for(img, lens, align.raft_order(corners), geo, border)
+        uv = align.grid_points(rows, cols) + jitter
+        pts = align.apply_h(np.linalg.inv(H_box @ geo.crop_to_raft()), align.apply_h(H_true, uv))
+        return _oracle_output((x.shape[1] // 2, x.shape[2] // 2), [align.to_output(pts)])
+
+    conf = align.AlignConf()
+    assert align.ransac_cells(conf, geo) == pytest.approx(2 / 12)
+    assert align.ransac_cells(conf, align.CropGeometry(rows, cols, 32)) == conf.ransac_px
+    fit = align.fit_raft(img, lens, corners, vertex_net, geo, border, conf)
+    assert fit.ok, fit.reason
+    lv = np.array(r["vertices"])
+    cell = np.linalg.norm(lv[1] - lv[0])
+    err = min(np.linalg.norm(fit.vertices - lv, axis=1).mean(), np.linalg.norm(fit.vertices[::-1] - lv, axis=1).mean())
+    assert err < 0.05 * cell
+    # Held to half an output pixel, most of these peaks would not agree on one grid.
+    monkeypatch.setattr(align, "ransac_cells", lambda conf, geo: conf.ransac_px)
+    strict = align.fit_raft(img, lens, corners, vertex_net, geo, border, conf)
+    assert not strict.ok and "agree" in strict.reason

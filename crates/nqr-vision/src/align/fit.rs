@@ -7,7 +7,7 @@ use opencv::calib3d;
 use opencv::core::{self, Mat, Vector};
 use opencv::prelude::*;
 
-use super::detect::{decode, raft_order};
+use super::detect::{STRIDE, decode, raft_order};
 use super::{AlignConf, cv, run3, to_input};
 use crate::camera::Lens;
 use crate::models::Model;
@@ -102,6 +102,14 @@ fn find_homography(
     Ok((Some(m), inl))
 }
 
+/// The grid fit's RANSAC threshold in cells: `conf.ransac_cells`, but at least one output
+/// pixel of the vertex network (`nqr_train.align.ransac_cells`). Its sub-pixel offsets are
+/// learned on the looks it was trained on; on another farm's look its peaks are only as
+/// good as its output grid.
+pub fn ransac_cells(conf: &AlignConf, geo: &CropGeometry) -> f64 {
+    conf.ransac_cells.max(STRIDE / f64::from(geo.ppc))
+}
+
 /// Crop one detected raft, find its grid vertices and fit the grid; a rejected fit says why.
 pub fn fit_raft(
     img: &Mat,
@@ -165,7 +173,11 @@ pub fn fit_raft(
             .map(|((u, v), _)| Point2::new(*u as f64, *v as f64))
             .collect();
         let seen: Vec<Point2<f64>> = best.iter().map(|(_, n)| seen_all[*n]).collect();
-        let (hr, mask) = find_homography(&keys, &seen, Some((conf.ransac_cells * cell).max(0.5)))?;
+        let (hr, mask) = find_homography(
+            &keys,
+            &seen,
+            Some((ransac_cells(conf, geo) * cell).max(0.5)),
+        )?;
         if hr.is_none() {
             break;
         }

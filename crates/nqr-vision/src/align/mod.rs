@@ -15,7 +15,7 @@ pub use detect::{
     detect_in_undistorted, detect_rafts, group_corners, image_order, largest_raft, raft_order,
     rafts_from_box,
 };
-pub use fit::{CropGeometry, RaftFit, fit_raft, outline};
+pub use fit::{CropGeometry, RaftFit, fit_raft, outline, ransac_cells};
 pub use normalize::{normalize, normalized_to_raft, raft_from_label_vertices};
 
 use ndarray::{Array4, Ix3};
