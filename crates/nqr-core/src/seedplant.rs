@@ -11,6 +11,9 @@
 //! better of the grow raft as it lies and turned 180°. `nqr_train.seedplant` is the
 //! same rule (tests/vectors/seedplant.json holds both to it).
 
+use std::collections::HashSet;
+use std::hash::Hash;
+
 use crate::RaftGrid;
 
 /// Sub-patches per cell side (the paper's 5 x 5 growth sub-patches).
@@ -152,6 +155,127 @@ pub fn distance(seeds: &Pattern, plants: &Pattern) -> (f32, bool) {
     }
 }
 
+/// A distance matrix on a common scale: minus the median, over the median absolute
+/// deviation (the standard deviation where that is 0, else 1), both over its finite
+/// entries; with fewer than two, as it is.
+fn standard(d: &[Vec<f32>]) -> Vec<Vec<f32>> {
+    let mut v: Vec<f64> = d
+        .iter()
+        .flatten()
+        .filter(|x| x.is_finite())
+        .map(|&x| f64::from(x))
+        .collect();
+    if v.len() < 2 {
+        return d.to_vec();
+    }
+    let med = median(&mut v);
+    let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
+    let mad = median(&mut dev);
+    let spread = if mad > 0.0 {
+        mad
+    } else {
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+        if sd > 0.0 { sd } else { 1.0 }
+    };
+    d.iter()
+        .map(|r| {
+            r.iter()
+                .map(|&x| ((f64::from(x) - med) / spread) as f32)
+                .collect()
+        })
+        .collect()
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
+/// Code and seed-plant distances [query][grow raft] together (`nqr_train.adapt.fused`):
+/// each on a common scale over its finite entries (infinite: not a candidate), summed;
+/// the codes' alone where the pair has no seed-plant distance.
+pub fn fused(codes: &[Vec<f32>], seed_plant: &[Vec<f32>]) -> Vec<Vec<f32>> {
+    let (c, s) = (standard(codes), standard(seed_plant));
+    c.iter()
+        .zip(&s)
+        .map(|(c, s)| {
+            c.iter()
+                .zip(s)
+                .map(|(c, s)| if s.is_finite() { c + s } else { *c })
+                .collect()
+        })
+        .collect()
+}
+
+/// The seeder's default decision margin (`seed_plant_margin` in seeder.toml): chosen on
+/// a training look (docs/results.md, "Seed-plant matching"), every decision right there,
+/// against 96.9% at 0.05.
+pub const MARGIN: f32 = 0.1;
+
+/// A query's grow rafts by distance, best first: (grow raft, distance, turned).
+pub type Ranked<C> = Vec<(C, f32, bool)>;
+
+/// Second-best distance minus best; with one grow raft, as if the second were an
+/// unrelated raft (distance 1); with none, -inf.
+pub fn margin<C>(ranked: &[(C, f32, bool)]) -> f32 {
+    match ranked {
+        [] => f32::NEG_INFINITY,
+        [(_, d, _)] => 1.0 - d,
+        [(_, d0, _), (_, d1, _), ..] => d1 - d0,
+    }
+}
+
+/// One query's turn in [`decide_most_certain_first`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Turn<C> {
+    /// The caller's index of the query.
+    pub query: usize,
+    /// Its grow rafts not taken by an earlier turn, best first.
+    pub ranked: Ranked<C>,
+    pub margin: f32,
+    /// The best grow raft is decided (margin at least the minimum); else "no match".
+    pub decided: bool,
+}
+
+/// How a seeder matching by seeds decides its open queries: the most certain first
+/// (largest margin), so that a grow raft goes to the seeding raft it fits best; each
+/// decision takes its grow raft from the later turns. Grow rafts in `claimed` were taken
+/// before. Queries left with no grow raft get no turn.
+pub fn decide_most_certain_first<C: Clone + Eq + Hash>(
+    mut open: Vec<(usize, Ranked<C>)>,
+    claimed: &HashSet<C>,
+    min_margin: f32,
+) -> Vec<Turn<C>> {
+    open.sort_by(|a, b| margin(&b.1).total_cmp(&margin(&a.1)));
+    let mut taken: HashSet<C> = HashSet::new();
+    let mut turns = vec![];
+    for (query, ranked) in open {
+        let ranked: Ranked<C> = ranked
+            .into_iter()
+            .filter(|(c, _, _)| !claimed.contains(c) && !taken.contains(c))
+            .collect();
+        let Some(best) = ranked.first() else { continue };
+        let m = margin(&ranked);
+        let decided = m >= min_margin;
+        if decided {
+            taken.insert(best.0.clone());
+        }
+        turns.push(Turn {
+            query,
+            ranked,
+            margin: m,
+            decided,
+        });
+    }
+    turns
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -177,6 +301,49 @@ mod tests {
         assert!(d_own < 1e-5, "{d_own}");
         assert!(!turned);
         assert!(d_other > 0.3, "{d_other}");
+    }
+
+    #[test]
+    fn fused_distances_put_both_on_one_scale() {
+        let inf = f32::INFINITY;
+        // Codes spread 10x wider than seed-plant distances: on one scale, each counts
+        // the same; a pair without a seed-plant distance keeps its code's.
+        let codes = vec![vec![10.0, 20.0, 30.0], vec![40.0, 50.0, inf]];
+        let sp = vec![vec![0.3, 0.2, 0.1], vec![0.4, inf, 0.5]];
+        let f = fused(&codes, &sp);
+        // codes: median 30, MAD 10; seed-plant: median 0.3, MAD 0.1.
+        let want = [[-2.0 + 0.0, -1.0 - 1.0, 0.0 - 2.0], [1.0 + 1.0, 2.0, inf]];
+        for (r, w) in f.iter().zip(want) {
+            for (x, w) in r.iter().zip(w) {
+                assert!(
+                    (x - w).abs() < 1e-5 || (x.is_infinite() && w.is_infinite()),
+                    "{f:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_most_certain_query_decides_first_and_takes_its_grow_raft() {
+        // Both seeding rafts fit grow raft "a" best; query 1 is the surer, so it takes
+        // "a" and query 0 decides among what is left.
+        let open = vec![
+            (0, vec![("a", 0.30, false), ("b", 0.45, false)]),
+            (1, vec![("a", 0.10, true), ("c", 0.60, false)]),
+            (2, vec![("d", 0.50, false), ("e", 0.52, false)]),
+        ];
+        let turns = decide_most_certain_first(open.clone(), &HashSet::new(), MARGIN);
+        let got: Vec<(usize, &str, bool)> = turns
+            .iter()
+            .map(|t| (t.query, t.ranked[0].0, t.decided))
+            .collect();
+        assert_eq!(got, [(1, "a", true), (0, "b", true), (2, "d", false)]);
+        assert!(turns[1].ranked.len() == 1 && (turns[1].margin - 0.55).abs() < 1e-6);
+        // A grow raft taken before is nobody's; a query left with none gets no turn.
+        let claimed: HashSet<&str> = ["a", "b"].into_iter().collect();
+        let turns = decide_most_certain_first(open, &claimed, MARGIN);
+        assert_eq!(turns.iter().map(|t| t.query).collect::<Vec<_>>(), [1, 2]);
+        assert!(margin::<&str>(&[]).is_infinite());
     }
 
     #[test]

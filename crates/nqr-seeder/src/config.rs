@@ -70,10 +70,8 @@ pub enum Matching {
     SeedPlant,
 }
 
-/// Chosen on a training look (docs/results.md, "Seed-plant matching"): every decision
-/// right there, against 96.9% at 0.05.
 fn default_seed_plant_margin() -> f32 {
-    0.1
+    nqr_core::seedplant::MARGIN
 }
 
 /// How long the seeder keeps what it may still need, counted back from its newest

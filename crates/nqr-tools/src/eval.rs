@@ -93,6 +93,29 @@ pub struct WindowTopK {
     pub mean_candidates: Option<f64>,
     pub top1: Option<f64>,
     pub one_to_one_top1: Option<f64>,
+    /// The seeder's decisions replayed over every query at once
+    /// (`seedplant::decide_most_certain_first` at `margin`).
+    pub decisions: Decisions,
+    /// Seed-plant and multi-pass F128 code distances summed on one scale
+    /// (`seedplant::fused`), as adaptation's self-training ranks; no seeder decides so.
+    pub fused: Fused,
+}
+
+/// Top-1 of seed-plant and code distances together.
+#[derive(Debug, Clone, Serialize)]
+pub struct Fused {
+    pub top1: Option<f64>,
+    pub one_to_one_top1: Option<f64>,
+}
+
+/// Decisions of a seeder matching by seeds.
+#[derive(Debug, Clone, Serialize)]
+pub struct Decisions {
+    pub margin: f32,
+    /// Share of queries decided (the rest: "no match").
+    pub decided: Option<f64>,
+    /// Share of the decisions that are right.
+    pub right: Option<f64>,
 }
 
 /// A figure per side of the farm.
@@ -509,6 +532,28 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
             codes.insert((dim.floats(), c), (ss, gs));
         }
     }
+    // Multi-pass F128 distances as aligned codes give them (f32), for the fused figure.
+    let code_d: Vec<Vec<f32>> = {
+        let (ss, gs) = &codes[&(Dim::F128.floats(), 0)];
+        let mut acc = vec![vec![[0f32; 2]; gs.len()]; ss.len()];
+        for c in 0..PASSES {
+            let (ss, gs) = &codes[&(Dim::F128.floats(), c)];
+            for (q, s) in ss.iter().enumerate() {
+                for (g, code) in gs.iter().enumerate() {
+                    match s {
+                        Some(s) => {
+                            acc[q][g][0] += l2(&s[0], code);
+                            acc[q][g][1] += l2(&s[1], code);
+                        }
+                        None => acc[q][g] = [f32::INFINITY; 2],
+                    }
+                }
+            }
+        }
+        acc.iter()
+            .map(|r| r.iter().map(|d| d[0].min(d[1]) / PASSES as f32).collect())
+            .collect()
+    };
     let mut by_format = BTreeMap::new();
     for quant in Quant::ALL {
         // Distances per pass and size, [query][candidate] = [as aligned, turned], with the
@@ -562,6 +607,7 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
                 &sp_grow,
                 &truth,
                 window,
+                &code_d,
                 &sp_ms,
                 sp_counts,
                 cover,
@@ -607,13 +653,46 @@ fn one_to_one_right(d: &[Vec<f32>], truth: &[Option<usize>]) -> usize {
         .count()
 }
 
+/// A seeder's seed-plant decisions over distances `d` (infinite: not a candidate), every
+/// query open at once.
+fn replay_decisions(d: &[Vec<f32>], truth: &[Option<usize>], margin: f32) -> Decisions {
+    let open: Vec<(usize, seedplant::Ranked<usize>)> = d
+        .iter()
+        .enumerate()
+        .map(|(q, row)| {
+            let mut ranked: seedplant::Ranked<usize> = row
+                .iter()
+                .enumerate()
+                .filter(|(_, d)| d.is_finite())
+                .map(|(c, d)| (c, *d, false))
+                .collect();
+            ranked.sort_by(|a, b| a.1.total_cmp(&b.1).then_with(|| a.0.cmp(&b.0)));
+            (q, ranked)
+        })
+        .filter(|(_, r)| !r.is_empty())
+        .collect();
+    let turns = seedplant::decide_most_certain_first(open, &Default::default(), margin);
+    let decided: Vec<_> = turns.iter().filter(|t| t.decided).collect();
+    let right = decided
+        .iter()
+        .filter(|t| truth[t.query] == Some(t.ranked[0].0))
+        .count();
+    Decisions {
+        margin,
+        decided: pct(decided.len(), truth.len()),
+        right: pct(right, decided.len()),
+    }
+}
+
 /// Seed-plant figures: one distance per pair, the better reading of the grow raft; a
 /// side without a pattern is at infinite distance (a miss, as an unaligned raft).
+#[allow(clippy::too_many_arguments)]
 fn seed_plant_report(
     queries: &[Option<&Pattern>],
     candidates: &[Option<Pattern>],
     truth: &[Option<usize>],
     window: Window<'_>,
+    codes: &[Vec<f32>],
     ms: &[Vec<f64>; 2],
     seeds: Vec<f64>,
     plant_cover: PlantCover,
@@ -655,12 +734,37 @@ fn seed_plant_report(
         .collect();
     // A true match outside the window is at infinite distance: a miss, as for the seeder.
     let rw = ranks(&dw, truth);
+    let decisions = replay_decisions(&dw, truth, seedplant::MARGIN);
+    // The codes of the same window (a query's codes are infinite where it was not aligned).
+    let cw: Vec<Vec<f32>> = codes
+        .iter()
+        .zip(window.seeded)
+        .map(|(row, s)| {
+            row.iter()
+                .zip(window.captured)
+                .map(|(d, c)| {
+                    if (lo..=hi).contains(&(c - s)) {
+                        *d
+                    } else {
+                        f32::INFINITY
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    let fw = seedplant::fused(&cw, &dw);
+    let fused = Fused {
+        top1: topk(&ranks(&fw, truth), 1),
+        one_to_one_top1: pct(one_to_one_right(&fw, truth), truth.len()),
+    };
     SeedPlantReport {
         in_window: WindowTopK {
             germination_days: GERMINATION_DAYS,
             mean_candidates: health::mean(&sizes).map(|m| (m * 10.0).round() / 10.0),
             top1: topk(&rw, 1),
             one_to_one_top1: pct(one_to_one_right(&dw, truth), truth.len()),
+            decisions,
+            fused,
         },
         plant_cover,
         patterns: Sides {
@@ -884,12 +988,17 @@ pub fn markdown(res: &EvalReport) -> String {
         ));
         let w = &sp.in_window;
         l.push(format!(
-            "In the seeder's germination window ({}-{} days after seeding; {} grow rafts per query on average): top1 {}, one-to-one top1 {}",
+            "In the seeder's germination window ({}-{} days after seeding; {} grow rafts per query on average): top1 {}, one-to-one top1 {}; the seeder's decisions at margin {}: {} of queries decided, {} of them right; with the F128 codes, summed on one scale: top1 {}, one-to-one top1 {}",
             w.germination_days[0],
             w.germination_days[1],
             na(&w.mean_candidates),
             na(&w.top1),
             na(&w.one_to_one_top1),
+            w.decisions.margin,
+            na(&w.decisions.decided),
+            na(&w.decisions.right),
+            na(&w.fused.top1),
+            na(&w.fused.one_to_one_top1),
         ));
     }
     l.push(String::new());
@@ -976,7 +1085,17 @@ mod tests {
         };
         let ms = [vec![], vec![]];
         let cover = PlantCover::SoilContrast;
-        let r = seed_plant_report(&queries, &candidates, &truth, window, &ms, vec![], cover);
+        let codes = vec![vec![0.0; candidates.len()]; queries.len()];
+        let r = seed_plant_report(
+            &queries,
+            &candidates,
+            &truth,
+            window,
+            &codes,
+            &ms,
+            vec![],
+            cover,
+        );
         assert_eq!(
             r.top.top1,
             Some(0.0),
@@ -1001,6 +1120,27 @@ mod tests {
             e.contains("labels/seeding.jsonl") && e.contains("yesterday"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn seed_plant_decisions_replay_the_seeder() {
+        let inf = f32::INFINITY;
+        // Query 0 is sure of candidate 0 (right); query 1 also fits candidate 0 best but
+        // less surely, so it decides among the rest (candidate 1, wrong); query 2, unsure
+        // between candidates 0 and 2, is left with 2 (right); query 3 has no candidate in
+        // its window.
+        let d = vec![
+            vec![0.1, 0.8, inf],
+            vec![0.3, 0.5, inf],
+            vec![0.6, inf, 0.62],
+            vec![inf, inf, inf],
+        ];
+        let truth = [Some(0), Some(2), Some(2), None];
+        let r = replay_decisions(&d, &truth, 0.1);
+        assert_eq!(r.decided, Some(75.0));
+        assert_eq!(r.right, Some(66.7));
+        let none = replay_decisions(&d, &truth, 2.0);
+        assert_eq!((none.decided, none.right), (Some(0.0), None));
     }
 
     #[test]

@@ -9,8 +9,7 @@ use tracing::warn;
 
 use super::{Cand, Matcher, Outcome};
 
-/// A query's grow rafts by distance, best first: (grow raft, distance, turned).
-type Ranked = Vec<(Cand, f32, bool)>;
+type Ranked = seedplant::Ranked<Cand>;
 
 impl Matcher {
     /// The plant pattern of a grow raft at the capture it is matched by (None: its growth
@@ -31,9 +30,8 @@ impl Matcher {
         seedplant::plant_pattern(&shares, &self.grid)
     }
 
-    /// Decide every open query whose window holds grow rafts with plants: the most
-    /// certain first (largest margin), so that a grow raft goes to the seeding raft
-    /// it fits best; each decision takes its grow raft from the rest.
+    /// Decide every open query whose window holds grow rafts with plants, the most
+    /// certain first (`seedplant::decide_most_certain_first`).
     pub(super) fn step_seed_plant(&mut self) {
         let mut plants: HashMap<Cand, Option<Pattern>> = HashMap::new();
         let mut open: Vec<(usize, Ranked)> = vec![];
@@ -58,51 +56,37 @@ impl Matcher {
             ranked.sort_by(|a, b| a.1.total_cmp(&b.1).then_with(|| a.0.cmp(&b.0)));
             open.push((qi, ranked));
         }
-        open.sort_by(|a, b| margin(&b.1).total_cmp(&margin(&a.1)));
-        for (qi, ranked) in open {
-            let ranked: Ranked = ranked
-                .into_iter()
-                .filter(|(c, _, _)| !self.claimed.contains(c))
-                .collect();
-            let Some((best, distance, turned)) = ranked.first().cloned() else {
-                continue;
-            };
-            let m = margin(&ranked);
-            let top: Vec<(String, u8, f32)> = ranked
+        for turn in
+            seedplant::decide_most_certain_first(open, &self.claimed, self.cfg.seed_plant_margin)
+        {
+            let (best, distance, turned) = turn.ranked[0].clone();
+            let top: Vec<(String, u8, f32)> = turn
+                .ranked
                 .iter()
                 .take(5)
                 .map(|(c, d, _)| (c.0.clone(), c.1, *d))
                 .collect();
-            let outcome = if m >= self.cfg.seed_plant_margin {
+            let outcome = if turn.decided {
                 Outcome::Decide {
                     cand: best,
                     turned,
                     distance,
-                    margin: m,
+                    margin: turn.margin,
                     passes: 1,
                 }
             } else {
                 Outcome::NoMatch {
                     reason: format!(
-                        "seed-plant margin {m:.3} below {} over {} grow rafts",
+                        "seed-plant margin {:.3} below {} over {} grow rafts",
+                        turn.margin,
                         self.cfg.seed_plant_margin,
-                        ranked.len()
+                        turn.ranked.len()
                     ),
                     passes: 1,
                 }
             };
-            self.queries[qi].decided = false;
-            self.record(qi, ranked.len(), top, outcome);
+            self.queries[turn.query].decided = false;
+            self.record(turn.query, turn.ranked.len(), top, outcome);
         }
-    }
-}
-
-/// Second-best distance minus best; with one grow raft, as if the second were an
-/// unrelated raft (distance 1).
-fn margin(ranked: &[(Cand, f32, bool)]) -> f32 {
-    match ranked {
-        [] => f32::NEG_INFINITY,
-        [(_, d, _)] => 1.0 - d,
-        [(_, d0, _), (_, d1, _), ..] => d1 - d0,
     }
 }
