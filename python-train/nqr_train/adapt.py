@@ -308,7 +308,8 @@ def _standard(d: np.ndarray, allowed: np.ndarray) -> np.ndarray:
 
 def fused(codes: np.ndarray, seed_plant: np.ndarray, allowed: np.ndarray) -> np.ndarray:
     """Codes and seed-plant distances together: the sum of both on a common scale, the codes'
-    alone where a raft has no seed-plant pattern."""
+    alone where a raft has no seed-plant pattern (the rule of nqr_core::seedplant::fused, whose
+    figure `nqr-tools eval` reports)."""
     c, sp = _standard(codes, allowed), _standard(seed_plant, allowed)
     return np.where(np.isfinite(sp), c + sp, c)
 
