@@ -51,6 +51,18 @@ def test_a_lone_raft_is_found_as_the_vectors_say():
         np.testing.assert_allclose(got[0], c["raft"]["corners"], atol=1e-6, err_msg=str(n))
 
 
+def test_distances_fuse_as_the_vectors_say():
+    from nqr_train.adapt import fused
+
+    cases = _cases("fused")
+    assert len(cases) >= 10
+    dec = lambda a: np.array([[np.inf if x is None else x for x in r] for r in a], float)  # noqa: E731
+    for n, c in enumerate(cases):
+        codes, sp = dec(c["codes"]), dec(c["seed_plant"])
+        got = fused(codes, sp, np.ones(codes.shape, bool))
+        np.testing.assert_allclose(got, dec(c["fused"]), rtol=0, atol=1e-9, err_msg=str(n))
+
+
 def test_labelled_grids_fit_as_the_vectors_say():
     cases = _cases("fit_grid")
     assert len(cases) >= 20

@@ -104,6 +104,32 @@ def largest_raft_cases(n: int = 60, seed: int = 2) -> list[dict]:
     return cases
 
 
+def fused_cases(n: int = 12, seed: int = 6) -> list[dict]:
+    """Code and seed-plant distances [S x G] (some infinite: out of the window, no pattern,
+    not aligned; a few degenerate: all equal, one finite) and their sum on one scale
+    (`adapt.fused` with every pair allowed)."""
+    from .adapt import fused
+
+    rng = np.random.default_rng(seed)
+    cases = []
+    for k in range(n):
+        S, G = int(rng.integers(1, 6)), int(rng.integers(1, 8))
+        codes = rng.uniform(0.2, 1.6, (S, G))
+        sp = rng.uniform(0.0, 1.0, (S, G))
+        codes[rng.random((S, G)) < 0.15] = np.inf
+        sp[rng.random((S, G)) < 0.25] = np.inf
+        if k == 1:
+            sp[np.isfinite(sp)] = 0.5  # every distance the same: no spread
+        if k == 2:
+            codes[:] = np.inf
+            codes[0, 0] = 0.7  # one finite distance: left as it is
+        codes, sp = np.array(_short(codes, 6), float), np.array(_short(sp, 6), float)
+        out = fused(codes, sp, np.ones((S, G), bool))
+        enc = lambda a: [[None if not np.isfinite(x) else float(x) for x in r] for r in a]  # noqa: E731
+        cases.append({"codes": enc(codes), "seed_plant": enc(sp), "fused": enc(out)})
+    return cases
+
+
 def _calibration(rng: np.random.Generator) -> dict:
     """A camera like the simulator's (1280 x 720), a third of them without distortion."""
     f = float(rng.uniform(680, 760))
@@ -381,6 +407,7 @@ VECTORS = {
     "seed_points": seed_points_cases,
     "policy": policy_cases,
     "seedplant": seedplant_cases,
+    "fused": fused_cases,
     "soil_contrast": soil_contrast_cases,
 }
 
