@@ -39,6 +39,18 @@ pub fn mean(v: &[f64]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
+/// The median (the mean of the middle two for an even count, as numpy's); None when
+/// empty. Sorts `v`.
+pub fn median(v: &mut [f64]) -> Option<f64> {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(v[n / 2]),
+        _ => Some((v[n / 2 - 1] + v[n / 2]) / 2.0),
+    }
+}
+
 /// An offline tool's check of one side of a farm: an error message when fewer than
 /// `min` of its `rafts` labelled rafts were aligned (or there were none to align).
 pub fn check_aligned(

@@ -15,6 +15,7 @@ use std::collections::HashSet;
 use std::hash::Hash;
 
 use crate::RaftGrid;
+use crate::health::median;
 
 /// Sub-patches per cell side (the paper's 5 x 5 growth sub-patches).
 pub const SUB: usize = 5;
@@ -165,12 +166,11 @@ fn standard(d: &[Vec<f32>]) -> Vec<Vec<f32>> {
         .filter(|x| x.is_finite())
         .map(|&x| f64::from(x))
         .collect();
-    if v.len() < 2 {
+    let Some(med) = median(&mut v).filter(|_| v.len() >= 2) else {
         return d.to_vec();
-    }
-    let med = median(&mut v);
+    };
     let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
-    let mad = median(&mut dev);
+    let mad = median(&mut dev).unwrap_or(0.0);
     let spread = if mad > 0.0 {
         mad
     } else {
@@ -185,16 +185,6 @@ fn standard(d: &[Vec<f32>]) -> Vec<Vec<f32>> {
                 .collect()
         })
         .collect()
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
 }
 
 /// Code and seed-plant distances [query][grow raft] together (`nqr_train.adapt.fused`):

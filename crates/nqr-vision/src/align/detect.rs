@@ -10,6 +10,7 @@ use super::{AlignConf, cv, run3, to_input};
 use crate::camera::Lens;
 use crate::models::Model;
 use nqr_core::Result;
+use nqr_core::health::median;
 
 /// The keypoint networks' output stride: output pixel = STRIDE input pixels.
 pub const STRIDE: f64 = 2.0;
@@ -344,16 +345,6 @@ pub fn box_input_size(width: i32, height: i32, scale: u32) -> (i32, i32) {
     (f(width), f(height))
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
-}
-
 /// One image's corner peaks -> its rafts (the same steps as `nqr_train.align.group_rafts`).
 pub fn group_rafts(peaks: &[Vec<Peak>; 4], aspect: f64) -> Vec<([Point2<f64>; 4], f64)> {
     let groups = group_corners(peaks, aspect, 1.35, f64::INFINITY, None, 0.0);
@@ -370,7 +361,9 @@ pub fn group_rafts(peaks: &[Vec<Peak>; 4], aspect: f64) -> Vec<([Point2<f64>; 4]
             (a.min(b), a.max(b))
         })
         .unzip();
-    let (short, long) = (median(&mut short), median(&mut long));
+    let (Some(short), Some(long)) = (median(&mut short), median(&mut long)) else {
+        return groups; // not reached: three groups or more
+    };
     group_corners(
         peaks,
         aspect,
