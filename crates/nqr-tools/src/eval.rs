@@ -101,11 +101,14 @@ pub struct WindowTopK {
     pub fused: Fused,
 }
 
-/// Top-1 of seed-plant and code distances together.
+/// Top-1 of seed-plant and code distances together, and of the codes alone in the
+/// same window.
 #[derive(Debug, Clone, Serialize)]
 pub struct Fused {
     pub top1: Option<f64>,
     pub one_to_one_top1: Option<f64>,
+    pub codes_top1: Option<f64>,
+    pub codes_one_to_one_top1: Option<f64>,
 }
 
 /// Decisions of a seeder matching by seeds.
@@ -756,6 +759,8 @@ fn seed_plant_report(
     let fused = Fused {
         top1: topk(&ranks(&fw, truth), 1),
         one_to_one_top1: pct(one_to_one_right(&fw, truth), truth.len()),
+        codes_top1: topk(&ranks(&cw, truth), 1),
+        codes_one_to_one_top1: pct(one_to_one_right(&cw, truth), truth.len()),
     };
     SeedPlantReport {
         in_window: WindowTopK {
@@ -988,7 +993,7 @@ pub fn markdown(res: &EvalReport) -> String {
         ));
         let w = &sp.in_window;
         l.push(format!(
-            "In the seeder's germination window ({}-{} days after seeding; {} grow rafts per query on average): top1 {}, one-to-one top1 {}; the seeder's decisions at margin {}: {} of queries decided, {} of them right; with the F128 codes, summed on one scale: top1 {}, one-to-one top1 {}",
+            "In the seeder's germination window ({}-{} days after seeding; {} grow rafts per query on average): top1 {}, one-to-one top1 {}; the seeder's decisions at margin {}: {} of queries decided, {} of them right; the F128 codes alone: top1 {}, one-to-one top1 {}; both summed on one scale: top1 {}, one-to-one top1 {}",
             w.germination_days[0],
             w.germination_days[1],
             na(&w.mean_candidates),
@@ -997,6 +1002,8 @@ pub fn markdown(res: &EvalReport) -> String {
             w.decisions.margin,
             na(&w.decisions.decided),
             na(&w.decisions.right),
+            na(&w.fused.codes_top1),
+            na(&w.fused.codes_one_to_one_top1),
             na(&w.fused.top1),
             na(&w.fused.one_to_one_top1),
         ));
@@ -1107,6 +1114,11 @@ mod tests {
             "in the window, only candidate 1 is left"
         );
         assert_eq!(r.in_window.mean_candidates, Some(1.0));
+        assert_eq!(
+            r.in_window.fused.codes_top1,
+            Some(100.0),
+            "the codes too rank only the window"
+        );
         assert_eq!(r.in_window.germination_days, GERMINATION_DAYS);
     }
 
