@@ -535,28 +535,8 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
             codes.insert((dim.floats(), c), (ss, gs));
         }
     }
-    // Multi-pass F128 distances as aligned codes give them (f32), for the fused figure.
-    let code_d: Vec<Vec<f32>> = {
-        let (ss, gs) = &codes[&(Dim::F128.floats(), 0)];
-        let mut acc = vec![vec![[0f32; 2]; gs.len()]; ss.len()];
-        for c in 0..PASSES {
-            let (ss, gs) = &codes[&(Dim::F128.floats(), c)];
-            for (q, s) in ss.iter().enumerate() {
-                for (g, code) in gs.iter().enumerate() {
-                    match s {
-                        Some(s) => {
-                            acc[q][g][0] += l2(&s[0], code);
-                            acc[q][g][1] += l2(&s[1], code);
-                        }
-                        None => acc[q][g] = [f32::INFINITY; 2],
-                    }
-                }
-            }
-        }
-        acc.iter()
-            .map(|r| r.iter().map(|d| d[0].min(d[1]) / PASSES as f32).collect())
-            .collect()
-    };
+    // Multi-pass F128 distances of f32 codes, for seed-plant matching's fused figure.
+    let mut code_d = vec![];
     let mut by_format = BTreeMap::new();
     for quant in Quant::ALL {
         // Distances per pass and size, [query][candidate] = [as aligned, turned], with the
@@ -572,6 +552,9 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
                 })
                 .collect();
             dist.insert(*key, d);
+        }
+        if quant == Quant::F32 {
+            code_d = multi_pass(&dist, Dim::F128);
         }
         by_format.insert(
             format!("{quant:?}").to_lowercase(),
@@ -634,6 +617,29 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
 struct Window<'a> {
     seeded: &'a [f64],
     captured: &'a [f64],
+}
+
+impl Window<'_> {
+    /// Distances [query][candidate] with every pair outside the germination window at
+    /// infinite distance.
+    fn mask(&self, d: &[Vec<f32>]) -> Vec<Vec<f32>> {
+        let [lo, hi] = GERMINATION_DAYS;
+        d.iter()
+            .zip(self.seeded)
+            .map(|(row, s)| {
+                row.iter()
+                    .zip(self.captured)
+                    .map(|(d, c)| {
+                        if (lo..=hi).contains(&(c - s)) {
+                            *d
+                        } else {
+                            f32::INFINITY
+                        }
+                    })
+                    .collect()
+            })
+            .collect()
+    }
 }
 
 /// A label's RFC 3339 capture time in days since the epoch.
@@ -714,47 +720,16 @@ fn seed_plant_report(
         .collect();
     let r = ranks(&d, truth);
     let right = one_to_one_right(&d, truth);
-    let [lo, hi] = GERMINATION_DAYS;
-    let mut sizes = vec![];
-    let dw: Vec<Vec<f32>> = d
+    let dw = window.mask(&d);
+    let sizes: Vec<f64> = dw
         .iter()
-        .zip(window.seeded)
-        .map(|(row, s)| {
-            let row: Vec<f32> = row
-                .iter()
-                .zip(window.captured)
-                .map(|(d, c)| {
-                    if (lo..=hi).contains(&(c - s)) {
-                        *d
-                    } else {
-                        f32::INFINITY
-                    }
-                })
-                .collect();
-            sizes.push(row.iter().filter(|d| d.is_finite()).count() as f64);
-            row
-        })
+        .map(|row| row.iter().filter(|d| d.is_finite()).count() as f64)
         .collect();
     // A true match outside the window is at infinite distance: a miss, as for the seeder.
     let rw = ranks(&dw, truth);
     let decisions = replay_decisions(&dw, truth, seedplant::MARGIN);
     // The codes of the same window (a query's codes are infinite where it was not aligned).
-    let cw: Vec<Vec<f32>> = codes
-        .iter()
-        .zip(window.seeded)
-        .map(|(row, s)| {
-            row.iter()
-                .zip(window.captured)
-                .map(|(d, c)| {
-                    if (lo..=hi).contains(&(c - s)) {
-                        *d
-                    } else {
-                        f32::INFINITY
-                    }
-                })
-                .collect()
-        })
-        .collect();
+    let cw = window.mask(codes);
     let fw = seedplant::fused(&cw, &dw);
     let fused = Fused {
         top1: topk(&ranks(&fw, truth), 1),
@@ -806,6 +781,24 @@ fn stage_medians(t: &[StageTimes]) -> ImageStages {
 
 type Dist = std::collections::HashMap<(usize, u32), Vec<Vec<[f32; 2]>>>;
 
+/// Distances [query][candidate] over the first PASSES passes of one code size: the mean
+/// per reading of the seeding raft, the nearer reading.
+fn multi_pass(dist: &Dist, dim: Dim) -> Vec<Vec<f32>> {
+    let first = &dist[&(dim.floats(), 0)];
+    let mut acc: Vec<Vec<[f32; 2]>> = first.iter().map(|r| vec![[0f32; 2]; r.len()]).collect();
+    for c in 0..PASSES {
+        for (q, row) in dist[&(dim.floats(), c)].iter().enumerate() {
+            for (g, d) in row.iter().enumerate() {
+                acc[q][g][0] += d[0];
+                acc[q][g][1] += d[1];
+            }
+        }
+    }
+    acc.iter()
+        .map(|r| r.iter().map(|d| d[0].min(d[1]) / PASSES as f32).collect())
+        .collect()
+}
+
 /// Table II (per code size) and Table IV (the policy replayed per setting) from one format's distances.
 fn score(
     dist: &Dist,
@@ -827,19 +820,7 @@ fn score(
                 .collect()
         };
         let single = ranks(&pass(0), truth);
-        let mut acc = vec![vec![[0f32; 2]; n_c]; n_q];
-        for c in 0..PASSES {
-            for (q, row) in dist[&(dim.floats(), c)].iter().enumerate() {
-                for (g, d) in row.iter().enumerate() {
-                    acc[q][g][0] += d[0];
-                    acc[q][g][1] += d[1];
-                }
-            }
-        }
-        let multi_d: Vec<Vec<f32>> = acc
-            .iter()
-            .map(|r| r.iter().map(|d| d[0].min(d[1]) / PASSES as f32).collect())
-            .collect();
+        let multi_d = multi_pass(dist, dim);
         let multi = ranks(&multi_d, truth);
         // One-to-one over all open queries against plain nearest neighbour (10-pass distances).
         let right = one_to_one_right(&multi_d, truth);
