@@ -4,7 +4,9 @@ hand-matched pairs (docs/models.md, "Any farm").
 1. Alignment: the box and vertex networks are fine-tuned from the base checkpoints on
    `labels` labelled images of the farm (half seeding, half bench), when there are any;
    the seed detector on the seeds of `seed_labels` of those seeding images (seed-plant
-   matching's seeding side), when the base has one.
+   matching's seeding side), when the base has one. A guard then aligns all the farm's
+   images with the base and the fine-tuned networks, mixed, and keeps for each network
+   the one that fits more rafts (no label read): a few labels can make a network worse.
 2. Cutting: the Rust pipeline (`nqr-tools align`, the code the robots run) aligns every
    seeding image and each grower's first bench capture with the (adapted) networks, and
    every fitted raft is cut to a normalized raft image.
@@ -33,6 +35,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +69,7 @@ class AdaptConf:
     germination_days: tuple[float, float] = (7.0, 14.0)  # the seeder's default window
     passes: int = 10
     pairs_from: str = "codes"  # who picks the first round's pairs: "codes" or "seed-plant"
+    guard: bool = True  # keep a base alignment network where the fine-tuned one fits fewer rafts
     seed: int = 0
 
 
@@ -145,6 +149,71 @@ def finetune_seeds(base: Path, view: Path, out: Path, conf: AdaptConf, progress:
     return {"samples": len(samples), "fine_tuned": True, "train_seconds": round(seconds, 1)}
 
 
+# Mixes of box, vertex_S and vertex_G sources that the guard aligns the farm with: with the
+# box network's source fixed, the two vertex networks differ, so each side sees both of its own.
+GUARD_MIXES = (("tuned",) * 3, ("base",) * 3, ("tuned", "base", "base"), ("base", "tuned", "tuned"))
+
+
+def choose_alignment(fitted: dict[tuple[str, str, str], dict]) -> dict[str, str]:
+    """Which of the base and fine-tuned ("base", "tuned") box and vertex networks to ship, from
+    the rafts each mix of GUARD_MIXES fitted on the farm's own images, per side. The box network
+    serves both sides: it is chosen on both sides' best counts together, then each vertex network
+    on its own side's. Ties keep the fine-tuned network (it has seen the farm's labels)."""
+    at = {"seeding": 1, "growing": 2}
+
+    def count(box: str, side: str, vertex: str) -> int:
+        mix = next(m for m in fitted if m[0] == box and m[at[side]] == vertex)
+        return fitted[mix][side]
+
+    order = ("tuned", "base")  # max() keeps the first of equals
+
+    def best(box: str, side: str) -> str:
+        return max(order, key=lambda v: count(box, side, v))
+
+    box = max(order, key=lambda b: sum(count(b, s, best(b, s)) for s in at))
+    return {"box": box, "vertex_S": best(box, "seeding"), "vertex_G": best(box, "growing")}
+
+
+def _mixed_set(tuned: Path, base: Path, from_base: set[str], dest: Path) -> None:
+    """A copy of model set `tuned` with the networks `from_base` (and their manifest entries) of `base`."""
+    shutil.copytree(tuned, dest)
+    manifest = json.loads((dest / "manifest.json").read_text())
+    base_entries = {e["file"]: e for e in json.loads((base / "manifest.json").read_text())["models"]}
+    for kind in from_base:
+        shutil.copy(base / f"{kind}.onnx", dest / f"{kind}.onnx")
+    files = {f"{k}.onnx" for k in from_base}
+    manifest["models"] = [base_entries[e["file"]] if e["file"] in files else e for e in manifest["models"]]
+    (dest / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def guard_alignment(farm: Farm, base_models: Path, ckpt: Path, tuned: tuple[str, ...]) -> dict:
+    """Fine-tuning on a few labels can make a network worse on the rest of the farm. Align every
+    image of the farm with each mix of base and fine-tuned networks (`tuned`: the checkpoints in
+    `ckpt`) and keep, per network, the source that fits more rafts (choose_alignment). No label is
+    read: a fitted raft is one the pipeline accepts."""
+    from . import export
+
+    with tempfile.TemporaryDirectory(prefix="nqr-guard-") as tmp:
+        work = Path(tmp)
+        (work / "ckpt").mkdir()
+        for kind in tuned:
+            os.symlink((ckpt / f"{kind}.pt").resolve(), work / "ckpt" / f"{kind}.pt")
+        shutil.copytree(base_models, work / "tuned", ignore=shutil.ignore_patterns("checkpoints", "labelled-view"))
+        export.export(work / "ckpt", work / "tuned", merge=True)
+        fitted = {}
+        for mix in GUARD_MIXES:
+            from_base = {k for k, src in zip(ALIGNMENT, mix, strict=True) if src == "base" or k not in tuned}
+            if from_base == set(ALIGNMENT):
+                models = base_models
+            else:
+                models = work / "-".join(mix)
+                _mixed_set(work / "tuned", base_models, from_base, models)
+            fitted[mix] = fitted_counts(farm, pipeline_fits(farm, models))
+    chosen = choose_alignment(fitted)
+    return {"fitted": {"/".join(m): n for m, n in fitted.items()}, "chosen": chosen,
+            "kept_base": [k for k in tuned if chosen[k] == "base"]}  # fmt: skip
+
+
 # ---- 2. cutting with the robots' code ---------------------------------------------------------------------
 
 
@@ -169,16 +238,35 @@ def _days(stamp: str) -> float:
     return dt.datetime.fromisoformat(stamp).timestamp() / 86400.0
 
 
-def cut_farm(farm: Farm, models: Path, progress: bool, seed_plant: bool = False) -> Cut:
-    """Every raft the Rust pipeline fits, cut at CELL_PX; with `seed_plant`, also each seeding
-    raft's detected-seed pattern and each grow raft's soil-contrast pattern (seedplant.py, the
-    seeder's and growers' rule), each cut at its own resolution."""
+def pipeline_fits(farm: Farm, models: Path) -> dict:
+    """`nqr-tools align`'s rafts of every image of the farm: {image: [raft, ...]}."""
     exe = binary("nqr-tools", PROFILE)
     res = subprocess.run([str(exe), "align", "--data", str(farm.root), "--models", str(models)],
                          capture_output=True, text=True)  # fmt: skip
     if res.returncode != 0:
         raise DatasetError(f"{farm.root}: nqr-tools align failed: {res.stderr.strip()[-2000:]}")
-    fits = json.loads(res.stdout)
+    return json.loads(res.stdout)
+
+
+def _fitted(raft: dict) -> bool:
+    return not raft["reason"] and bool(raft["vertices"])  # reason: "" when accepted
+
+
+def fitted_counts(farm: Farm, fits: dict) -> dict:
+    """Rafts the pipeline fitted, per side: {"seeding": n, "growing": n}."""
+    roles = {r["name"]: r["role"] for r in farm.meta["robots"]}
+    robot = {c["image"]: c["robot"] for c in farm.meta["captures"]}
+    n = {"seeding": 0, "growing": 0}
+    for image, rafts in fits.items():
+        n["seeding" if roles[robot[image]] == "seeder" else "growing"] += sum(map(_fitted, rafts))
+    return n
+
+
+def cut_farm(farm: Farm, models: Path, progress: bool, seed_plant: bool = False) -> Cut:
+    """Every raft the Rust pipeline fits, cut at CELL_PX; with `seed_plant`, also each seeding
+    raft's detected-seed pattern and each grow raft's soil-contrast pattern (seedplant.py, the
+    seeder's and growers' rule), each cut at its own resolution."""
+    fits = pipeline_fits(farm, models)
     roles = {r["name"]: r["role"] for r in farm.meta["robots"]}
     when = {c["image"]: (c["robot"], _days(c["time"])) for c in farm.meta["captures"]}
     lenses = align.lenses(farm)
@@ -199,7 +287,7 @@ def cut_farm(farm: Farm, models: Path, progress: bool, seed_plant: bool = False)
         side = "seeding" if roles[robot] == "seeder" else "growing"
         found[side]["images"] += 1
         found[side]["found"] += len(rafts)
-        ok = [r for r in rafts if not r["reason"] and r["vertices"]]  # reason: "" when accepted
+        ok = [r for r in rafts if _fitted(r)]
         found[side]["fitted"] += len(ok)
         if not ok:
             continue
@@ -413,11 +501,17 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
         view = out / "labelled-view"
         report["labels"] = labelled_view(farm, conf.labels, conf.seed, view, conf.seed_labels)
         report["alignment"] = finetune_alignment(base, view, ckpt, conf, progress)
-        tuned = ALIGNMENT
+        tuned = tuple(k for k in ALIGNMENT if report["alignment"][k]["fine_tuned"])
+        if tuned and conf.guard:
+            report["alignment_guard"] = guard_alignment(farm, models, ckpt, tuned)
+            tuned = tuple(k for k in tuned if k not in report["alignment_guard"]["kept_base"])
+        for kind in set(ALIGNMENT) - set(tuned):  # the base set's network stays
+            (ckpt / f"{kind}.pt").unlink(missing_ok=True)
         if conf.seed_labels > 0:
             report["alignment"]["seeds"] = finetune_seeds(base, view, ckpt, conf, progress)
             tuned += ("seeds",) if report["alignment"]["seeds"]["fine_tuned"] else ()
-        export.export(ckpt, out, provenance=_provenance(data, report, tuned), merge=True)
+        if tuned:
+            export.export(ckpt, out, provenance=_provenance(data, report, tuned), merge=True)
         for kind in tuned:  # exported; the matching export below must not repeat them
             (ckpt / f"{kind}.pt").unlink(missing_ok=True)
     else:

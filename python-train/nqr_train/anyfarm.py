@@ -66,7 +66,8 @@ def main(model_sets: list[Path], scoring: list[Path], base: Path | None, base_mo
             rep = adapt.main(adapt_farm, base, base_models, dst, c, progress=False)
             row = {"labels": n, "seed_labelled": rep["labels"]["seed_images"], "seeds_labelled": rep["labels"]["seeds"],
                    "adapt_seconds": rep["seconds"], "rounds": (rep["matching"] or {}).get("rounds", []),
-                   "cut": rep["cut"], **score(scoring[0], dst, out, plant_cover)}  # fmt: skip
+                   "cut": rep["cut"], "alignment_guard": rep.get("alignment_guard"),
+                   **score(scoring[0], dst, out, plant_cover)}  # fmt: skip
             print(json.dumps({k: v for k, v in row.items() if k != "rounds"}), flush=True)
             res["adapted"].append(row)
             _write(res, out)

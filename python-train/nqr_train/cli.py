@@ -85,7 +85,7 @@ def _adapt(args: argparse.Namespace) -> int:
         return 2
     conf = adapt.AdaptConf(labels=args.labels, seed_labels=args.seed_labels, rounds=args.rounds,
                            align_steps=args.align_steps, match_steps=args.match_steps, pairs_from=args.pairs_from,
-                           germination_days=tuple(args.germination_days))  # fmt: skip
+                           germination_days=tuple(args.germination_days), guard=not args.no_guard)  # fmt: skip
     rep = adapt.main(args.data, args.base, args.models, args.out, conf, progress=not args.quiet)
     print(json.dumps({k: rep[k] for k in ("labels", "cut", "matching", "seconds")}, indent=2))
     return 0
@@ -269,6 +269,11 @@ def parser() -> argparse.ArgumentParser:
         default=[7.0, 14.0],
         metavar=("LO", "HI"),
         help="a grow raft's first capture comes LO to HI days after its seeding (the seeder's window)",
+    )
+    ad.add_argument(
+        "--no-guard",
+        action="store_true",
+        help="ship the fine-tuned alignment networks even where the base ones fit more of the farm's rafts",
     )
     ad.add_argument("--quiet", action="store_true", help="no progress bars")
     ad.set_defaults(func=_adapt)

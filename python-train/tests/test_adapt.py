@@ -128,11 +128,36 @@ def test_adapt_with_seed_labels_tunes_the_seed_detector_on_those_images_only(far
     assert rep["alignment"]["seeds"]["fine_tuned"] and rep["matching"] is None  # 0 rounds: no self-training
     view = [json.loads(x) for x in (out / "labelled-view" / "labels" / "seeding.jsonl").read_text().splitlines()]
     assert [bool(v["seeds"]) for v in view] == [True, False]  # the second seeding image's seeds are not labelled
+    # Two training steps from random weights fit no raft: the guard ships the base set's
+    # alignment networks, which fit this farm, and the manifest says only the seeds were adapted.
+    guard = rep["alignment_guard"]
+    assert guard["kept_base"] == ["box", "vertex_S", "vertex_G"]
+    assert guard["fitted"]["tuned/tuned/tuned"] == {"seeding": 0, "growing": 0}
+    assert guard["fitted"]["base/base/base"]["seeding"] > 0 and guard["fitted"]["base/base/base"]["growing"] > 0
+    for kind in ("box", "vertex_S", "vertex_G"):
+        assert (out / f"{kind}.onnx").read_bytes() == (MODELS / f"{kind}.onnx").read_bytes()
     update = json.loads((out / "manifest.json").read_text())["updates"][-1]
-    assert {"seeds.onnx", "box.onnx"} <= set(update["files"]) and "matching_G_patches.onnx" not in update["files"]
+    assert update["files"] == ["seeds.onnx"] and update["adapted"]["networks"] == ["seeds"]
     assert update["adapted"]["seed_labelled_images"] == 1 and update["adapted"]["hand_matched_pairs"] == 0
     too_many = args[:-7] + ["--seed-labels", "3", "--rounds", "0", "--align-steps", "2", "--quiet"]
     assert main(too_many) == 1  # 4 labels are 2 seeding images
+
+
+def test_the_guard_keeps_each_alignment_network_that_fits_more_rafts():
+    from nqr_train.adapt import GUARD_MIXES, choose_alignment
+
+    def fitted(table):  # mix -> (seeding, growing)
+        return {m: {"seeding": s, "growing": g} for m, (s, g) in zip(GUARD_MIXES, table, strict=True)}
+
+    # mixes: tuned/tuned/tuned, base/base/base, tuned/base/base, base/tuned/tuned
+    # The fine-tuned vertex_S fits fewer seeding rafts; the rest gained.
+    assert choose_alignment(fitted([(440, 478), (485, 460), (486, 461), (441, 470)])) == {
+        "box": "tuned", "vertex_S": "base", "vertex_G": "tuned"}  # fmt: skip
+    # The fine-tuned box network loses more on the seeding side than it gains on the growing side.
+    assert choose_alignment(fitted([(300, 470), (485, 460), (300, 460), (480, 470)])) == {
+        "box": "base", "vertex_S": "base", "vertex_G": "tuned"}  # fmt: skip
+    # Ties keep what the labels taught.
+    assert set(choose_alignment(fitted([(10, 10)] * 4)).values()) == {"tuned"}
 
 
 def test_fused_distance_puts_both_on_one_scale_and_falls_back_to_the_codes():
