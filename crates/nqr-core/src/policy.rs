@@ -63,6 +63,16 @@ impl Default for PolicyConfig {
 }
 
 impl PolicyConfig {
+    /// A seeder's default (seeder.toml's `[policy]`): the paper's passes, alpha 0.2,
+    /// contention 0.15 (docs/results.md, Table IV).
+    pub const SEEDER: PolicyConfig = PolicyConfig {
+        alpha: 0.2,
+        passes_16: 10,
+        passes_128: 10,
+        contention: Some(0.15),
+        max_distance: None,
+    };
+
     pub fn max_passes(&self) -> u32 {
         self.passes_16 + self.passes_128
     }

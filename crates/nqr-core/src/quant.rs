@@ -16,6 +16,9 @@ pub enum Quant {
 
 impl Quant {
     pub const ALL: [Quant; 3] = [Quant::F32, Quant::F16, Quant::Int8];
+    /// What growers send and seeders ask for by default (`format` in their configs):
+    /// lossless for matching (docs/results.md, "Code formats").
+    pub const DEFAULT: Quant = Quant::Int8;
 
     pub fn bytes_per_float(self) -> usize {
         match self {

@@ -203,6 +203,100 @@ pub fn fused(codes: &[Vec<f32>], seed_plant: &[Vec<f32>]) -> Vec<Vec<f32>> {
         .collect()
 }
 
+/// How much the codes and the seeds count in a fused ranking (they sum to 2, so that
+/// margins keep the scale of equal weights).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Weights {
+    pub codes: f32,
+    pub seeds: f32,
+}
+
+impl Default for Weights {
+    fn default() -> Self {
+        Self {
+            codes: 1.0,
+            seeds: 1.0,
+        }
+    }
+}
+
+/// Decided pairs with both scores needed before weights are learned; below, equal.
+pub const MIN_LEARNING_PAIRS: usize = 20;
+/// Decided pairs a seeder learns its weights from, the latest.
+pub const LEARNING_PAIRS: usize = 500;
+/// A side's separation is taken as at least this (so it never counts for nothing).
+const MIN_SEPARATION: f32 = 0.1;
+
+impl Weights {
+    /// Weights from the scores [codes, seeds] of decided pairs, no label needed: each
+    /// side counts as much as it sets decided pairs apart (minus the median of its
+    /// scores over them): the best linear weights for two sides whose true pairs'
+    /// scores are shifted by that much, with equal spread. Pairs without a seed-plant
+    /// score are left out; with fewer than MIN_LEARNING_PAIRS, equal weights.
+    pub fn learned<'a>(decided: impl IntoIterator<Item = &'a [f32; 2]>) -> Self {
+        let (mut c, mut s): (Vec<f64>, Vec<f64>) = decided
+            .into_iter()
+            .filter(|z| z.iter().all(|x| x.is_finite()))
+            .map(|z| (f64::from(z[0]), f64::from(z[1])))
+            .unzip();
+        if c.len() < MIN_LEARNING_PAIRS {
+            return Self::default();
+        }
+        let sep = |v: &mut Vec<f64>| (-median(v).unwrap_or(0.0) as f32).max(MIN_SEPARATION);
+        let (c, s) = (sep(&mut c), sep(&mut s));
+        Self {
+            codes: 2.0 * c / (c + s),
+            seeds: 2.0 * s / (c + s),
+        }
+    }
+}
+
+/// One query's fused ranking: its grow rafts best first, and each one's scores
+/// [codes, seeds] on the query's own scale (seeds infinite: no seed-plant distance).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusedRanking<C> {
+    pub ranked: Ranked<C>,
+    pub scores: Vec<[f32; 2]>,
+}
+
+/// A query's grow rafts by codes and seed-plant distances together, each on that
+/// query's own scale (the scale of [`fused`] over its one row: what a seeder has when
+/// one seeding raft is decided), weighted and summed. `codes`: (grow raft, code
+/// distance, turned) for each grow raft the codes reached; `seed_plant`: each one's
+/// seed-plant distance (infinite: none; the codes' score alone then). The reading
+/// (turned) is the codes'.
+pub fn rank_fused<C: Clone + Ord>(
+    codes: &[(C, f32, bool)],
+    seed_plant: &[f32],
+    w: Weights,
+) -> FusedRanking<C> {
+    let c: Vec<f32> = codes.iter().map(|x| x.1).collect();
+    let (zc, zs) = (
+        standard(&[c]).remove(0),
+        standard(&[seed_plant.to_vec()]).remove(0),
+    );
+    let mut rows: Vec<((C, f32, bool), [f32; 2])> = codes
+        .iter()
+        .zip(zc.iter().zip(&zs))
+        .map(|((g, _, t), (&zc, &zs))| {
+            let d = if zs.is_finite() {
+                w.codes * zc + w.seeds * zs
+            } else {
+                w.codes * zc
+            };
+            ((g.clone(), d, *t), [zc, zs])
+        })
+        .collect();
+    rows.sort_by(|a, b| a.0.1.total_cmp(&b.0.1).then_with(|| a.0.0.cmp(&b.0.0)));
+    let (ranked, scores) = rows.into_iter().unzip();
+    FusedRanking { ranked, scores }
+}
+
+/// The default decision margin of a seeder matching by codes and seeds together
+/// (`fused_margin` in seeder.toml), in the summed scale's units (median absolute
+/// deviations of each distance).
+pub const FUSED_MARGIN: f32 = 1.0;
+
 /// The seeder's default decision margin (`seed_plant_margin` in seeder.toml): chosen on
 /// a training look (docs/results.md, "Seed-plant matching"), every decision right there,
 /// against 96.9% at 0.05.
@@ -311,6 +405,62 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_query_ranks_by_both_distances_on_its_own_scale() {
+        // "b" is second by codes but first by seeds by far; "c" has no plants (codes only).
+        let codes = [
+            ("a", 0.40, false),
+            ("b", 0.45, true),
+            ("c", 0.50, false),
+            ("d", 0.60, false),
+        ];
+        let sp = [0.5, 0.1, f32::INFINITY, 0.6];
+        let f = rank_fused(&codes, &sp, Weights::default());
+        let r = &f.ranked;
+        assert_eq!(
+            r.iter().map(|x| x.0).collect::<Vec<_>>(),
+            ["b", "a", "c", "d"]
+        );
+        assert!(r[0].2, "the reading is the codes'");
+        let one = fused(&[codes.iter().map(|x| x.1).collect()], &[sp.to_vec()]);
+        assert!(r.iter().all(|(c, d, _)| {
+            let i = codes.iter().position(|x| x.0 == *c).unwrap();
+            (one[0][i] - d).abs() < 1e-6
+        }));
+        // codes: median 0.475, MAD 0.05; seeds: median 0.5, MAD 0.1.
+        assert!((f.scores[0][0] + 0.5).abs() < 1e-5 && (f.scores[0][1] + 4.0).abs() < 1e-5);
+        assert!((f.scores[2][0] - 0.5).abs() < 1e-5 && f.scores[2][1].is_infinite());
+        // Seeds that count for little: the codes' order.
+        let w = Weights {
+            codes: 1.9,
+            seeds: 0.1,
+        };
+        let r = rank_fused(&codes, &sp, w).ranked;
+        assert_eq!(
+            r.iter().map(|x| x.0).collect::<Vec<_>>(),
+            ["a", "b", "c", "d"]
+        );
+    }
+
+    #[test]
+    fn weights_follow_how_far_each_side_sets_decided_pairs_apart() {
+        // Seeds set decided pairs 4 deviations apart, codes hardly at all (a floor).
+        let decided: Vec<[f32; 2]> = (0..30)
+            .map(|i| [if i % 2 == 0 { 0.05 } else { -0.02 }, -4.0])
+            .chain([[-9.0, f32::INFINITY]]) // no seed-plant score: left out
+            .collect();
+        let w = Weights::learned(&decided);
+        assert!((w.codes - 2.0 * 0.1 / 4.1).abs() < 1e-6, "{w:?}");
+        assert!((w.codes + w.seeds - 2.0).abs() < 1e-6);
+        assert_eq!(
+            Weights::learned(&decided[..10]),
+            Weights::default(),
+            "too few"
+        );
+        let even: Vec<[f32; 2]> = vec![[-3.0, -3.0]; 25];
+        assert_eq!(Weights::learned(&even), Weights::default());
     }
 
     #[test]

@@ -129,7 +129,7 @@ fn yes() -> bool {
     true
 }
 fn default_format() -> Quant {
-    Quant::Int8
+    Quant::DEFAULT
 }
 fn default_threads() -> usize {
     2

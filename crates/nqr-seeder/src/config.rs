@@ -48,6 +48,11 @@ pub struct SeederConfig {
     /// when other grow rafts appear.
     #[serde(default = "default_seed_plant_margin")]
     pub seed_plant_margin: f32,
+    /// Matching by both decides when the second-best grow raft is this much farther
+    /// than the best on the summed scale (median absolute deviations); otherwise "no
+    /// match", tried again when other grow rafts appear.
+    #[serde(default = "default_fused_margin")]
+    pub fused_margin: f32,
     /// When the seeder says its models do not fit the seeding images.
     #[serde(default)]
     pub alignment: AlignmentAlarm,
@@ -68,6 +73,13 @@ pub enum Matching {
     /// (the growth shares growers publish anyway: no codes are asked). The models must
     /// have `seeds.onnx` and `plants.onnx`.
     SeedPlant,
+    /// Codes under the transmission policy and seeds against plants, summed on the
+    /// query's own scale (`nqr_core::seedplant::rank_fused`); the models need `seeds.onnx`.
+    Fused,
+}
+
+fn default_fused_margin() -> f32 {
+    nqr_core::seedplant::FUSED_MARGIN
 }
 
 fn default_seed_plant_margin() -> f32 {
@@ -100,7 +112,7 @@ impl Default for Retention {
 }
 
 fn default_format() -> Quant {
-    Quant::Int8
+    Quant::DEFAULT
 }
 fn default_threads() -> usize {
     2
@@ -213,6 +225,13 @@ impl SeederConfig {
                 format!("{m} must be a distance in (0, 2]"),
             );
         }
+        let m = self.fused_margin;
+        if !(m.is_finite() && m > 0.0) {
+            return bad(
+                "fused_margin",
+                format!("{m} must be a margin > 0 (median absolute deviations)"),
+            );
+        }
         if p.passes_16 + p.passes_128 == 0 {
             return bad("policy.passes_16", "at least one pass is needed".into());
         }
@@ -277,6 +296,14 @@ mod tests {
     }
 
     #[test]
+    fn the_default_policy_is_the_one_eval_replays() {
+        assert_eq!(
+            PolicyConfig::default().core(),
+            nqr_core::policy::PolicyConfig::SEEDER
+        );
+    }
+
+    #[test]
     fn negative_contention_is_rejected_naming_the_key() {
         let mut cfg = example();
         cfg.policy.contention = Some(-0.1);
@@ -318,6 +345,16 @@ mod tests {
             c.seed_plant_margin = bad;
             let e = c.validate().unwrap_err().to_string();
             assert!(e.contains("seed_plant_margin"), "{e}");
+        }
+        let both = EXAMPLE.replace("matching = \"codes\"", "matching = \"fused\"");
+        let cfg: SeederConfig = nqr_node::config::parse_toml(&both).unwrap();
+        assert_eq!(cfg.matching, Matching::Fused);
+        assert_eq!(cfg.fused_margin, default_fused_margin());
+        for bad in [0.0, -1.0, f32::INFINITY, f32::NAN] {
+            let mut c = cfg.clone();
+            c.fused_margin = bad;
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("fused_margin"), "{e}");
         }
         let unknown = EXAMPLE.replace("matching = \"codes\"", "matching = \"colours\"");
         assert!(nqr_node::config::parse_toml::<SeederConfig>(&unknown).is_err());

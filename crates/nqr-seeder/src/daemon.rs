@@ -62,11 +62,12 @@ impl Encoding {
         let grid = manifest.grid_for(cfg.grid)?;
         let seeds = match cfg.matching {
             Matching::Codes => None,
-            Matching::SeedPlant => Some(
+            m @ (Matching::SeedPlant | Matching::Fused) => Some(
                 SeedPlant::open_if_listed(rt, manifest, cfg.threads, None)?.ok_or_else(|| {
                     anyhow::anyhow!(
-                        "{}: matching = \"seed-plant\" needs seeds.onnx in the models",
-                        manifest.dir.display()
+                        "{}: matching = {} needs seeds.onnx in the models",
+                        manifest.dir.display(),
+                        serde_json::to_value(m).unwrap_or_default()
                     )
                 })?,
             ),

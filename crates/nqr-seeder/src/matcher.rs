@@ -24,6 +24,7 @@ use crate::SeederConfig;
 use crate::config::Matching;
 use crate::store::{CandidateRow, DecisionRow, SeedingRow, Store};
 
+mod fused;
 mod seed_plant;
 
 const DAY_MS: f64 = 86_400_000.0;
@@ -75,6 +76,8 @@ pub struct Stats {
     pub database_error: Option<String>,
     /// How the last seeding images aligned; `alignment.problem` says when the models do not fit.
     pub alignment: AlignmentReport,
+    /// With `matching = "fused"`: how much codes and seeds count now.
+    pub fused_weights: Option<nqr_core::seedplant::Weights>,
 }
 
 /// A grow raft: a grower's slot, at its earliest capture heard of.
@@ -229,6 +232,9 @@ pub struct Matcher {
     /// After a failed database write no decision is made until then.
     db_retry_at: Option<Instant>,
     alignment: AlignmentHealth,
+    /// Scores [codes, seeds] of the latest pairs decided by both, which the weights of
+    /// `matching = "fused"` are learned from (forgotten on restart: equal weights again).
+    fused_scores: std::collections::VecDeque<[f32; 2]>,
     pub stats: Stats,
     /// Fault injection for tests: sleep this long between storing a decision and
     /// handing it out to be published (`NQR_SEEDER_PAUSE_AFTER_STORE_MS`), so a test
@@ -293,6 +299,7 @@ impl Matcher {
             outbox: vec![],
             growth_wanted: Default::default(),
             db_retry_at: None,
+            fused_scores: Default::default(),
             pause_after_store: std::env::var("NQR_SEEDER_PAUSE_AFTER_STORE_MS")
                 .ok()
                 .and_then(|v| v.parse().ok())
@@ -826,37 +833,41 @@ impl Matcher {
                 });
             }
         }
-        while let Some((qi, action)) = done.pop() {
-            // A decision for a grow raft that a round finished earlier in this tick took:
-            // the round decides again without it.
-            if let Action::Decide(d) = &action
-                && let Some(r) = self.queries[qi].round.as_mut()
-                && self.claimed.contains(&r.cands[d.candidate])
-            {
-                let (now, timeout) = (
-                    self.now,
-                    Duration::from_millis(self.cfg.policy.request_timeout_ms),
-                );
-                let again = r.policy.withdraw(d.candidate);
-                if let Some(end) = r.follow(again, timeout, now) {
-                    done.push((qi, end));
-                }
-                continue;
-            }
-            if let Some(taken) = self.finish(qi, action) {
-                // Other open rounds lose that grow raft; some may decide because of it.
-                for (oi, q) in self.queries.iter_mut().enumerate() {
-                    let Some(r) = q.round.as_mut() else { continue };
-                    let Some(i) = r.cands.iter().position(|c| *c == taken) else {
-                        continue;
-                    };
-                    r.awaiting.remove(&i);
-                    let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
-                    let now = self.now;
-                    if let Some(end) = r.policy.exclude(i).and_then(|a| r.follow(a, timeout, now)) {
-                        done.push((oi, end));
+        let fused = self.cfg.matching == Matching::Fused;
+        let mut ready = vec![];
+        loop {
+            while let Some((qi, action)) = done.pop() {
+                // A decision for a grow raft that a round finished earlier in this tick took:
+                // the round decides again without it.
+                if let Action::Decide(d) = &action
+                    && let Some(r) = self.queries[qi].round.as_mut()
+                    && self.claimed.contains(&r.cands[d.candidate])
+                {
+                    let (now, timeout) = (
+                        self.now,
+                        Duration::from_millis(self.cfg.policy.request_timeout_ms),
+                    );
+                    let again = r.policy.withdraw(d.candidate);
+                    if let Some(end) = r.follow(again, timeout, now) {
+                        done.push((qi, end));
                     }
+                    continue;
                 }
+                if fused && matches!(action, Action::Decide(_)) {
+                    // The codes are in: decided below with the seeds, all ready rounds at once.
+                    ready.extend(self.codes_ranked(qi));
+                } else if let Some(taken) = self.finish(qi, action) {
+                    done.extend(self.exclude_taken(&taken));
+                }
+            }
+            if ready.is_empty() {
+                break;
+            }
+            for taken in self.decide_fused(std::mem::take(&mut ready)) {
+                done.extend(self.exclude_taken(&taken));
+            }
+            if done.is_empty() {
+                break;
             }
         }
         // A matched seeding raft needs nothing more in memory (the database has it).
@@ -884,6 +895,25 @@ impl Matcher {
             ));
         }
         out
+    }
+
+    /// Other open rounds lose a grow raft a decision took; the final actions of those
+    /// that end because of it.
+    fn exclude_taken(&mut self, taken: &Cand) -> Vec<(usize, Action)> {
+        let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
+        let now = self.now;
+        let mut ended = vec![];
+        for (oi, q) in self.queries.iter_mut().enumerate() {
+            let Some(r) = q.round.as_mut() else { continue };
+            let Some(i) = r.cands.iter().position(|c| c == taken) else {
+                continue;
+            };
+            r.awaiting.remove(&i);
+            if let Some(end) = r.policy.exclude(i).and_then(|a| r.follow(a, timeout, now)) {
+                ended.push((oi, end));
+            }
+        }
+        ended
     }
 
     /// Give the round every awaited code that has arrived; the policy's next action, if any.

@@ -434,3 +434,46 @@ fn matching_by_seeds_waits_when_unsure_and_resumes_from_the_database_after_a_res
     let x = d[0].matched.as_ref().expect("matched after the restart");
     assert_eq!((x.grower.as_str(), x.slot), ("G002", 3));
 }
+
+#[test]
+fn matching_by_both_lets_the_seeds_decide_between_grow_rafts_the_codes_cannot_tell_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    cfg.matching = nqr_seeder::config::Matching::Fused;
+    let mut now = Instant::now();
+    let (mut m, _) = open(&cfg, now);
+    m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0), now);
+    let at = T0 + 10 * DAY;
+    // Slots 1 and 2 carry raft 42's codes both; only slot 2 has its plants. By codes
+    // alone, the tie goes to slot 1.
+    let ids = [(0, 7), (1, 42), (2, 42), (3, 8)];
+    m.handle(announce("G001", &[0, 1, 2, 3], at), now);
+    for (slot, plants) in [(0, 7), (1, 9), (2, 42), (3, 8)] {
+        m.handle(growth_of("G001", slot, plants, at), now);
+    }
+    m.handle(codes("G001", &ids, 0, Dim::F16), now);
+    let d = run_until_decided(&mut m, &cfg, &mut now, "G001", &ids);
+    assert_eq!(d.len(), 1, "{d:?}");
+    let x = d[0].matched.as_ref().expect("matched");
+    assert_eq!((x.grower.as_str(), x.slot), ("G001", 2), "{x:?}");
+    assert!(x.margin >= cfg.fused_margin && x.passes > 1, "{x:?}");
+    assert!(
+        m.stats.requests_sent > 0,
+        "the codes are asked as for codes"
+    );
+    // One decision is too few to learn from: codes and seeds count the same.
+    assert_eq!(m.stats.fused_weights, Some(Default::default()));
+
+    // A seeding raft whose seeds were not found is decided by its codes alone.
+    let dir2 = tempfile::tempdir().unwrap();
+    let mut cfg2 = config(dir2.path());
+    cfg2.matching = nqr_seeder::config::Matching::Fused;
+    let (mut m, _) = open(&cfg2, now);
+    m.handle(seeding(&cfg2, "0002.jpg", 43, T0), now);
+    let ids = [(0, 7), (1, 43), (2, 9)];
+    m.handle(announce("G002", &[0, 1, 2], at), now);
+    m.handle(codes("G002", &ids, 0, Dim::F16), now);
+    let d = run_until_decided(&mut m, &cfg2, &mut now, "G002", &ids);
+    let x = d[0].matched.as_ref().expect("matched by codes");
+    assert_eq!((x.grower.as_str(), x.slot), ("G002", 1), "{x:?}");
+}

@@ -14,7 +14,7 @@ type Ranked = seedplant::Ranked<Cand>;
 impl Matcher {
     /// The plant pattern of a grow raft at the capture it is matched by (None: its growth
     /// has not arrived, or shows no plants or plants everywhere).
-    fn plant_pattern(&self, cand: &Cand) -> Option<Pattern> {
+    pub(super) fn plant_pattern(&self, cand: &Cand) -> Option<Pattern> {
         let c = self.candidates.get(cand)?;
         let series = match self.store.growth(&cand.0, cand.1) {
             Ok(s) => s,
