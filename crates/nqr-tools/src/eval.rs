@@ -97,8 +97,34 @@ pub struct WindowTopK {
     /// (`seedplant::decide_most_certain_first` at `margin`).
     pub decisions: Decisions,
     /// Seed-plant and multi-pass F128 code distances summed on one scale
-    /// (`seedplant::fused`), as adaptation's self-training ranks; no seeder decides so.
+    /// (`seedplant::fused`), as adaptation's self-training ranks.
     pub fused: Fused,
+    /// A seeder matching by both (`matching = "fused"`) replayed.
+    pub fused_seeder: FusedSeeder,
+}
+
+/// A seeder matching by codes and seeds together, replayed over every query at once:
+/// the default policy (`PolicyConfig::SEEDER`) over each query's window in the default
+/// code format, then its grow rafts ranked by both distances on the query's own scale
+/// (`seedplant::rank_fused`) and decided the most certain first; first with equal
+/// weights, then with the weights learned from those decisions (`Weights::learned`,
+/// as a seeder learns them from its earlier decisions). Unlike the daemon, rounds do
+/// not lose grow rafts to decisions taken while they run.
+#[derive(Debug, Clone, Serialize)]
+pub struct FusedSeeder {
+    /// With equal weights: top-1 and the decisions at the default margin.
+    pub equal_weights_top1: Option<f64>,
+    pub equal_weights_decisions: Decisions,
+    /// The weights learned from those decisions; the figures below are with them.
+    pub weights: seedplant::Weights,
+    /// Queries whose own ranking puts their true grow raft first.
+    pub top1: Option<f64>,
+    /// Code floats asked per grow raft in a query's window, on average.
+    pub floats_per_candidate: Option<f64>,
+    /// At the default margin (`seedplant::FUSED_MARGIN`).
+    pub decisions: Decisions,
+    /// At other margins, for choosing one on a farm with truth.
+    pub by_margin: Vec<Decisions>,
 }
 
 /// Top-1 of seed-plant and code distances together, and of the codes alone in the
@@ -535,8 +561,10 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
             codes.insert((dim.floats(), c), (ss, gs));
         }
     }
-    // Multi-pass F128 distances of f32 codes, for seed-plant matching's fused figure.
+    // Multi-pass F128 distances of f32 codes, for seed-plant matching's fused figure;
+    // every pass's distances in the seeders' default format, for the fused seeder's replay.
     let mut code_d = vec![];
+    let mut seeder_dist = Dist::new();
     let mut by_format = BTreeMap::new();
     for quant in Quant::ALL {
         // Distances per pass and size, [query][candidate] = [as aligned, turned], with the
@@ -560,6 +588,9 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
             format!("{quant:?}").to_lowercase(),
             score(&dist, &truth, quant, &mut t_policy),
         );
+        if quant == Quant::DEFAULT {
+            seeder_dist = dist;
+        }
     }
     let f32s = by_format.get("f32").context("eval: no f32 format")?;
     let (table2, table4) = (f32s.table2.clone(), f32s.table4.clone());
@@ -594,6 +625,7 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
                 &truth,
                 window,
                 &code_d,
+                &seeder_dist,
                 &sp_ms,
                 sp_counts,
                 cover,
@@ -623,14 +655,13 @@ impl Window<'_> {
     /// Distances [query][candidate] with every pair outside the germination window at
     /// infinite distance.
     fn mask(&self, d: &[Vec<f32>]) -> Vec<Vec<f32>> {
-        let [lo, hi] = GERMINATION_DAYS;
         d.iter()
-            .zip(self.seeded)
-            .map(|(row, s)| {
+            .enumerate()
+            .map(|(q, row)| {
                 row.iter()
-                    .zip(self.captured)
-                    .map(|(d, c)| {
-                        if (lo..=hi).contains(&(c - s)) {
+                    .enumerate()
+                    .map(|(c, d)| {
+                        if self.contains(q, c) {
                             *d
                         } else {
                             f32::INFINITY
@@ -639,6 +670,12 @@ impl Window<'_> {
                     .collect()
             })
             .collect()
+    }
+
+    /// Candidate `c` was first captured within query `q`'s germination window.
+    fn contains(&self, q: usize, c: usize) -> bool {
+        let [lo, hi] = GERMINATION_DAYS;
+        (lo..=hi).contains(&(self.captured[c] - self.seeded[q]))
     }
 }
 
@@ -665,7 +702,7 @@ fn one_to_one_right(d: &[Vec<f32>], truth: &[Option<usize>]) -> usize {
 /// A seeder's seed-plant decisions over distances `d` (infinite: not a candidate), every
 /// query open at once.
 fn replay_decisions(d: &[Vec<f32>], truth: &[Option<usize>], margin: f32) -> Decisions {
-    let open: Vec<(usize, seedplant::Ranked<usize>)> = d
+    let open: Vec<Open> = d
         .iter()
         .enumerate()
         .map(|(q, row)| {
@@ -680,6 +717,14 @@ fn replay_decisions(d: &[Vec<f32>], truth: &[Option<usize>], margin: f32) -> Dec
         })
         .filter(|(_, r)| !r.is_empty())
         .collect();
+    decide(open, truth, margin)
+}
+
+/// A query and its grow rafts, best first.
+type Open = (usize, seedplant::Ranked<usize>);
+
+/// The seeder's decisions over ranked queries, every query open at once.
+fn decide(open: Vec<Open>, truth: &[Option<usize>], margin: f32) -> Decisions {
     let turns = seedplant::decide_most_certain_first(open, &Default::default(), margin);
     let decided: Vec<_> = turns.iter().filter(|t| t.decided).collect();
     let right = decided
@@ -693,6 +738,98 @@ fn replay_decisions(d: &[Vec<f32>], truth: &[Option<usize>], margin: f32) -> Dec
     }
 }
 
+/// Margins besides the default that the fused seeder is replayed at.
+const FUSED_MARGINS: [f32; 5] = [0.5, 2.0, 3.0, 5.0, 8.0];
+
+/// The fused seeder replayed (see [`FusedSeeder`]); `sp`: seed-plant distances in the
+/// window (infinite: none), `dist`: every pass's code distances.
+fn replay_fused_seeder(
+    dist: &Dist,
+    sp: &[Vec<f32>],
+    window: Window<'_>,
+    truth: &[Option<usize>],
+) -> FusedSeeder {
+    let cfg = PolicyConfig::SEEDER;
+    let (mut rows, mut floats) = (vec![], 0.0);
+    for (q, sp_row) in sp.iter().enumerate() {
+        let cands: Vec<usize> = (0..sp_row.len())
+            .filter(|&c| window.contains(q, c))
+            .collect();
+        let first = &dist[&(Dim::F16.floats(), 0)][q];
+        if cands.is_empty() || !cands.iter().any(|&c| first[c][0].is_finite()) {
+            continue; // not aligned: a seeder would have no query
+        }
+        let (mut pol, start) = QueryPolicy::start(cfg, cands.len());
+        let mut action = Some(start);
+        while let Some(Action::Request {
+            pass,
+            dim,
+            candidates,
+        }) = action
+        {
+            floats += (dim.floats() * candidates.len()) as f64 / cands.len() as f64;
+            let d = &dist[&(dim.floats(), pass)][q];
+            let mut next = None;
+            for i in candidates {
+                if let Some(a) = pol.on_codes(i, pass, d[cands[i]]) {
+                    next = Some(a);
+                }
+            }
+            action = next.or_else(|| pol.on_timeout());
+        }
+        let dists = pol.distances();
+        let codes: seedplant::Ranked<usize> = dists
+            .ranking()
+            .into_iter()
+            .map(|(i, d)| (cands[i], d, dists.mean(i).is_some_and(|(_, t)| t)))
+            .collect();
+        let sp: Vec<f32> = codes.iter().map(|(c, _, _)| sp_row[*c]).collect();
+        rows.push((q, codes, sp));
+    }
+    let rank = |w: seedplant::Weights| -> Vec<(usize, seedplant::FusedRanking<usize>)> {
+        rows.iter()
+            .map(|(q, codes, sp)| (*q, seedplant::rank_fused(codes, sp, w)))
+            .collect()
+    };
+    let top1 = |ranked: &[(usize, seedplant::FusedRanking<usize>)]| {
+        let right = ranked
+            .iter()
+            .filter(|(q, f)| f.ranked.first().is_some_and(|r| truth[*q] == Some(r.0)))
+            .count();
+        pct(right, truth.len())
+    };
+    let open = |ranked: &[(usize, seedplant::FusedRanking<usize>)]| -> Vec<Open> {
+        ranked.iter().map(|(q, f)| (*q, f.ranked.clone())).collect()
+    };
+    let equal = rank(seedplant::Weights::default());
+    let margin = seedplant::FUSED_MARGIN;
+    let scores: std::collections::HashMap<(usize, usize), [f32; 2]> = equal
+        .iter()
+        .flat_map(|(q, f)| f.ranked.iter().zip(&f.scores).map(|(g, z)| ((*q, g.0), *z)))
+        .collect();
+    let decided: Vec<[f32; 2]> =
+        seedplant::decide_most_certain_first(open(&equal), &Default::default(), margin)
+            .into_iter()
+            .filter(|t| t.decided)
+            .map(|t| scores[&(t.query, t.ranked[0].0)])
+            .collect();
+    let weights = seedplant::Weights::learned(&decided);
+    let learned = rank(weights);
+    FusedSeeder {
+        equal_weights_top1: top1(&equal),
+        equal_weights_decisions: decide(open(&equal), truth, margin),
+        weights,
+        top1: top1(&learned),
+        floats_per_candidate: (!rows.is_empty())
+            .then(|| (floats / rows.len() as f64 * 100.0).round() / 100.0),
+        decisions: decide(open(&learned), truth, margin),
+        by_margin: FUSED_MARGINS
+            .iter()
+            .map(|&m| decide(open(&learned), truth, m))
+            .collect(),
+    }
+}
+
 /// Seed-plant figures: one distance per pair, the better reading of the grow raft; a
 /// side without a pattern is at infinite distance (a miss, as an unaligned raft).
 #[allow(clippy::too_many_arguments)]
@@ -702,6 +839,7 @@ fn seed_plant_report(
     truth: &[Option<usize>],
     window: Window<'_>,
     codes: &[Vec<f32>],
+    seeder: &Dist,
     ms: &[Vec<f64>; 2],
     seeds: Vec<f64>,
     plant_cover: PlantCover,
@@ -745,6 +883,7 @@ fn seed_plant_report(
             one_to_one_top1: pct(one_to_one_right(&dw, truth), truth.len()),
             decisions,
             fused,
+            fused_seeder: replay_fused_seeder(seeder, &dw, window, truth),
         },
         plant_cover,
         patterns: Sides {
@@ -988,6 +1127,33 @@ pub fn markdown(res: &EvalReport) -> String {
             na(&w.fused.top1),
             na(&w.fused.one_to_one_top1),
         ));
+        let f = &w.fused_seeder;
+        let by: Vec<String> = f
+            .by_margin
+            .iter()
+            .map(|d| {
+                format!(
+                    "{}: {} decided, {} right",
+                    d.margin,
+                    na(&d.decided),
+                    na(&d.right)
+                )
+            })
+            .collect();
+        l.push(format!(
+            "A seeder matching by both (matching = \"fused\", the default policy, {} floats per grow raft): equal weights: top1 {}, {} decided, {} right; learned weights (codes {:.2}, seeds {:.2}): top1 {}; at margin {}: {} of queries decided, {} of them right (margin {})",
+            na(&f.floats_per_candidate),
+            na(&f.equal_weights_top1),
+            na(&f.equal_weights_decisions.decided),
+            na(&f.equal_weights_decisions.right),
+            f.weights.codes,
+            f.weights.seeds,
+            na(&f.top1),
+            f.decisions.margin,
+            na(&f.decisions.decided),
+            na(&f.decisions.right),
+            by.join("; "),
+        ));
     }
     l.push(String::new());
     l.push("Table IV (the policy replayed; bytes as float32):".into());
@@ -1074,12 +1240,20 @@ mod tests {
         let ms = [vec![], vec![]];
         let cover = PlantCover::SoilContrast;
         let codes = vec![vec![0.0; candidates.len()]; queries.len()];
+        let p = PolicyConfig::SEEDER;
+        let seeder: Dist = (0..p.max_passes())
+            .map(|pass| {
+                let key = (p.dim_of_pass(pass).unwrap().floats(), pass);
+                (key, vec![vec![[0.0; 2]; candidates.len()]; queries.len()])
+            })
+            .collect();
         let r = seed_plant_report(
             &queries,
             &candidates,
             &truth,
             window,
             &codes,
+            &seeder,
             &ms,
             vec![],
             cover,
@@ -1100,6 +1274,10 @@ mod tests {
             Some(100.0),
             "the codes too rank only the window"
         );
+        let f = &r.in_window.fused_seeder;
+        assert_eq!(f.top1, Some(100.0), "so does the fused seeder");
+        // One grow raft in the window: the policy is sure after the first 16-d pass.
+        assert_eq!(f.floats_per_candidate, Some(16.0));
         assert_eq!(r.in_window.germination_days, GERMINATION_DAYS);
     }
 
