@@ -17,7 +17,9 @@ hand-matched pairs (docs/models.md, "Any farm").
    `pairs_from = "seed-plant"` the first round's pairs come from seed-plant matching
    instead (the seed detector against soil contrast, which needs no matching network and
    carries over to new looks where a base's codes do not), and later rounds rank by the
-   two distances together. No hand-matched pair and no truth file is read for this. With 0 rounds the base set's
+   two distances together, each side weighted by how far it sets apart the pairs their
+   equal sum would take (learned_weights, as a seeder matching by both learns them). No
+   hand-matched pair and no truth file is read for this. With 0 rounds the base set's
    matching networks are kept and steps 2 and 3 are skipped (seed-plant matching needs
    no matching network).
 4. Export: the adapted networks replace the base set's in a copy (`out`), whose manifest
@@ -394,12 +396,29 @@ def _standard(d: np.ndarray, allowed: np.ndarray) -> np.ndarray:
     return (d - float(np.median(v))) / spread
 
 
-def fused(codes: np.ndarray, seed_plant: np.ndarray, allowed: np.ndarray) -> np.ndarray:
-    """Codes and seed-plant distances together: the sum of both on a common scale, the codes'
-    alone where a raft has no seed-plant pattern (the rule of nqr_core::seedplant::fused, whose
-    figure `nqr-tools eval` reports)."""
+def fused(codes: np.ndarray, seed_plant: np.ndarray, allowed: np.ndarray,
+          weights: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:  # fmt: skip
+    """Codes and seed-plant distances together: the weighted sum of both on a common scale, the
+    codes' alone where a raft has no seed-plant pattern (with equal weights, the rule of
+    nqr_core::seedplant::fused, whose figure `nqr-tools eval` reports)."""
     c, sp = _standard(codes, allowed), _standard(seed_plant, allowed)
-    return np.where(np.isfinite(sp), c + sp, c)
+    return np.where(np.isfinite(sp), weights[0] * c + weights[1] * sp, weights[0] * c)
+
+
+MIN_LEARNING_PAIRS = 20  # nqr_core::seedplant::MIN_LEARNING_PAIRS
+MIN_SEPARATION = 0.1
+
+
+def learned_weights(scores: np.ndarray) -> tuple[float, float]:
+    """nqr_core::seedplant::Weights::learned: weights of codes and seeds from the scores
+    [codes, seeds] of decided pairs [N x 2] on a common scale, each side as much as it sets
+    them apart (minus its median score), summing to 2; pairs without both scores are left
+    out, and with fewer than MIN_LEARNING_PAIRS the weights are equal."""
+    z = scores[np.isfinite(scores).all(1)]
+    if len(z) < MIN_LEARNING_PAIRS:
+        return 1.0, 1.0
+    c, s = (max(MIN_SEPARATION, -float(np.median(z[:, k]))) for k in (0, 1))
+    return 2 * c / (c + s), 2 * s / (c + s)
 
 
 def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptConf, truth: np.ndarray | None,
@@ -422,16 +441,23 @@ def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptC
         d, reading = distances(seed_side, grow_side, cut, rows, cols, conf.passes)
         row = {"round": r, **_score(d, allowed, truth)}
         pick = d
+        share = conf.max_share * (r + 1) / conf.rounds
         if teacher is not None:
             both = fused(d, teacher, allowed)
-            pick = teacher if r == 0 else both
+            # Weights as a seeder learns them: from the pairs the equal sum would take.
+            s0, g0, _ = select_pairs(both, allowed, min(share, conf.max_share))
+            zs = np.stack([_standard(d, allowed)[s0, g0], _standard(teacher, allowed)[s0, g0]], 1)
+            w = learned_weights(zs)
+            weighted = fused(d, teacher, allowed, w)
+            pick = teacher if r == 0 else weighted
             reading = np.where(np.isfinite(teacher), turned, reading)
             row["seed_plant"] = _score(teacher, allowed, truth)
             row["fused"] = _score(both, allowed, truth)
+            row["weights"] = [round(w[0], 3), round(w[1], 3)]
+            row["weighted"] = _score(weighted, allowed, truth)
         if r == conf.rounds:  # the last ranking: how the adapted networks do
             rounds.append(row)
             break
-        share = conf.max_share * (r + 1) / conf.rounds
         s, g, margin = select_pairs(pick, allowed, share)
         row.update(pairs=int(len(s)), share=round(share, 3), median_margin=round(float(np.median(margin)), 4)
                    if len(s) else None)  # fmt: skip

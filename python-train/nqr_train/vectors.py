@@ -130,6 +130,26 @@ def fused_cases(n: int = 12, seed: int = 6) -> list[dict]:
     return cases
 
 
+def fused_weights_cases(n: int = 10, seed: int = 8) -> list[dict]:
+    """Scores [codes, seeds] of decided pairs (some without a seed-plant score; some cases
+    too few to learn from, one with a side that sets nothing apart) and the weights learned
+    from them (`adapt.learned_weights`)."""
+    from .adapt import MIN_LEARNING_PAIRS, learned_weights
+
+    rng = np.random.default_rng(seed)
+    cases = []
+    for k in range(n):
+        m = MIN_LEARNING_PAIRS - 5 if k == 0 else int(rng.integers(MIN_LEARNING_PAIRS, 80))
+        z = np.stack([rng.normal(-rng.uniform(0, 6), 1.0, m), rng.normal(-rng.uniform(0, 6), 1.0, m)], 1)
+        if k == 1:
+            z[:, 0] = rng.normal(0.5, 0.2, m)  # codes that set nothing apart: the floor
+        z[rng.random(m) < 0.1, 1] = np.inf
+        z = np.array(_short(z, 6), float)
+        cases.append({"scores": [[float(a), None if not np.isfinite(b) else float(b)] for a, b in z],
+                      "weights": list(learned_weights(z))})  # fmt: skip
+    return cases
+
+
 def _calibration(rng: np.random.Generator) -> dict:
     """A camera like the simulator's (1280 x 720), a third of them without distortion."""
     f = float(rng.uniform(680, 760))
@@ -408,6 +428,7 @@ VECTORS = {
     "policy": policy_cases,
     "seedplant": seedplant_cases,
     "fused": fused_cases,
+    "fused_weights": fused_weights_cases,
     "soil_contrast": soil_contrast_cases,
 }
 

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use nqr_core::seedplant::fused;
+use nqr_core::seedplant::{Weights, fused};
 use serde_json::Value;
 
 /// A matrix of the vectors, null as infinity.
@@ -36,5 +36,29 @@ fn distances_fuse_as_in_python() {
             let same = (g.is_infinite() && w.is_infinite()) || (g - w).abs() < 1e-4;
             assert!(same, "case {n}: {got:?} vs {want:?}");
         }
+    }
+}
+
+#[test]
+fn weights_are_learned_as_in_python() {
+    let p =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/vectors/fused_weights.json");
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let cases = v["cases"].as_array().unwrap();
+    assert!(cases.len() >= 10);
+    for (n, c) in cases.iter().enumerate() {
+        let scores: Vec<[f32; 2]> = matrix(&c["scores"]).iter().map(|r| [r[0], r[1]]).collect();
+        let w = Weights::learned(&scores);
+        let want: Vec<f64> = c["weights"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert!(
+            (f64::from(w.codes) - want[0]).abs() < 1e-5
+                && (f64::from(w.seeds) - want[1]).abs() < 1e-5,
+            "case {n}: {w:?} vs {want:?}"
+        );
     }
 }
