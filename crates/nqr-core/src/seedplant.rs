@@ -294,8 +294,10 @@ pub fn rank_fused<C: Clone + Ord>(
 
 /// The default decision margin of a seeder matching by codes and seeds together
 /// (`fused_margin` in seeder.toml), in the summed scale's units (median absolute
-/// deviations of each distance).
-pub const FUSED_MARGIN: f32 = 1.0;
+/// deviations of each distance): the smallest of 0.5, 1, 2, 3, 5, 8 whose decisions
+/// were at least 99% right on the adaptation farm of docs/results.md ("Matching by
+/// both"), never on a farm it is scored on.
+pub const FUSED_MARGIN: f32 = 3.0;
 
 /// The seeder's default decision margin (`seed_plant_margin` in seeder.toml): chosen on
 /// a training look (docs/results.md, "Seed-plant matching"), every decision right there,

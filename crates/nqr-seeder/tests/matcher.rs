@@ -470,10 +470,14 @@ fn matching_by_both_lets_the_seeds_decide_between_grow_rafts_the_codes_cannot_te
     cfg2.matching = nqr_seeder::config::Matching::Fused;
     let (mut m, _) = open(&cfg2, now);
     m.handle(seeding(&cfg2, "0002.jpg", 43, T0), now);
-    let ids = [(0, 7), (1, 43), (2, 9)];
-    m.handle(announce("G002", &[0, 1, 2], at), now);
+    // Twelve grow rafts: enough for a spread to measure the margin against.
+    let ids: Vec<(u8, u32)> = (0..12u8)
+        .map(|s| (s, if s == 1 { 43 } else { 60 + u32::from(s) }))
+        .collect();
+    let slots: Vec<u8> = ids.iter().map(|x| x.0).collect();
+    m.handle(announce("G002", &slots, at), now);
     m.handle(codes("G002", &ids, 0, Dim::F16), now);
     let d = run_until_decided(&mut m, &cfg2, &mut now, "G002", &ids);
-    let x = d[0].matched.as_ref().expect("matched by codes");
+    let x = d[0].matched.as_ref().unwrap_or_else(|| panic!("{d:?}"));
     assert_eq!((x.grower.as_str(), x.slot), ("G002", 1), "{x:?}");
 }

@@ -739,7 +739,7 @@ fn decide(open: Vec<Open>, truth: &[Option<usize>], margin: f32) -> Decisions {
 }
 
 /// Margins besides the default that the fused seeder is replayed at.
-const FUSED_MARGINS: [f32; 5] = [0.5, 2.0, 3.0, 5.0, 8.0];
+const FUSED_MARGINS: [f32; 5] = [0.5, 1.0, 2.0, 5.0, 8.0];
 
 /// The fused seeder replayed (see [`FusedSeeder`]); `sp`: seed-plant distances in the
 /// window (infinite: none), `dist`: every pass's code distances.
