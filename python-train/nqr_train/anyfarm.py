@@ -42,7 +42,15 @@ def score(data: Path, models: Path, out_dir: Path, plant_cover: str = "network")
         "plant_cover": sp.get("plant_cover"), "seed_plant_top1": (sp.get("top") or {}).get("top1"),
         "seed_plant_one_to_one_top1": sp.get("one_to_one_top1"),
         "seed_plant_top1_in_window": (sp.get("in_window") or {}).get("top1"),
+        **_fused_seeder((sp.get("in_window") or {}).get("fused_seeder") or {}),
     }  # fmt: skip
+
+
+def _fused_seeder(f: dict) -> dict:
+    """A seeder matching by both, replayed: top-1 in the window, decisions at its default margin."""
+    d = f.get("decisions") or {}
+    return {"fused_seeder_top1": f.get("top1"), "fused_seeder_margin": d.get("margin"),
+            "fused_seeder_decided": d.get("decided"), "fused_seeder_right": d.get("right")}  # fmt: skip
 
 
 def main(model_sets: list[Path], scoring: list[Path], base: Path | None, base_models: Path | None,
@@ -83,30 +91,36 @@ def _na(x) -> str:
 def _write(res: dict, out: Path) -> None:
     (out / "any-farm.json").write_text(json.dumps(res, indent=2) + "\n")
     lines = ["| models | farm | seeding aligned % | growing aligned % | queries x candidates | top-1 F128 multi | "
-             "top-1 F16 multi | policy top-1 (α 0.3) | seed-plant top-1 (in the germination window) |",
-             "|---" * 9 + "|"]  # fmt: skip
+             "top-1 F16 multi | policy top-1 (α 0.3) | seed-plant top-1 (in the germination window) | "
+             "fused seeder top-1 in the window; decided (right) |",
+             "|---" * 10 + "|"]  # fmt: skip
     for r in res["zero_shot"]:
         lines.append(f"| {r['models']} | {r['farm']} | {_pct(r['seeding_aligned'])} | {_pct(r['growing_aligned'])} | "
                      f"{r['queries']} x {r['candidates']} | {_na(r['top1_F128_multi'])} | {_na(r['top1_F16_multi'])} | "
-                     f"{_na(r['top1_policy'])} | {_sp(r)} |")  # fmt: skip
+                     f"{_na(r['top1_policy'])} | {_sp(r)} | {_fs(r)} |")  # fmt: skip
     if res["adapted"]:
         lines += ["", "| labelled images (with seeds) | hand-matched pairs | seeding aligned % | growing aligned % | "
                   "top-1 F128 multi | policy top-1 (α 0.3) | last round's pairs (precision) | seed-plant top-1 (in the "
-                  "germination window) |",
-                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "germination window) | fused seeder top-1 in the window; decided (right) |",
+                  "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         rows = sorted(res["adapted"], key=lambda r: r["labels"])
         for r in rows:
             last = [x for x in r["rounds"] if "pairs" in x][-1:] or [{}]
             prec = last[0].get("pair_precision")
             lines.append(f"| {r['labels']} ({r['seed_labelled']}) | 0 | {_pct(r['seeding_aligned'])} | "
                          f"{_pct(r['growing_aligned'])} | {_na(r['top1_F128_multi'])} | {_na(r['top1_policy'])} | "
-                         f"{last[0].get('pairs', 'n/a')} ({_pct(prec)}) | {_sp(r)} |")  # fmt: skip
+                         f"{last[0].get('pairs', 'n/a')} ({_pct(prec)}) | {_sp(r)} | {_fs(r)} |")  # fmt: skip
         _plot(rows, out / "adapt.png")
     (out / "any-farm.md").write_text("\n".join(lines) + "\n")
 
 
 def _sp(r: dict) -> str:
     return f"{_na(r.get('seed_plant_top1'))} ({_na(r.get('seed_plant_top1_in_window'))})"
+
+
+def _fs(r: dict) -> str:
+    return (f"{_na(r.get('fused_seeder_top1'))}; {_na(r.get('fused_seeder_decided'))} "
+            f"({_na(r.get('fused_seeder_right'))})")  # fmt: skip
 
 
 def _pct(x) -> str:
@@ -124,6 +138,8 @@ def _plot(rows: list[dict], path: Path) -> None:
     ax.plot(xs, [r["top1_F128_multi"] for r in rows], "o-", label="codes: multi-pass top-1 (F=128)")
     if any(r.get("seed_plant_top1") is not None for r in rows):
         ax.plot(xs, [r.get("seed_plant_top1") for r in rows], "^-", label="seed-plant top-1")
+    if any(r.get("fused_seeder_top1") is not None for r in rows):
+        ax.plot(xs, [r.get("fused_seeder_top1") for r in rows], "v-", label="fused seeder top-1 (in window)")
     ax.plot(xs, [100 * (r["growing_aligned"] or 0) for r in rows], "s--", label="grow rafts aligned %")
     ax.set_xlabel("labelled images (0 hand-matched pairs)")
     ax.set_ylabel("%")
