@@ -557,10 +557,13 @@ def fit_raft(
     if inl.sum() < conf.min_inliers * total:
         fail.reason = f"only {int(inl.sum())} of {total} grid vertices agree on one grid"
         return fail
-    # A grid off by a whole cell would be off at every corner; a guessed corner is off at one or two.
-    drift = np.linalg.norm(apply_h(H, outline(rows, cols, border)) - corners, axis=1).min() / cell
+    # A grid off by a whole cell is off at every corner (a guessed corner is off at one or two), from
+    # the rim and from the grid's edge alike: at least 0.73 cells with a 0.375-cell rim. The box
+    # network may take the edge for the rim (a dark rim on a dark tray), so the nearer counts.
+    drift = min(np.linalg.norm(apply_h(H, outline(rows, cols, b)) - corners, axis=1).min() / cell
+                for b in (border, 0.0))  # fmt: skip
     if drift > 0.5:
-        fail.reason = f"fitted grid is {drift:.2f} cells away from every detected raft corner"
+        fail.reason = f"fitted grid is {drift:.2f} cells away from every detected raft corner (rim or edge)"
         return fail
     keys = np.array(list(best.keys()), np.float64)
     seen = seen_all[list(best.values())]

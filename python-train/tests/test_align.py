@@ -192,6 +192,43 @@ def test_perfect_networks_recover_the_labelled_grid(farm):
         assert err < 0.05
 
 
+def test_a_grid_fits_when_the_box_found_its_edge_for_the_rim_but_not_a_cell_off(farm, monkeypatch):
+    """Dark rims on dark trays: the box network's corners can be the grid's edge, 0.53 cells in
+    from the rim's. The vertices still fit the grid; corners a whole cell out from the rim do not
+    pass (the fit and the box disagree on where the raft is)."""
+    rows, cols, border = farm.rows, farm.cols, 0.375
+    lab = next(g for g in farm.growing_labels() if g["rafts"])
+    r = lab["rafts"][0]
+    lens = align.Lens.from_calibration(farm.camera(lab["robot"]))
+    img = farm.image(lab["image"])
+    geo = align.CropGeometry(rows, cols, 12)
+    H_true = align.raft_from_label_vertices(lens, np.array(r["vertices"]), rows, cols)
+    edge = align.image_order(align.apply_h(H_true, align.outline(rows, cols, 0.0)))
+
+    def net(corners):
+        def vertex_net(x):
+            _, H_box = align.crop_for(img, lens, align.raft_order(corners), geo, border)
+            pts = align.apply_h(np.linalg.inv(H_box @ geo.crop_to_raft()),
+                                align.apply_h(H_true, align.grid_points(rows, cols)))  # fmt: skip
+            return _oracle_output((x.shape[1] // 2, x.shape[2] // 2), [align.to_output(pts)])
+
+        return vertex_net
+
+    conf = align.AlignConf()
+    fit = align.fit_raft(img, lens, edge, net(edge), geo, border, conf)
+    assert fit.ok, fit.reason
+    lv = np.array(r["vertices"])
+    cell = np.linalg.norm(lv[1] - lv[0])
+    err = min(np.linalg.norm(fit.vertices - lv, axis=1).mean(), np.linalg.norm(fit.vertices[::-1] - lv, axis=1).mean())
+    assert err < 0.05 * cell
+    out = align.image_order(align.apply_h(H_true, align.outline(rows, cols, border + 1.0)))
+    off = align.fit_raft(img, lens, out, net(out), geo, border, conf)
+    assert not off.ok and "cells away" in off.reason, off.reason
+    # Before the edge counted, the first raft was refused too.
+    monkeypatch.setattr(align, "outline", lambda rows, cols, b, f=align.outline: f(rows, cols, border))
+    assert not align.fit_raft(img, lens, edge, net(edge), geo, border, conf).ok
+
+
 def test_vertex_peaks_within_one_output_pixel_fit_the_grid(farm, monkeypatch):
     """On another farm's look the vertex net's sub-pixel offsets are off by up to its output
     pixel (2 crop pixels, 1/6 of a cell at 12 px a cell): the grid still fits, and well."""

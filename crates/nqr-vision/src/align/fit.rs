@@ -51,6 +51,27 @@ pub fn outline(grid: &RaftGrid, border: f64) -> [Point2<f64>; 4] {
     ]
 }
 
+/// How far, in cells, fitted grid `h` (raft frame to undistorted image) lies from the
+/// detected corners (raft order) at the nearest corner. A grid off by a whole cell is
+/// off at every corner (a guessed corner is off at one or two), from the rim and from
+/// the grid's edge alike: at least 0.73 cells with a 0.375-cell rim. The box network
+/// may take the edge for the rim (a dark rim on a dark tray), so the nearer counts.
+fn drift(
+    h: &Matrix3<f64>,
+    corners: &[Point2<f64>; 4],
+    grid: &RaftGrid,
+    border: f64,
+    cell: f64,
+) -> f64 {
+    let from = |frame: [Point2<f64>; 4]| {
+        (0..4)
+            .map(|k| (grid::apply(h, frame[k]) - corners[k]).norm())
+            .fold(f64::INFINITY, f64::min)
+            / cell
+    };
+    from(outline(grid, border)).min(from(outline(grid, 0.0)))
+}
+
 /// One raft's fitted grid, or why it was rejected.
 #[derive(Debug, Clone)]
 pub struct RaftFit {
@@ -206,13 +227,11 @@ pub fn fit_raft(
         fit.reason = format!("only {n_inl} of {total} grid vertices agree on one grid");
         return Ok(fit);
     }
-    let drift = (0..4)
-        .map(|k| (grid::apply(&hcur, frame[k]) - corners[k]).norm())
-        .fold(f64::INFINITY, f64::min)
-        / cell;
+    let drift = drift(&hcur, &corners, &grid, border, cell);
     if drift > 0.5 {
-        fit.reason =
-            format!("fitted grid is {drift:.2} cells away from every detected raft corner");
+        fit.reason = format!(
+            "fitted grid is {drift:.2} cells away from every detected raft corner (rim or edge)"
+        );
         return Ok(fit);
     }
     let und: Vec<Point2<f64>> = (0..total)
@@ -222,4 +241,29 @@ pub fn fit_raft(
     fit.homography = Some(hcur);
     fit.score = n_inl as f64 / total as f64;
     Ok(fit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn corners_on_the_rim_or_the_edge_fit_and_a_cell_out_do_not() {
+        let grid = RaftGrid::new(8, 12).unwrap();
+        // 20 px a cell, turned a little: raft frame to image.
+        let (c, s) = (0.2f64.cos() * 20.0, 0.2f64.sin() * 20.0);
+        let h = Matrix3::new(c, -s, 300.0, s, c, 200.0, 0.0, 0.0, 1.0);
+        let at = |b: f64| outline(&grid, b).map(|p| grid::apply(&h, p));
+        let cell = 20.0;
+        assert!(drift(&h, &at(0.375), &grid, 0.375, cell) < 1e-9, "the rim");
+        assert!(
+            drift(&h, &at(0.0), &grid, 0.375, cell) < 1e-9,
+            "the grid's edge"
+        );
+        let out = drift(&h, &at(1.375), &grid, 0.375, cell);
+        assert!(
+            (out - 2f64.sqrt()).abs() < 1e-9,
+            "a cell out from the rim: {out}"
+        );
+    }
 }
