@@ -192,17 +192,29 @@ def test_perfect_networks_recover_the_labelled_grid(farm):
         assert err < 0.05
 
 
-def test_a_grid_fits_when_the_box_found_its_edge_for_the_rim_but_not_a_cell_off(farm, monkeypatch):
-    """Dark rims on dark trays: the box network's corners can be the grid's edge, 0.53 cells in
-    from the rim's. The vertices still fit the grid; corners a whole cell out from the rim do not
-    pass (the fit and the box disagree on where the raft is)."""
+def _first_grow_raft(farm):
+    """The farm's first labelled grow raft: (rows, cols, border, label, lens, image, 12 px-a-cell
+    crop geometry, true raft-to-image homography)."""
     rows, cols, border = farm.rows, farm.cols, 0.375
     lab = next(g for g in farm.growing_labels() if g["rafts"])
     r = lab["rafts"][0]
     lens = align.Lens.from_calibration(farm.camera(lab["robot"]))
-    img = farm.image(lab["image"])
-    geo = align.CropGeometry(rows, cols, 12)
     H_true = align.raft_from_label_vertices(lens, np.array(r["vertices"]), rows, cols)
+    return rows, cols, border, r, lens, farm.image(lab["image"]), align.CropGeometry(rows, cols, 12), H_true
+
+
+def _vertex_error(fit, r) -> float:
+    """Mean distance of the fitted vertices from the labelled ones, in cells, either reading."""
+    lv = np.array(r["vertices"])
+    err = min(np.linalg.norm(fit.vertices - lv, axis=1).mean(), np.linalg.norm(fit.vertices[::-1] - lv, axis=1).mean())
+    return err / np.linalg.norm(lv[1] - lv[0])
+
+
+def test_a_grid_fits_when_the_box_found_its_edge_for_the_rim_but_not_a_cell_off(farm, monkeypatch):
+    """Dark rims on dark trays: the box network's corners can be the grid's edge, 0.53 cells in
+    from the rim's. The vertices still fit the grid; corners a whole cell out from the rim do not
+    pass (the fit and the box disagree on where the raft is)."""
+    rows, cols, border, r, lens, img, geo, H_true = _first_grow_raft(farm)
     edge = align.image_order(align.apply_h(H_true, align.outline(rows, cols, 0.0)))
 
     def net(corners):
@@ -217,10 +229,7 @@ def test_a_grid_fits_when_the_box_found_its_edge_for_the_rim_but_not_a_cell_off(
     conf = align.AlignConf()
     fit = align.fit_raft(img, lens, edge, net(edge), geo, border, conf)
     assert fit.ok, fit.reason
-    lv = np.array(r["vertices"])
-    cell = np.linalg.norm(lv[1] - lv[0])
-    err = min(np.linalg.norm(fit.vertices - lv, axis=1).mean(), np.linalg.norm(fit.vertices[::-1] - lv, axis=1).mean())
-    assert err < 0.05 * cell
+    assert _vertex_error(fit, r) < 0.05
     out = align.image_order(align.apply_h(H_true, align.outline(rows, cols, border + 1.0)))
     off = align.fit_raft(img, lens, out, net(out), geo, border, conf)
     assert not off.ok and "cells away" in off.reason, off.reason
@@ -232,14 +241,8 @@ def test_a_grid_fits_when_the_box_found_its_edge_for_the_rim_but_not_a_cell_off(
 def test_vertex_peaks_within_one_output_pixel_fit_the_grid(farm, monkeypatch):
     """On another farm's look the vertex net's sub-pixel offsets are off by up to its output
     pixel (2 crop pixels, 1/6 of a cell at 12 px a cell): the grid still fits, and well."""
-    rows, cols, border = farm.rows, farm.cols, 0.375
-    lab = next(g for g in farm.growing_labels() if g["rafts"])
-    r = lab["rafts"][0]
-    lens = align.Lens.from_calibration(farm.camera(lab["robot"]))
-    img = farm.image(lab["image"])
-    geo = align.CropGeometry(rows, cols, 12)
+    rows, cols, border, r, lens, img, geo, H_true = _first_grow_raft(farm)
     corners = align.image_order(lens.undistort_points(r["corners"]))
-    H_true = align.raft_from_label_vertices(lens, np.array(r["vertices"]), rows, cols)
     jitter = np.random.default_rng(0).uniform(-0.12, 0.12, ((rows + 1) * (cols + 1), 2))  # cells
 
     def vertex_net(x):
@@ -253,10 +256,7 @@ def test_vertex_peaks_within_one_output_pixel_fit_the_grid(farm, monkeypatch):
     assert align.ransac_cells(conf, align.CropGeometry(rows, cols, 32)) == conf.ransac_px
     fit = align.fit_raft(img, lens, corners, vertex_net, geo, border, conf)
     assert fit.ok, fit.reason
-    lv = np.array(r["vertices"])
-    cell = np.linalg.norm(lv[1] - lv[0])
-    err = min(np.linalg.norm(fit.vertices - lv, axis=1).mean(), np.linalg.norm(fit.vertices[::-1] - lv, axis=1).mean())
-    assert err < 0.05 * cell
+    assert _vertex_error(fit, r) < 0.05
     # Held to half an output pixel, most of these peaks would not agree on one grid.
     monkeypatch.setattr(align, "ransac_cells", lambda conf, geo: conf.ransac_px)
     strict = align.fit_raft(img, lens, corners, vertex_net, geo, border, conf)

@@ -133,6 +133,39 @@ enum Outcome {
     },
 }
 
+impl Outcome {
+    /// A turn of `seedplant::decide_most_certain_first`: its best grow raft when decided,
+    /// else "no match" for `reason`; with the turn's five best for the record.
+    fn of_turn(
+        turn: &nqr_core::seedplant::Turn<Cand>,
+        passes: u32,
+        reason: impl FnOnce() -> String,
+    ) -> (Vec<(String, u8, f32)>, Outcome) {
+        let top = turn
+            .ranked
+            .iter()
+            .take(5)
+            .map(|(c, d, _)| (c.0.clone(), c.1, *d))
+            .collect();
+        let (best, distance, turned) = turn.ranked[0].clone();
+        let outcome = if turn.decided {
+            Outcome::Decide {
+                cand: best,
+                turned,
+                distance,
+                margin: turn.margin,
+                passes,
+            }
+        } else {
+            Outcome::NoMatch {
+                reason: reason(),
+                passes,
+            }
+        };
+        (top, outcome)
+    }
+}
+
 /// A seeding raft's codes, both readings, per pass (each pass at its policy size).
 pub type SeedCodes = HashMap<(u32, Dim), [Vec<f32>; 2]>;
 

@@ -738,6 +738,36 @@ fn decide(open: Vec<Open>, truth: &[Option<usize>], margin: f32) -> Decisions {
     }
 }
 
+/// One query's policy replayed over `n` candidates, every asked code arriving
+/// (`d(dim, pass, candidate)`: its distances [as aligned, turned]); the finished policy,
+/// and the floats and packets asked per candidate.
+fn replay_policy(
+    cfg: PolicyConfig,
+    n: usize,
+    d: impl Fn(Dim, u32, usize) -> [f32; 2],
+) -> (QueryPolicy, f64, f64) {
+    let (mut pol, first) = QueryPolicy::start(cfg, n);
+    let (mut floats, mut packets) = (0.0, 0.0);
+    let mut action = Some(first);
+    while let Some(Action::Request {
+        pass,
+        dim,
+        candidates,
+    }) = action
+    {
+        floats += (dim.floats() * candidates.len()) as f64 / n as f64;
+        packets += candidates.len() as f64 / n as f64;
+        let mut next = None;
+        for c in candidates {
+            if let Some(a) = pol.on_codes(c, pass, d(dim, pass, c)) {
+                next = Some(a);
+            }
+        }
+        action = next.or_else(|| pol.on_timeout());
+    }
+    (pol, floats, packets)
+}
+
 /// Margins besides the default that the fused seeder is replayed at.
 const FUSED_MARGINS: [f32; 5] = [0.5, 1.0, 2.0, 5.0, 8.0];
 
@@ -759,24 +789,10 @@ fn replay_fused_seeder(
         if cands.is_empty() || !cands.iter().any(|&c| first[c][0].is_finite()) {
             continue; // not aligned: a seeder would have no query
         }
-        let (mut pol, start) = QueryPolicy::start(cfg, cands.len());
-        let mut action = Some(start);
-        while let Some(Action::Request {
-            pass,
-            dim,
-            candidates,
-        }) = action
-        {
-            floats += (dim.floats() * candidates.len()) as f64 / cands.len() as f64;
-            let d = &dist[&(dim.floats(), pass)][q];
-            let mut next = None;
-            for i in candidates {
-                if let Some(a) = pol.on_codes(i, pass, d[cands[i]]) {
-                    next = Some(a);
-                }
-            }
-            action = next.or_else(|| pol.on_timeout());
-        }
+        let (pol, f, _) = replay_policy(cfg, cands.len(), |dim, pass, i| {
+            dist[&(dim.floats(), pass)][q][cands[i]]
+        });
+        floats += f;
         let dists = pol.distances();
         let codes: seedplant::Ranked<usize> = dists
             .ranking()
@@ -1003,25 +1019,10 @@ fn score(
         let (mut floats, mut packets, mut top1, mut top3) = (0.0, 0.0, 0usize, 0usize);
         for q in 0..n_q {
             let t = Instant::now();
-            let (mut pol, first) = QueryPolicy::start(cfg, n_c);
-            let mut action = Some(first);
-            while let Some(Action::Request {
-                pass,
-                dim,
-                candidates,
-            }) = action
-            {
-                floats += (dim.floats() * candidates.len()) as f64 / n_c as f64;
-                packets += candidates.len() as f64 / n_c as f64;
-                let d = &dist[&(dim.floats(), pass)][q];
-                let mut next = None;
-                for g in candidates {
-                    if let Some(a) = pol.on_codes(g, pass, d[g]) {
-                        next = Some(a);
-                    }
-                }
-                action = next.or_else(|| pol.on_timeout());
-            }
+            let (pol, f, p) =
+                replay_policy(cfg, n_c, |dim, pass, g| dist[&(dim.floats(), pass)][q][g]);
+            floats += f;
+            packets += p;
             t_policy.push(t.elapsed().as_secs_f64() * 1e3);
             let ranking = pol.distances().ranking();
             if let Some(t) = truth[q] {

@@ -49,14 +49,21 @@ impl Matcher {
         let mut open = vec![];
         let mut meta = std::collections::HashMap::new();
         let mut scores = std::collections::HashMap::new();
+        // A grow raft's growth is read from the database once, whoever ranks it.
+        let mut plants: std::collections::HashMap<Cand, Option<seedplant::Pattern>> =
+            Default::default();
         for r in ready {
             let sp: Vec<f32> = match &self.queries[r.query].seeds {
                 Some(seeds) => r
                     .codes
                     .iter()
                     .map(|(c, _, _)| {
-                        self.plant_pattern(c)
-                            .map_or(f32::INFINITY, |p| seedplant::distance(seeds, &p).0)
+                        if !plants.contains_key(c) {
+                            plants.insert(c.clone(), self.plant_pattern(c));
+                        }
+                        plants[c]
+                            .as_ref()
+                            .map_or(f32::INFINITY, |p| seedplant::distance(seeds, p).0)
                     })
                     .collect(),
                 None => vec![f32::INFINITY; r.codes.len()],
@@ -76,31 +83,13 @@ impl Matcher {
         let mut taken = vec![];
         for turn in seedplant::decide_most_certain_first(open, &self.claimed, margin) {
             let (asked, passes, with_plants) = meta[&turn.query];
-            let (best, distance, turned) = turn.ranked[0].clone();
-            let top: Vec<(String, u8, f32)> = turn
-                .ranked
-                .iter()
-                .take(5)
-                .map(|(c, d, _)| (c.0.clone(), c.1, *d))
-                .collect();
-            let outcome = if turn.decided {
-                Outcome::Decide {
-                    cand: best,
-                    turned,
-                    distance,
-                    margin: turn.margin,
-                    passes,
-                }
-            } else {
-                Outcome::NoMatch {
-                    reason: format!(
-                        "fused margin {:.3} below {margin} over {} grow rafts ({with_plants} with plants)",
-                        turn.margin,
-                        turn.ranked.len()
-                    ),
-                    passes,
-                }
-            };
+            let (top, outcome) = Outcome::of_turn(&turn, passes, || {
+                format!(
+                    "fused margin {:.3} below {margin} over {} grow rafts ({with_plants} with plants)",
+                    turn.margin,
+                    turn.ranked.len()
+                )
+            });
             let Some(t) = self.record(turn.query, asked, top, outcome) else {
                 continue;
             };

@@ -59,32 +59,14 @@ impl Matcher {
         for turn in
             seedplant::decide_most_certain_first(open, &self.claimed, self.cfg.seed_plant_margin)
         {
-            let (best, distance, turned) = turn.ranked[0].clone();
-            let top: Vec<(String, u8, f32)> = turn
-                .ranked
-                .iter()
-                .take(5)
-                .map(|(c, d, _)| (c.0.clone(), c.1, *d))
-                .collect();
-            let outcome = if turn.decided {
-                Outcome::Decide {
-                    cand: best,
-                    turned,
-                    distance,
-                    margin: turn.margin,
-                    passes: 1,
-                }
-            } else {
-                Outcome::NoMatch {
-                    reason: format!(
-                        "seed-plant margin {:.3} below {} over {} grow rafts",
-                        turn.margin,
-                        self.cfg.seed_plant_margin,
-                        turn.ranked.len()
-                    ),
-                    passes: 1,
-                }
-            };
+            let (top, outcome) = Outcome::of_turn(&turn, 1, || {
+                format!(
+                    "seed-plant margin {:.3} below {} over {} grow rafts",
+                    turn.margin,
+                    self.cfg.seed_plant_margin,
+                    turn.ranked.len()
+                )
+            });
             self.queries[turn.query].decided = false;
             self.record(turn.query, turn.ranked.len(), top, outcome);
         }
