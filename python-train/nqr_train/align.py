@@ -486,15 +486,99 @@ def rafts_from_box(out: np.ndarray, conf: AlignConf, aspect: float, one: bool,
     return group_rafts(peaks_by_type, aspect)
 
 
+# A bench's missing raft: its neighbours' spacing says where it lies, and its own faint corner
+# peaks (down to GUESS_THRESHOLD, within GUESS_REACH of its short side) where exactly. A raft
+# whose peaks were too faint or whose grouping failed is then found; its grid fit decides.
+GUESS_THRESHOLD = 0.05
+GUESS_REACH = 0.3
+# A guess's corners are partly inferred, so its grid must carry more of the proof: at least this
+# share of the grid's vertices agreeing (a detected raft needs min_inliers). On adaptation farm
+# 3102 the one guess that fitted a cell off had 0.54, the lowest right one 0.71.
+GUESS_INLIERS = 0.65
+
+
+def _axes(q: np.ndarray) -> np.ndarray:
+    """An image-ordered quadrilateral's mean top and left sides as the columns of a 2 x 2 matrix."""
+    return np.stack([((q[1] - q[0]) + (q[2] - q[3])) / 2, ((q[3] - q[0]) + (q[2] - q[1])) / 2], 1)
+
+
+def bench_guesses(out: np.ndarray, rafts: list[tuple[np.ndarray, float]], most: int,
+                  heatmaps: int = BOX_HEATMAPS) -> list[np.ndarray]:  # fmt: skip
+    """A bench image's box output and its rafts (box-input pixels) -> image-ordered corners where
+    the bench's lattice leaves a hole, each moved onto the surest faint corner peak of its type
+    near it (nqr_vision::align::detect::bench_guesses). Holes only inside the rafts found: a
+    missing end row could lie on either side."""
+    quads = [np.asarray(q, np.float64) for q, _ in rafts[:most]]
+    if len(quads) < 2 or len(quads) >= most:
+        return []
+    centres = np.array([q.mean(0) for q in quads])
+    steps: list[list[np.ndarray]] = [[], []]  # to a neighbour along the top side, along the left
+    for i, q in enumerate(quads):
+        axes = _axes(q)
+        if abs(np.linalg.det(axes)) < 1e-9:
+            continue
+        for j in range(len(quads)):
+            d = centres[j] - centres[i]
+            st = np.linalg.solve(axes, d)
+            for k in range(2):
+                if abs(st[1 - k]) < 0.25 and 1.0 <= abs(st[k]) <= 1.6:
+                    steps[k].append(d * np.sign(st[k]))
+    if not steps[0] and not steps[1]:
+        return []
+    found = [np.median(np.array(s), axis=0) for s in steps if s]
+    if len(found) == 1:  # one line of rafts: nothing is known across it
+        found.append(np.array([-found[0][1], found[0][0]]) * 1e3)
+    B = np.stack(found, 1)
+    if abs(np.linalg.det(B)) < 1e-9:
+        return []
+    k = np.linalg.solve(B, (centres - centres[0]).T).T
+    K = np.round(k)
+    on = np.abs(k - K).max(1) < 0.25
+    if on.sum() < 2:
+        return []
+    lo, hi = K[on].min(0).astype(int), K[on].max(0).astype(int)
+    if (hi - lo + 1).prod() > most:
+        return []
+    taken = {(int(a), int(b)) for a, b in K[on]}
+    h, w = out.shape[1] * STRIDE, out.shape[2] * STRIDE
+    peaks = [decode(out, c, heatmaps, GUESS_THRESHOLD)[0] for c in range(4)]
+    step = np.linalg.norm(found[0])
+    guesses = []
+    for a in range(lo[0], hi[0] + 1):
+        for b in range(lo[1], hi[1] + 1):
+            p = centres[0] + B @ np.array([a, b], np.float64)
+            if (a, b) in taken or np.linalg.norm(centres - p, axis=1).min() < 0.5 * step:
+                continue
+            n = int(np.argmin(np.linalg.norm(centres - p, axis=1)))
+            q = quads[n] + (p - centres[n])
+            if q.min() < 0 or q[:, 0].max() > w - 1 or q[:, 1].max() > h - 1:
+                continue
+            reach = GUESS_REACH * min(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[3] - q[0]))
+            moved = {}
+            for c in range(4):
+                if len(peaks[c]):
+                    near = np.nonzero(np.linalg.norm(peaks[c][:, :2] - q[c], axis=1) <= reach)[0]
+                    if len(near):  # best first: the first is the surest
+                        moved[c] = peaks[c][near[0], :2]
+            if len(moved) < 2:
+                continue
+            shift = np.mean([moved[c] - q[c] for c in sorted(moved)], axis=0)
+            guesses.append(np.array([moved.get(c, q[c] + shift) for c in range(4)]))
+    return guesses
+
+
 def detect_rafts(
-    img: np.ndarray, lens: Lens, box_net, conf: AlignConf, aspect: float, one: bool = False,
+    img: np.ndarray, lens: Lens, box_net, conf: AlignConf, aspect: float, most: int = 10,
     heatmaps: int = BOX_HEATMAPS,
-) -> list[tuple[np.ndarray, float]]:  # fmt: skip
-    """Raw image -> [(image-ordered corners [4 x 2] in undistorted pixels, score)], best first;
-    `one`: the image holds one raft (`rafts_from_box`)."""
+) -> tuple[list[tuple[np.ndarray, float]], list[np.ndarray]]:  # fmt: skip
+    """Raw image -> its rafts [(image-ordered corners [4 x 2] in undistorted pixels, score)],
+    best first, at most `most`, and on a bench the lattice's holes (`bench_guesses`), which
+    stand only if their grid fits. `most` 1: a seeding image (`rafts_from_box`)."""
     small, A = box_input(lens.undistort(img), conf.box_scale)
     out = np.asarray(box_net(small[None].astype(np.float32)))[0]
-    return [(apply_h(A, q), s) for q, s in rafts_from_box(out, conf, aspect, one, heatmaps)]
+    found = rafts_from_box(out, conf, aspect, most == 1, heatmaps)[:most]
+    guesses = bench_guesses(out, found, most, heatmaps) if most > 1 else []
+    return [(apply_h(A, q), s) for q, s in found], [apply_h(A, q) for q in guesses]
 
 
 def crop_for(img: np.ndarray, lens: Lens, corners_raft_order: np.ndarray, geo: CropGeometry, border: float):
@@ -579,5 +663,7 @@ def align_image(
 ) -> list[RaftFit]:  # fmt: skip
     """Every raft in a raw image, at most `max_rafts` (10 on a bench, 1 in a seeding image)."""
     aspect = (geo.cols + 2 * border) / (geo.rows + 2 * border)
-    found = detect_rafts(img, lens, box_net, conf, aspect, one=max_rafts == 1)[:max_rafts]
-    return [fit_raft(img, lens, c, vertex_net, geo, border, conf) for c, _ in found]
+    found, guesses = detect_rafts(img, lens, box_net, conf, aspect, max_rafts)
+    fits = [fit_raft(img, lens, c, vertex_net, geo, border, conf) for c, _ in found]
+    guessed = (fit_raft(img, lens, c, vertex_net, geo, border, conf) for c in guesses)
+    return fits + [f for f in guessed if f.ok and f.score >= GUESS_INLIERS]  # else the guess was nothing

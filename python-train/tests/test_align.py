@@ -114,6 +114,37 @@ def test_touching_rafts_with_faint_shared_corners_do_not_merge():
     assert any(np.abs(g[3] - rafts[5][3]).max() < 1e-9 and np.abs(g[0] - rafts[0][0]).max() < 1e-9 for g, _ in merged)
 
 
+def _box_output(corners):
+    """A box output [6 x 120 x 160] with a peak of `score` at each (type, x, y, score)."""
+    out = np.full((6, 120, 160), -8.0, np.float32)
+    for k, x, y, score in corners:
+        u, v = (x - 0.5) / align.STRIDE, (y - 0.5) / align.STRIDE
+        j, i = int(np.floor(u)), int(np.floor(v))
+        out[k, i, j] = np.log(score / (1 - score))
+        out[4, i, j], out[5, i, j] = u - j, v - i
+    return out
+
+
+def test_a_bench_hole_is_guessed_onto_its_faint_corners():
+    # Hand-placed rafts: the lattice is not exact (the same bench as the Rust test).
+    rafts = []
+    for n in range(10):
+        row, col = divmod(n, 5)
+        x0, y0 = 20 + 60 * col + n % 3, 10 + 80 * row + (n % 2) * 1.5
+        rafts.append(np.array([[x0, y0], [x0 + 42, y0 + 1], [x0 + 43, y0 + 61], [x0 + 1, y0 + 60]]))
+    faint = 7
+    peaks = [(k, *r[k], 0.12 if n == faint else 0.9) for n, r in enumerate(rafts) for k in range(4)]
+    peaks.append((0, rafts[faint][0][0] + 6, rafts[faint][0][1] + 5, 0.08))  # a wall junction, fainter
+    out = _box_output(peaks)
+    found = [(r, 0.9) for n, r in enumerate(rafts) if n != faint]
+    guesses = align.bench_guesses(out, found, 10)
+    assert len(guesses) == 1 and np.abs(guesses[0] - rafts[faint]).max() < 0.1
+    assert align.bench_guesses(_box_output([p for p in peaks if p[3] > 0.5]), found, 10) == []  # an empty slot
+    inner = [f for f in found if f[0][0][0] > 25]  # a missing end column could lie on either side
+    assert len(inner) == 7 and len(align.bench_guesses(out, inner, 10)) == 1
+    assert align.bench_guesses(out, found, 9) == []  # a full bench
+
+
 def test_raft_order_keeps_handedness():
     landscape = np.array([[0, 0], [120, 0], [120, 80], [0, 80]], float)
     portrait = np.array([[0, 0], [80, 0], [80, 120], [0, 120]], float)
@@ -171,7 +202,7 @@ def test_perfect_networks_recover_the_labelled_grid(farm):
         chans = [align.to_output(align.apply_h(np.linalg.inv(A), np.array([p[k] for p in pts]))) for k in range(4)]
         return _oracle_output((x.shape[1] // 2, x.shape[2] // 2), chans)
 
-    found = align.detect_rafts(img, lens, box_net, conf, (cols + 2 * border) / (rows + 2 * border))
+    found, _ = align.detect_rafts(img, lens, box_net, conf, (cols + 2 * border) / (rows + 2 * border))
     assert len(found) == len(lab["rafts"])
     for r in lab["rafts"]:
         corners = align.image_order(lens.undistort_points(r["corners"]))
@@ -261,3 +292,21 @@ def test_vertex_peaks_within_one_output_pixel_fit_the_grid(farm, monkeypatch):
     monkeypatch.setattr(align, "ransac_cells", lambda conf, geo: conf.ransac_px)
     strict = align.fit_raft(img, lens, corners, vertex_net, geo, border, conf)
     assert not strict.ok and "agree" in strict.reason
+
+
+def test_a_guessed_raft_stands_only_on_a_well_fitted_grid(monkeypatch):
+    """A guess's corners are partly inferred: its grid needs GUESS_INLIERS, a detection min_inliers."""
+    detected, guess = np.zeros((4, 2)), np.ones((4, 2))
+    monkeypatch.setattr(align, "detect_rafts", lambda *a, **k: ([(detected, 0.9)], [guess]))
+
+    def fit(score):
+        def fit_raft(img, lens, corners, *a):
+            return align.RaftFit(corners, np.eye(3), np.zeros((117, 2)), int(117 * score), 117, score)
+
+        return fit_raft
+
+    geo = align.CropGeometry(8, 12, 12)
+    for score, kept in [(align.GUESS_INLIERS - 0.01, 1), (align.GUESS_INLIERS, 2)]:
+        monkeypatch.setattr(align, "fit_raft", fit(score))
+        fits = align.align_image(None, None, None, None, geo, 0.375, align.AlignConf(), 10)
+        assert len(fits) == kept and fits[0].corners is detected

@@ -166,15 +166,11 @@ impl Pipeline {
 
         let t = Instant::now();
         let aspect = (geo.cols as f64 + 2.0 * a.border) / (geo.rows as f64 + 2.0 * a.border);
-        let found = align::detect_in_undistorted(&und, &mut a.box_model, &a.conf, aspect, seeding)?;
+        let found = align::detect_in_undistorted(&und, &mut a.box_model, &a.conf, aspect, most)?;
         times.bbox_nn = ms(t);
 
         let t = Instant::now();
-        let fits = found
-            .iter()
-            .take(most)
-            .map(|(c, _)| align::fit_raft(img, lens, c, vertex_model, &geo, a.border, &a.conf))
-            .collect::<Result<Vec<_>>>()?;
+        let fits = align::fit_found(img, lens, &found, vertex_model, &geo, a.border, &a.conf)?;
         times.vertex_nn = ms(t);
 
         let t = Instant::now();

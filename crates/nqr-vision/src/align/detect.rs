@@ -395,18 +395,159 @@ pub fn rafts_from_box(
     group_rafts(&peaks, aspect)
 }
 
-/// Raw image -> rafts (image-ordered corners in undistorted pixels, score), best first;
-/// `one`: the image holds one raft ([`rafts_from_box`]).
+/// A bench's missing raft: its neighbours' spacing says where it lies, and its own faint
+/// corner peaks (down to `GUESS_THRESHOLD`, within `GUESS_REACH` of its short side) where
+/// exactly. A raft whose peaks were too faint or whose grouping failed is then found; its
+/// grid fit decides whether it stands.
+pub const GUESS_THRESHOLD: f64 = 0.05;
+pub const GUESS_REACH: f64 = 0.3;
+/// A guess's corners are partly inferred, so its grid must carry more of the proof: at
+/// least this share of the grid's vertices agreeing (a detected raft needs `min_inliers`).
+/// On adaptation farm 3102 the one guess that fitted a cell off had 0.54, the lowest
+/// right one 0.71.
+pub const GUESS_INLIERS: f64 = 0.65;
+
+/// An image-ordered quadrilateral's mean top and left sides, as matrix columns.
+fn axes(q: &[Point2<f64>; 4]) -> nalgebra::Matrix2<f64> {
+    let top = ((q[1] - q[0]) + (q[2] - q[3])) / 2.0;
+    let left = ((q[3] - q[0]) + (q[2] - q[1])) / 2.0;
+    nalgebra::Matrix2::from_columns(&[top, left])
+}
+
+fn centre(q: &[Point2<f64>; 4]) -> nalgebra::Vector2<f64> {
+    (q[0].coords + q[1].coords + q[2].coords + q[3].coords) / 4.0
+}
+
+/// A bench image's box output and its rafts (box-input pixels) -> image-ordered corners
+/// where the bench's lattice leaves a hole, each corner moved onto the surest faint peak
+/// of its type near it (`nqr_train.align.bench_guesses`). Holes only inside the rafts
+/// found: a missing end row could lie on either side.
+pub fn bench_guesses(
+    out: &ndarray::ArrayView3<'_, f32>,
+    rafts: &[([Point2<f64>; 4], f64)],
+    most: usize,
+) -> Vec<[Point2<f64>; 4]> {
+    let quads: Vec<[Point2<f64>; 4]> = rafts.iter().take(most).map(|(q, _)| *q).collect();
+    if quads.len() < 2 || quads.len() >= most {
+        return vec![];
+    }
+    let centres: Vec<_> = quads.iter().map(centre).collect();
+    // Steps to a neighbour along the top side [0] and along the left side [1].
+    let mut steps: [Vec<nalgebra::Vector2<f64>>; 2] = [vec![], vec![]];
+    for (i, q) in quads.iter().enumerate() {
+        let a = axes(q);
+        let Some(inv) = a.try_inverse().filter(|_| a.determinant().abs() >= 1e-9) else {
+            continue;
+        };
+        for c in &centres {
+            let d = c - centres[i];
+            let st = inv * d;
+            for k in 0..2 {
+                if st[1 - k].abs() < 0.25 && (1.0..=1.6).contains(&st[k].abs()) {
+                    steps[k].push(d * st[k].signum());
+                }
+            }
+        }
+    }
+    let med = |v: &[nalgebra::Vector2<f64>]| {
+        let mut x: Vec<f64> = v.iter().map(|s| s.x).collect();
+        let mut y: Vec<f64> = v.iter().map(|s| s.y).collect();
+        Some(nalgebra::Vector2::new(median(&mut x)?, median(&mut y)?))
+    };
+    let mut found: Vec<_> = steps.iter().filter_map(|s| med(s)).collect();
+    match found.len() {
+        0 => return vec![],
+        // One line of rafts: nothing is known across it.
+        1 => found.push(nalgebra::Vector2::new(-found[0].y, found[0].x) * 1e3),
+        _ => {}
+    }
+    let b = nalgebra::Matrix2::from_columns(&[found[0], found[1]]);
+    if b.determinant().abs() < 1e-9 {
+        return vec![];
+    }
+    let Some(b_inv) = b.try_inverse() else {
+        return vec![];
+    };
+    let mut taken = std::collections::HashSet::new();
+    let (mut lo, mut hi) = ([i64::MAX; 2], [i64::MIN; 2]);
+    for c in &centres {
+        let k = b_inv * (c - centres[0]);
+        let r = k.map(f64::round);
+        if (k - r).abs().max() < 0.25 {
+            let idx = [r.x as i64, r.y as i64];
+            for a in 0..2 {
+                lo[a] = lo[a].min(idx[a]);
+                hi[a] = hi[a].max(idx[a]);
+            }
+            taken.insert(idx);
+        }
+    }
+    if taken.len() < 2 || ((hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1)) as usize > most {
+        return vec![];
+    }
+    let (_, h, w) = out.dim();
+    let (h, w) = (h as f64 * STRIDE, w as f64 * STRIDE);
+    let peaks: [Vec<Peak>; 4] = std::array::from_fn(|k| decode(out, k, 4, GUESS_THRESHOLD));
+    let step = found[0].norm();
+    let mut guesses = vec![];
+    for a in lo[0]..=hi[0] {
+        for bb in lo[1]..=hi[1] {
+            let p = centres[0] + b * nalgebra::Vector2::new(a as f64, bb as f64);
+            let dist = |c: &nalgebra::Vector2<f64>| (c - p).norm();
+            if taken.contains(&[a, bb]) || centres.iter().any(|c| dist(c) < 0.5 * step) {
+                continue;
+            }
+            // The nearest raft, first of equals as in Python's argmin.
+            let mut n = 0;
+            for (m, c) in centres.iter().enumerate() {
+                if dist(c) < dist(&centres[n]) {
+                    n = m;
+                }
+            }
+            let q = quads[n].map(|c| c + (p - centres[n]));
+            if q.iter()
+                .any(|c| c.x < 0.0 || c.y < 0.0 || c.x > w - 1.0 || c.y > h - 1.0)
+            {
+                continue;
+            }
+            let reach = GUESS_REACH * (q[1] - q[0]).norm().min((q[3] - q[0]).norm());
+            // Peaks are best first: the first within reach is the surest.
+            let moved: [Option<Point2<f64>>; 4] = std::array::from_fn(|k| {
+                peaks[k]
+                    .iter()
+                    .map(|pk| Point2::new(pk.x, pk.y))
+                    .find(|pk| (pk - q[k]).norm() <= reach)
+            });
+            let shifts: Vec<_> = (0..4).filter_map(|k| moved[k].map(|m| m - q[k])).collect();
+            if shifts.len() < 2 {
+                continue;
+            }
+            let shift = shifts.iter().sum::<nalgebra::Vector2<f64>>() / shifts.len() as f64;
+            guesses.push(std::array::from_fn(|k| moved[k].unwrap_or(q[k] + shift)));
+        }
+    }
+    guesses
+}
+
+/// An image's rafts (image-ordered corners in undistorted pixels, score), best first, and
+/// on a bench the lattice's holes ([`bench_guesses`]), which stand only if their grid fits.
+#[derive(Debug, Clone, Default)]
+pub struct Found {
+    pub rafts: Vec<([Point2<f64>; 4], f64)>,
+    pub guesses: Vec<[Point2<f64>; 4]>,
+}
+
+/// Raw image -> its rafts, at most `most` (1: a seeding image, [`rafts_from_box`]).
 pub fn detect_rafts(
     img: &Mat,
     lens: &mut Lens,
     box_model: &mut Model,
     conf: &AlignConf,
     aspect: f64,
-    one: bool,
-) -> Result<Vec<([Point2<f64>; 4], f64)>> {
+    most: usize,
+) -> Result<Found> {
     let und = lens.undistort(img)?;
-    detect_in_undistorted(&und, box_model, conf, aspect, one)
+    detect_in_undistorted(&und, box_model, conf, aspect, most)
 }
 
 /// [`detect_rafts`] on an image already undistorted (the pipeline times the two apart).
@@ -415,8 +556,8 @@ pub fn detect_in_undistorted(
     box_model: &mut Model,
     conf: &AlignConf,
     aspect: f64,
-    one: bool,
-) -> Result<Vec<([Point2<f64>; 4], f64)>> {
+    most: usize,
+) -> Result<Found> {
     let (iw, ih) = box_input_size(und.cols(), und.rows(), conf.box_scale);
     let mut small = Mat::default();
     imgproc::resize(
@@ -433,12 +574,18 @@ pub fn detect_in_undistorted(
         f64::from(und.rows()) / f64::from(ih),
     );
     let out = run3(box_model, &to_input(&small)?)?;
-    let groups = rafts_from_box(&out.view(), conf, aspect, one);
+    let mut rafts = rafts_from_box(&out.view(), conf, aspect, most == 1);
+    rafts.truncate(most);
+    let guesses = if most > 1 {
+        bench_guesses(&out.view(), &rafts, most)
+    } else {
+        vec![]
+    };
     let to_und = |p: Point2<f64>| Point2::new(p.x * sx + 0.5 * sx - 0.5, p.y * sy + 0.5 * sy - 0.5);
-    Ok(groups
-        .into_iter()
-        .map(|(q, s)| (q.map(to_und), s))
-        .collect())
+    Ok(Found {
+        rafts: rafts.into_iter().map(|(q, s)| (q.map(to_und), s)).collect(),
+        guesses: guesses.into_iter().map(|q| q.map(to_und)).collect(),
+    })
 }
 
 #[cfg(test)]
@@ -618,6 +765,61 @@ mod tests {
             [p(0.0, 0.0), p(80.0, 0.0), p(80.0, 120.0), p(0.0, 120.0)]
         );
         assert_eq!(raft_order(&img)[..2], [p(80.0, 0.0), p(80.0, 120.0)]);
+    }
+
+    /// A box output [6, 120, 160] with a peak of `score` at each given corner (type, x, y).
+    fn box_output(corners: &[(usize, f64, f64, f32)]) -> ndarray::Array3<f32> {
+        let mut out = ndarray::Array3::<f32>::from_elem((6, 120, 160), -8.0);
+        for &(k, x, y, score) in corners {
+            let (u, v) = ((x - 0.5) / STRIDE, (y - 0.5) / STRIDE);
+            let (j, i) = (u.floor() as usize, v.floor() as usize);
+            out[[k, i, j]] = (score / (1.0 - score)).ln();
+            out[[4, i, j]] = (u - j as f64) as f32;
+            out[[5, i, j]] = (v - i as f64) as f32;
+        }
+        out
+    }
+
+    #[test]
+    fn a_bench_hole_is_guessed_onto_its_faint_corners() {
+        // Hand-placed rafts: the lattice is not exact.
+        let rafts: Vec<[[f64; 2]; 4]> = bench()
+            .into_iter()
+            .enumerate()
+            .map(|(n, r)| r.map(|p| [p[0] + (n % 3) as f64, p[1] + (n % 2) as f64 * 1.5]))
+            .collect();
+        let faint = 7; // second row, third raft
+        let mut peaks = vec![];
+        for (n, r) in rafts.iter().enumerate() {
+            for (k, p) in r.iter().enumerate() {
+                peaks.push((k, p[0], p[1], if n == faint { 0.12 } else { 0.9 }));
+            }
+        }
+        // A wall junction inside the hole, fainter than its corner.
+        peaks.push((0, rafts[faint][0][0] + 6.0, rafts[faint][0][1] + 5.0, 0.08));
+        let out = box_output(&peaks);
+        let found: Vec<_> = rafts
+            .iter()
+            .enumerate()
+            .filter(|(n, _)| *n != faint)
+            .map(|(_, r)| (r.map(|p| Point2::new(p[0], p[1])), 0.9))
+            .collect();
+        let guesses = bench_guesses(&out.view(), &found, 10);
+        assert_eq!(guesses.len(), 1);
+        assert!(closest(&[(guesses[0], 0.0)], &rafts[faint]) < 0.1);
+        // An empty slot (a sparse bench) has no corners to move onto: no guess.
+        let bare: Vec<_> = peaks.iter().copied().filter(|p| p.3 > 0.5).collect();
+        assert!(bench_guesses(&box_output(&bare).view(), &found, 10).is_empty());
+        // A missing end column could lie on either side: no guess outside the rafts found.
+        let inner: Vec<_> = found
+            .iter()
+            .copied()
+            .filter(|(q, _)| q[0].x > 25.0)
+            .collect();
+        assert_eq!(inner.len(), 7);
+        assert!(bench_guesses(&out.view(), &inner, 10).len() == 1);
+        // A full bench needs no guess.
+        assert!(bench_guesses(&out.view(), &found, 9).is_empty());
     }
 
     #[test]

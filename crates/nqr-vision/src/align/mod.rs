@@ -11,9 +11,9 @@ mod fit;
 mod normalize;
 
 pub use detect::{
-    ONE_RAFT_PEAKS, ONE_RAFT_THRESHOLD, Peak, STRIDE, STRONG_PEAK, box_input_size, decode,
-    detect_in_undistorted, detect_rafts, group_corners, image_order, largest_raft, raft_order,
-    rafts_from_box,
+    Found, GUESS_INLIERS, GUESS_REACH, GUESS_THRESHOLD, ONE_RAFT_PEAKS, ONE_RAFT_THRESHOLD, Peak,
+    STRIDE, STRONG_PEAK, bench_guesses, box_input_size, decode, detect_in_undistorted,
+    detect_rafts, group_corners, image_order, largest_raft, raft_order, rafts_from_box,
 };
 pub use fit::{CropGeometry, RaftFit, fit_raft, outline, ransac_cells};
 pub use normalize::{normalize, normalized_to_raft, raft_from_label_vertices};
@@ -103,12 +103,34 @@ pub fn align_image(
     max_rafts: usize,
 ) -> Result<Vec<RaftFit>> {
     let aspect = (geo.cols as f64 + 2.0 * border) / (geo.rows as f64 + 2.0 * border);
-    let found = detect_rafts(img, lens, box_model, conf, aspect, max_rafts == 1)?;
-    found
+    let found = detect_rafts(img, lens, box_model, conf, aspect, max_rafts)?;
+    fit_found(img, lens, &found, vertex_model, geo, border, conf)
+}
+
+/// The grids of an image's rafts; a guessed raft whose grid does not fit, with at least
+/// [`GUESS_INLIERS`] of its vertices, was nothing.
+pub fn fit_found(
+    img: &Mat,
+    lens: &mut Lens,
+    found: &Found,
+    vertex_model: &mut Model,
+    geo: &CropGeometry,
+    border: f64,
+    conf: &AlignConf,
+) -> Result<Vec<RaftFit>> {
+    let mut fits = found
+        .rafts
         .iter()
-        .take(max_rafts)
         .map(|(c, _)| fit_raft(img, lens, c, vertex_model, geo, border, conf))
-        .collect()
+        .collect::<Result<Vec<_>>>()?;
+    for c in &found.guesses {
+        match fit_raft(img, lens, c, vertex_model, geo, border, conf) {
+            Ok(fit) if fit.homography.is_some() && fit.score >= GUESS_INLIERS => fits.push(fit),
+            Ok(_) | Err(Error::Geometry(_)) => {} // a degenerate guess is no raft either
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(fits)
 }
 
 /// The alignment networks of an exported model set, with the settings their manifest gives.
