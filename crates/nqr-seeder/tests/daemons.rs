@@ -63,6 +63,21 @@ async fn growers_taking_plants_by_soil_contrast_give_the_seeder_its_match_by_see
     assert!(seeder.growth_received > 0, "{seeder:?}");
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_seeder_matching_by_codes_and_seeds_together_uses_both() {
+    let (seeder, grower) = match_on_loopback("fused", "soil-contrast").await;
+    assert!(
+        seeder.requests_sent + seeder.codes_received > 0,
+        "{seeder:?}"
+    );
+    assert!(grower.growth_published > 0, "{grower:?}");
+    assert!(seeder.growth_received > 0, "{seeder:?}");
+    assert!(
+        seeder.fused_weights.is_some(),
+        "decided by the fused rule: {seeder:?}"
+    );
+}
+
 /// A grower taking plant pixels by `plant_cover` and a seeder matching by `matching`,
 /// on loopback, until the seeder decides the fixture's raft (checked against its
 /// truth); both stopped by their signals.
