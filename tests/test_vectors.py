@@ -8,7 +8,16 @@ from pathlib import Path
 import numpy as np
 
 from nqr_train import seedplant, seeds
-from nqr_train.align import Lens, apply_h, decode, grid_points, group_corners, largest_raft, raft_from_label_vertices
+from nqr_train.align import (
+    Lens,
+    apply_h,
+    bench_guesses,
+    decode,
+    grid_points,
+    group_corners,
+    largest_raft,
+    raft_from_label_vertices,
+)
 from nqr_train.evaluate import replay_policy
 from nqr_train.vectors import VECTORS
 
@@ -49,6 +58,18 @@ def test_a_lone_raft_is_found_as_the_vectors_say():
             continue
         assert abs(got[1] - c["raft"]["score"]) < 1e-9, n
         np.testing.assert_allclose(got[0], c["raft"]["corners"], atol=1e-6, err_msg=str(n))
+
+
+def test_bench_holes_are_guessed_as_the_vectors_say():
+    cases = _cases("bench_guesses")
+    assert len(cases) >= 50 and sum(len(c["guesses"]) > 0 for c in cases) >= 10
+    for n, c in enumerate(cases):
+        peaks = [np.array(p, dtype=np.float64).reshape(-1, 3) for p in c["peaks"]]
+        rafts = [(np.array(r["corners"]), r["score"]) for r in c["rafts"]]
+        got = bench_guesses(peaks, tuple(c["size"]), rafts, c["most"])
+        assert len(got) == len(c["guesses"]), n
+        for g, w in zip(got, c["guesses"], strict=True):
+            np.testing.assert_allclose(g, w, atol=1e-6, err_msg=str(n))
 
 
 def test_distances_fuse_as_the_vectors_say():

@@ -502,12 +502,13 @@ def _axes(q: np.ndarray) -> np.ndarray:
     return np.stack([((q[1] - q[0]) + (q[2] - q[3])) / 2, ((q[3] - q[0]) + (q[2] - q[1])) / 2], 1)
 
 
-def bench_guesses(out: np.ndarray, rafts: list[tuple[np.ndarray, float]], most: int,
-                  heatmaps: int = BOX_HEATMAPS) -> list[np.ndarray]:  # fmt: skip
-    """A bench image's box output and its rafts (box-input pixels) -> image-ordered corners where
-    the bench's lattice leaves a hole, each moved onto the surest faint corner peak of its type
-    near it (nqr_vision::align::detect::bench_guesses). Holes only inside the rafts found: a
-    missing end row could lie on either side."""
+def bench_guesses(peaks: list[np.ndarray], size: tuple[float, float], rafts: list[tuple[np.ndarray, float]],
+                  most: int) -> list[np.ndarray]:  # fmt: skip
+    """A bench image's rafts and its corner peaks by type down to GUESS_THRESHOLD (each [N x 3],
+    best first), in box-input pixels of an image `size` (w, h) -> image-ordered corners where the
+    bench's lattice leaves a hole, each moved onto the surest peak of its type near it
+    (nqr_vision::align::detect::bench_guesses). Holes only inside the rafts found: a missing end
+    row could lie on either side."""
     quads = [np.asarray(q, np.float64) for q, _ in rafts[:most]]
     if len(quads) < 2 or len(quads) >= most:
         return []
@@ -540,8 +541,7 @@ def bench_guesses(out: np.ndarray, rafts: list[tuple[np.ndarray, float]], most: 
     if (hi - lo + 1).prod() > most:
         return []
     taken = {(int(a), int(b)) for a, b in K[on]}
-    h, w = out.shape[1] * STRIDE, out.shape[2] * STRIDE
-    peaks = [decode(out, c, heatmaps, GUESS_THRESHOLD)[0] for c in range(4)]
+    w, h = size
     step = np.linalg.norm(found[0])
     guesses = []
     for a in range(lo[0], hi[0] + 1):
@@ -577,7 +577,10 @@ def detect_rafts(
     small, A = box_input(lens.undistort(img), conf.box_scale)
     out = np.asarray(box_net(small[None].astype(np.float32)))[0]
     found = rafts_from_box(out, conf, aspect, most == 1, heatmaps)[:most]
-    guesses = bench_guesses(out, found, most, heatmaps) if most > 1 else []
+    guesses = []
+    if most > 1:
+        faint = [decode(out, c, heatmaps, GUESS_THRESHOLD)[0] for c in range(4)]
+        guesses = bench_guesses(faint, (out.shape[2] * STRIDE, out.shape[1] * STRIDE), found, most)
     return [(apply_h(A, q), s) for q, s in found], [apply_h(A, q) for q in guesses]
 
 

@@ -14,7 +14,17 @@ import cv2
 import numpy as np
 
 from . import seedplant, seeds
-from .align import STRONG_PEAK, Lens, apply_h, grid_points, group_corners, largest_raft, raft_from_label_vertices
+from .align import (
+    GUESS_THRESHOLD,
+    STRONG_PEAK,
+    Lens,
+    apply_h,
+    bench_guesses,
+    grid_points,
+    group_corners,
+    largest_raft,
+    raft_from_label_vertices,
+)
 from .evaluate import replay_policy
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -101,6 +111,59 @@ def largest_raft_cases(n: int = 60, seed: int = 2) -> list[dict]:
         got = largest_raft(arrs, aspect)
         cases.append({"corners": [a.tolist() for a in arrs], "aspect": aspect, "aspect_tol": 1.35,
                       "raft": None if got is None else {"corners": got[0].tolist(), "score": got[1]}})  # fmt: skip
+    return cases
+
+
+def bench_guesses_cases(n: int = 60, seed: int = 9) -> list[dict]:
+    """A bench of hand-placed rafts (each off the lattice by a few percent of its side), the
+    rafts found, and the corner peaks down to GUESS_THRESHOLD: rafts missed by the grouping
+    with faint corners (some lost), empty slots with none, wall junctions inside a hole, false
+    peaks; some benches partly out of the image."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    for _ in range(n):
+        rows, cols = int(rng.integers(1, 4)), int(rng.integers(2, 6))
+        aspect = float(rng.choice([1.5, 12 / 8, 16 / 8]))
+        long = float(rng.uniform(60, 140))
+        turned = bool(rng.random() < 0.5)
+        w, h = (long / aspect, long) if turned else (long, long / aspect)
+        gap, angle = float(rng.uniform(2, 30)), float(rng.normal(0, 0.04))
+        rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+        x0, y0 = float(rng.uniform(-40, 40)), float(rng.uniform(-30, 40))
+        peaks: list[list[list[float]]] = [[], [], [], []]
+        rafts = []
+        for r in range(rows):
+            for k in range(cols):
+                fate = rng.choice(["found", "missed", "empty"], p=[0.65, 0.25, 0.10])
+                if fate == "empty":
+                    continue
+                off = rng.normal(0, 0.04 * long, 2)
+                quad = np.array([[0, 0], [w, 0], [w, h], [0, h]]) + [x0 + k * (w + gap), y0 + r * (h + gap)] + off
+                quad = quad @ rot.T
+                for t in range(4):
+                    if fate == "missed" and rng.random() < 0.3:
+                        continue  # a corner the network did not see at all
+                    score = rng.uniform(0.3, 1.0) if fate == "found" else rng.uniform(GUESS_THRESHOLD, 0.2)
+                    peaks[t].append([*(quad[t] + rng.normal(0, 0.8, 2)), float(score)])
+                    if fate == "missed" and rng.random() < 0.4:  # a wall junction a cell inside
+                        inward = (quad[(t + 2) % 4] - quad[t]) * 0.1
+                        peaks[t].append([*(quad[t] + inward), float(rng.uniform(GUESS_THRESHOLD, 0.2))])
+                if fate == "found":
+                    rafts.append((quad + rng.normal(0, 0.8, (4, 2)), float(rng.uniform(0.3, 1.0))))
+        for _ in range(int(rng.integers(0, 3))):  # false peaks
+            t = int(rng.integers(0, 4))
+            peaks[t].append(
+                [float(rng.uniform(0, 700)), float(rng.uniform(0, 500)), float(rng.uniform(GUESS_THRESHOLD, 0.6))]
+            )
+        arrs = [np.array(sorted(p, key=lambda q: -q[2]), float).reshape(-1, 3) for p in peaks]
+        order = rng.permutation(len(rafts))
+        rafts = [rafts[i] for i in order]
+        most = int(rng.choice([rows * cols, 10]))
+        size = (float(rng.choice([500.0, 700.0])), 400.0)
+        got = bench_guesses(arrs, size, rafts, most)
+        cases.append({"peaks": [a.tolist() for a in arrs], "size": list(size), "most": most,
+                      "rafts": [{"corners": q.tolist(), "score": sc} for q, sc in rafts],
+                      "guesses": [g.tolist() for g in got]})  # fmt: skip
     return cases
 
 
@@ -423,6 +486,7 @@ def soil_contrast_cases(n: int = 8, seed: int = 6) -> list[dict]:
 VECTORS = {
     "group_corners": group_corners_cases,
     "largest_raft": largest_raft_cases,
+    "bench_guesses": bench_guesses_cases,
     "fit_grid": fit_grid_cases,
     "seed_points": seed_points_cases,
     "policy": policy_cases,

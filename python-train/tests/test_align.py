@@ -135,14 +135,19 @@ def test_a_bench_hole_is_guessed_onto_its_faint_corners():
     faint = 7
     peaks = [(k, *r[k], 0.12 if n == faint else 0.9) for n, r in enumerate(rafts) for k in range(4)]
     peaks.append((0, rafts[faint][0][0] + 6, rafts[faint][0][1] + 5, 0.08))  # a wall junction, fainter
-    out = _box_output(peaks)
     found = [(r, 0.9) for n, r in enumerate(rafts) if n != faint]
-    guesses = align.bench_guesses(out, found, 10)
-    assert len(guesses) == 1 and np.abs(guesses[0] - rafts[faint]).max() < 0.1
-    assert align.bench_guesses(_box_output([p for p in peaks if p[3] > 0.5]), found, 10) == []  # an empty slot
+
+    def guesses(peaks, rafts, most=10):  # through the box output, as detect_rafts decodes it
+        out = _box_output(peaks)
+        faint = [align.decode(out, c, 4, align.GUESS_THRESHOLD)[0] for c in range(4)]
+        return align.bench_guesses(faint, (320.0, 240.0), rafts, most)
+
+    got = guesses(peaks, found)
+    assert len(got) == 1 and np.abs(got[0] - rafts[faint]).max() < 0.1
+    assert guesses([p for p in peaks if p[3] > 0.5], found) == []  # an empty slot
     inner = [f for f in found if f[0][0][0] > 25]  # a missing end column could lie on either side
-    assert len(inner) == 7 and len(align.bench_guesses(out, inner, 10)) == 1
-    assert align.bench_guesses(out, found, 9) == []  # a full bench
+    assert len(inner) == 7 and len(guesses(peaks, inner)) == 1
+    assert guesses(peaks, found, 9) == []  # a full bench
 
 
 def test_raft_order_keeps_handedness():

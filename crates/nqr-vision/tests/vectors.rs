@@ -9,7 +9,7 @@ use ndarray::{Array2, Array3};
 use nqr_core::RaftGrid;
 use nqr_core::dataset::CameraCalibration;
 use nqr_core::grid;
-use nqr_vision::align::{self, Peak, group_corners, largest_raft};
+use nqr_vision::align::{self, Peak, bench_guesses, group_corners, largest_raft};
 use nqr_vision::camera::Lens;
 use nqr_vision::seeds;
 use opencv::prelude::MatTraitConst;
@@ -87,6 +87,42 @@ fn a_lone_raft_is_found_as_in_python() {
             _ => panic!("case {n}: {got:?} vs {}", c["raft"]),
         }
     }
+}
+
+#[test]
+fn bench_holes_are_guessed_as_in_python() {
+    let cases = vectors("bench_guesses");
+    assert!(cases.len() >= 50);
+    let mut guessed = 0;
+    for (n, c) in cases.iter().enumerate() {
+        let peaks: [Vec<Peak>; 4] = std::array::from_fn(|t| {
+            rows(&c["peaks"][t])
+                .iter()
+                .map(|p| Peak {
+                    x: f(&p[0]),
+                    y: f(&p[1]),
+                    score: f(&p[2]),
+                })
+                .collect()
+        });
+        let rafts: Vec<([Point2<f64>; 4], f64)> = rows(&c["rafts"])
+            .iter()
+            .map(|r| {
+                let q = points(&r["corners"]);
+                ([q[0], q[1], q[2], q[3]], f(&r["score"]))
+            })
+            .collect();
+        let size = (f(&c["size"][0]), f(&c["size"][1]));
+        let most = c["most"].as_u64().unwrap() as usize;
+        let got = bench_guesses(&peaks, size, &rafts, most);
+        let want = rows(&c["guesses"]);
+        assert_eq!(got.len(), want.len(), "case {n}: {got:?}");
+        for (g, w) in got.iter().zip(want) {
+            assert!(worst(g, &points(w)) < 1e-6, "case {n}: {g:?} vs {w}");
+        }
+        guessed += got.len();
+    }
+    assert!(guessed >= 10);
 }
 
 #[test]

@@ -418,12 +418,14 @@ fn centre(q: &[Point2<f64>; 4]) -> nalgebra::Vector2<f64> {
     (q[0].coords + q[1].coords + q[2].coords + q[3].coords) / 4.0
 }
 
-/// A bench image's box output and its rafts (box-input pixels) -> image-ordered corners
-/// where the bench's lattice leaves a hole, each corner moved onto the surest faint peak
-/// of its type near it (`nqr_train.align.bench_guesses`). Holes only inside the rafts
-/// found: a missing end row could lie on either side.
+/// A bench image's rafts and its corner peaks by type down to `GUESS_THRESHOLD` (best
+/// first), in box-input pixels of an image `size` (w, h) -> image-ordered corners where
+/// the bench's lattice leaves a hole, each corner moved onto the surest peak of its type
+/// near it (`nqr_train.align.bench_guesses`). Holes only inside the rafts found: a
+/// missing end row could lie on either side.
 pub fn bench_guesses(
-    out: &ndarray::ArrayView3<'_, f32>,
+    peaks: &[Vec<Peak>; 4],
+    size: (f64, f64),
     rafts: &[([Point2<f64>; 4], f64)],
     most: usize,
 ) -> Vec<[Point2<f64>; 4]> {
@@ -485,9 +487,7 @@ pub fn bench_guesses(
     if taken.len() < 2 || ((hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1)) as usize > most {
         return vec![];
     }
-    let (_, h, w) = out.dim();
-    let (h, w) = (h as f64 * STRIDE, w as f64 * STRIDE);
-    let peaks: [Vec<Peak>; 4] = std::array::from_fn(|k| decode(out, k, 4, GUESS_THRESHOLD));
+    let (w, h) = size;
     let step = found[0].norm();
     let mut guesses = vec![];
     for a in lo[0]..=hi[0] {
@@ -577,7 +577,11 @@ pub fn detect_in_undistorted(
     let mut rafts = rafts_from_box(&out.view(), conf, aspect, most == 1);
     rafts.truncate(most);
     let guesses = if most > 1 {
-        bench_guesses(&out.view(), &rafts, most)
+        let faint: [Vec<Peak>; 4] =
+            std::array::from_fn(|k| decode(&out.view(), k, 4, GUESS_THRESHOLD));
+        let (_, oh, ow) = out.dim();
+        let size = (ow as f64 * STRIDE, oh as f64 * STRIDE);
+        bench_guesses(&faint, size, &rafts, most)
     } else {
         vec![]
     };
@@ -797,19 +801,24 @@ mod tests {
         }
         // A wall junction inside the hole, fainter than its corner.
         peaks.push((0, rafts[faint][0][0] + 6.0, rafts[faint][0][1] + 5.0, 0.08));
-        let out = box_output(&peaks);
         let found: Vec<_> = rafts
             .iter()
             .enumerate()
             .filter(|(n, _)| *n != faint)
             .map(|(_, r)| (r.map(|p| Point2::new(p[0], p[1])), 0.9))
             .collect();
-        let guesses = bench_guesses(&out.view(), &found, 10);
+        // Through the box output, as detect_in_undistorted decodes it.
+        let guess = |peaks: &[(usize, f64, f64, f32)], rafts: &[([Point2<f64>; 4], f64)], most| {
+            let out = box_output(peaks);
+            let faint = std::array::from_fn(|k| decode(&out.view(), k, 4, GUESS_THRESHOLD));
+            bench_guesses(&faint, (320.0, 240.0), rafts, most)
+        };
+        let guesses = guess(&peaks, &found, 10);
         assert_eq!(guesses.len(), 1);
         assert!(closest(&[(guesses[0], 0.0)], &rafts[faint]) < 0.1);
         // An empty slot (a sparse bench) has no corners to move onto: no guess.
         let bare: Vec<_> = peaks.iter().copied().filter(|p| p.3 > 0.5).collect();
-        assert!(bench_guesses(&box_output(&bare).view(), &found, 10).is_empty());
+        assert!(guess(&bare, &found, 10).is_empty());
         // A missing end column could lie on either side: no guess outside the rafts found.
         let inner: Vec<_> = found
             .iter()
@@ -817,9 +826,9 @@ mod tests {
             .filter(|(q, _)| q[0].x > 25.0)
             .collect();
         assert_eq!(inner.len(), 7);
-        assert!(bench_guesses(&out.view(), &inner, 10).len() == 1);
+        assert_eq!(guess(&peaks, &inner, 10).len(), 1);
         // A full bench needs no guess.
-        assert!(bench_guesses(&out.view(), &found, 9).is_empty());
+        assert!(guess(&peaks, &found, 9).is_empty());
     }
 
     #[test]
