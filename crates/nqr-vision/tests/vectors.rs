@@ -50,9 +50,10 @@ fn seed_list(v: &[(f64, f64)]) -> Vec<Point2<f64>> {
     v.iter().map(|&(x, y)| Point2::new(x, y)).collect()
 }
 
-fn peaks_of(c: &Value) -> [Vec<Peak>; 4] {
+/// Corner peaks by type: four lists of [x, y, score].
+fn peaks_of(by_type: &Value) -> [Vec<Peak>; 4] {
     std::array::from_fn(|t| {
-        c["corners"][t]
+        by_type[t]
             .as_array()
             .unwrap()
             .iter()
@@ -70,7 +71,11 @@ fn a_lone_raft_is_found_as_in_python() {
     let cases = vectors("largest_raft");
     assert!(cases.len() >= 50);
     for (n, c) in cases.iter().enumerate() {
-        let got = largest_raft(&peaks_of(c), f(&c["aspect"]), f(&c["aspect_tol"]));
+        let got = largest_raft(
+            &peaks_of(&c["corners"]),
+            f(&c["aspect"]),
+            f(&c["aspect_tol"]),
+        );
         match (&got, c["raft"].is_null()) {
             (None, true) => {}
             (Some((q, score)), false) => {
@@ -95,16 +100,7 @@ fn bench_holes_are_guessed_as_in_python() {
     assert!(cases.len() >= 50);
     let mut guessed = 0;
     for (n, c) in cases.iter().enumerate() {
-        let peaks: [Vec<Peak>; 4] = std::array::from_fn(|t| {
-            rows(&c["peaks"][t])
-                .iter()
-                .map(|p| Peak {
-                    x: f(&p[0]),
-                    y: f(&p[1]),
-                    score: f(&p[2]),
-                })
-                .collect()
-        });
+        let peaks = peaks_of(&c["peaks"]);
         let rafts: Vec<([Point2<f64>; 4], f64)> = rows(&c["rafts"])
             .iter()
             .map(|r| {
@@ -130,7 +126,7 @@ fn corners_group_into_the_same_rafts_as_in_python() {
     let cases = vectors("group_corners");
     assert!(cases.len() >= 50);
     for (n, c) in cases.iter().enumerate() {
-        let peaks = peaks_of(c);
+        let peaks = peaks_of(&c["corners"]);
         let size = c["size"].as_array().map(|s| (f(&s[0]), f(&s[1])));
         let max_side = c["max_side"].as_f64().unwrap_or(f64::INFINITY);
         let strong = f(&c["strong"]);
