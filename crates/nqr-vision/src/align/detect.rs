@@ -484,7 +484,10 @@ pub fn bench_guesses(
             taken.insert(idx);
         }
     }
-    if taken.len() < 2 || ((hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1)) as usize > most {
+    // In floats: a near-degenerate lattice can put rafts at indices whose span overflows.
+    let side = |k: usize| hi[k] as f64 - lo[k] as f64 + 1.0;
+    let span = side(0) * side(1);
+    if taken.len() < 2 || span > most as f64 {
         return vec![];
     }
     let (w, h) = size;
