@@ -578,7 +578,7 @@ def detect_rafts(
     out = np.asarray(box_net(small[None].astype(np.float32)))[0]
     found = rafts_from_box(out, conf, aspect, most == 1, heatmaps)[:most]
     guesses = []
-    if most > 1:
+    if 2 <= len(found) < most:  # only a bench with a hole needs the faint peaks (most benches are full)
         faint = [decode(out, c, heatmaps, GUESS_THRESHOLD)[0] for c in range(4)]
         guesses = bench_guesses(faint, (out.shape[2] * STRIDE, out.shape[1] * STRIDE), found, most)
     return [(apply_h(A, q), s) for q, s in found], [apply_h(A, q) for q in guesses]

@@ -464,10 +464,7 @@ pub fn bench_guesses(
         _ => {}
     }
     let b = nalgebra::Matrix2::from_columns(&[found[0], found[1]]);
-    if b.determinant().abs() < 1e-9 {
-        return vec![];
-    }
-    let Some(b_inv) = b.try_inverse() else {
+    let Some(b_inv) = b.try_inverse().filter(|_| b.determinant().abs() >= 1e-9) else {
         return vec![];
     };
     let mut taken = std::collections::HashSet::new();
@@ -579,7 +576,8 @@ pub fn detect_in_undistorted(
     let out = run3(box_model, &to_input(&small)?)?;
     let mut rafts = rafts_from_box(&out.view(), conf, aspect, most == 1);
     rafts.truncate(most);
-    let guesses = if most > 1 {
+    // Only a bench with a hole needs the faint peaks (most benches are full).
+    let guesses = if (2..most).contains(&rafts.len()) {
         let faint: [Vec<Peak>; 4] =
             std::array::from_fn(|k| decode(&out.view(), k, 4, GUESS_THRESHOLD));
         let (_, oh, ow) = out.dim();
