@@ -18,9 +18,7 @@ MODELS = Path(__file__).resolve().parents[1] / "models"
 
 def test_rust_and_python_align_the_same_rafts(tmp_path):
     data = tmp_path / "farm"
-    farm.generate(
-        config.preset("paper", growers=3, seed=21, captures=1), data, workers=1, progress=False
-    )  # no fork: ONNX Runtime threads may live here
+    farm.generate(config.preset("paper", growers=3, seed=21, captures=1), data, workers=1, progress=False)
     res = subprocess.run(
         [_binary("nqr-tools"), "align", "--data", data, "--models", MODELS],
         capture_output=True, text=True, check=True,

@@ -15,9 +15,7 @@ from nqr_train.sim import config, farm
 
 def test_normalized_rafts_agree_with_python(tmp_path):
     data, out = tmp_path / "farm", tmp_path / "rust"
-    farm.generate(
-        config.preset("paper", growers=2, seed=9, captures=1), data, workers=1, progress=False
-    )  # no fork: ONNX Runtime threads may live here
+    farm.generate(config.preset("paper", growers=2, seed=9, captures=1), data, workers=1, progress=False)
     res = subprocess.run(
         [_binary("nqr-tools"), "normalize", "--data", data, "--out", out], capture_output=True, text=True, check=True
     )

@@ -16,7 +16,6 @@ def _binary(name: str) -> Path:
 
 def test_nqr_seeder_dataset_info_counts_what_the_simulator_wrote(tmp_path):
     cfg = config.preset("paper", growers=3, seed=4, captures=2)
-    # No fork: a test before this one may have left ONNX Runtime threads here (nqr_train.parallel).
     summary = farm.generate(cfg, tmp_path, workers=1, progress=False)
     out = subprocess.run(
         [_binary("nqr-tools"), "dataset-info", "--data", tmp_path], capture_output=True, text=True, check=True

@@ -91,17 +91,13 @@ def ncc_scores(queries: list[np.ndarray], cands: list[list[np.ndarray]]) -> np.n
 
 
 def _features(kind: str, img: np.ndarray):
-    """Keypoints [N x 2] and descriptors as float32 rows (ORB bits unpacked to 0/1)."""
+    """Keypoints [N x 2] and descriptors: SIFT's as float32 rows, ORB's packed bits (unpacked per pair)."""
     det = cv2.ORB_create(nfeatures=400) if kind == "orb" else cv2.SIFT_create(nfeatures=400)
     kp, des = det.detectAndCompute(img, None)
     if des is None or len(kp) < 4:
         return np.zeros((0, 2), np.float32), None
     pts = np.float32([k.pt for k in kp])
-    if kind == "orb":
-        des = np.unpackbits(des, axis=1).astype(np.float32)
-    else:
-        des = des.astype(np.float32)
-    return pts, des
+    return pts, des if kind == "orb" else des.astype(np.float32)
 
 
 def _pair_score(a, b) -> int:
@@ -110,6 +106,8 @@ def _pair_score(a, b) -> int:
     pb, db = b
     if da is None or db is None:
         return 0
+    if da.dtype == np.uint8:  # ORB: bits as 0/1 floats
+        da, db = (np.unpackbits(x, axis=1).astype(np.float32) for x in (da, db))
     # Squared L2 for SIFT; for unpacked ORB bits the same formula is the Hamming distance.
     d = (da * da).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * da @ db.T
     two = np.partition(d, 1, axis=1)[:, :2]
@@ -125,16 +123,20 @@ def _pair_score(a, b) -> int:
 _FEATS: dict = {}
 
 
+def _set_features(q: list, c: list) -> None:  # once per worker
+    _FEATS["q"], _FEATS["c"] = q, c
+
+
 def _feature_row(qi: int):
     q = _FEATS["q"][qi]
     return qi, [max(_pair_score(q, c[0]), _pair_score(q, c[1])) for c in _FEATS["c"]]
 
 
 def feature_scores(kind: str, queries, cands, workers: int, progress: bool) -> np.ndarray:
-    _FEATS["q"] = [_features(kind, q) for q in queries]
-    _FEATS["c"] = [(_features(kind, c[0]), _features(kind, c[1])) for c in cands]
+    q = [_features(kind, x) for x in queries]
+    c = [(_features(kind, x[0]), _features(kind, x[1])) for x in cands]
     out = np.zeros((len(queries), len(cands)), np.float32)
-    with parallel.pool(workers) as pool:
+    with parallel.pool(workers, _set_features, (q, c)) as pool:
         it = pool.imap_unordered(_feature_row, range(len(queries)))
         for qi, row in tqdm(it, total=len(queries), desc=kind, disable=not progress):
             out[qi] = row
