@@ -422,7 +422,7 @@ def learned_weights(scores: np.ndarray) -> tuple[float, float]:
 
 
 def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptConf, truth: np.ndarray | None,
-               out: Path) -> dict:  # fmt: skip
+               out: Path, progress: bool = True) -> dict:  # fmt: skip
     ck = torch.load(base_matching, map_location="cpu", weights_only=False)
     seed_side, grow_side = Side(ck["conf"]), Side(ck["conf"])
     seed_side.load_state_dict(ck["seed"]), grow_side.load_state_dict(ck["grow"])
@@ -472,7 +472,7 @@ def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptC
         rs = RaftSet(np.ascontiguousarray(seeds), [cut.seeding_images[i] for i in s], cut.growing[:, None],
                      cut.growing_ids, cut.grower_of, g, rows, cols)  # fmt: skip
         tconf = tm.TrainConf(steps=conf.match_steps, batch=min(32, len(s)), lr=conf.match_lr, seed=conf.seed + r)
-        seed_side, grow_side, _ = tm.train(rs, tconf, init=(seed_side, grow_side))
+        seed_side, grow_side, _ = tm.train(rs, tconf, init=(seed_side, grow_side), progress=progress)
     torch.save({"seed": seed_side.state_dict(), "grow": grow_side.state_dict(), "conf": seed_side.conf},
                out / "matching.pt")  # fmt: skip
     return {"rounds": rounds}
@@ -550,7 +550,7 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
     cut = cut_farm(farm, out, progress, seed_plant=conf.pairs_from == "seed-plant")
     report["cut"] = cut.found
     truth = truth_of(farm, cut)
-    report["matching"] = self_train(base / "matching.pt", cut, farm.rows, farm.cols, conf, truth, ckpt)
+    report["matching"] = self_train(base / "matching.pt", cut, farm.rows, farm.cols, conf, truth, ckpt, progress)
     export.export(ckpt, out, provenance=_provenance(data, report, ("matching",)), merge=True)
     report["seconds"] = round(time.time() - t0, 1)
     (out / "adapt.json").write_text(json.dumps(report, indent=2, default=str) + "\n")

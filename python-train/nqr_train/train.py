@@ -183,14 +183,15 @@ def train_seed_count_model(m: dict, dirs: list[Path], rows: int, cols: int, seed
             "prepare_seconds": round(prep, 1), "train_seconds": round(seconds, 1)}  # fmt: skip
 
 
-def train_matching_model(m: dict, dirs: list[Path], seed: int, out: Path) -> dict:
+def train_matching_model(m: dict, dirs: list[Path], seed: int, out: Path, progress: bool = True) -> dict:
     from . import rafts, train_matching
 
     t0 = time.time()
     rs = train_matching.concat([rafts.load(d, captures=int(m.get("captures", 2))) for d in dirs])
     prep = time.time() - t0
     conf = train_matching.TrainConf(steps=int(m.get("steps", 1500)), batch=int(m.get("batch", 32)), seed=seed)
-    seed_side, grow_side, seconds = train_matching.train(rs, conf, m.get("model"), log=out / "matching.log.json")
+    seed_side, grow_side, seconds = train_matching.train(rs, conf, m.get("model"), log=out / "matching.log.json",
+                                                         progress=progress)  # fmt: skip
     torch.save({"seed": seed_side.state_dict(), "grow": grow_side.state_dict(), "conf": seed_side.conf},
                out / "matching.pt")  # fmt: skip
     return {"pairs": int(len(rs.match)), "prepare_seconds": round(prep, 1), "train_seconds": round(seconds, 1)}
@@ -256,7 +257,7 @@ def main(
             continue
         print(f"training {name}", file=sys.stderr)
         if name == "matching":
-            report["models"][name] = train_matching_model(m, dirs, seed, out)
+            report["models"][name] = train_matching_model(m, dirs, seed, out, progress)
         elif name == "ablation":
             report["models"][name] = train_ablation_heads(m, dirs, seed, out)
         elif name == "seed_count":

@@ -104,7 +104,7 @@ def _pairs(rs: RaftSet, groups: list[list[int]], n: int, share: float, rng: np.r
 
 
 def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Path | None = None,
-          init: tuple[Side, Side] | None = None):  # fmt: skip
+          init: tuple[Side, Side] | None = None, progress: bool = True):  # fmt: skip
     """Train Φ_S and Φ_G on `rs`'s pairs: new networks of `model_conf`, or `init`'s, fine-tuned in place."""
     torch.manual_seed(conf.seed)
     torch.set_num_threads(conf.threads)
@@ -122,7 +122,7 @@ def train(rs: RaftSet, conf: TrainConf, model_conf: dict | None = None, log: Pat
     groups = _grower_groups(rs)
     t0 = time.time()
     history = []
-    bar = tqdm(range(conf.steps), desc="train matching", mininterval=5)
+    bar = tqdm(range(conf.steps), desc="train matching", mininterval=5, disable=not progress)
     for step in bar:
         idx = _pairs(rs, groups, conf.batch, conf.same_grower_share, rng)
         s_img = torch.from_numpy(rs.seeding[idx])
