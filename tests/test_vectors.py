@@ -90,8 +90,8 @@ def test_weights_are_learned_as_the_vectors_say():
     cases = _cases("fused_weights")
     assert len(cases) >= 10 and any(c["weights"] == [1.0, 1.0] for c in cases)
     for n, c in enumerate(cases):
-        z = np.array([[a, np.inf if b is None else b] for a, b in c["scores"]], float)
-        np.testing.assert_allclose(learned_weights(z), c["weights"], rtol=0, atol=1e-12, err_msg=str(n))
+        agree = np.array(c["agree"], bool).reshape(-1, 2)
+        np.testing.assert_allclose(learned_weights(agree), c["weights"], rtol=0, atol=1e-12, err_msg=str(n))
 
 
 def test_labelled_grids_fit_as_the_vectors_say():

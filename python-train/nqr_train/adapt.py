@@ -17,8 +17,8 @@ hand-matched pairs (docs/models.md, "Any farm").
    `pairs_from = "seed-plant"` the first round's pairs come from seed-plant matching
    instead (the seed detector against soil contrast, which needs no matching network and
    carries over to new looks where a base's codes do not), and later rounds rank by the
-   two distances together, each side weighted by how far it sets apart the pairs their
-   equal sum would take (learned_weights, as a seeder matching by both learns them). No
+   two distances together, each side weighted by how often it alone agrees with the pairs
+   their equal sum would take (learned_weights, as a seeder matching by both learns them). No
    hand-matched pair and no truth file is read for this. With 0 rounds the base set's
    matching networks are kept and steps 2 and 3 are skipped (seed-plant matching needs
    no matching network).
@@ -406,18 +406,29 @@ def fused(codes: np.ndarray, seed_plant: np.ndarray, allowed: np.ndarray,
 
 
 MIN_LEARNING_PAIRS = 20  # nqr_core::seedplant::MIN_LEARNING_PAIRS
-MIN_SEPARATION = 0.1
+MIN_VOTE = 0.1  # nqr_core::seedplant::MIN_VOTE
 
 
-def learned_weights(scores: np.ndarray) -> tuple[float, float]:
-    """nqr_core::seedplant::Weights::learned: weights of codes and seeds from the scores
-    [codes, seeds] of decided pairs [N x 2] on a common scale, each side as much as it sets
-    them apart (minus its median score), summing to 2; pairs without both scores are left
-    out, and with fewer than MIN_LEARNING_PAIRS the weights are equal."""
-    z = scores[np.isfinite(scores).all(1)]
-    if len(z) < MIN_LEARNING_PAIRS:
+def agreement(d: np.ndarray, teacher: np.ndarray, allowed: np.ndarray, s: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """For pairs (s, g): whether the codes alone and the seeds alone rank g first among
+    s's allowed grow rafts (a tie counts as first) [N x 2], the pairs without a seed-plant
+    distance left out (nqr_core::seedplant::FusedRanking::agreement)."""
+    dc, dt = np.where(allowed, d, np.inf), np.where(allowed, teacher, np.inf)
+    keep = np.isfinite(dt[s, g])
+    s, g = s[keep], g[keep]
+    return np.stack([dc[s, g] <= dc[s].min(1), dt[s, g] <= dt[s].min(1)], 1)
+
+
+def learned_weights(agree: np.ndarray) -> tuple[float, float]:
+    """nqr_core::seedplant::Weights::learned: weights of codes and seeds from whether each
+    alone agrees with the decided pairs [N x 2 bool], each side by the log-odds of its
+    agreeing (one agreement and one disagreement added), at least MIN_VOTE, summing to 2;
+    with fewer than MIN_LEARNING_PAIRS pairs the weights are equal."""
+    n = len(agree)
+    if n < MIN_LEARNING_PAIRS:
         return 1.0, 1.0
-    c, s = (max(MIN_SEPARATION, -float(np.median(z[:, k]))) for k in (0, 1))
+    a = (agree.sum(0) + 1.0) / (n + 2.0)
+    c, s = (max(MIN_VOTE, float(np.log(x / (1 - x)))) for x in a)
     return 2 * c / (c + s), 2 * s / (c + s)
 
 
@@ -446,8 +457,7 @@ def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptC
             both = fused(d, teacher, allowed)
             # Weights as a seeder learns them: from the pairs the equal sum would take.
             s0, g0, _ = select_pairs(both, allowed, min(share, conf.max_share))
-            zs = np.stack([_standard(d, allowed)[s0, g0], _standard(teacher, allowed)[s0, g0]], 1)
-            w = learned_weights(zs)
+            w = learned_weights(agreement(d, teacher, allowed, s0, g0))
             weighted = fused(d, teacher, allowed, w)
             pick = teacher if r == 0 else weighted
             reading = np.where(np.isfinite(teacher), turned, reading)

@@ -194,8 +194,8 @@ def fused_cases(n: int = 12, seed: int = 6) -> list[dict]:
 
 
 def fused_weights_cases(n: int = 10, seed: int = 8) -> list[dict]:
-    """Scores [codes, seeds] of decided pairs (some without a seed-plant score; some cases
-    too few to learn from, one with a side that sets nothing apart) and the weights learned
+    """Whether codes and seeds each alone agree with decided pairs [codes, seeds] (one case
+    too few to learn from, one with codes below half: the floor) and the weights learned
     from them (`adapt.learned_weights`)."""
     from .adapt import MIN_LEARNING_PAIRS, learned_weights
 
@@ -203,13 +203,9 @@ def fused_weights_cases(n: int = 10, seed: int = 8) -> list[dict]:
     cases = []
     for k in range(n):
         m = MIN_LEARNING_PAIRS - 5 if k == 0 else int(rng.integers(MIN_LEARNING_PAIRS, 80))
-        z = np.stack([rng.normal(-rng.uniform(0, 6), 1.0, m), rng.normal(-rng.uniform(0, 6), 1.0, m)], 1)
-        if k == 1:
-            z[:, 0] = rng.normal(0.5, 0.2, m)  # codes that set nothing apart: the floor
-        z[rng.random(m) < 0.1, 1] = np.inf
-        z = np.array(_short(z, 6), float)
-        cases.append({"scores": [[float(a), None if not np.isfinite(b) else float(b)] for a, b in z],
-                      "weights": list(learned_weights(z))})  # fmt: skip
+        rates = (0.2, 0.95) if k == 1 else rng.uniform(0.5, 1.0, 2)
+        agree = np.stack([rng.random(m) < rates[0], rng.random(m) < rates[1]], 1)
+        cases.append({"agree": agree.tolist(), "weights": list(learned_weights(agree))})
     return cases
 
 

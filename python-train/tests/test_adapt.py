@@ -173,6 +173,17 @@ def test_fused_distance_puts_both_on_one_scale_and_falls_back_to_the_codes():
     assert fused(codes, np.full_like(codes, np.inf), allowed).argmin(1).tolist() == [0, 0]
 
 
+def test_a_side_agrees_where_it_alone_ranks_the_pair_first_in_the_window():
+    from nqr_train.adapt import agreement
+
+    codes = np.array([[0.2, 0.5, 0.6, 0.1], [0.3, 0.1, 0.9, 0.9]])
+    seeds = np.array([[0.9, 0.1, np.inf, 0.0], [0.5, 0.4, 0.2, 0.2]])
+    allowed = np.array([[1, 1, 1, 0], [1, 1, 1, 1]], bool)  # raft 3 outside raft 0's window
+    got = agreement(codes, seeds, allowed, np.array([0, 0, 0, 1]), np.array([0, 1, 2, 2]))
+    # (0, 2) has no seed-plant distance: left out; (1, 2) ties the seeds' best.
+    assert got.tolist() == [[True, False], [False, True], [False, True]]
+
+
 def test_adapt_pairs_from_seed_plant_are_right_where_seed_plant_matching_is(farm_without_truth, tmp_path):
     data, _, base = farm_without_truth  # a paper farm: the committed seed detector's own look
     out = tmp_path / "adapted"

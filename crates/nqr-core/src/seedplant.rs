@@ -224,26 +224,30 @@ impl Default for Weights {
 pub const MIN_LEARNING_PAIRS: usize = 20;
 /// Decided pairs a seeder learns its weights from, the latest.
 pub const LEARNING_PAIRS: usize = 500;
-/// A side's separation is taken as at least this (so it never counts for nothing).
-const MIN_SEPARATION: f32 = 0.1;
+/// A side's vote is taken as at least this (so it never counts for nothing).
+const MIN_VOTE: f32 = 0.1;
 
 impl Weights {
-    /// Weights from the scores [codes, seeds] of decided pairs, no label needed: each
-    /// side counts as much as it sets decided pairs apart (minus the median of its
-    /// scores over them): the best linear weights for two sides whose true pairs'
-    /// scores are shifted by that much, with equal spread. Pairs without a seed-plant
-    /// score are left out; with fewer than MIN_LEARNING_PAIRS, equal weights.
-    pub fn learned<'a>(decided: impl IntoIterator<Item = &'a [f32; 2]>) -> Self {
-        let (mut c, mut s): (Vec<f64>, Vec<f64>) = decided
-            .into_iter()
-            .filter(|z| z.iter().all(|x| x.is_finite()))
-            .map(|z| (f64::from(z[0]), f64::from(z[1])))
-            .unzip();
-        if c.len() < MIN_LEARNING_PAIRS {
+    /// Weights from the seeder's own decisions, no label needed: for each decided pair,
+    /// whether the codes alone and the seeds alone rank its grow raft first
+    /// ([`FusedRanking::agreement`]). Each side counts by the log-odds of how often it
+    /// agrees (one agreement and one disagreement added, so that neither is ever
+    /// certain), as a voter right that often counts in a weighted vote; at least
+    /// MIN_VOTE; summing to 2. With fewer than MIN_LEARNING_PAIRS, equal weights.
+    ///
+    /// Not how far each side sets decided pairs apart: the seeds set the few rafts they
+    /// know far apart, and that weighed them over better codes (docs/results.md).
+    pub fn learned<'a>(decided: impl IntoIterator<Item = &'a [bool; 2]>) -> Self {
+        let d: Vec<&[bool; 2]> = decided.into_iter().collect();
+        if d.len() < MIN_LEARNING_PAIRS {
             return Self::default();
         }
-        let sep = |v: &mut Vec<f64>| (-median(v).unwrap_or(0.0) as f32).max(MIN_SEPARATION);
-        let (c, s) = (sep(&mut c), sep(&mut s));
+        let n = d.len() as f64;
+        let vote = |k: usize| {
+            let a = (d.iter().filter(|x| x[k]).count() as f64 + 1.0) / (n + 2.0);
+            ((a / (1.0 - a)).ln() as f32).max(MIN_VOTE)
+        };
+        let (c, s) = (vote(0), vote(1));
         Self {
             codes: 2.0 * c / (c + s),
             seeds: 2.0 * s / (c + s),
@@ -290,6 +294,25 @@ pub fn rank_fused<C: Clone + Ord>(
     rows.sort_by(|a, b| a.0.1.total_cmp(&b.0.1).then_with(|| a.0.0.cmp(&b.0.0)));
     let (ranked, scores) = rows.into_iter().unzip();
     FusedRanking { ranked, scores }
+}
+
+impl<C> FusedRanking<C> {
+    /// For each ranked grow raft, whether the codes alone and the seeds alone rank it
+    /// first among these (a tie counts as first); None where it has no seed-plant
+    /// distance, which leaves it out of what weights learn from.
+    pub fn agreement(&self) -> Vec<Option<[bool; 2]>> {
+        let best = |k: usize| {
+            self.scores
+                .iter()
+                .map(|z| z[k])
+                .fold(f32::INFINITY, f32::min)
+        };
+        let (c, s) = (best(0), best(1));
+        self.scores
+            .iter()
+            .map(|z| z[1].is_finite().then_some([z[0] <= c, z[1] <= s]))
+            .collect()
+    }
 }
 
 /// The default decision margin of a seeder matching by codes and seeds together
@@ -447,22 +470,31 @@ mod tests {
     }
 
     #[test]
-    fn weights_follow_how_far_each_side_sets_decided_pairs_apart() {
-        // Seeds set decided pairs 4 deviations apart, codes hardly at all (a floor).
-        let decided: Vec<[f32; 2]> = (0..30)
-            .map(|i| [if i % 2 == 0 { 0.05 } else { -0.02 }, -4.0])
-            .chain([[-9.0, f32::INFINITY]]) // no seed-plant score: left out
-            .collect();
+    fn weights_follow_how_often_each_side_alone_agrees_with_the_decisions() {
+        // Seeds agree with 27 of 30 decisions, codes with 3 (below half: the floor).
+        let decided: Vec<[bool; 2]> = (0..30).map(|i| [i < 3, i >= 3]).collect();
         let w = Weights::learned(&decided);
-        assert!((w.codes - 2.0 * 0.1 / 4.1).abs() < 1e-6, "{w:?}");
+        let seeds = (28.0f64 / 4.0).ln() as f32;
+        assert!((w.codes - 2.0 * 0.1 / (0.1 + seeds)).abs() < 1e-6, "{w:?}");
         assert!((w.codes + w.seeds - 2.0).abs() < 1e-6);
         assert_eq!(
             Weights::learned(&decided[..10]),
             Weights::default(),
             "too few"
         );
-        let even: Vec<[f32; 2]> = vec![[-3.0, -3.0]; 25];
+        let even: Vec<[bool; 2]> = vec![[true, true]; 25];
         assert_eq!(Weights::learned(&even), Weights::default());
+    }
+
+    #[test]
+    fn a_side_agrees_where_it_alone_ranks_the_raft_first() {
+        let codes = [("a", 0.2, false), ("b", 0.5, false), ("c", 0.6, false)];
+        let f = rank_fused(&codes, &[0.9, 0.1, f32::INFINITY], Weights::default());
+        let by_raft: std::collections::HashMap<_, _> =
+            f.ranked.iter().map(|r| r.0).zip(f.agreement()).collect();
+        assert_eq!(by_raft["a"], Some([true, false]));
+        assert_eq!(by_raft["b"], Some([false, true]));
+        assert_eq!(by_raft["c"], None, "no seed-plant distance");
     }
 
     #[test]

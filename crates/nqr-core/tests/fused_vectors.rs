@@ -47,8 +47,13 @@ fn weights_are_learned_as_in_python() {
     let cases = v["cases"].as_array().unwrap();
     assert!(cases.len() >= 10);
     for (n, c) in cases.iter().enumerate() {
-        let scores: Vec<[f32; 2]> = matrix(&c["scores"]).iter().map(|r| [r[0], r[1]]).collect();
-        let w = Weights::learned(&scores);
+        let agree: Vec<[bool; 2]> = c["agree"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| [0, 1].map(|k| r[k].as_bool().unwrap()))
+            .collect();
+        let w = Weights::learned(&agree);
         let want: Vec<f64> = c["weights"]
             .as_array()
             .unwrap()

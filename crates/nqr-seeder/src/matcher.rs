@@ -265,9 +265,10 @@ pub struct Matcher {
     /// After a failed database write no decision is made until then.
     db_retry_at: Option<Instant>,
     alignment: AlignmentHealth,
-    /// Scores [codes, seeds] of the latest pairs decided by both, which the weights of
-    /// `matching = "fused"` are learned from (forgotten on restart: equal weights again).
-    fused_scores: std::collections::VecDeque<[f32; 2]>,
+    /// For the latest pairs decided by both, whether codes and seeds each alone ranked
+    /// the pair first: what the weights of `matching = "fused"` are learned from
+    /// (forgotten on restart: equal weights again).
+    fused_agreement: std::collections::VecDeque<[bool; 2]>,
     pub stats: Stats,
     /// Fault injection for tests: sleep this long between storing a decision and
     /// handing it out to be published (`NQR_SEEDER_PAUSE_AFTER_STORE_MS`), so a test
@@ -332,7 +333,7 @@ impl Matcher {
             outbox: vec![],
             growth_wanted: Default::default(),
             db_retry_at: None,
-            fused_scores: Default::default(),
+            fused_agreement: Default::default(),
             pause_after_store: std::env::var("NQR_SEEDER_PAUSE_AFTER_STORE_MS")
                 .ok()
                 .and_then(|v| v.parse().ok())

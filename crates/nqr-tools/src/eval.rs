@@ -107,16 +107,20 @@ pub struct WindowTopK {
 /// the default policy (`PolicyConfig::SEEDER`) over each query's window in the default
 /// code format, then its grow rafts ranked by both distances on the query's own scale
 /// (`seedplant::rank_fused`) and decided the most certain first; first with equal
-/// weights, then with the weights learned from those decisions (`Weights::learned`,
-/// as a seeder learns them from its earlier decisions). Unlike the daemon, rounds do
-/// not lose grow rafts to decisions taken while they run.
+/// weights, then with the weights learned from those decisions (`Weights::learned`),
+/// learned again from the decisions those weights take until they settle: a running
+/// seeder learns from decisions its learned weights took. Unlike the daemon, rounds do
+/// not lose grow rafts to decisions taken while they run, and the weights learn from
+/// every decision, not the latest 500.
 #[derive(Debug, Clone, Serialize)]
 pub struct FusedSeeder {
     /// With equal weights: top-1 and the decisions at the default margin.
     pub equal_weights_top1: Option<f64>,
     pub equal_weights_decisions: Decisions,
-    /// The weights learned from those decisions; the figures below are with them.
+    /// The weights learned, the figures below are with them, and how many times they
+    /// were learned before they settled (at most `LEARNING_ROUNDS`).
     pub weights: seedplant::Weights,
+    pub learning_rounds: u32,
     /// Queries whose own ranking puts their true grow raft first.
     pub top1: Option<f64>,
     /// Code floats asked per grow raft in a query's window, on average.
@@ -768,6 +772,10 @@ fn replay_policy(
     (pol, floats, packets)
 }
 
+/// At most this many times the replayed fused seeder learns its weights from its own
+/// decisions (it stops once they settle).
+const LEARNING_ROUNDS: u32 = 10;
+
 /// Margins besides the default that the fused seeder is replayed at.
 const FUSED_MARGINS: [f32; 5] = [0.5, 1.0, 2.0, 5.0, 8.0];
 
@@ -817,21 +825,42 @@ fn replay_fused_seeder(
     let open = |ranked: &[(usize, seedplant::FusedRanking<usize>)]| -> Vec<Open> {
         ranked.iter().map(|(q, f)| (*q, f.ranked.clone())).collect()
     };
-    let equal = rank(seedplant::Weights::default());
     let margin = seedplant::FUSED_MARGIN;
-    let scores: std::collections::HashMap<(usize, usize), [f32; 2]> = equal
-        .iter()
-        .flat_map(|(q, f)| f.ranked.iter().zip(&f.scores).map(|(g, z)| ((*q, g.0), *z)))
-        .collect();
-    let decided: Vec<[f32; 2]> =
-        seedplant::decide_most_certain_first(open(&equal), &Default::default(), margin)
-            .into_iter()
-            .filter(|t| t.decided)
-            .map(|t| scores[&(t.query, t.ranked[0].0)])
+    // The weights a ranking's own decisions teach.
+    let learn = |ranked: &[(usize, seedplant::FusedRanking<usize>)]| {
+        let agreement: std::collections::HashMap<(usize, usize), Option<[bool; 2]>> = ranked
+            .iter()
+            .flat_map(|(q, f)| {
+                f.ranked
+                    .iter()
+                    .zip(f.agreement())
+                    .map(|(g, a)| ((*q, g.0), a))
+            })
             .collect();
-    let weights = seedplant::Weights::learned(&decided);
-    let learned = rank(weights);
+        let decided: Vec<[bool; 2]> =
+            seedplant::decide_most_certain_first(open(ranked), &Default::default(), margin)
+                .into_iter()
+                .filter(|t| t.decided)
+                .filter_map(|t| agreement[&(t.query, t.ranked[0].0)])
+                .collect();
+        seedplant::Weights::learned(&decided)
+    };
+    let equal = rank(seedplant::Weights::default());
+    // As a running seeder learns: from decisions taken with the weights learned before.
+    let (mut weights, mut learning_rounds) = (learn(&equal), 1);
+    let mut learned = rank(weights);
+    while learning_rounds < LEARNING_ROUNDS {
+        let next = learn(&learned);
+        learning_rounds += 1;
+        let settled = (next.codes - weights.codes).abs() < 1e-3;
+        weights = next;
+        learned = rank(weights);
+        if settled {
+            break;
+        }
+    }
     FusedSeeder {
+        learning_rounds,
         equal_weights_top1: top1(&equal),
         equal_weights_decisions: decide(open(&equal), truth, margin),
         weights,
@@ -1142,13 +1171,14 @@ pub fn markdown(res: &EvalReport) -> String {
             })
             .collect();
         l.push(format!(
-            "A seeder matching by both (matching = \"fused\", the default policy, {} floats per grow raft): equal weights: top1 {}, {} decided, {} right; learned weights (codes {:.2}, seeds {:.2}): top1 {}; at margin {}: {} of queries decided, {} of them right (margin {})",
+            "A seeder matching by both (matching = \"fused\", the default policy, {} floats per grow raft): equal weights: top1 {}, {} decided, {} right; learned weights (codes {:.2}, seeds {:.2}, learned {} times): top1 {}; at margin {}: {} of queries decided, {} of them right (margin {})",
             na(&f.floats_per_candidate),
             na(&f.equal_weights_top1),
             na(&f.equal_weights_decisions.decided),
             na(&f.equal_weights_decisions.right),
             f.weights.codes,
             f.weights.seeds,
+            f.learning_rounds,
             na(&f.top1),
             f.decisions.margin,
             na(&f.decisions.decided),

@@ -3,7 +3,7 @@
 //! ranked by their code distances and the seeds' distance to their plants, each on the
 //! seeding raft's own scale, weighted and summed (`nqr_core::seedplant::rank_fused`). The
 //! weights are learned from the seeder's own latest decisions (`Weights::learned`): a
-//! side that sets decided pairs apart more counts more. The rounds ready in a tick
+//! side that alone agrees with more of them counts more. The rounds ready in a tick
 //! decide together, the most certain first, as seed-plant matching does.
 
 use nqr_core::seedplant;
@@ -44,11 +44,11 @@ impl Matcher {
     /// Decide the ready rounds by both distances, the most certain first; the grow
     /// rafts they took.
     pub(super) fn decide_fused(&mut self, ready: Vec<Ready>) -> Vec<Cand> {
-        let weights = seedplant::Weights::learned(&self.fused_scores);
+        let weights = seedplant::Weights::learned(&self.fused_agreement);
         self.stats.fused_weights = Some(weights);
         let mut open = vec![];
         let mut meta = std::collections::HashMap::new();
-        let mut scores = std::collections::HashMap::new();
+        let mut agreement = std::collections::HashMap::new();
         // A grow raft's growth is read from the database once, whoever ranks it.
         let mut plants: std::collections::HashMap<Cand, Option<seedplant::Pattern>> =
             Default::default();
@@ -71,11 +71,11 @@ impl Matcher {
             let with_plants = sp.iter().filter(|d| d.is_finite()).count();
             meta.insert(r.query, (r.asked, r.passes, with_plants));
             let f = seedplant::rank_fused(&r.codes, &sp, weights);
-            scores.extend(
+            agreement.extend(
                 f.ranked
                     .iter()
-                    .zip(&f.scores)
-                    .map(|(g, z)| ((r.query, g.0.clone()), *z)),
+                    .zip(f.agreement())
+                    .filter_map(|(g, a)| Some(((r.query, g.0.clone()), a?))),
             );
             open.push((r.query, f.ranked));
         }
@@ -93,11 +93,12 @@ impl Matcher {
             let Some(t) = self.record(turn.query, asked, top, outcome) else {
                 continue;
             };
-            // Stored: the weights learn from it.
-            self.fused_scores
-                .push_back(scores[&(turn.query, t.clone())]);
-            if self.fused_scores.len() > seedplant::LEARNING_PAIRS {
-                self.fused_scores.pop_front();
+            // Stored: the weights learn from it (not a raft without a seed-plant distance).
+            if let Some(a) = agreement.get(&(turn.query, t.clone())) {
+                self.fused_agreement.push_back(*a);
+                if self.fused_agreement.len() > seedplant::LEARNING_PAIRS {
+                    self.fused_agreement.pop_front();
+                }
             }
             taken.push(t);
         }
