@@ -64,7 +64,7 @@ class AdaptConf:
     seed_labels: int = 0  # of the labelled seeding images, how many have their seeds labelled
     align_steps: int = 400
     align_lr: float = 1e-3
-    rounds: int = 4  # pairs taken slowly: 20%, 40%, 60%, 80% (docs/models.md)
+    rounds: int = 6  # pairs taken slowly, up to max_share (docs/models.md)
     match_steps: int = 500
     match_lr: float = 5e-4
     max_share: float = 0.8  # share of aligned seeding rafts taken as pairs in the last round

@@ -257,7 +257,7 @@ def parser() -> argparse.ArgumentParser:
         help="of the labelled seeding images, how many have their seeds labelled (for the seed detector)",
     )
     ad.add_argument(
-        "--rounds", type=int, default=4, help="self-training rounds of the matching networks (0: keep the base set's)"
+        "--rounds", type=int, default=6, help="self-training rounds of the matching networks (0: keep the base set's)"
     )
     ad.add_argument("--pairs-from", **PAIRS_FROM)
     ad.add_argument("--align-steps", type=int, default=400)
@@ -297,7 +297,7 @@ def parser() -> argparse.ArgumentParser:
         default="network",
         help="the growers' plant cover for seed-plant matching (nqr-tools eval --plant-cover)",
     )
-    af.add_argument("--rounds", type=int, default=4)
+    af.add_argument("--rounds", type=int, default=6)
     af.add_argument("--pairs-from", **PAIRS_FROM)
     af.add_argument("--match-steps", type=int, default=500)
     af.add_argument("--align-steps", type=int, default=400)
