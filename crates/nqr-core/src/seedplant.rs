@@ -238,13 +238,17 @@ impl Weights {
     /// Not how far each side sets decided pairs apart: the seeds set the few rafts they
     /// know far apart, and that weighed them over better codes (docs/results.md).
     pub fn learned<'a>(decided: impl IntoIterator<Item = &'a [bool; 2]>) -> Self {
-        let d: Vec<&[bool; 2]> = decided.into_iter().collect();
-        if d.len() < MIN_LEARNING_PAIRS {
+        let (mut n, mut agreed) = (0usize, [0usize; 2]);
+        for x in decided {
+            n += 1;
+            agreed[0] += usize::from(x[0]);
+            agreed[1] += usize::from(x[1]);
+        }
+        if n < MIN_LEARNING_PAIRS {
             return Self::default();
         }
-        let n = d.len() as f64;
         let vote = |k: usize| {
-            let a = (d.iter().filter(|x| x[k]).count() as f64 + 1.0) / (n + 2.0);
+            let a = (agreed[k] as f64 + 1.0) / (n as f64 + 2.0);
             ((a / (1.0 - a)).ln() as f32).max(MIN_VOTE)
         };
         let (c, s) = (vote(0), vote(1));
