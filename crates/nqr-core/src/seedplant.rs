@@ -389,6 +389,36 @@ pub fn decide_most_certain_first<C: Clone + Eq + Hash>(
     turns
 }
 
+/// A running seeder's decisions once they settle: a "no match" is tried again when
+/// other decisions have taken some of its grow rafts (the seeder retries one whose
+/// grow rafts changed), so [`decide_most_certain_first`] runs again over the queries
+/// left undecided, without the grow rafts taken, until a pass decides nothing more.
+/// Each query's last turn (decided turns in the order taken, then the rest), and the
+/// passes it took.
+pub fn decide_until_settled<C: Clone + Eq + Hash>(
+    open: Vec<(usize, Ranked<C>)>,
+    claimed: &HashSet<C>,
+    min_margin: f32,
+) -> (Vec<Turn<C>>, usize) {
+    let mut claimed = claimed.clone();
+    let (mut settled, mut open, mut passes) = (vec![], open, 0);
+    loop {
+        passes += 1;
+        let (decided, left): (Vec<_>, Vec<_>) =
+            decide_most_certain_first(open, &claimed, min_margin)
+                .into_iter()
+                .partition(|t| t.decided);
+        claimed.extend(decided.iter().map(|t| t.ranked[0].0.clone()));
+        let done = decided.is_empty();
+        settled.extend(decided);
+        if done {
+            settled.extend(left);
+            return (settled, passes);
+        }
+        open = left.into_iter().map(|t| (t.query, t.ranked)).collect();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -522,6 +552,40 @@ mod tests {
         let turns = decide_most_certain_first(open, &claimed, MARGIN);
         assert_eq!(turns.iter().map(|t| t.query).collect::<Vec<_>>(), [1, 2]);
         assert!(margin::<&str>(&[]).is_infinite());
+    }
+
+    #[test]
+    fn a_no_match_decides_once_a_later_decision_takes_its_rival() {
+        // Query 0 is surer than query 2, so it has its turn first, and cannot tell "a"
+        // from "x"; query 2 then takes "x" once query 1 has taken "b". Only another pass
+        // decides query 0. Query 3 never can, and keeps "no match".
+        let open = vec![
+            (0, vec![("a", 0.30, false), ("x", 0.38, false)]),
+            (1, vec![("b", 0.10, false), ("c", 0.60, false)]),
+            (2, vec![("b", 0.20, false), ("x", 0.25, false)]),
+            (3, vec![("d", 0.50, false), ("e", 0.52, false)]),
+        ];
+        let first = decide_most_certain_first(open.clone(), &HashSet::new(), MARGIN);
+        let decided = |turns: &[Turn<&'static str>]| -> Vec<(usize, &'static str)> {
+            turns
+                .iter()
+                .filter(|t| t.decided)
+                .map(|t| (t.query, t.ranked[0].0))
+                .collect()
+        };
+        assert_eq!(decided(&first), [(1, "b"), (2, "x")]);
+        let (turns, passes) = decide_until_settled(open.clone(), &HashSet::new(), MARGIN);
+        assert_eq!(decided(&turns), [(1, "b"), (2, "x"), (0, "a")]);
+        assert_eq!(
+            (turns.len(), turns[3].query, turns[3].decided),
+            (4, 3, false)
+        );
+        assert_eq!(passes, 3, "the third pass decides nothing");
+        // What was taken before stays taken.
+        let claimed: HashSet<&str> = ["a"].into_iter().collect();
+        let (turns, _) = decide_until_settled(open, &claimed, MARGIN);
+        assert!(turns.iter().all(|t| t.ranked.iter().all(|r| r.0 != "a")));
+        assert_eq!(decided(&turns), [(1, "b"), (0, "x")]);
     }
 
     #[test]

@@ -109,9 +109,10 @@ pub struct WindowTopK {
 /// (`seedplant::rank_fused`) and decided the most certain first; first with equal
 /// weights, then with the weights learned from those decisions (`Weights::learned`),
 /// learned again from the decisions those weights take until they settle: a running
-/// seeder learns from decisions its learned weights took. Unlike the daemon, rounds do
-/// not lose grow rafts to decisions taken while they run, and the weights learn from
-/// every decision, not the latest 500.
+/// seeder learns from decisions its learned weights took. The decisions settle as the
+/// daemon's do (a "no match" tried again without the grow rafts others took), but a
+/// query tried again keeps its ranking where the daemon asks its codes again, and the
+/// weights learn from every decision, not the latest 500.
 #[derive(Debug, Clone, Serialize)]
 pub struct FusedSeeder {
     /// With equal weights: top-1 and the decisions at the default margin.
@@ -141,13 +142,29 @@ pub struct Fused {
     pub codes_one_to_one_top1: Option<f64>,
 }
 
-/// Decisions of a seeder matching by seeds.
+/// A seeder's decisions, replayed as they settle (`seedplant::decide_until_settled`: a
+/// "no match" is tried again once other decisions take some of its grow rafts, as the
+/// daemon retries it).
 #[derive(Debug, Clone, Serialize)]
 pub struct Decisions {
     pub margin: f32,
     /// Share of queries decided (the rest: "no match").
     pub decided: Option<f64>,
     /// Share of the decisions that are right.
+    pub right: Option<f64>,
+    /// Share of queries whose answer is right: the grow raft decided, or for a "no
+    /// match" the best grow raft left to it (the first of its record's ranking).
+    pub answer_top1: Option<f64>,
+    /// Passes until a pass decided nothing more.
+    pub passes: usize,
+    /// After the first pass alone.
+    pub first_pass: FirstPass,
+}
+
+/// Decisions after one pass of `seedplant::decide_most_certain_first`.
+#[derive(Debug, Clone, Serialize)]
+pub struct FirstPass {
+    pub decided: Option<f64>,
     pub right: Option<f64>,
 }
 
@@ -729,16 +746,21 @@ type Open = (usize, seedplant::Ranked<usize>);
 
 /// The seeder's decisions over ranked queries, every query open at once.
 fn decide(open: Vec<Open>, truth: &[Option<usize>], margin: f32) -> Decisions {
-    let turns = seedplant::decide_most_certain_first(open, &Default::default(), margin);
+    let right = |t: &seedplant::Turn<usize>| truth[t.query] == Some(t.ranked[0].0);
+    let first = seedplant::decide_most_certain_first(open.clone(), &Default::default(), margin);
+    let first: Vec<_> = first.iter().filter(|t| t.decided).collect();
+    let (turns, passes) = seedplant::decide_until_settled(open, &Default::default(), margin);
     let decided: Vec<_> = turns.iter().filter(|t| t.decided).collect();
-    let right = decided
-        .iter()
-        .filter(|t| truth[t.query] == Some(t.ranked[0].0))
-        .count();
     Decisions {
         margin,
         decided: pct(decided.len(), truth.len()),
-        right: pct(right, decided.len()),
+        right: pct(decided.iter().filter(|t| right(t)).count(), decided.len()),
+        answer_top1: pct(turns.iter().filter(|t| right(t)).count(), truth.len()),
+        passes,
+        first_pass: FirstPass {
+            decided: pct(first.len(), truth.len()),
+            right: pct(first.iter().filter(|t| right(t)).count(), first.len()),
+        },
     }
 }
 
@@ -838,7 +860,8 @@ fn replay_fused_seeder(
             })
             .collect();
         let decided: Vec<[bool; 2]> =
-            seedplant::decide_most_certain_first(open(ranked), &Default::default(), margin)
+            seedplant::decide_until_settled(open(ranked), &Default::default(), margin)
+                .0
                 .into_iter()
                 .filter(|t| t.decided)
                 .filter_map(|t| agreement[&(t.query, t.ranked[0].0)])
@@ -1143,7 +1166,7 @@ pub fn markdown(res: &EvalReport) -> String {
         ));
         let w = &sp.in_window;
         l.push(format!(
-            "In the seeder's germination window ({}-{} days after seeding; {} grow rafts per query on average): top1 {}, one-to-one top1 {}; the seeder's decisions at margin {}: {} of queries decided, {} of them right; the F128 codes alone: top1 {}, one-to-one top1 {}; both summed on one scale: top1 {}, one-to-one top1 {}",
+            "In the seeder's germination window ({}-{} days after seeding; {} grow rafts per query on average): top1 {}, one-to-one top1 {}; the seeder's decisions at margin {}: {} of queries decided, {} of them right ({} and {} after the first of {} passes), answers right {}; the F128 codes alone: top1 {}, one-to-one top1 {}; both summed on one scale: top1 {}, one-to-one top1 {}",
             w.germination_days[0],
             w.germination_days[1],
             na(&w.mean_candidates),
@@ -1152,6 +1175,10 @@ pub fn markdown(res: &EvalReport) -> String {
             w.decisions.margin,
             na(&w.decisions.decided),
             na(&w.decisions.right),
+            na(&w.decisions.first_pass.decided),
+            na(&w.decisions.first_pass.right),
+            w.decisions.passes,
+            na(&w.decisions.answer_top1),
             na(&w.fused.codes_top1),
             na(&w.fused.codes_one_to_one_top1),
             na(&w.fused.top1),
@@ -1171,7 +1198,7 @@ pub fn markdown(res: &EvalReport) -> String {
             })
             .collect();
         l.push(format!(
-            "A seeder matching by both (matching = \"fused\", the default policy, {} floats per grow raft): equal weights: top1 {}, {} decided, {} right; learned weights (codes {:.2}, seeds {:.2}, learned {} times): top1 {}; at margin {}: {} of queries decided, {} of them right (margin {})",
+            "A seeder matching by both (matching = \"fused\", the default policy, {} floats per grow raft): equal weights: top1 {}, {} decided, {} right; learned weights (codes {:.2}, seeds {:.2}, learned {} times): top1 {}; at margin {}: {} of queries decided, {} of them right ({} and {} after the first of {} passes), answers right {} (margin {})",
             na(&f.floats_per_candidate),
             na(&f.equal_weights_top1),
             na(&f.equal_weights_decisions.decided),
@@ -1183,6 +1210,10 @@ pub fn markdown(res: &EvalReport) -> String {
             f.decisions.margin,
             na(&f.decisions.decided),
             na(&f.decisions.right),
+            na(&f.decisions.first_pass.decided),
+            na(&f.decisions.first_pass.right),
+            f.decisions.passes,
+            na(&f.decisions.answer_top1),
             by.join("; "),
         ));
     }
@@ -1341,8 +1372,12 @@ mod tests {
         let r = replay_decisions(&d, &truth, 0.1);
         assert_eq!(r.decided, Some(75.0));
         assert_eq!(r.right, Some(66.7));
+        assert_eq!((r.first_pass.decided, r.passes), (Some(75.0), 2));
+        assert_eq!(r.answer_top1, Some(50.0), "query 3 has no answer");
         let none = replay_decisions(&d, &truth, 2.0);
         assert_eq!((none.decided, none.right), (Some(0.0), None));
+        // Undecided, each keeps its best: candidate 0, right for query 0 alone.
+        assert_eq!(none.answer_top1, Some(25.0));
     }
 
     #[test]
