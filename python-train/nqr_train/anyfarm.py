@@ -47,10 +47,12 @@ def score(data: Path, models: Path, out_dir: Path, plant_cover: str = "network")
 
 
 def _fused_seeder(f: dict) -> dict:
-    """A seeder matching by both, replayed: top-1 in the window, decisions at its default margin."""
+    """A seeder matching by both, replayed: top-1 in the window, decisions at its default margin
+    and its answers (each seeding raft's decision, or for a "no match" the best grow raft left)."""
     d = f.get("decisions") or {}
     return {"fused_seeder_top1": f.get("top1"), "fused_seeder_margin": d.get("margin"),
-            "fused_seeder_decided": d.get("decided"), "fused_seeder_right": d.get("right")}  # fmt: skip
+            "fused_seeder_decided": d.get("decided"), "fused_seeder_right": d.get("right"),
+            "fused_seeder_answer_top1": d.get("answer_top1")}  # fmt: skip
 
 
 def main(model_sets: list[Path], scoring: list[Path], base: Path | None, base_models: Path | None,
@@ -92,7 +94,7 @@ def _write(res: dict, out: Path) -> None:
     (out / "any-farm.json").write_text(json.dumps(res, indent=2) + "\n")
     lines = ["| models | farm | seeding aligned % | growing aligned % | queries x candidates | top-1 F128 multi | "
              "top-1 F16 multi | policy top-1 (α 0.3) | seed-plant top-1 (in the germination window) | "
-             "fused seeder top-1 in the window; decided (right) |",
+             "fused seeder top-1 in the window; decided (right); answers right |",
              "|---" * 10 + "|"]  # fmt: skip
     for r in res["zero_shot"]:
         lines.append(f"| {r['models']} | {r['farm']} | {_pct(r['seeding_aligned'])} | {_pct(r['growing_aligned'])} | "
@@ -101,7 +103,7 @@ def _write(res: dict, out: Path) -> None:
     if res["adapted"]:
         lines += ["", "| labelled images (with seeds) | hand-matched pairs | seeding aligned % | growing aligned % | "
                   "top-1 F128 multi | policy top-1 (α 0.3) | last round's pairs (precision) | seed-plant top-1 (in the "
-                  "germination window) | fused seeder top-1 in the window; decided (right) |",
+                  "germination window) | fused seeder top-1 in the window; decided (right); answers right |",
                   "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         rows = sorted(res["adapted"], key=lambda r: r["labels"])
         for r in rows:
@@ -120,7 +122,7 @@ def _sp(r: dict) -> str:
 
 def _fs(r: dict) -> str:
     return (f"{_na(r.get('fused_seeder_top1'))}; {_na(r.get('fused_seeder_decided'))} "
-            f"({_na(r.get('fused_seeder_right'))})")  # fmt: skip
+            f"({_na(r.get('fused_seeder_right'))}); {_na(r.get('fused_seeder_answer_top1'))}")  # fmt: skip
 
 
 def _pct(x) -> str:
