@@ -155,6 +155,9 @@ pub struct Decisions {
     /// Share of queries whose answer is right: the grow raft decided, or for a "no
     /// match" the best grow raft left to it (the first of its record's ranking).
     pub answer_top1: Option<f64>,
+    /// As `answer_top1`, but the "no match" queries' answers assigned one-to-one over
+    /// their distances to the grow rafts left (Kuhn-Munkres), not each its own best.
+    pub assigned_answer_top1: Option<f64>,
     /// Passes until a pass decided nothing more.
     pub passes: usize,
     /// After the first pass alone.
@@ -756,12 +759,55 @@ fn decide(open: Vec<Open>, truth: &[Option<usize>], margin: f32) -> Decisions {
         decided: pct(decided.len(), truth.len()),
         right: pct(decided.iter().filter(|t| right(t)).count(), decided.len()),
         answer_top1: pct(turns.iter().filter(|t| right(t)).count(), truth.len()),
+        assigned_answer_top1: pct(
+            decided.iter().filter(|t| right(t)).count() + assigned_right(&turns, truth),
+            truth.len(),
+        ),
         passes,
         first_pass: FirstPass {
             decided: pct(first.len(), truth.len()),
             right: pct(first.iter().filter(|t| right(t)).count(), first.len()),
         },
     }
+}
+
+/// The undecided turns assigned one-to-one over their distances to the grow rafts left
+/// to them (each turn's own ranking; none elsewhere): how many get their true grow raft.
+fn assigned_right(turns: &[seedplant::Turn<usize>], truth: &[Option<usize>]) -> usize {
+    let open: Vec<_> = turns.iter().filter(|t| !t.decided).collect();
+    let mut cols: Vec<usize> = open
+        .iter()
+        .flat_map(|t| t.ranked.iter().map(|r| r.0))
+        .collect();
+    cols.sort_unstable();
+    cols.dedup();
+    let finite = || {
+        open.iter()
+            .flat_map(|t| t.ranked.iter().map(|r| r.1))
+            .filter(|d| d.is_finite())
+    };
+    let lo = finite().fold(f32::INFINITY, f32::min);
+    let hi = finite().fold(f32::NEG_INFINITY, f32::max);
+    // assign_one_to_one takes distances from 0 to 2 (code distances); the order is kept.
+    let scale = if hi > lo { 2.0 / (hi - lo) } else { 0.0 };
+    let d: Vec<Vec<f32>> = open
+        .iter()
+        .map(|t| {
+            let mut row = vec![f32::INFINITY; cols.len()];
+            for &(c, x, _) in &t.ranked {
+                if x.is_finite() {
+                    row[cols.binary_search(&c).expect("a column of every candidate")] =
+                        (x - lo) * scale;
+                }
+            }
+            row
+        })
+        .collect();
+    nqr_core::ensemble::assign_one_to_one(&d)
+        .iter()
+        .zip(&open)
+        .filter(|(a, t)| a.is_some_and(|c| truth[t.query] == Some(cols[c])))
+        .count()
 }
 
 /// One query's policy replayed over `n` candidates, every asked code arriving
@@ -1166,7 +1212,7 @@ pub fn markdown(res: &EvalReport) -> String {
         ));
         let w = &sp.in_window;
         l.push(format!(
-            "In the seeder's germination window ({}-{} days after seeding; {} grow rafts per query on average): top1 {}, one-to-one top1 {}; the seeder's decisions at margin {}: {} of queries decided, {} of them right ({} and {} after the first of {} passes), answers right {}; the F128 codes alone: top1 {}, one-to-one top1 {}; both summed on one scale: top1 {}, one-to-one top1 {}",
+            "In the seeder's germination window ({}-{} days after seeding; {} grow rafts per query on average): top1 {}, one-to-one top1 {}; the seeder's decisions at margin {}: {} of queries decided, {} of them right ({} and {} after the first of {} passes), answers right {} ({} with the rest assigned one-to-one); the F128 codes alone: top1 {}, one-to-one top1 {}; both summed on one scale: top1 {}, one-to-one top1 {}",
             w.germination_days[0],
             w.germination_days[1],
             na(&w.mean_candidates),
@@ -1179,6 +1225,7 @@ pub fn markdown(res: &EvalReport) -> String {
             na(&w.decisions.first_pass.right),
             w.decisions.passes,
             na(&w.decisions.answer_top1),
+            na(&w.decisions.assigned_answer_top1),
             na(&w.fused.codes_top1),
             na(&w.fused.codes_one_to_one_top1),
             na(&w.fused.top1),
@@ -1198,7 +1245,7 @@ pub fn markdown(res: &EvalReport) -> String {
             })
             .collect();
         l.push(format!(
-            "A seeder matching by both (matching = \"fused\", the default policy, {} floats per grow raft): equal weights: top1 {}, {} decided, {} right; learned weights (codes {:.2}, seeds {:.2}, learned {} times): top1 {}; at margin {}: {} of queries decided, {} of them right ({} and {} after the first of {} passes), answers right {} (margin {})",
+            "A seeder matching by both (matching = \"fused\", the default policy, {} floats per grow raft): equal weights: top1 {}, {} decided, {} right; learned weights (codes {:.2}, seeds {:.2}, learned {} times): top1 {}; at margin {}: {} of queries decided, {} of them right ({} and {} after the first of {} passes), answers right {} ({} with the rest assigned one-to-one) (margin {})",
             na(&f.floats_per_candidate),
             na(&f.equal_weights_top1),
             na(&f.equal_weights_decisions.decided),
@@ -1214,6 +1261,7 @@ pub fn markdown(res: &EvalReport) -> String {
             na(&f.decisions.first_pass.right),
             f.decisions.passes,
             na(&f.decisions.answer_top1),
+            na(&f.decisions.assigned_answer_top1),
             by.join("; "),
         ));
     }
@@ -1376,8 +1424,14 @@ mod tests {
         assert_eq!(r.answer_top1, Some(50.0), "query 3 has no answer");
         let none = replay_decisions(&d, &truth, 2.0);
         assert_eq!((none.decided, none.right), (Some(0.0), None));
-        // Undecided, each keeps its best: candidate 0, right for query 0 alone.
+        // Undecided, each keeps its best: candidate 0, right for query 0 alone; assigned
+        // one-to-one, query 1 takes 1 (wrong) and query 2 takes 2 (right).
         assert_eq!(none.answer_top1, Some(25.0));
+        assert_eq!(none.assigned_answer_top1, Some(50.0));
+        assert_eq!(
+            r.assigned_answer_top1, r.answer_top1,
+            "nothing left undecided"
+        );
     }
 
     #[test]
