@@ -796,15 +796,17 @@ impl Matcher {
             if self.queries[qi].decided {
                 let q = &self.queries[qi];
                 let Some(tried) = q.tried_with else { continue };
+                // Counted as a round asks them: a grow raft another decision took is
+                // one rival fewer, as a new grow raft is one more.
                 let now_in = self
                     .candidates
-                    .values()
-                    .filter(|c| self.in_window(q, c))
+                    .iter()
+                    .filter(|(k, c)| self.in_window(q, c) && !self.claimed.contains(*k))
                     .count();
                 if !settled || now_in == tried {
                     continue;
                 }
-                self.queries[qi].decided = false; // a "no match" meets new grow rafts
+                self.queries[qi].decided = false; // a "no match" meets other grow rafts
             }
             if self.queries[qi].round.is_none() {
                 if !settled || self.queries[qi].codes.is_empty() {

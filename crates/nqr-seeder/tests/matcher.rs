@@ -481,3 +481,57 @@ fn matching_by_both_lets_the_seeds_decide_between_grow_rafts_the_codes_cannot_te
     let x = d[0].matched.as_ref().unwrap_or_else(|| panic!("{d:?}"));
     assert_eq!((x.grower.as_str(), x.slot), ("G002", 1), "{x:?}");
 }
+
+#[test]
+fn a_no_match_is_tried_again_once_another_decision_takes_its_rival() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    cfg.matching = nqr_seeder::config::Matching::Fused;
+    let mut now = Instant::now();
+    let (mut m, _) = open(&cfg, now);
+    // Slots 1 and 2 carry raft 42's codes both; only slot 2 has its plants. Seeding raft
+    // 0002 has 42's codes and no seeds: it cannot tell slot 1 from slot 2. The other
+    // rafts' made-up codes are far from 42's (some of 60-120 lie close).
+    let at = T0 + 10 * DAY;
+    let far = [62, 0, 0, 80, 116, 76, 101, 66, 90, 91, 102, 112];
+    let ids: Vec<(u8, u32)> = (0..12u8)
+        .map(|s| {
+            (
+                s,
+                if s == 1 || s == 2 {
+                    42
+                } else {
+                    far[usize::from(s)]
+                },
+            )
+        })
+        .collect();
+    let slots: Vec<u8> = ids.iter().map(|x| x.0).collect();
+    m.handle(seeding(&cfg, "0002.jpg", 42, T0), now);
+    m.handle(announce("G001", &slots, at), now);
+    for &(slot, id) in &ids {
+        m.handle(
+            growth_of("G001", slot, if slot == 1 { 9 } else { id }, at),
+            now,
+        );
+    }
+    m.handle(codes("G001", &ids, 0, Dim::F16), now);
+    let d = run_until_decided(&mut m, &cfg, &mut now, "G001", &ids);
+    assert!(d.len() == 1 && d[0].matched.is_none(), "{d:?}");
+    // Seeding raft 0001, with 42's seeds too, takes slot 2 by its plants; then 0002,
+    // with slot 2 gone, has one grow raft with its codes left.
+    m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0 + 1000), now);
+    let mut decided = vec![];
+    while decided.len() < 2 {
+        decided.extend(run_until_decided(&mut m, &cfg, &mut now, "G001", &ids));
+    }
+    let slot_of = |raft: &str| {
+        let d = decided.iter().find(|d| d.raft.contains(raft));
+        d.and_then(|d| d.matched.as_ref()).map(|x| x.slot)
+    };
+    assert_eq!(
+        (slot_of("0001"), slot_of("0002")),
+        (Some(2), Some(1)),
+        "{decided:?}"
+    );
+}
