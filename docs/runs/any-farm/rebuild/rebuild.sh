@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The any-farm chain from nothing: the wild base set trained by one config, the
+# held-out farms drawn, the base fitted to adaptation farm 3104 with 50 labelled
+# images and no hand-matched pairs, and scored on heldout farm 3100 (and on 3104 for
+# the margins, and zero-shot). Run from a directory of its own: WORK=/somewhere
+# rebuild.sh (farms/ and runs/ go there). About 2 hours on 2 cores.
+set -euo pipefail
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../../../.." && pwd)
+source "$ROOT/.nqr-env"
+cd "${WORK:?set WORK to a directory for farms/ and runs/}"
+T="$ROOT/scripts/nqr-train"
+NT="$ROOT/target/release/nqr-tools"   # cargo build --release -p nqr-tools
+stamp() { echo "=== $(date -u +%H:%M:%S) $*"; }
+
+stamp base  # wild farms 21 and 22 are drawn first (into farms/)
+$T train --config "$ROOT/python-train/configs/wild.yaml" --out runs/wild-base --farms farms \
+  --only box,vertex_S,vertex_G,matching,seeds --quiet
+stamp farms
+$T sim --preset heldout --growers 100 --seed 3104 --captures 1 --set full_bench_share=1.0 \
+  --set robots_seed=3100 --out farms/heldout-3104
+$T sim --preset heldout --growers 100 --seed 3100 --captures 1 --set full_bench_share=1.0 \
+  --out farms/heldout-3100
+stamp export  # the plant and seed-count networks are the committed ones
+rm -rf runs/wild-base/models && cp -r "$ROOT/models" runs/wild-base/models
+$T export --checkpoints runs/wild-base --out runs/wild-base/models --merge
+stamp adapt
+$T adapt --data farms/heldout-3104 --base runs/wild-base --models runs/wild-base/models \
+  --labels 50 --rounds 6 --pairs-from seed-plant --out runs/adapt50-3104 --quiet
+for farm in heldout-3100 heldout-3104; do
+  stamp "eval $farm"
+  $NT eval --data farms/$farm --models runs/adapt50-3104 --plant-cover soil-contrast --min-aligned 0 \
+    --json runs/eval-adapt50-3104-$farm.json > /dev/null
+done
+stamp zero-shot
+$NT eval --data farms/heldout-3100 --models runs/wild-base/models --plant-cover soil-contrast --min-aligned 0 \
+  --json runs/eval-wild-base-heldout-3100.json > /dev/null
+stamp done
