@@ -393,30 +393,44 @@ pub fn decide_most_certain_first<C: Clone + Eq + Hash>(
 /// other decisions have taken some of its grow rafts (the seeder retries one whose
 /// grow rafts changed), so [`decide_most_certain_first`] runs again over the queries
 /// left undecided, without the grow rafts taken, until a pass decides nothing more.
-/// Each query's last turn (decided turns in the order taken, then the rest), and the
-/// passes it took.
 pub fn decide_until_settled<C: Clone + Eq + Hash>(
     open: Vec<(usize, Ranked<C>)>,
     claimed: &HashSet<C>,
     min_margin: f32,
-) -> (Vec<Turn<C>>, usize) {
+) -> Settled<C> {
     let mut claimed = claimed.clone();
-    let (mut settled, mut open, mut passes) = (vec![], open, 0);
+    let (mut turns, mut open, mut passes, mut first_pass) = (vec![], open, 0, None);
     loop {
         passes += 1;
         let (decided, left): (Vec<_>, Vec<_>) =
             decide_most_certain_first(open, &claimed, min_margin)
                 .into_iter()
                 .partition(|t| t.decided);
+        first_pass.get_or_insert(decided.len());
         claimed.extend(decided.iter().map(|t| t.ranked[0].0.clone()));
         let done = decided.is_empty();
-        settled.extend(decided);
+        turns.extend(decided);
         if done {
-            settled.extend(left);
-            return (settled, passes);
+            turns.extend(left);
+            return Settled {
+                turns,
+                passes,
+                first_pass: first_pass.unwrap_or(0),
+            };
         }
         open = left.into_iter().map(|t| (t.query, t.ranked)).collect();
     }
+}
+
+/// What [`decide_until_settled`] decided.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Settled<C> {
+    /// Each query's last turn: the decided ones in the order taken, then the rest.
+    pub turns: Vec<Turn<C>>,
+    /// Passes until one decided nothing more.
+    pub passes: usize,
+    /// How many of `turns` the first pass decided (they come first).
+    pub first_pass: usize,
 }
 
 #[cfg(test)]
@@ -574,8 +588,10 @@ mod tests {
                 .collect()
         };
         assert_eq!(decided(&first), [(1, "b"), (2, "x")]);
-        let (turns, passes) = decide_until_settled(open.clone(), &HashSet::new(), MARGIN);
-        assert_eq!(decided(&turns), [(1, "b"), (2, "x"), (0, "a")]);
+        let settled = decide_until_settled(open.clone(), &HashSet::new(), MARGIN);
+        let (turns, passes) = (&settled.turns, settled.passes);
+        assert_eq!(decided(turns), [(1, "b"), (2, "x"), (0, "a")]);
+        assert_eq!(settled.first_pass, decided(&first).len());
         assert_eq!(
             (turns.len(), turns[3].query, turns[3].decided),
             (4, 3, false)
@@ -583,7 +599,7 @@ mod tests {
         assert_eq!(passes, 3, "the third pass decides nothing");
         // What was taken before stays taken.
         let claimed: HashSet<&str> = ["a"].into_iter().collect();
-        let (turns, _) = decide_until_settled(open, &claimed, MARGIN);
+        let turns = decide_until_settled(open, &claimed, MARGIN).turns;
         assert!(turns.iter().all(|t| t.ranked.iter().all(|r| r.0 != "a")));
         assert_eq!(decided(&turns), [(1, "b"), (0, "x")]);
     }

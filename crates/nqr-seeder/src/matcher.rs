@@ -761,12 +761,17 @@ impl Matcher {
         (lo..=hi).contains(&days)
     }
 
+    /// Whether a query may still match grow raft `k`: in its window, not taken.
+    fn is_open(&self, q: &Query, k: &Cand, c: &CandidateRow) -> bool {
+        self.in_window(q, c) && !self.claimed.contains(k)
+    }
+
     /// The grow rafts a query may still match: in its window, not taken, sorted.
     fn open_candidates(&self, q: &Query) -> Vec<Cand> {
         let mut cands: Vec<Cand> = self
             .candidates
             .iter()
-            .filter(|(k, c)| self.in_window(q, c) && !self.claimed.contains(*k))
+            .filter(|(k, c)| self.is_open(q, k, c))
             .map(|(k, _)| k.clone())
             .collect();
         cands.sort();
@@ -801,7 +806,7 @@ impl Matcher {
                 let now_in = self
                     .candidates
                     .iter()
-                    .filter(|(k, c)| self.in_window(q, c) && !self.claimed.contains(*k))
+                    .filter(|(k, c)| self.is_open(q, k, c))
                     .count();
                 if !settled || now_in == tried {
                     continue;

@@ -749,24 +749,21 @@ type Open = (usize, seedplant::Ranked<usize>);
 
 /// The seeder's decisions over ranked queries, every query open at once.
 fn decide(open: Vec<Open>, truth: &[Option<usize>], margin: f32) -> Decisions {
-    let right = |t: &seedplant::Turn<usize>| truth[t.query] == Some(t.ranked[0].0);
-    let first = seedplant::decide_most_certain_first(open.clone(), &Default::default(), margin);
-    let first: Vec<_> = first.iter().filter(|t| t.decided).collect();
-    let (turns, passes) = seedplant::decide_until_settled(open, &Default::default(), margin);
-    let decided: Vec<_> = turns.iter().filter(|t| t.decided).collect();
+    let right = |t: &&seedplant::Turn<usize>| truth[t.query] == Some(t.ranked[0].0);
+    let s = seedplant::decide_until_settled(open, &Default::default(), margin);
+    let decided: Vec<_> = s.turns.iter().filter(|t| t.decided).collect();
+    let decided_right = decided.iter().copied().filter(right).count();
+    let first = &decided[..s.first_pass];
     Decisions {
         margin,
         decided: pct(decided.len(), truth.len()),
-        right: pct(decided.iter().filter(|t| right(t)).count(), decided.len()),
-        answer_top1: pct(turns.iter().filter(|t| right(t)).count(), truth.len()),
-        assigned_answer_top1: pct(
-            decided.iter().filter(|t| right(t)).count() + assigned_right(&turns, truth),
-            truth.len(),
-        ),
-        passes,
+        right: pct(decided_right, decided.len()),
+        answer_top1: pct(s.turns.iter().filter(right).count(), truth.len()),
+        assigned_answer_top1: pct(decided_right + assigned_right(&s.turns, truth), truth.len()),
+        passes: s.passes,
         first_pass: FirstPass {
             decided: pct(first.len(), truth.len()),
-            right: pct(first.iter().filter(|t| right(t)).count(), first.len()),
+            right: pct(first.iter().copied().filter(right).count(), first.len()),
         },
     }
 }
@@ -907,7 +904,7 @@ fn replay_fused_seeder(
             .collect();
         let decided: Vec<[bool; 2]> =
             seedplant::decide_until_settled(open(ranked), &Default::default(), margin)
-                .0
+                .turns
                 .into_iter()
                 .filter(|t| t.decided)
                 .filter_map(|t| agreement[&(t.query, t.ranked[0].0)])
