@@ -3,7 +3,7 @@
 # held-out farms drawn, the base fitted to adaptation farm 3104 with 50 labelled
 # images and no hand-matched pairs, and scored on heldout farm 3100 (and on 3104 for
 # the margins, and zero-shot). Run from a directory of its own: WORK=/somewhere
-# rebuild.sh (farms/ and runs/ go there). About 2 hours on 2 cores.
+# rebuild.sh (farms/ and runs/ go there). 2 h 22 min on 2 cores, builds beside it.
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../../../.." && pwd)
 source "$ROOT/.nqr-env"
