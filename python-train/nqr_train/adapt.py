@@ -234,6 +234,45 @@ class Cut:
     found: dict  # counts: images, rafts found and fitted per side
     seed_patterns: list | None = None  # [S] seed-plant patterns (seedplant.pattern), when asked for
     plant_patterns: list | None = None  # [G] soil-contrast cover patterns, when asked for
+    seeding_farm: np.ndarray | None = None  # [S] which farm of a join (join_cuts); None: one farm
+    growing_farm: np.ndarray | None = None  # [G]
+
+
+def join_cuts(cuts: list[Cut]) -> Cut:
+    """Several farms' cuts as one to self-train on: growers numbered apart, each raft's farm
+    kept so that no seeding raft is paired with another farm's grow raft (their clocks overlap)."""
+    if len(cuts) == 1:
+        return cuts[0]
+    growers = np.cumsum([0] + [int(c.grower_of.max()) + 1 for c in cuts[:-1]])
+    patterns = all(c.seed_patterns is not None for c in cuts)
+    found = {side: {k: sum(c.found[side][k] for c in cuts) for k in cuts[0].found[side]} for side in cuts[0].found}
+    return Cut(
+        np.concatenate([c.seeding for c in cuts]),
+        [f"{f}:{i}" for f, c in enumerate(cuts) for i in c.seeding_images],
+        np.concatenate([c.seeding_time for c in cuts]),
+        np.concatenate([c.growing for c in cuts]),
+        [f"{f}:{i}" for f, c in enumerate(cuts) for i in c.growing_ids],
+        np.concatenate([c.growing_time for c in cuts]),
+        np.concatenate([c.grower_of + n for c, n in zip(cuts, growers, strict=True)]),
+        [x for c in cuts for x in c.centres],
+        found,
+        [x for c in cuts for x in c.seed_patterns] if patterns else None,
+        [x for c in cuts for x in c.plant_patterns] if patterns else None,
+        np.concatenate([np.full(len(c.seeding), f) for f, c in enumerate(cuts)]),
+        np.concatenate([np.full(len(c.growing), f) for f, c in enumerate(cuts)]),
+    )
+
+
+def join_truths(cuts: list[Cut], truths: list[np.ndarray | None]) -> np.ndarray | None:
+    """The farms' truths (truth_of) as one, grow indices offset as join_cuts lays them out."""
+    if all(t is None for t in truths):
+        return None
+    out, offset = [], 0
+    for c, t in zip(cuts, truths, strict=True):
+        t = np.full(len(c.seeding), -1) if t is None else t
+        out.append(np.where(t >= 0, t + offset, -1))
+        offset += len(c.growing)
+    return np.concatenate(out)
 
 
 def _days(stamp: str) -> float:
@@ -432,15 +471,24 @@ def learned_weights(agree: np.ndarray) -> tuple[float, float]:
     return 2 * c / (c + s), 2 * s / (c + s)
 
 
+def allowed_pairs(cut: Cut, germination_days: tuple[float, float]) -> np.ndarray:
+    """[S x G]: which grow rafts each seeding raft may have become, as the seeder allows
+    them (first capture LO to HI days after the seeding), and only on its own farm."""
+    lo, hi = germination_days
+    age = cut.growing_time[None, :] - cut.seeding_time[:, None]
+    allowed = (age >= lo) & (age <= hi)
+    if cut.seeding_farm is not None:
+        allowed &= cut.seeding_farm[:, None] == cut.growing_farm[None, :]
+    return allowed
+
+
 def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptConf, truth: np.ndarray | None,
                out: Path, progress: bool = True) -> dict:  # fmt: skip
     ck = torch.load(base_matching, map_location="cpu", weights_only=False)
     seed_side, grow_side = Side(ck["conf"]), Side(ck["conf"])
     seed_side.load_state_dict(ck["seed"]), grow_side.load_state_dict(ck["grow"])
     seed_side.eval(), grow_side.eval()
-    lo, hi = conf.germination_days
-    age = cut.growing_time[None, :] - cut.seeding_time[:, None]
-    allowed = (age >= lo) & (age <= hi)
+    allowed = allowed_pairs(cut, conf.germination_days)
     teacher = None
     if conf.pairs_from == "seed-plant":
         from . import seedplant
@@ -449,6 +497,7 @@ def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptC
         teacher, turned = seedplant.readings(cut.seed_patterns, cut.plant_patterns)
     rounds = []
     for r in range(conf.rounds + 1):
+        t0 = time.time()
         d, reading = distances(seed_side, grow_side, cut, rows, cols, conf.passes)
         row = {"round": r, **_score(d, allowed, truth)}
         pick = d
@@ -483,6 +532,7 @@ def self_train(base_matching: Path, cut: Cut, rows: int, cols: int, conf: AdaptC
                      cut.growing_ids, cut.grower_of, g, rows, cols)  # fmt: skip
         tconf = tm.TrainConf(steps=conf.match_steps, batch=min(32, len(s)), lr=conf.match_lr, seed=conf.seed + r)
         seed_side, grow_side, _ = tm.train(rs, tconf, init=(seed_side, grow_side), progress=progress)
+        row["seconds"] = round(time.time() - t0, 1)
     torch.save({"seed": seed_side.state_dict(), "grow": grow_side.state_dict(), "conf": seed_side.conf},
                out / "matching.pt")  # fmt: skip
     return {"rounds": rounds}
@@ -506,9 +556,16 @@ def _score(d: np.ndarray, allowed: np.ndarray, truth: np.ndarray | None) -> dict
 # ---- 4. the command ---------------------------------------------------------------------------------------
 
 
-def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progress: bool = True) -> dict:
+def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progress: bool = True,
+         unlabelled: tuple[Path, ...] = ()) -> dict:  # fmt: skip
+    """`unlabelled`: more farms, or earlier batches of the same farm, whose rafts join the
+    matching's self-training (no label of theirs is read; the alignment is fitted on `data`)."""
     t0 = time.time()
     farm = Farm.open(data)
+    more = [Farm.open(p) for p in unlabelled]
+    for f in more:
+        if (f.rows, f.cols) != (farm.rows, farm.cols):
+            raise DatasetError(f"{f.root}: a {f.rows} x {f.cols} grid, not {data}'s {farm.rows} x {farm.cols}")
     needed = (ALIGNMENT if conf.labels > 0 else ()) + (("seeds",) if conf.seed_labels > 0 else ())
     for kind in needed + (("matching",) if conf.rounds > 0 else ()):
         if not (base / f"{kind}.pt").exists():
@@ -532,7 +589,8 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
                 shutil.copy(p, out / p.name)
         if (models / "testvectors").is_dir():
             shutil.copytree(models / "testvectors", out / "testvectors", dirs_exist_ok=True)
-    report: dict = {"data": str(data), "base": str(base), "base_models": str(models), "conf": conf.__dict__}
+    report: dict = {"data": str(data), "unlabelled": [str(p) for p in unlabelled], "base": str(base),
+                    "base_models": str(models), "conf": conf.__dict__}  # fmt: skip
     if conf.labels > 0:
         view = out / "labelled-view"
         report["labels"] = labelled_view(farm, conf.labels, conf.seed, view, conf.seed_labels)
@@ -557,9 +615,12 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
         report["seconds"] = round(time.time() - t0, 1)
         (out / "adapt.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
         return report
-    cut = cut_farm(farm, out, progress, seed_plant=conf.pairs_from == "seed-plant")
+    cuts = [cut_farm(f, out, progress, seed_plant=conf.pairs_from == "seed-plant") for f in [farm, *more]]
+    cut = join_cuts(cuts)
     report["cut"] = cut.found
-    truth = truth_of(farm, cut)
+    if more:
+        report["cut_per_farm"] = {str(f.root): c.found for f, c in zip([farm, *more], cuts, strict=True)}
+    truth = join_truths(cuts, [truth_of(f, c) for f, c in zip([farm, *more], cuts, strict=True)])
     report["matching"] = self_train(base / "matching.pt", cut, farm.rows, farm.cols, conf, truth, ckpt, progress)
     export.export(ckpt, out, provenance=_provenance(data, report, ("matching",)), merge=True)
     report["seconds"] = round(time.time() - t0, 1)
@@ -569,6 +630,7 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
 
 def _provenance(data: Path, report: dict, what: tuple[str, ...]) -> dict:
     lab = report["labels"]
-    return {"adapted": {"networks": list(what), "on": str(data), "labelled_images": lab["images"],
+    return {"adapted": {"networks": list(what), "on": str(data), "unlabelled": report["unlabelled"],
+                        "labelled_images": lab["images"],
                         "seed_labelled_images": lab["seed_images"], "hand_matched_pairs": 0,
                         "base": report["base"]}}  # fmt: skip

@@ -83,10 +83,15 @@ def _adapt(args: argparse.Namespace) -> int:
     if args.labels < 0 or args.rounds < 0:
         print("nqr-train adapt: --labels and --rounds must be 0 or more", file=sys.stderr)
         return 2
+    if not 0 < args.max_share <= 1:
+        print(f"nqr-train adapt: --max-share {args.max_share}: not in (0, 1]", file=sys.stderr)
+        return 2
     conf = adapt.AdaptConf(labels=args.labels, seed_labels=args.seed_labels, rounds=args.rounds,
-                           align_steps=args.align_steps, match_steps=args.match_steps, pairs_from=args.pairs_from,
-                           germination_days=tuple(args.germination_days), guard=not args.no_guard)  # fmt: skip
-    rep = adapt.main(args.data, args.base, args.models, args.out, conf, progress=not args.quiet)
+                           align_steps=args.align_steps, match_steps=args.match_steps, max_share=args.max_share,
+                           pairs_from=args.pairs_from, germination_days=tuple(args.germination_days),
+                           guard=not args.no_guard)  # fmt: skip
+    rep = adapt.main(args.data, args.base, args.models, args.out, conf, progress=not args.quiet,
+                     unlabelled=tuple(args.unlabelled))  # fmt: skip
     print(json.dumps({k: rep[k] for k in ("labels", "cut", "matching", "seconds")}, indent=2))
     return 0
 
@@ -251,6 +256,15 @@ def parser() -> argparse.ArgumentParser:
     ad.add_argument("--out", type=Path, required=True, help="the adapted model set (a copy of --models)")
     ad.add_argument("--labels", type=int, default=0, help="labelled images to fine-tune alignment on (0: none)")
     ad.add_argument(
+        "--unlabelled",
+        type=Path,
+        nargs="+",
+        default=[],
+        metavar="DIR",
+        help="more farms, or earlier batches of this one, whose rafts join the matching's self-training "
+        "(no label of theirs is read)",
+    )
+    ad.add_argument(
         "--seed-labels",
         type=int,
         default=0,
@@ -262,6 +276,9 @@ def parser() -> argparse.ArgumentParser:
     ad.add_argument("--pairs-from", **PAIRS_FROM)
     ad.add_argument("--align-steps", type=int, default=400)
     ad.add_argument("--match-steps", type=int, default=500, help="training steps per round")
+    ad.add_argument(
+        "--max-share", type=float, default=0.8, help="share of the aligned seeding rafts paired in the last round"
+    )
     ad.add_argument(
         "--germination-days",
         type=float,

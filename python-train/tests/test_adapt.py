@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from nqr_train.adapt import select_pairs
+from nqr_train.adapt import Cut, allowed_pairs, join_cuts, join_truths, select_pairs
 from nqr_train.cli import main
 from nqr_train.models.matching import Side
 from nqr_train.sim import config, farm
@@ -35,6 +35,33 @@ def test_pairs_are_mutual_best_in_the_window_and_ranked_by_margin():
     assert (1, 0) in zip(s.tolist(), g.tolist(), strict=True) and 0 not in s.tolist()
     s, g, _ = select_pairs(np.zeros((0, 3)), np.zeros((0, 3), bool), 1.0)
     assert len(s) == 0
+
+
+def _cut(seeding_days: list[float], growing_days: list[float], growers: list[int]) -> Cut:
+    found = {"seeding": {"images": 1, "found": 1, "fitted": 1}, "growing": {"images": 1, "found": 1, "fitted": 1}}
+    S, G = len(seeding_days), len(growing_days)
+    return Cut(np.zeros((S, 2, 2, 3), np.uint8), [f"s{i}" for i in range(S)], np.array(seeding_days),
+               np.zeros((G, 2, 2, 3), np.uint8), [f"g{i}#0" for i in range(G)], np.array(growing_days),
+               np.array(growers), [np.zeros(2)] * G, found)  # fmt: skip
+
+
+def test_joined_farms_never_pair_across_farms_though_their_clocks_overlap():
+    a, b = _cut([0.0, 1.0], [10.0, 10.0, 11.0], [0, 0, 1]), _cut([0.5], [10.5, 30.0], [0, 1])
+    both = join_cuts([a, b])
+    assert both.seeding.shape[0] == 3 and both.growing.shape[0] == 5
+    assert both.grower_of.tolist() == [0, 0, 1, 2, 3]  # growers numbered apart
+    assert len(set(both.growing_ids)) == 5 and both.found["seeding"]["images"] == 2
+    allowed = allowed_pairs(both, (7.0, 14.0))
+    assert allowed.tolist() == [
+        [True, True, True, False, False],
+        [True, True, True, False, False],
+        [False, False, False, True, False],  # b's seeding raft: b's grow raft in the window only
+    ]
+    assert allowed_pairs(a, (7.0, 14.0)).all()  # one farm: the window alone
+    truth = join_truths([a, b], [np.array([2, -1]), np.array([0])])
+    assert truth.tolist() == [2, -1, 3]
+    assert join_truths([a, b], [None, np.array([1])]).tolist() == [-1, -1, 4]
+    assert join_truths([a, b], [None, None]) is None
 
 
 @pytest.fixture(scope="module")
