@@ -22,12 +22,17 @@ def test_preview_writes_a_png_contact_sheet(small_farm, tmp_path):
     assert img is not None and img.shape[1] > 1000
 
 
-def test_bad_arguments_and_missing_data_are_clear(tmp_path, capsys):
+def test_bad_arguments_and_missing_data_are_clear(tmp_path, capsys, small_farm):
     assert main(["sim", "--growers", "0", "--out", str(tmp_path)]) == 2
     assert "--growers must be at least 1" in capsys.readouterr().err
     assert main(["baseline", "--data", str(tmp_path / "none")]) == 1
     assert "farm.json: file not found" in capsys.readouterr().err
     assert main(["baseline", "--data", str(tmp_path), "--methods", "surf"]) == 2
+    adapt = ["adapt", "--data", str(small_farm), "--base", str(tmp_path), "--out", str(tmp_path / "out")]
+    assert main([*adapt, "--max-share", "0"]) == 2
+    assert "--max-share 0.0: not in (0, 1]" in capsys.readouterr().err
+    assert main([*adapt, "--unlabelled", str(tmp_path / "none")]) == 1
+    assert str(tmp_path / "none") in capsys.readouterr().err  # the farm named, not --data
 
 
 def test_set_overrides_a_farm_parameter_and_rejects_unknown_keys(tmp_path, capsys):
