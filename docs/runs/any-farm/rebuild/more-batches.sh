@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# After rebuild.sh: the matching networks self-trained again from the wild base on
+# two batches of farm 3100's robots, 3104 (whose 50 labels fitted the alignment
+# networks) and 3102, unlabelled, over 9 rounds up to 90% of the seeding rafts;
+# scored on heldout farm 3100. Run from rebuild.sh's directory: WORK=/somewhere
+# more-batches.sh. 79 min on 2 cores (sim 7, adapt 66, eval 6), jobs beside it at first.
+set -euo pipefail
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../../../.." && pwd)
+source "$ROOT/.nqr-env"
+cd "${WORK:?set WORK to the directory rebuild.sh ran in}"
+T="$ROOT/scripts/nqr-train"
+NT="$ROOT/target/release/nqr-tools"
+stamp() { echo "=== $(date -u +%H:%M:%S) $*"; }
+
+stamp farm  # another batch of farm 3100's robots: the same cameras, other rafts
+$T sim --preset heldout --growers 100 --seed 3102 --captures 1 --set full_bench_share=1.0 \
+  --set robots_seed=3100 --out farms/heldout-3102
+stamp adapt  # --labels 0: the alignment networks stay those adapt50-3104 fitted
+$T adapt --data farms/heldout-3104 --unlabelled farms/heldout-3102 --base runs/wild-base \
+  --models runs/adapt50-3104 --labels 0 --rounds 9 --max-share 0.9 --pairs-from seed-plant \
+  --out runs/u9-3104-3102 --quiet > runs/u9-3104-3102.out
+stamp eval
+$NT eval --data farms/heldout-3100 --models runs/u9-3104-3102 --plant-cover soil-contrast --min-aligned 0 \
+  --json runs/eval-u9-3104-3102-heldout-3100.json > /dev/null
+stamp done
