@@ -2,8 +2,8 @@
 # After rebuild.sh: the matching networks self-trained again from the wild base on
 # two batches of farm 3100's robots, 3104 (whose 50 labels fitted the alignment
 # networks) and 3102, unlabelled, over 9 rounds up to 90% of the seeding rafts;
-# scored on heldout farm 3100. Run from rebuild.sh's directory: WORK=/somewhere
-# more-batches.sh. 79 min on 2 cores (sim 7, adapt 66, eval 6), jobs beside it at first.
+# scored on heldout farm 3100; then three more rounds. Run from rebuild.sh's directory: WORK=/somewhere
+# more-batches.sh. 101 min on 2 cores (sim 7, adapt 66, eval 6, adapt 17, eval 5), jobs beside it at first.
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../../../.." && pwd)
 source "$ROOT/.nqr-env"
@@ -22,4 +22,13 @@ $T adapt --data farms/heldout-3104 --unlabelled farms/heldout-3102 --base runs/w
 stamp eval
 $NT eval --data farms/heldout-3100 --models runs/u9-3104-3102 --plant-cover soil-contrast --min-aligned 0 \
   --json runs/eval-u9-3104-3102-heldout-3100.json > /dev/null
+# Then three more rounds from that set, pairs picked by the codes alone (1,012 s with
+# the machine to itself; eval 5 min).
+stamp adapt-more
+$T adapt --data farms/heldout-3104 --unlabelled farms/heldout-3102 --base runs/u9-3104-3102/checkpoints \
+  --models runs/u9-3104-3102 --labels 0 --rounds 3 --max-share 0.9 --pairs-from codes \
+  --out runs/u9c3-3104-3102 --quiet > runs/u9c3-3104-3102.out
+stamp eval
+$NT eval --data farms/heldout-3100 --models runs/u9c3-3104-3102 --plant-cover soil-contrast --min-aligned 0 \
+  --json runs/eval-u9c3-3104-3102-heldout-3100.json > /dev/null
 stamp done
