@@ -2,8 +2,8 @@
 # After rebuild.sh: the matching networks self-trained again from the wild base on
 # two batches of farm 3100's robots, 3104 (whose 50 labels fitted the alignment
 # networks) and 3102, unlabelled, over 9 rounds up to 90% of the seeding rafts;
-# scored on heldout farm 3100; then three more rounds. Run from rebuild.sh's directory: WORK=/somewhere
-# more-batches.sh. 101 min on 2 cores (sim 7, adapt 66, eval 6, adapt 17, eval 5), jobs beside it at first.
+# scored on heldout farm 3100; then three more rounds, then a third batch. Run from rebuild.sh's directory: WORK=/somewhere
+# more-batches.sh. 2 h 6 min on 2 cores (sim 7, adapt 66, eval 6, adapt 17, eval 5, sim 3, adapt 16, eval 6), jobs beside it at first.
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../../../.." && pwd)
 source "$ROOT/.nqr-env"
@@ -31,4 +31,15 @@ $T adapt --data farms/heldout-3104 --unlabelled farms/heldout-3102 --base runs/u
 stamp eval
 $NT eval --data farms/heldout-3100 --models runs/u9c3-3104-3102 --plant-cover soil-contrast --min-aligned 0 \
   --json runs/eval-u9c3-3104-3102-heldout-3100.json > /dev/null
+# A third batch, and two more rounds from the last set (sim 200 s, adapt 949 s, eval 5 min).
+stamp farm-3106
+$T sim --preset heldout --growers 100 --seed 3106 --captures 1 --set full_bench_share=1.0 \
+  --set robots_seed=3100 --out farms/heldout-3106
+stamp adapt-three
+$T adapt --data farms/heldout-3104 --unlabelled farms/heldout-3102 farms/heldout-3106 \
+  --base runs/u9c3-3104-3102/checkpoints --models runs/u9c3-3104-3102 --labels 0 --rounds 2 --max-share 0.9 \
+  --pairs-from codes --out runs/u9c3b3-3104-3102-3106 --quiet > runs/u9c3b3.out
+stamp eval
+$NT eval --data farms/heldout-3100 --models runs/u9c3b3-3104-3102-3106 --plant-cover soil-contrast --min-aligned 0 \
+  --json runs/eval-u9c3b3-heldout-3100.json > /dev/null
 stamp done
