@@ -615,12 +615,13 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
         report["seconds"] = round(time.time() - t0, 1)
         (out / "adapt.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
         return report
-    cuts = [cut_farm(f, out, progress, seed_plant=conf.pairs_from == "seed-plant") for f in [farm, *more]]
+    farms = [farm, *more]
+    cuts = [cut_farm(f, out, progress, seed_plant=conf.pairs_from == "seed-plant") for f in farms]
     cut = join_cuts(cuts)
     report["cut"] = cut.found
     if more:
-        report["cut_per_farm"] = {str(f.root): c.found for f, c in zip([farm, *more], cuts, strict=True)}
-    truth = join_truths(cuts, [truth_of(f, c) for f, c in zip([farm, *more], cuts, strict=True)])
+        report["cut_per_farm"] = {str(f.root): c.found for f, c in zip(farms, cuts, strict=True)}
+    truth = join_truths(cuts, [truth_of(f, c) for f, c in zip(farms, cuts, strict=True)])
     report["matching"] = self_train(base / "matching.pt", cut, farm.rows, farm.cols, conf, truth, ckpt, progress)
     export.export(ckpt, out, provenance=_provenance(data, report, ("matching",)), merge=True)
     report["seconds"] = round(time.time() - t0, 1)
