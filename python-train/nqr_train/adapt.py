@@ -631,7 +631,9 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
 
 def _provenance(data: Path, report: dict, what: tuple[str, ...]) -> dict:
     lab = report["labels"]
-    return {"adapted": {"networks": list(what), "on": str(data), "unlabelled": report["unlabelled"],
+    # The unlabelled farms are self-trained on; the alignment and seed networks never see them.
+    unlabelled = report["unlabelled"] if "matching" in what else []
+    return {"adapted": {"networks": list(what), "on": str(data), "unlabelled": unlabelled,
                         "labelled_images": lab["images"],
                         "seed_labelled_images": lab["seed_images"], "hand_matched_pairs": 0,
                         "base": report["base"]}}  # fmt: skip
