@@ -101,6 +101,9 @@ pub struct WindowTopK {
     pub fused: Fused,
     /// A seeder matching by both (`matching = "fused"`) replayed.
     pub fused_seeder: FusedSeeder,
+    /// The same seeder asking every grow raft in the window for every pass
+    /// (`[policy]` alpha = inf, no contention): what the default policy's savings cost it.
+    pub fused_seeder_every_pass: FusedSeeder,
 }
 
 /// A seeder matching by codes and seeds together, replayed over every query at once:
@@ -844,15 +847,23 @@ const LEARNING_ROUNDS: u32 = 10;
 /// Margins besides the default that the fused seeder is replayed at.
 const FUSED_MARGINS: [f32; 5] = [0.5, 1.0, 2.0, 5.0, 8.0];
 
-/// The fused seeder replayed (see [`FusedSeeder`]); `sp`: seed-plant distances in the
-/// window (infinite: none), `dist`: every pass's code distances.
+/// The seeder's policy asking every grow raft for every pass.
+const EVERY_PASS: PolicyConfig = PolicyConfig {
+    alpha: f32::INFINITY,
+    contention: None,
+    ..PolicyConfig::SEEDER
+};
+
+/// The fused seeder replayed (see [`FusedSeeder`]) under the policy `cfg`; `sp`:
+/// seed-plant distances in the window (infinite: none), `dist`: every pass's code
+/// distances.
 fn replay_fused_seeder(
     dist: &Dist,
     sp: &[Vec<f32>],
     window: Window<'_>,
     truth: &[Option<usize>],
+    cfg: PolicyConfig,
 ) -> FusedSeeder {
-    let cfg = PolicyConfig::SEEDER;
     let (mut rows, mut floats) = (vec![], 0.0);
     for (q, sp_row) in sp.iter().enumerate() {
         let cands: Vec<usize> = (0..sp_row.len())
@@ -994,7 +1005,8 @@ fn seed_plant_report(
             one_to_one_top1: pct(one_to_one_right(&dw, truth), truth.len()),
             decisions,
             fused,
-            fused_seeder: replay_fused_seeder(seeder, &dw, window, truth),
+            fused_seeder: replay_fused_seeder(seeder, &dw, window, truth, PolicyConfig::SEEDER),
+            fused_seeder_every_pass: replay_fused_seeder(seeder, &dw, window, truth, EVERY_PASS),
         },
         plant_cover,
         patterns: Sides {
@@ -1261,6 +1273,19 @@ pub fn markdown(res: &EvalReport) -> String {
             na(&f.decisions.assigned_answer_top1),
             by.join("; "),
         ));
+        let e = &w.fused_seeder_every_pass;
+        l.push(format!(
+            "The same seeder asking every grow raft for every pass ({} floats per grow raft): learned weights (codes {:.2}, seeds {:.2}): top1 {}; at margin {}: {} decided, {} right, answers right {} ({} assigned one-to-one)",
+            na(&e.floats_per_candidate),
+            e.weights.codes,
+            e.weights.seeds,
+            na(&e.top1),
+            e.decisions.margin,
+            na(&e.decisions.decided),
+            na(&e.decisions.right),
+            na(&e.decisions.answer_top1),
+            na(&e.decisions.assigned_answer_top1),
+        ));
     }
     l.push(String::new());
     l.push("Table IV (the policy replayed; bytes as float32):".into());
@@ -1385,7 +1410,35 @@ mod tests {
         assert_eq!(f.top1, Some(100.0), "so does the fused seeder");
         // One grow raft in the window: the policy is sure after the first 16-d pass.
         assert_eq!(f.floats_per_candidate, Some(16.0));
+        let every = &r.in_window.fused_seeder_every_pass;
+        assert_eq!(every.top1, Some(100.0));
+        // A lone grow raft's margin is infinite: even alpha = inf stops after one pass.
+        assert_eq!(every.floats_per_candidate, Some(16.0));
         assert_eq!(r.in_window.germination_days, GERMINATION_DAYS);
+    }
+
+    #[test]
+    fn the_every_pass_seeder_asks_every_pass_where_the_default_stops_early() {
+        // One query, two grow rafts in its window; the codes set the true one (0) far
+        // ahead, so the default policy decides after the first 16-d pass.
+        let p = PolicyConfig::SEEDER;
+        let dist: Dist = (0..p.max_passes())
+            .map(|pass| {
+                let key = (p.dim_of_pass(pass).unwrap().floats(), pass);
+                (key, vec![vec![[0.1, 0.9], [0.9, 0.9]]])
+            })
+            .collect();
+        let window = Window {
+            seeded: &[0.0],
+            captured: &[10.0, 10.0],
+        };
+        let sp = vec![vec![0.2, 0.8]];
+        let truth = [Some(0)];
+        let default = replay_fused_seeder(&dist, &sp, window, &truth, PolicyConfig::SEEDER);
+        let every = replay_fused_seeder(&dist, &sp, window, &truth, EVERY_PASS);
+        assert_eq!(default.floats_per_candidate, Some(16.0));
+        assert_eq!(every.floats_per_candidate, Some(10.0 * 16.0 + 10.0 * 128.0));
+        assert_eq!((default.top1, every.top1), (Some(100.0), Some(100.0)));
     }
 
     #[test]
