@@ -101,9 +101,22 @@ pub struct WindowTopK {
     pub fused: Fused,
     /// A seeder matching by both (`matching = "fused"`) replayed.
     pub fused_seeder: FusedSeeder,
-    /// The same seeder asking every grow raft in the window for every pass
-    /// (`[policy]` alpha = inf, no contention): what the default policy's savings cost it.
-    pub fused_seeder_every_pass: FusedSeeder,
+    /// The same seeder under other policies (`FUSED_POLICIES`), up to asking every grow
+    /// raft in the window for every pass: what the default policy's savings cost it.
+    pub fused_seeder_by_policy: Vec<FusedPolicyRow>,
+}
+
+/// The fused seeder replayed under one policy (`[policy]` alpha and contention).
+#[derive(Debug, Clone, Serialize)]
+pub struct FusedPolicyRow {
+    pub alpha: Alpha,
+    /// None: every candidate is asked.
+    pub contention: Option<f64>,
+    pub floats_per_candidate: Option<f64>,
+    pub weights: seedplant::Weights,
+    pub top1: Option<f64>,
+    /// At the default margin.
+    pub decisions: Decisions,
 }
 
 /// A seeder matching by codes and seeds together, replayed over every query at once:
@@ -847,12 +860,44 @@ const LEARNING_ROUNDS: u32 = 10;
 /// Margins besides the default that the fused seeder is replayed at.
 const FUSED_MARGINS: [f32; 5] = [0.5, 1.0, 2.0, 5.0, 8.0];
 
-/// The seeder's policy asking every grow raft for every pass.
-const EVERY_PASS: PolicyConfig = PolicyConfig {
-    alpha: f32::INFINITY,
-    contention: None,
-    ..PolicyConfig::SEEDER
-};
+/// (alpha, contention) of the policies the fused seeder is replayed under besides the
+/// default, the last asking every grow raft for every pass.
+const FUSED_POLICIES: [(f32, Option<f32>); 7] = [
+    (0.2, Some(0.3)),
+    (0.2, None),
+    (0.5, Some(0.15)),
+    (0.5, Some(0.3)),
+    (0.5, None),
+    (f32::INFINITY, Some(0.3)),
+    (f32::INFINITY, None),
+];
+
+fn fused_by_policy(
+    dist: &Dist,
+    sp: &[Vec<f32>],
+    window: Window<'_>,
+    truth: &[Option<usize>],
+) -> Vec<FusedPolicyRow> {
+    FUSED_POLICIES
+        .iter()
+        .map(|&(alpha, contention)| {
+            let cfg = PolicyConfig {
+                alpha,
+                contention,
+                ..PolicyConfig::SEEDER
+            };
+            let f = replay_fused_seeder(dist, sp, window, truth, cfg);
+            FusedPolicyRow {
+                alpha: Alpha::of(alpha),
+                contention: contention.map(f64::from),
+                floats_per_candidate: f.floats_per_candidate,
+                weights: f.weights,
+                top1: f.top1,
+                decisions: f.decisions,
+            }
+        })
+        .collect()
+}
 
 /// The fused seeder replayed (see [`FusedSeeder`]) under the policy `cfg`; `sp`:
 /// seed-plant distances in the window (infinite: none), `dist`: every pass's code
@@ -1006,7 +1051,7 @@ fn seed_plant_report(
             decisions,
             fused,
             fused_seeder: replay_fused_seeder(seeder, &dw, window, truth, PolicyConfig::SEEDER),
-            fused_seeder_every_pass: replay_fused_seeder(seeder, &dw, window, truth, EVERY_PASS),
+            fused_seeder_by_policy: fused_by_policy(seeder, &dw, window, truth),
         },
         plant_cover,
         patterns: Sides {
@@ -1273,19 +1318,29 @@ pub fn markdown(res: &EvalReport) -> String {
             na(&f.decisions.assigned_answer_top1),
             by.join("; "),
         ));
-        let e = &w.fused_seeder_every_pass;
-        l.push(format!(
-            "The same seeder asking every grow raft for every pass ({} floats per grow raft): learned weights (codes {:.2}, seeds {:.2}): top1 {}; at margin {}: {} decided, {} right, answers right {} ({} assigned one-to-one)",
-            na(&e.floats_per_candidate),
-            e.weights.codes,
-            e.weights.seeds,
-            na(&e.top1),
-            e.decisions.margin,
-            na(&e.decisions.decided),
-            na(&e.decisions.right),
-            na(&e.decisions.answer_top1),
-            na(&e.decisions.assigned_answer_top1),
-        ));
+        l.push(String::new());
+        l.push("The same seeder under other policies (at its default margin):".into());
+        l.push(String::new());
+        l.push("| alpha | contention | floats per grow raft | weights (codes / seeds) | top1 | decided | right | answers right | assigned one-to-one |".into());
+        l.push("|---|---|---|---|---|---|---|---|---|".into());
+        for r in &w.fused_seeder_by_policy {
+            let alpha = match r.alpha {
+                Alpha::Finite(a) => format!("{a:.2}"),
+                Alpha::Infinite(s) => s.into(),
+            };
+            l.push(format!(
+                "| {alpha} | {} | {} | {:.2} / {:.2} | {} | {} | {} | {} | {} |",
+                r.contention.map_or("none".into(), |c| format!("{c:.2}")),
+                na(&r.floats_per_candidate),
+                r.weights.codes,
+                r.weights.seeds,
+                na(&r.top1),
+                na(&r.decisions.decided),
+                na(&r.decisions.right),
+                na(&r.decisions.answer_top1),
+                na(&r.decisions.assigned_answer_top1),
+            ));
+        }
     }
     l.push(String::new());
     l.push("Table IV (the policy replayed; bytes as float32):".into());
@@ -1410,7 +1465,8 @@ mod tests {
         assert_eq!(f.top1, Some(100.0), "so does the fused seeder");
         // One grow raft in the window: the policy is sure after the first 16-d pass.
         assert_eq!(f.floats_per_candidate, Some(16.0));
-        let every = &r.in_window.fused_seeder_every_pass;
+        let every = r.in_window.fused_seeder_by_policy.last().unwrap();
+        assert!(matches!(every.alpha, Alpha::Infinite("inf")) && every.contention.is_none());
         assert_eq!(every.top1, Some(100.0));
         // A lone grow raft's margin is infinite: even alpha = inf stops after one pass.
         assert_eq!(every.floats_per_candidate, Some(16.0));
@@ -1435,10 +1491,13 @@ mod tests {
         let sp = vec![vec![0.2, 0.8]];
         let truth = [Some(0)];
         let default = replay_fused_seeder(&dist, &sp, window, &truth, PolicyConfig::SEEDER);
-        let every = replay_fused_seeder(&dist, &sp, window, &truth, EVERY_PASS);
+        let rows = fused_by_policy(&dist, &sp, window, &truth);
+        let every = rows.last().unwrap();
         assert_eq!(default.floats_per_candidate, Some(16.0));
         assert_eq!(every.floats_per_candidate, Some(10.0 * 16.0 + 10.0 * 128.0));
         assert_eq!((default.top1, every.top1), (Some(100.0), Some(100.0)));
+        // The margin, 0.8, is above alpha 0.5 too: sure after the first pass.
+        assert_eq!(rows[2].floats_per_candidate, Some(16.0));
     }
 
     #[test]
