@@ -133,7 +133,7 @@ pub struct PolicyConfig {
     /// A grow raft matches only seeding rafts seeded this many days before its first capture.
     pub germination_days: [f64; 2],
     /// Ask further passes only of grow rafts within this distance of the best (docs/results.md,
-    /// Table IV); absent: ask every candidate, as the paper does.
+    /// Table IV); inf: ask every candidate, as the paper does; absent: 0.15.
     #[serde(default = "default_contention")]
     pub contention: Option<f64>,
     /// A best grow raft farther than this is "no match" (absent: always decide).
@@ -215,7 +215,7 @@ impl SeederConfig {
         {
             return bad(
                 "policy.contention",
-                format!("{c} must be a distance >= 0 (absent: ask every candidate)"),
+                format!("{c} must be a distance >= 0 (inf: ask every candidate)"),
             );
         }
         let m = self.seed_plant_margin;
@@ -301,6 +301,35 @@ mod tests {
             PolicyConfig::default().core(),
             nqr_core::policy::PolicyConfig::SEEDER
         );
+    }
+
+    #[test]
+    fn infinite_contention_asks_every_candidate_and_absent_is_the_default() {
+        let cfg = nqr_node::config::parse_toml::<SeederConfig>(
+            &EXAMPLE.replace("contention = 0.15", "contention = inf"),
+        )
+        .unwrap();
+        cfg.validate().unwrap();
+        let core = nqr_core::policy::PolicyConfig {
+            alpha: f32::INFINITY,
+            ..cfg.policy.core()
+        };
+        let (mut q, first) = nqr_core::policy::QueryPolicy::start(core, 3);
+        assert!(
+            matches!(first, nqr_core::policy::Action::Request { ref candidates, .. } if candidates.len() == 3)
+        );
+        // One grow raft far ahead: a finite contention would ask only it again.
+        let mut next = None;
+        for (c, d) in [0.1, 5.0, 9.0].into_iter().enumerate() {
+            next = q.on_codes(c, 0, [d, d]).or(next);
+        }
+        assert!(
+            matches!(next, Some(nqr_core::policy::Action::Request { pass: 1, ref candidates, .. }) if candidates.len() == 3),
+            "{next:?}"
+        );
+        let absent: SeederConfig =
+            nqr_node::config::parse_toml(&EXAMPLE.replace("contention = 0.15", "")).unwrap();
+        assert_eq!(absent.policy.contention, default_contention());
     }
 
     #[test]
