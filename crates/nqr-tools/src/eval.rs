@@ -872,6 +872,7 @@ const FUSED_POLICIES: [(f32, Option<f32>); 7] = [
     (f32::INFINITY, None),
 ];
 
+/// The fused seeder under each of `FUSED_POLICIES`, at the default margin.
 fn fused_by_policy(
     dist: &Dist,
     sp: &[Vec<f32>],
@@ -886,29 +887,54 @@ fn fused_by_policy(
                 contention,
                 ..PolicyConfig::SEEDER
             };
-            let f = replay_fused_seeder(dist, sp, window, truth, cfg);
+            // Only the figures at the default margin: each decide() assigns one-to-one.
+            let r = replay_fused(dist, sp, window, cfg);
             FusedPolicyRow {
                 alpha: Alpha::of(alpha),
                 contention: contention.map(f64::from),
-                floats_per_candidate: f.floats_per_candidate,
-                weights: f.weights,
-                top1: f.top1,
-                decisions: f.decisions,
+                floats_per_candidate: r.floats_per_candidate,
+                weights: r.weights,
+                top1: fused_top1(&r.learned, truth),
+                decisions: decide(fused_open(&r.learned), truth, seedplant::FUSED_MARGIN),
             }
         })
         .collect()
 }
 
+type FusedRanked = Vec<(usize, seedplant::FusedRanking<usize>)>;
+
+/// The fused seeder's rankings replayed under one policy: with equal weights, and with
+/// the weights learned from its own decisions until they settle.
+struct FusedReplay {
+    equal: FusedRanked,
+    learned: FusedRanked,
+    weights: seedplant::Weights,
+    learning_rounds: u32,
+    floats_per_candidate: Option<f64>,
+}
+
+/// Queries whose own ranking puts their true grow raft first.
+fn fused_top1(ranked: &FusedRanked, truth: &[Option<usize>]) -> Option<f64> {
+    let right = ranked
+        .iter()
+        .filter(|(q, f)| f.ranked.first().is_some_and(|r| truth[*q] == Some(r.0)))
+        .count();
+    pct(right, truth.len())
+}
+
+fn fused_open(ranked: &FusedRanked) -> Vec<Open> {
+    ranked.iter().map(|(q, f)| (*q, f.ranked.clone())).collect()
+}
+
 /// The fused seeder replayed (see [`FusedSeeder`]) under the policy `cfg`; `sp`:
 /// seed-plant distances in the window (infinite: none), `dist`: every pass's code
 /// distances.
-fn replay_fused_seeder(
+fn replay_fused(
     dist: &Dist,
     sp: &[Vec<f32>],
     window: Window<'_>,
-    truth: &[Option<usize>],
     cfg: PolicyConfig,
-) -> FusedSeeder {
+) -> FusedReplay {
     let (mut rows, mut floats) = (vec![], 0.0);
     for (q, sp_row) in sp.iter().enumerate() {
         let cands: Vec<usize> = (0..sp_row.len())
@@ -931,24 +957,13 @@ fn replay_fused_seeder(
         let sp: Vec<f32> = codes.iter().map(|(c, _, _)| sp_row[*c]).collect();
         rows.push((q, codes, sp));
     }
-    let rank = |w: seedplant::Weights| -> Vec<(usize, seedplant::FusedRanking<usize>)> {
+    let rank = |w: seedplant::Weights| -> FusedRanked {
         rows.iter()
             .map(|(q, codes, sp)| (*q, seedplant::rank_fused(codes, sp, w)))
             .collect()
     };
-    let top1 = |ranked: &[(usize, seedplant::FusedRanking<usize>)]| {
-        let right = ranked
-            .iter()
-            .filter(|(q, f)| f.ranked.first().is_some_and(|r| truth[*q] == Some(r.0)))
-            .count();
-        pct(right, truth.len())
-    };
-    let open = |ranked: &[(usize, seedplant::FusedRanking<usize>)]| -> Vec<Open> {
-        ranked.iter().map(|(q, f)| (*q, f.ranked.clone())).collect()
-    };
-    let margin = seedplant::FUSED_MARGIN;
     // The weights a ranking's own decisions teach.
-    let learn = |ranked: &[(usize, seedplant::FusedRanking<usize>)]| {
+    let learn = |ranked: &FusedRanked| {
         let agreement: std::collections::HashMap<(usize, usize), Option<[bool; 2]>> = ranked
             .iter()
             .flat_map(|(q, f)| {
@@ -958,13 +973,16 @@ fn replay_fused_seeder(
                     .map(|(g, a)| ((*q, g.0), a))
             })
             .collect();
-        let decided: Vec<[bool; 2]> =
-            seedplant::decide_until_settled(open(ranked), &Default::default(), margin)
-                .turns
-                .into_iter()
-                .filter(|t| t.decided)
-                .filter_map(|t| agreement[&(t.query, t.ranked[0].0)])
-                .collect();
+        let decided: Vec<[bool; 2]> = seedplant::decide_until_settled(
+            fused_open(ranked),
+            &Default::default(),
+            seedplant::FUSED_MARGIN,
+        )
+        .turns
+        .into_iter()
+        .filter(|t| t.decided)
+        .filter_map(|t| agreement[&(t.query, t.ranked[0].0)])
+        .collect();
         seedplant::Weights::learned(&decided)
     };
     let equal = rank(seedplant::Weights::default());
@@ -981,18 +999,37 @@ fn replay_fused_seeder(
             break;
         }
     }
-    FusedSeeder {
-        learning_rounds,
-        equal_weights_top1: top1(&equal),
-        equal_weights_decisions: decide(open(&equal), truth, margin),
+    FusedReplay {
+        equal,
+        learned,
         weights,
-        top1: top1(&learned),
+        learning_rounds,
         floats_per_candidate: (!rows.is_empty())
             .then(|| (floats / rows.len() as f64 * 100.0).round() / 100.0),
-        decisions: decide(open(&learned), truth, margin),
+    }
+}
+
+/// The fused seeder replayed under the default policy, with every figure of
+/// [`FusedSeeder`].
+fn replay_fused_seeder(
+    dist: &Dist,
+    sp: &[Vec<f32>],
+    window: Window<'_>,
+    truth: &[Option<usize>],
+) -> FusedSeeder {
+    let r = replay_fused(dist, sp, window, PolicyConfig::SEEDER);
+    let margin = seedplant::FUSED_MARGIN;
+    FusedSeeder {
+        learning_rounds: r.learning_rounds,
+        equal_weights_top1: fused_top1(&r.equal, truth),
+        equal_weights_decisions: decide(fused_open(&r.equal), truth, margin),
+        weights: r.weights,
+        top1: fused_top1(&r.learned, truth),
+        floats_per_candidate: r.floats_per_candidate,
+        decisions: decide(fused_open(&r.learned), truth, margin),
         by_margin: FUSED_MARGINS
             .iter()
-            .map(|&m| decide(open(&learned), truth, m))
+            .map(|&m| decide(fused_open(&r.learned), truth, m))
             .collect(),
     }
 }
@@ -1050,7 +1087,7 @@ fn seed_plant_report(
             one_to_one_top1: pct(one_to_one_right(&dw, truth), truth.len()),
             decisions,
             fused,
-            fused_seeder: replay_fused_seeder(seeder, &dw, window, truth, PolicyConfig::SEEDER),
+            fused_seeder: replay_fused_seeder(seeder, &dw, window, truth),
             fused_seeder_by_policy: fused_by_policy(seeder, &dw, window, truth),
         },
         plant_cover,
@@ -1490,7 +1527,7 @@ mod tests {
         };
         let sp = vec![vec![0.2, 0.8]];
         let truth = [Some(0)];
-        let default = replay_fused_seeder(&dist, &sp, window, &truth, PolicyConfig::SEEDER);
+        let default = replay_fused_seeder(&dist, &sp, window, &truth);
         let rows = fused_by_policy(&dist, &sp, window, &truth);
         let every = rows.last().unwrap();
         assert_eq!(default.floats_per_candidate, Some(16.0));
