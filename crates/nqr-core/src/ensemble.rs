@@ -113,6 +113,75 @@ pub fn assign_one_to_one(d: &[Vec<f32>]) -> Vec<Option<usize>> {
         .collect()
 }
 
+/// How far down its own ranking an undecided raft's guess may go: a grow raft ranked
+/// lower is no better a guess than none, and a short list keeps the assignment small.
+pub const GUESS_RANKS: usize = 20;
+
+/// Best guesses for rafts left undecided: each raft's ranking (its grow rafts, best
+/// first, by any distance where smaller is nearer) cut to [`GUESS_RANKS`], then all
+/// rafts assigned one-to-one at once over those distances (rescaled together, so the
+/// order is kept), each group of rafts that share no grow raft with the others on its
+/// own (time windows keep those groups small on a farm). A raft whose grow rafts all go
+/// to others, or that has none, gets None.
+pub fn assign_ranked<K: Clone + Eq + std::hash::Hash>(
+    rankings: &[Vec<(K, f32)>],
+) -> Vec<Option<K>> {
+    let cut: Vec<Vec<(K, f32)>> = rankings
+        .iter()
+        .map(|r| {
+            r.iter()
+                .filter(|(_, d)| d.is_finite())
+                .take(GUESS_RANKS)
+                .cloned()
+                .collect()
+        })
+        .collect();
+    let finite = || cut.iter().flatten().map(|(_, d)| *d);
+    let lo = finite().fold(f32::INFINITY, f32::min);
+    let hi = finite().fold(f32::NEG_INFINITY, f32::max);
+    // assign_one_to_one takes code distances, from 0 to 2.
+    let scale = if hi > lo { 2.0 / (hi - lo) } else { 0.0 };
+    let groups: Vec<Vec<K>> = cut
+        .iter()
+        .map(|r| r.iter().map(|(k, _)| k.clone()).collect())
+        .collect();
+    let (_, component) =
+        pathfinding::undirected::connected_components::separate_components(&groups);
+    let mut members: std::collections::HashMap<usize, Vec<usize>> = Default::default();
+    for (row, &c) in component.iter().enumerate() {
+        if c != usize::MAX {
+            members.entry(c).or_default().push(row);
+        }
+    }
+    let mut guess = vec![None; rankings.len()];
+    for rows in members.values() {
+        let mut cols: Vec<K> = vec![];
+        let mut index: std::collections::HashMap<K, usize> = Default::default();
+        for &r in rows {
+            for (k, _) in &cut[r] {
+                index.entry(k.clone()).or_insert_with(|| {
+                    cols.push(k.clone());
+                    cols.len() - 1
+                });
+            }
+        }
+        let d: Vec<Vec<f32>> = rows
+            .iter()
+            .map(|&r| {
+                let mut row = vec![f32::INFINITY; cols.len()];
+                for (k, x) in &cut[r] {
+                    row[index[k]] = (x - lo) * scale;
+                }
+                row
+            })
+            .collect();
+        for (&r, a) in rows.iter().zip(assign_one_to_one(&d)) {
+            guess[r] = a.map(|c| cols[c].clone());
+        }
+    }
+    guess
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,5 +221,34 @@ mod tests {
     fn l2_of_unit_vectors() {
         assert!((l2(&[1.0, 0.0], &[0.0, 1.0]) - 2f32.sqrt()).abs() < 1e-6);
         assert_eq!(l2(&[0.3, 0.4], &[0.3, 0.4]), 0.0);
+    }
+
+    #[test]
+    fn guesses_give_each_grow_raft_to_one_raft_and_skip_what_is_cut() {
+        // Both rafts rank grow raft "a" first; the assignment gives "a" to the one that
+        // loses most without it, and the other its second best.
+        let r = vec![
+            vec![("a", 0.1), ("b", 0.2)],
+            vec![("a", 0.1), ("b", 0.9)],
+            vec![],
+            vec![("z", f32::INFINITY)],
+        ];
+        assert_eq!(assign_ranked(&r), vec![Some("b"), Some("a"), None, None]);
+        // Rafts sharing no grow raft each keep their own best, whatever the others' scale.
+        let r = vec![
+            vec![("a", -5.0), ("b", 3.0)],
+            vec![("c", 40.0), ("d", 41.0)],
+        ];
+        assert_eq!(assign_ranked(&r), vec![Some("a"), Some("c")]);
+        // A grow raft ranked below GUESS_RANKS is never guessed (uncut, the last raft
+        // would get grow raft GUESS_RANKS, the only one nobody else wants).
+        let long: Vec<(usize, f32)> = (0..=GUESS_RANKS).map(|i| (i, i as f32 + 1.0)).collect();
+        let mut taken = vec![];
+        for i in 0..GUESS_RANKS {
+            taken.push(vec![(i, 0.0)]);
+        }
+        taken.push(long);
+        let g = assign_ranked(&taken);
+        assert_eq!(g[GUESS_RANKS], None);
     }
 }

@@ -13,7 +13,7 @@ use std::collections::{BTreeSet, HashMap, HashSet};
 use std::time::{Duration, Instant};
 
 use ndarray::Array2;
-use nqr_core::ensemble::l2;
+use nqr_core::ensemble::{GUESS_RANKS, assign_ranked, l2};
 use nqr_core::health::{AlignmentHealth, AlignmentReport, CaptureAlignment};
 use nqr_core::policy::{Action, Decision as PolicyDecision, Dim, QueryPolicy};
 use nqr_core::protocol::{self, CodeId, Message, Request, keys};
@@ -22,7 +22,7 @@ use tracing::{error, info, warn};
 
 use crate::SeederConfig;
 use crate::config::Matching;
-use crate::store::{CandidateRow, DecisionRow, SeedingRow, Store};
+use crate::store::{CandidateRow, DecisionRow, GuessRow, SeedingRow, Store};
 
 mod fused;
 mod seed_plant;
@@ -37,6 +37,8 @@ const GROWTH_GRACE: Duration = Duration::from_secs(10);
 const GROWTH_ASKS: u8 = 3;
 /// Captures awaiting growth, at most (beyond, the ones given up on are forgotten first).
 const MAX_GROWTH_WANTED: usize = 100_000;
+/// The nearest grow rafts a decision's record keeps.
+const RECORD_RANKS: usize = 5;
 
 /// What the daemon did; also written to `status_file`.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -78,6 +80,8 @@ pub struct Stats {
     pub alignment: AlignmentReport,
     /// With `matching = "fused"`: how much codes and seeds count now.
     pub fused_weights: Option<nqr_core::seedplant::Weights>,
+    /// Seeding rafts without a decision that have a best guess (the `guesses` table).
+    pub guesses: u64,
 }
 
 /// A grow raft: a grower's slot, at its earliest capture heard of.
@@ -135,7 +139,7 @@ enum Outcome {
 
 impl Outcome {
     /// A turn of `seedplant::decide_most_certain_first`: its best grow raft when decided,
-    /// else "no match" for `reason`; with the turn's five best for the record.
+    /// else "no match" for `reason`; with the turn's best for the record and the guess.
     fn of_turn(
         turn: &nqr_core::seedplant::Turn<Cand>,
         passes: u32,
@@ -144,7 +148,7 @@ impl Outcome {
         let top = turn
             .ranked
             .iter()
-            .take(5)
+            .take(GUESS_RANKS)
             .map(|(c, d, _)| (c.0.clone(), c.1, *d))
             .collect();
         let (best, distance, turned) = turn.ranked[0].clone();
@@ -180,6 +184,8 @@ struct Query {
     decided: bool,
     /// The seeds' pattern for seed-plant matching (None: no seeds found or stored).
     seeds: Option<nqr_core::seedplant::Pattern>,
+    /// At its last "no match": its grow rafts, best first, that its guess is made from.
+    ranked: Vec<(Cand, f32)>,
 }
 
 /// What the encoding thread made of a seeding image.
@@ -265,6 +271,8 @@ pub struct Matcher {
     /// After a failed database write no decision is made until then.
     db_retry_at: Option<Instant>,
     alignment: AlignmentHealth,
+    /// The "no match" rafts changed (or the grow rafts open to them): guess again.
+    guesses_stale: bool,
     /// For the latest pairs decided by both, whether codes and seeds each alone ranked
     /// the pair first: what the weights of `matching = "fused"` are learned from
     /// (forgotten on restart: equal weights again).
@@ -333,6 +341,7 @@ impl Matcher {
             outbox: vec![],
             growth_wanted: Default::default(),
             db_retry_at: None,
+            guesses_stale: true,
             fused_agreement: Default::default(),
             pause_after_store: std::env::var("NQR_SEEDER_PAUSE_AFTER_STORE_MS")
                 .ok()
@@ -358,10 +367,14 @@ impl Matcher {
             .collect();
         // Decisions stored but not published before a stop or crash.
         self.outbox = self.store.outbox()?;
-        let unmatched: HashSet<String> = rows
+        // A "no match" guesses from its record's ranking until a round ranks it again.
+        let unmatched: HashMap<String, Vec<(Cand, f32)>> = rows
             .iter()
             .filter(|d| d.matched.is_none())
-            .map(|d| d.raft.clone())
+            .map(|d| {
+                let ranked = d.ranking.iter().map(|(g, s, x)| ((g.clone(), *s), *x));
+                (d.raft.clone(), ranked.collect())
+            })
             .collect();
         let mut images = vec![];
         let seeds = self.store.seeds()?;
@@ -378,10 +391,11 @@ impl Matcher {
             };
             // A matched raft is done; a "no match" is tried again with whatever grow
             // rafts are heard of now, once its codes are computed again.
-            if decided.contains(&row.raft) && !unmatched.contains(&row.raft) {
+            if decided.contains(&row.raft) && !unmatched.contains_key(&row.raft) {
                 continue;
             }
-            let tried_with = unmatched.contains(&row.raft).then_some(usize::MAX);
+            let ranked = unmatched.get(&row.raft).cloned();
+            let tried_with = ranked.is_some().then_some(usize::MAX);
             let pattern = seeds
                 .get(&row.raft)
                 .and_then(|s| nqr_core::seedplant::seed_pattern(s, &self.grid));
@@ -395,6 +409,7 @@ impl Matcher {
                 tried_with,
                 decided: tried_with.is_some(),
                 seeds: pattern,
+                ranked: ranked.unwrap_or_default(),
             });
         }
         for c in self.store.candidates()? {
@@ -453,6 +468,9 @@ impl Matcher {
                 for (grower, captures) in self.growth_due() {
                     self.stats.growth_asked += 1;
                     self.out.push(Effect::AskGrowth(grower, captures));
+                }
+                if self.guesses_stale {
+                    self.guess();
                 }
                 for (key, bytes) in std::mem::take(&mut self.outbox) {
                     self.out.push(Effect::Publish(key, bytes));
@@ -521,6 +539,7 @@ impl Matcher {
                 "retention: forgotten"
             );
         }
+        self.guesses_stale |= !old.is_empty() || dropped > 0;
         self.stats.forgotten_grow_rafts += old.len() as u64;
         self.stats.forgotten_seeding_rafts += dropped as u64;
     }
@@ -597,6 +616,7 @@ impl Matcher {
                 tried_with: None,
                 decided: false,
                 seeds,
+                ranked: vec![],
             });
         }
         if seeded_ms > self.clock_ms {
@@ -1015,7 +1035,7 @@ impl Matcher {
             .ranking()
             .into_iter()
             .filter(|(c, _)| !self.claimed.contains(&cands[*c])) // as the policy ranked them
-            .take(5)
+            .take(GUESS_RANKS)
             .map(|(c, d)| (cands[c].0.clone(), cands[c].1, d))
             .collect();
         let outcome = match action {
@@ -1041,7 +1061,8 @@ impl Matcher {
         self.record(qi, n_in_window, ranking, outcome)
     }
 
-    /// Store and publish a query's end; the grow raft it took, if it matched one.
+    /// Store and publish a query's end (`ranking`: its nearest grow rafts, up to
+    /// [`GUESS_RANKS`]); the grow raft it took, if it matched one.
     fn record(
         &mut self,
         qi: usize,
@@ -1049,6 +1070,10 @@ impl Matcher {
         ranking: Vec<(String, u8, f32)>,
         outcome: Outcome,
     ) -> Option<Cand> {
+        let full: Vec<(Cand, f32)> = ranking
+            .iter()
+            .map(|(g, s, d)| ((g.clone(), *s), *d))
+            .collect();
         let q = &mut self.queries[qi];
         let row = match outcome {
             Outcome::Decide {
@@ -1082,7 +1107,7 @@ impl Matcher {
                     passes,
                     reason: String::new(),
                     decided_ms: now_ms(),
-                    ranking,
+                    ranking: ranking.into_iter().take(RECORD_RANKS).collect(),
                 }
             }
             Outcome::NoMatch { reason, passes } => {
@@ -1098,7 +1123,7 @@ impl Matcher {
                     passes,
                     reason,
                     decided_ms: now_ms(),
-                    ranking,
+                    ranking: ranking.into_iter().take(RECORD_RANKS).collect(),
                 }
             }
         };
@@ -1125,6 +1150,8 @@ impl Matcher {
         // A "no match" is tried again with other grow rafts; a match is final (a query
         // that matched after a "no match" must not be reopened by its old count).
         q.tried_with = row.matched.is_none().then_some(n_in_window);
+        q.ranked = if row.matched.is_none() { full } else { vec![] };
+        self.guesses_stale = true;
         let taken = row.matched.as_ref().map(|(g, s, _, _)| (g.clone(), *s));
         if let Some(t) = &taken {
             self.claimed.insert(t.clone());
@@ -1137,6 +1164,52 @@ impl Matcher {
         self.outbox.push((key, msg));
         self.refresh_counts();
         taken
+    }
+
+    /// Give the "no match" seeding rafts their best guesses, one grow raft each over the
+    /// grow rafts still open to them (`ensemble::assign_ranked`), and store them. Where
+    /// rafts are unsure between the same grow rafts, the one-to-one assignment is right
+    /// more often than each raft's own nearest (docs/results.md).
+    fn guess(&mut self) {
+        self.guesses_stale = false;
+        let open: Vec<&Query> = self
+            .queries
+            .iter()
+            .filter(|q| q.tried_with.is_some() && !q.ranked.is_empty())
+            .collect();
+        let rankings: Vec<Vec<(Cand, f32)>> = open
+            .iter()
+            .map(|q| {
+                let left = |c: &Cand| !self.claimed.contains(c) && self.candidates.contains_key(c);
+                q.ranked.iter().filter(|(c, _)| left(c)).cloned().collect()
+            })
+            .collect();
+        let rows: Vec<GuessRow> = assign_ranked(&rankings)
+            .into_iter()
+            .zip(open.iter().zip(&rankings))
+            .filter_map(|(guess, (q, ranked))| {
+                let cand = guess?;
+                let rank = ranked.iter().position(|(c, _)| *c == cand)?;
+                Some(GuessRow {
+                    raft: q.raft.clone(),
+                    grower: cand.0,
+                    slot: cand.1,
+                    distance: ranked[rank].1,
+                    rank: rank as u32 + 1,
+                })
+            })
+            .collect();
+        if let Err(e) = self.store.set_guesses(&rows) {
+            warn!("database: {e} (guesses not stored)");
+            return;
+        }
+        if rows.len() as u64 != self.stats.guesses {
+            info!(
+                guesses = rows.len(),
+                "best guesses stored for the seeding rafts without a decision"
+            );
+        }
+        self.stats.guesses = rows.len() as u64;
     }
 
     /// A seeding image's alignment into the alarm (nqr_core::health).

@@ -30,6 +30,9 @@ CREATE TABLE IF NOT EXISTS growth (
     grower TEXT NOT NULL, slot INTEGER NOT NULL, capture INTEGER NOT NULL,
     captured_ms INTEGER NOT NULL, shares BLOB NOT NULL, PRIMARY KEY (grower, slot, capture));
 CREATE TABLE IF NOT EXISTS seeds (raft TEXT PRIMARY KEY, points BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS guesses (
+    raft TEXT PRIMARY KEY, grower TEXT NOT NULL, slot INTEGER NOT NULL,
+    distance REAL NOT NULL, rank INTEGER NOT NULL);
 ";
 
 /// A seeding raft as stored: both readings' cell features, or why it was not aligned.
@@ -60,6 +63,20 @@ pub struct DecisionRow {
     pub decided_ms: i64,
     /// The nearest grow rafts at the decision, best first: (grower, slot, distance).
     pub ranking: Vec<(String, u8, f32)>,
+}
+
+/// A "no match" seeding raft's best guess: the grow raft the rafts without a decision
+/// are given, one each (`nqr_core::ensemble::assign_ranked`). Not a decision: nothing
+/// is published, and the grow raft stays open to every seeding raft.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GuessRow {
+    pub raft: String,
+    pub grower: String,
+    pub slot: u8,
+    /// The raft's distance to it, as in its ranking.
+    pub distance: f32,
+    /// Where it stands in the raft's own ranking (1: its nearest grow raft left).
+    pub rank: u32,
 }
 
 pub struct Store {
@@ -352,6 +369,35 @@ impl Store {
             params![key, message],
         )?;
         tx.commit()
+    }
+
+    /// Replace every guess with these, in one transaction.
+    pub fn set_guesses(&self, rows: &[GuessRow]) -> Sql<()> {
+        let tx = self.db.unchecked_transaction()?;
+        tx.execute("DELETE FROM guesses", [])?;
+        for g in rows {
+            tx.execute(
+                "INSERT INTO guesses (raft, grower, slot, distance, rank) VALUES (?1, ?2, ?3, ?4, ?5)",
+                params![g.raft, g.grower, g.slot, f64::from(g.distance), g.rank],
+            )?;
+        }
+        tx.commit()
+    }
+
+    pub fn guesses(&self) -> Sql<Vec<GuessRow>> {
+        let mut st = self
+            .db
+            .prepare("SELECT raft, grower, slot, distance, rank FROM guesses ORDER BY raft")?;
+        let rows = st.query_map([], |r| {
+            Ok(GuessRow {
+                raft: r.get(0)?,
+                grower: r.get(1)?,
+                slot: r.get(2)?,
+                distance: r.get::<_, f64>(3)? as f32,
+                rank: r.get(4)?,
+            })
+        })?;
+        rows.collect()
     }
 
     /// Decision messages stored but not yet published, oldest first.

@@ -321,8 +321,13 @@ fn seeds_of(id: u32) -> Vec<(f64, f64)> {
 
 /// Growth of a grow raft whose plants stand where raft `id`'s seeds fell.
 fn growth_of(grower: &str, slot: u8, id: u32, captured_ms: i64) -> Event {
+    growth_of_all(grower, slot, &[id], captured_ms)
+}
+
+/// Growth of a grow raft with plants where the seeds of all rafts `ids` fell.
+fn growth_of_all(grower: &str, slot: u8, ids: &[u32], captured_ms: i64) -> Event {
     let mut shares = vec![0u8; 96 * 25];
-    for (u, v) in seeds_of(id) {
+    for (u, v) in ids.iter().flat_map(|&id| seeds_of(id)) {
         let cell = v as usize * 12 + u as usize;
         let (i, j) = ((v.fract() * 5.0) as usize, (u.fract() * 5.0) as usize);
         shares[cell * 25 + i * 5 + j] = 200;
@@ -534,4 +539,74 @@ fn a_no_match_is_tried_again_once_another_decision_takes_its_rival() {
         (Some(2), Some(1)),
         "{decided:?}"
     );
+}
+
+#[test]
+fn rafts_without_a_decision_are_guessed_one_grow_raft_each() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    cfg.matching = nqr_seeder::config::Matching::SeedPlant;
+    cfg.seed_plant_margin = 0.95; // nothing is sure enough: every raft waits as "no match"
+    let mut now = Instant::now();
+    let guesses = |cfg: &SeederConfig| {
+        let rows = Store::open(&cfg.database, MODEL)
+            .unwrap()
+            .guesses()
+            .unwrap();
+        let g: Vec<(String, u8, u32)> = rows
+            .into_iter()
+            .map(|g| {
+                (
+                    g.raft.rsplit('/').next().unwrap().to_string(),
+                    g.slot,
+                    g.rank,
+                )
+            })
+            .collect();
+        g
+    };
+    {
+        let (mut m, _) = open(&cfg, now);
+        m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0), now);
+        m.handle(seeding_with_seeds(&cfg, "0002.jpg", 43, T0), now);
+        let at = T0 + 10 * DAY;
+        m.handle(announce("G001", &[0, 1], at), now);
+        // Slot 0 has the plants of both rafts, slot 1 those of raft 43 among others': both
+        // seeding rafts are nearest slot 0, and only raft 43 has another grow raft near.
+        m.handle(growth_of_all("G001", 0, &[42, 43], at), now);
+        m.handle(growth_of_all("G001", 1, &[43, 44, 45], at), now);
+        let d = tick_seed_plant(&mut m, &mut now, 12);
+        assert!(
+            d.len() == 2 && d.iter().all(|d| d.matched.is_none()),
+            "{d:?}"
+        );
+        let store = Store::open(&cfg.database, MODEL).unwrap();
+        let nearest: Vec<u8> = store
+            .decisions()
+            .unwrap()
+            .iter()
+            .map(|d| d.ranking[0].1)
+            .collect();
+        assert_eq!(nearest, vec![0, 0], "each raft's own nearest is slot 0");
+        let want = vec![("0001".to_string(), 0, 1), ("0002".to_string(), 1, 2)];
+        assert_eq!(guesses(&cfg), want);
+        assert_eq!(m.stats.guesses, 2);
+    }
+    // Restarted with a lower margin, the guesses are made again from the stored
+    // rankings; a grow raft that then matches raft 42 leaves raft 43 its own nearest.
+    cfg.seed_plant_margin = 0.2;
+    let (mut m, _) = open(&cfg, now);
+    assert_eq!(guesses(&cfg).len(), 2);
+    let at = T0 + 11 * DAY;
+    m.handle(announce("G002", &[3], at), now);
+    m.handle(growth_of("G002", 3, 42, at), now);
+    let d = tick_seed_plant(&mut m, &mut now, 12);
+    let x = d.iter().find_map(|d| d.matched.as_ref());
+    assert_eq!(
+        x.map(|x| (x.grower.as_str(), x.slot)),
+        Some(("G002", 3)),
+        "{d:?}"
+    );
+    assert_eq!(guesses(&cfg), vec![("0002".to_string(), 0, 1)]);
+    assert_eq!(m.stats.guesses, 1);
 }

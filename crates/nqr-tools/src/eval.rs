@@ -171,8 +171,8 @@ pub struct Decisions {
     /// Share of queries whose answer is right: the grow raft decided, or for a "no
     /// match" the best grow raft left to it (the first of its record's ranking).
     pub answer_top1: Option<f64>,
-    /// As `answer_top1`, but the "no match" queries' answers assigned one-to-one over
-    /// their distances to the grow rafts left (Kuhn-Munkres), not each its own best.
+    /// As `answer_top1`, but a "no match" answered by the seeder's guess: the "no match"
+    /// queries assigned one-to-one over their rankings (`ensemble::assign_ranked`).
     pub assigned_answer_top1: Option<f64>,
     /// Passes until a pass decided nothing more.
     pub passes: usize,
@@ -784,42 +784,19 @@ fn decide(open: Vec<Open>, truth: &[Option<usize>], margin: f32) -> Decisions {
     }
 }
 
-/// The undecided turns assigned one-to-one over their distances to the grow rafts left
-/// to them (each turn's own ranking; none elsewhere): how many get their true grow raft.
+/// The undecided turns given the seeder's guesses (`ensemble::assign_ranked` over each
+/// turn's own ranking, as the seeder guesses for its "no match" rafts): how many get
+/// their true grow raft.
 fn assigned_right(turns: &[seedplant::Turn<usize>], truth: &[Option<usize>]) -> usize {
     let open: Vec<_> = turns.iter().filter(|t| !t.decided).collect();
-    let mut cols: Vec<usize> = open
+    let rankings: Vec<Vec<(usize, f32)>> = open
         .iter()
-        .flat_map(|t| t.ranked.iter().map(|r| r.0))
+        .map(|t| t.ranked.iter().map(|&(c, x, _)| (c, x)).collect())
         .collect();
-    cols.sort_unstable();
-    cols.dedup();
-    let finite = || {
-        open.iter()
-            .flat_map(|t| t.ranked.iter().map(|r| r.1))
-            .filter(|d| d.is_finite())
-    };
-    let lo = finite().fold(f32::INFINITY, f32::min);
-    let hi = finite().fold(f32::NEG_INFINITY, f32::max);
-    // assign_one_to_one takes distances from 0 to 2 (code distances); the order is kept.
-    let scale = if hi > lo { 2.0 / (hi - lo) } else { 0.0 };
-    let d: Vec<Vec<f32>> = open
-        .iter()
-        .map(|t| {
-            let mut row = vec![f32::INFINITY; cols.len()];
-            for &(c, x, _) in &t.ranked {
-                if x.is_finite() {
-                    row[cols.binary_search(&c).expect("a column of every candidate")] =
-                        (x - lo) * scale;
-                }
-            }
-            row
-        })
-        .collect();
-    nqr_core::ensemble::assign_one_to_one(&d)
+    nqr_core::ensemble::assign_ranked(&rankings)
         .iter()
         .zip(&open)
-        .filter(|(a, t)| a.is_some_and(|c| truth[t.query] == Some(cols[c])))
+        .filter(|(a, t)| a.is_some_and(|c| truth[t.query] == Some(c)))
         .count()
 }
 
