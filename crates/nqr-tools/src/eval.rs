@@ -112,6 +112,8 @@ pub struct FusedPolicyRow {
     pub alpha: Alpha,
     /// None: every candidate is asked.
     pub contention: Option<f64>,
+    /// The grow rafts nearest by seeds asked every pass besides (`QueryPolicy::keep`).
+    pub seeds_kept: usize,
     pub floats_per_candidate: Option<f64>,
     pub weights: seedplant::Weights,
     pub top1: Option<f64>,
@@ -806,9 +808,11 @@ fn assigned_right(turns: &[seedplant::Turn<usize>], truth: &[Option<usize>]) -> 
 fn replay_policy(
     cfg: PolicyConfig,
     n: usize,
+    keep: &[usize],
     d: impl Fn(Dim, u32, usize) -> [f32; 2],
 ) -> (QueryPolicy, f64, f64) {
     let (mut pol, first) = QueryPolicy::start(cfg, n);
+    pol.keep(keep.iter().copied());
     let (mut floats, mut packets) = (0.0, 0.0);
     let mut action = Some(first);
     while let Some(Action::Request {
@@ -839,14 +843,17 @@ const FUSED_MARGINS: [f32; 5] = [0.5, 1.0, 2.0, 5.0, 8.0];
 
 /// (alpha, contention) of the policies the fused seeder is replayed under besides the
 /// default, the last asking every grow raft for every pass.
-const FUSED_POLICIES: [(f32, Option<f32>); 7] = [
-    (0.2, Some(0.3)),
-    (0.2, None),
-    (0.5, Some(0.15)),
-    (0.5, Some(0.3)),
-    (0.5, None),
-    (f32::INFINITY, Some(0.3)),
-    (f32::INFINITY, None),
+const FUSED_POLICIES: [(f32, Option<f32>, usize); 10] = [
+    (0.2, Some(0.3), 0),
+    (0.2, None, 0),
+    (0.5, Some(0.15), 0),
+    (0.5, Some(0.3), 0),
+    (0.5, None, 0),
+    (0.2, Some(0.15), 2),
+    (0.2, Some(0.15), 5),
+    (0.5, Some(0.3), 3),
+    (f32::INFINITY, Some(0.3), 0),
+    (f32::INFINITY, None, 0),
 ];
 
 /// The fused seeder under each of `FUSED_POLICIES`, at the default margin.
@@ -858,17 +865,18 @@ fn fused_by_policy(
 ) -> Vec<FusedPolicyRow> {
     FUSED_POLICIES
         .iter()
-        .map(|&(alpha, contention)| {
+        .map(|&(alpha, contention, seeds_kept)| {
             let cfg = PolicyConfig {
                 alpha,
                 contention,
                 ..PolicyConfig::SEEDER
             };
             // Only the figures at the default margin: each decide() assigns one-to-one.
-            let r = replay_fused(dist, sp, window, cfg);
+            let r = replay_fused(dist, sp, window, cfg, seeds_kept);
             FusedPolicyRow {
                 alpha: Alpha::of(alpha),
                 contention: contention.map(f64::from),
+                seeds_kept,
                 floats_per_candidate: r.floats_per_candidate,
                 weights: r.weights,
                 top1: fused_top1(&r.learned, truth),
@@ -911,6 +919,7 @@ fn replay_fused(
     sp: &[Vec<f32>],
     window: Window<'_>,
     cfg: PolicyConfig,
+    seeds_kept: usize,
 ) -> FusedReplay {
     let (mut rows, mut floats) = (vec![], 0.0);
     for (q, sp_row) in sp.iter().enumerate() {
@@ -921,7 +930,12 @@ fn replay_fused(
         if cands.is_empty() || !cands.iter().any(|&c| first[c][0].is_finite()) {
             continue; // not aligned: a seeder would have no query
         }
-        let (pol, f, _) = replay_policy(cfg, cands.len(), |dim, pass, i| {
+        let mut by_seeds: Vec<usize> = (0..cands.len())
+            .filter(|&i| sp_row[cands[i]].is_finite())
+            .collect();
+        by_seeds.sort_by(|&a, &b| sp_row[cands[a]].total_cmp(&sp_row[cands[b]]));
+        by_seeds.truncate(seeds_kept);
+        let (pol, f, _) = replay_policy(cfg, cands.len(), &by_seeds, |dim, pass, i| {
             dist[&(dim.floats(), pass)][q][cands[i]]
         });
         floats += f;
@@ -994,7 +1008,7 @@ fn replay_fused_seeder(
     window: Window<'_>,
     truth: &[Option<usize>],
 ) -> FusedSeeder {
-    let r = replay_fused(dist, sp, window, PolicyConfig::SEEDER);
+    let r = replay_fused(dist, sp, window, PolicyConfig::SEEDER, 0);
     let margin = seedplant::FUSED_MARGIN;
     FusedSeeder {
         learning_rounds: r.learning_rounds,
@@ -1185,8 +1199,9 @@ fn score(
         let (mut floats, mut packets, mut top1, mut top3) = (0.0, 0.0, 0usize, 0usize);
         for q in 0..n_q {
             let t = Instant::now();
-            let (pol, f, p) =
-                replay_policy(cfg, n_c, |dim, pass, g| dist[&(dim.floats(), pass)][q][g]);
+            let (pol, f, p) = replay_policy(cfg, n_c, &[], |dim, pass, g| {
+                dist[&(dim.floats(), pass)][q][g]
+            });
             floats += f;
             packets += p;
             t_policy.push(t.elapsed().as_secs_f64() * 1e3);
@@ -1335,16 +1350,17 @@ pub fn markdown(res: &EvalReport) -> String {
         l.push(String::new());
         l.push("The same seeder under other policies (at its default margin):".into());
         l.push(String::new());
-        l.push("| alpha | contention | floats per grow raft | weights (codes / seeds) | top1 | decided | right | answers right | assigned one-to-one |".into());
-        l.push("|---|---|---|---|---|---|---|---|---|".into());
+        l.push("| alpha | contention | nearest by seeds kept | floats per grow raft | weights (codes / seeds) | top1 | decided | right | answers right | assigned one-to-one |".into());
+        l.push("|---|---|---|---|---|---|---|---|---|---|".into());
         for r in &w.fused_seeder_by_policy {
             let alpha = match r.alpha {
                 Alpha::Finite(a) => format!("{a:.2}"),
                 Alpha::Infinite(s) => s.into(),
             };
             l.push(format!(
-                "| {alpha} | {} | {} | {:.2} / {:.2} | {} | {} | {} | {} | {} |",
+                "| {alpha} | {} | {} | {} | {:.2} / {:.2} | {} | {} | {} | {} | {} |",
                 r.contention.map_or("none".into(), |c| format!("{c:.2}")),
+                r.seeds_kept,
                 na(&r.floats_per_candidate),
                 r.weights.codes,
                 r.weights.seeds,
