@@ -124,8 +124,6 @@ pub struct QueryPolicy {
     awaiting: BTreeSet<usize>,
     /// Candidates taken by another query's decision: out of the ranking and the margin.
     excluded: BTreeSet<usize>,
-    /// Candidates asked for every pass whatever their distance ([`QueryPolicy::keep`]).
-    kept: BTreeSet<usize>,
     finished: bool,
 }
 
@@ -138,7 +136,6 @@ impl QueryPolicy {
             pass: 0,
             awaiting: (0..candidates).collect(),
             excluded: BTreeSet::new(),
-            kept: BTreeSet::new(),
             finished: false,
         };
         let first = if candidates == 0 || cfg.max_passes() == 0 {
@@ -154,12 +151,6 @@ impl QueryPolicy {
             }
         };
         (q, first)
-    }
-
-    /// Ask these candidates for every further pass, out of contention or not: the ones
-    /// another cue (the seeds) puts near the best keep more than one noisy pass of codes.
-    pub fn keep(&mut self, candidates: impl IntoIterator<Item = usize>) {
-        self.kept.extend(candidates);
     }
 
     pub fn distances(&self) -> &RunningDistances {
@@ -272,9 +263,7 @@ impl QueryPolicy {
         let candidates: Vec<usize> = ranking
             .iter()
             // A negative (or NaN) contention would ask no one and never finish: the best is always asked.
-            .filter(|(c, d)| {
-                self.kept.contains(c) || self.cfg.contention.is_none_or(|x| *d <= d0 + x.max(0.0))
-            })
+            .filter(|(_, d)| self.cfg.contention.is_none_or(|c| *d <= d0 + c.max(0.0)))
             .map(|&(c, _)| c)
             .collect();
         self.pass = done;
@@ -370,27 +359,6 @@ mod tests {
         let (mut q, _) = QueryPolicy::start(cfg, 4);
         match answer(&mut q, &[0.5, 0.6, 1.4, 0.75]) {
             Some(Action::Request { candidates, .. }) => assert_eq!(candidates, vec![0, 1, 3]),
-            other => panic!("{other:?}"),
-        }
-    }
-
-    #[test]
-    fn kept_candidates_are_asked_out_of_contention_until_taken() {
-        let cfg = PolicyConfig {
-            alpha: 0.5,
-            contention: Some(0.3),
-            ..Default::default()
-        };
-        let (mut q, _) = QueryPolicy::start(cfg, 4);
-        q.keep([2]);
-        match answer(&mut q, &[0.5, 0.6, 1.4, 0.9]) {
-            Some(Action::Request { candidates, .. }) => assert_eq!(candidates, vec![0, 1, 2]),
-            other => panic!("{other:?}"),
-        }
-        // Taken by another decision, a kept candidate is asked no more.
-        assert_eq!(q.exclude(2), None);
-        match answer(&mut q, &[0.5, 0.6, f32::NAN, 0.9]) {
-            Some(Action::Request { candidates, .. }) => assert_eq!(candidates, vec![0, 1]),
             other => panic!("{other:?}"),
         }
     }

@@ -112,8 +112,6 @@ pub struct FusedPolicyRow {
     pub alpha: Alpha,
     /// None: every candidate is asked.
     pub contention: Option<f64>,
-    /// The grow rafts nearest by seeds asked every pass besides (`QueryPolicy::keep`).
-    pub seeds_kept: usize,
     pub floats_per_candidate: Option<f64>,
     pub weights: seedplant::Weights,
     pub top1: Option<f64>,
@@ -808,11 +806,9 @@ fn assigned_right(turns: &[seedplant::Turn<usize>], truth: &[Option<usize>]) -> 
 fn replay_policy(
     cfg: PolicyConfig,
     n: usize,
-    keep: &[usize],
     d: impl Fn(Dim, u32, usize) -> [f32; 2],
 ) -> (QueryPolicy, f64, f64) {
     let (mut pol, first) = QueryPolicy::start(cfg, n);
-    pol.keep(keep.iter().copied());
     let (mut floats, mut packets) = (0.0, 0.0);
     let mut action = Some(first);
     while let Some(Action::Request {
@@ -843,17 +839,14 @@ const FUSED_MARGINS: [f32; 5] = [0.5, 1.0, 2.0, 5.0, 8.0];
 
 /// (alpha, contention) of the policies the fused seeder is replayed under besides the
 /// default, the last asking every grow raft for every pass.
-const FUSED_POLICIES: [(f32, Option<f32>, usize); 10] = [
-    (0.2, Some(0.3), 0),
-    (0.2, None, 0),
-    (0.5, Some(0.15), 0),
-    (0.5, Some(0.3), 0),
-    (0.5, None, 0),
-    (0.2, Some(0.15), 2),
-    (0.2, Some(0.15), 5),
-    (0.5, Some(0.3), 3),
-    (f32::INFINITY, Some(0.3), 0),
-    (f32::INFINITY, None, 0),
+const FUSED_POLICIES: [(f32, Option<f32>); 7] = [
+    (0.2, Some(0.3)),
+    (0.2, None),
+    (0.5, Some(0.15)),
+    (0.5, Some(0.3)),
+    (0.5, None),
+    (f32::INFINITY, Some(0.3)),
+    (f32::INFINITY, None),
 ];
 
 /// The fused seeder under each of `FUSED_POLICIES`, at the default margin.
@@ -865,18 +858,17 @@ fn fused_by_policy(
 ) -> Vec<FusedPolicyRow> {
     FUSED_POLICIES
         .iter()
-        .map(|&(alpha, contention, seeds_kept)| {
+        .map(|&(alpha, contention)| {
             let cfg = PolicyConfig {
                 alpha,
                 contention,
                 ..PolicyConfig::SEEDER
             };
             // Only the figures at the default margin: each decide() assigns one-to-one.
-            let r = replay_fused(dist, sp, window, cfg, seeds_kept);
+            let r = replay_fused(dist, sp, window, cfg);
             FusedPolicyRow {
                 alpha: Alpha::of(alpha),
                 contention: contention.map(f64::from),
-                seeds_kept,
                 floats_per_candidate: r.floats_per_candidate,
                 weights: r.weights,
                 top1: fused_top1(&r.learned, truth),
@@ -919,7 +911,6 @@ fn replay_fused(
     sp: &[Vec<f32>],
     window: Window<'_>,
     cfg: PolicyConfig,
-    seeds_kept: usize,
 ) -> FusedReplay {
     let (mut rows, mut floats) = (vec![], 0.0);
     for (q, sp_row) in sp.iter().enumerate() {
@@ -930,12 +921,7 @@ fn replay_fused(
         if cands.is_empty() || !cands.iter().any(|&c| first[c][0].is_finite()) {
             continue; // not aligned: a seeder would have no query
         }
-        let mut by_seeds: Vec<usize> = (0..cands.len())
-            .filter(|&i| sp_row[cands[i]].is_finite())
-            .collect();
-        by_seeds.sort_by(|&a, &b| sp_row[cands[a]].total_cmp(&sp_row[cands[b]]));
-        by_seeds.truncate(seeds_kept);
-        let (pol, f, _) = replay_policy(cfg, cands.len(), &by_seeds, |dim, pass, i| {
+        let (pol, f, _) = replay_policy(cfg, cands.len(), |dim, pass, i| {
             dist[&(dim.floats(), pass)][q][cands[i]]
         });
         floats += f;
@@ -1008,7 +994,7 @@ fn replay_fused_seeder(
     window: Window<'_>,
     truth: &[Option<usize>],
 ) -> FusedSeeder {
-    let r = replay_fused(dist, sp, window, PolicyConfig::SEEDER, 0);
+    let r = replay_fused(dist, sp, window, PolicyConfig::SEEDER);
     let margin = seedplant::FUSED_MARGIN;
     FusedSeeder {
         learning_rounds: r.learning_rounds,
@@ -1199,9 +1185,8 @@ fn score(
         let (mut floats, mut packets, mut top1, mut top3) = (0.0, 0.0, 0usize, 0usize);
         for q in 0..n_q {
             let t = Instant::now();
-            let (pol, f, p) = replay_policy(cfg, n_c, &[], |dim, pass, g| {
-                dist[&(dim.floats(), pass)][q][g]
-            });
+            let (pol, f, p) =
+                replay_policy(cfg, n_c, |dim, pass, g| dist[&(dim.floats(), pass)][q][g]);
             floats += f;
             packets += p;
             t_policy.push(t.elapsed().as_secs_f64() * 1e3);
@@ -1350,17 +1335,16 @@ pub fn markdown(res: &EvalReport) -> String {
         l.push(String::new());
         l.push("The same seeder under other policies (at its default margin):".into());
         l.push(String::new());
-        l.push("| alpha | contention | nearest by seeds kept | floats per grow raft | weights (codes / seeds) | top1 | decided | right | answers right | assigned one-to-one |".into());
-        l.push("|---|---|---|---|---|---|---|---|---|---|".into());
+        l.push("| alpha | contention | floats per grow raft | weights (codes / seeds) | top1 | decided | right | answers right | assigned one-to-one |".into());
+        l.push("|---|---|---|---|---|---|---|---|---|".into());
         for r in &w.fused_seeder_by_policy {
             let alpha = match r.alpha {
                 Alpha::Finite(a) => format!("{a:.2}"),
                 Alpha::Infinite(s) => s.into(),
             };
             l.push(format!(
-                "| {alpha} | {} | {} | {} | {:.2} / {:.2} | {} | {} | {} | {} | {} |",
+                "| {alpha} | {} | {} | {:.2} / {:.2} | {} | {} | {} | {} | {} |",
                 r.contention.map_or("none".into(), |c| format!("{c:.2}")),
-                r.seeds_kept,
                 na(&r.floats_per_candidate),
                 r.weights.codes,
                 r.weights.seeds,
