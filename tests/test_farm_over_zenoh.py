@@ -163,6 +163,13 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         assert res["decisions"] == expected and res["top1"] >= 80, res
         db = sqlite3.connect(run.robot_dir(run.seeder) / "seeder.sqlite")
         assert db.execute("SELECT COUNT(*) FROM growth").fetchone()[0] >= 4  # growth series reach the database
+        # Guesses only for rafts without a match, one grow raft each, none matched (decisions read first:
+        # the seeder rewrites its guesses after each decision).
+        decided = run.decisions()
+        guesses = db.execute("SELECT raft, grower, slot FROM guesses").fetchall()
+        taken = {(d["grower"], d["slot"]) for d in decided if d["matched"]}
+        assert {g[0] for g in guesses} <= {d["raft"] for d in decided if not d["matched"]}, guesses
+        assert len({(g[1], g[2]) for g in guesses}) == len(guesses) and not {(g[1], g[2]) for g in guesses} & taken
         db.close()
     finally:
         if listener is not None:
