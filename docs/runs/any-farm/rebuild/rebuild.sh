@@ -1,15 +1,18 @@
 #!/usr/bin/env bash
 # The any-farm chain from nothing: the wild base set trained by one config, the
-# held-out farms drawn, the base fitted to adaptation farm 3104 with 50 labelled
-# images and no hand-matched pairs, and scored on heldout farm 3100 (and on 3104 for
-# the margins, and zero-shot). Run from a directory of its own: WORK=/somewhere
-# rebuild.sh (farms/ and runs/ go there). 2 h 22 min on 2 cores, builds beside it.
+# held-out farms drawn, the base fitted to adaptation farm 3104 with LABELS labelled
+# images (50 unless set) and no hand-matched pairs, and scored on heldout farm 3100
+# (then zero-shot, and on 3104 for the margins). Run from a directory of its own:
+# WORK=/somewhere [LABELS=N] rebuild.sh (farms/ and runs/ go there). 2 h 22 min on
+# 2 cores, builds beside it.
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../../../.." && pwd)
 source "$ROOT/.nqr-env"
 cd "${WORK:?set WORK to a directory for farms/ and runs/}"
 T="$ROOT/scripts/nqr-train"
 NT="$ROOT/target/release/nqr-tools"   # cargo build --release -p nqr-tools
+LABELS=${LABELS:-50}
+A=adapt$LABELS-3104
 stamp() { echo "=== $(date -u +%H:%M:%S) $*"; }
 
 stamp base  # wild farms 21 and 22 are drawn first (into farms/)
@@ -25,13 +28,13 @@ rm -rf runs/wild-base/models && cp -r "$ROOT/models" runs/wild-base/models
 $T export --checkpoints runs/wild-base --out runs/wild-base/models --merge
 stamp adapt
 $T adapt --data farms/heldout-3104 --base runs/wild-base --models runs/wild-base/models \
-  --labels 50 --rounds 6 --pairs-from seed-plant --out runs/adapt50-3104 --quiet
-for farm in heldout-3100 heldout-3104; do
-  stamp "eval $farm"
-  $NT eval --data farms/$farm --models runs/adapt50-3104 --plant-cover soil-contrast --min-aligned 0 \
-    --json runs/eval-adapt50-3104-$farm.json > /dev/null
-done
-stamp zero-shot
-$NT eval --data farms/heldout-3100 --models runs/wild-base/models --plant-cover soil-contrast --min-aligned 0 \
-  --json runs/eval-wild-base-heldout-3100.json > /dev/null
+  --labels "$LABELS" --rounds 6 --pairs-from seed-plant --out runs/$A --quiet
+score() {  # score FARM MODELS NAME
+  stamp "eval $1 $3"
+  $NT eval --data farms/$1 --models "$2" --plant-cover soil-contrast --min-aligned 0 \
+    --json runs/eval-$3-$1.json > /dev/null
+}
+score heldout-3100 runs/$A $A
+score heldout-3100 runs/wild-base/models wild-base
+score heldout-3104 runs/$A $A
 stamp done
