@@ -118,11 +118,13 @@ pub fn assign_one_to_one(d: &[Vec<f32>]) -> Vec<Option<usize>> {
 pub const GUESS_RANKS: usize = 20;
 
 /// Best guesses for rafts left undecided: each raft's ranking (its grow rafts, best
-/// first, by any distance where smaller is nearer) cut to [`GUESS_RANKS`], then all
-/// rafts assigned one-to-one at once over those distances (rescaled together, so the
-/// order is kept), each group of rafts that share no grow raft with the others on its
-/// own (time windows keep those groups small on a farm). A raft whose grow rafts all go
-/// to others, or that has none, gets None.
+/// first, by any distance where smaller is nearer) cut to [`GUESS_RANKS`], then each
+/// group of rafts that share grow rafts (time windows keep those groups small on a
+/// farm) assigned one-to-one: as many rafts as can have a guess get one (a maximum
+/// matching), and among such assignments the one of least summed distance. A raft gets
+/// None only when it has no grow raft or its group has fewer grow rafts than rafts and
+/// it lost. Scaling or shifting distances changes nothing, and no group depends on
+/// another.
 pub fn assign_ranked<K: Clone + Eq + std::hash::Hash>(
     rankings: &[Vec<(K, f32)>],
 ) -> Vec<Option<K>> {
@@ -136,11 +138,6 @@ pub fn assign_ranked<K: Clone + Eq + std::hash::Hash>(
                 .collect()
         })
         .collect();
-    let finite = || cut.iter().flatten().map(|(_, d)| *d);
-    let lo = finite().fold(f32::INFINITY, f32::min);
-    let hi = finite().fold(f32::NEG_INFINITY, f32::max);
-    // assign_one_to_one takes code distances, from 0 to 2.
-    let scale = if hi > lo { 2.0 / (hi - lo) } else { 0.0 };
     let groups: Vec<Vec<K>> = cut
         .iter()
         .map(|r| r.iter().map(|(k, _)| k.clone()).collect())
@@ -149,7 +146,7 @@ pub fn assign_ranked<K: Clone + Eq + std::hash::Hash>(
         pathfinding::undirected::connected_components::separate_components(&groups);
     let mut members: std::collections::HashMap<usize, Vec<usize>> = Default::default();
     for (row, &c) in component.iter().enumerate() {
-        if c != usize::MAX {
+        if c != usize::MAX && !cut[row].is_empty() {
             members.entry(c).or_default().push(row);
         }
     }
@@ -165,18 +162,30 @@ pub fn assign_ranked<K: Clone + Eq + std::hash::Hash>(
                 });
             }
         }
-        let d: Vec<Vec<f32>> = rows
-            .iter()
-            .map(|&r| {
-                let mut row = vec![f32::INFINITY; cols.len()];
-                for (k, x) in &cut[r] {
-                    row[index[k]] = (x - lo) * scale;
-                }
-                row
-            })
-            .collect();
-        for (&r, a) in rows.iter().zip(assign_one_to_one(&d)) {
-            guess[r] = a.map(|c| cols[c].clone());
+        let finite = || rows.iter().flat_map(|&r| cut[r].iter().map(|(_, d)| *d));
+        let lo = finite().fold(f32::INFINITY, f32::min);
+        let hi = finite().fold(f32::NEG_INFINITY, f32::max);
+        // Integer costs 0..=UNIT per distance; a raft left without a guess costs more
+        // than all of the group's distances together, so the most rafts get one.
+        const UNIT: i64 = 1_000_000;
+        let unassigned = UNIT * (rows.len() as i64 + 1);
+        let scale = if hi > lo {
+            UNIT as f64 / f64::from(hi - lo)
+        } else {
+            0.0
+        };
+        let mut cost =
+            pathfinding::matrix::Matrix::new(rows.len(), cols.len().max(rows.len()), unassigned);
+        for (i, &r) in rows.iter().enumerate() {
+            for (k, x) in &cut[r] {
+                cost[(i, index[k])] = (f64::from(x - lo) * scale).round() as i64;
+            }
+        }
+        let (_, assigned) = pathfinding::kuhn_munkres::kuhn_munkres_min(&cost);
+        for (i, &c) in assigned.iter().enumerate() {
+            if c < cols.len() && cost[(i, c)] < unassigned {
+                guess[rows[i]] = Some(cols[c].clone());
+            }
         }
     }
     guess
@@ -240,6 +249,21 @@ mod tests {
             vec![("c", 40.0), ("d", 41.0)],
         ];
         assert_eq!(assign_ranked(&r), vec![Some("a"), Some("c")]);
+        // A chain: C can only have "a", so A takes "b" and B "c"; every raft gets a
+        // guess, with or without an unrelated raft of another scale beside them.
+        let chain = vec![
+            vec![("a", 0.1), ("b", 0.5)],
+            vec![("b", 0.1), ("c", 0.5)],
+            vec![("a", 0.5)],
+        ];
+        let want = vec![Some("b"), Some("c"), Some("a")];
+        assert_eq!(assign_ranked(&chain), want);
+        let mut beside = chain.clone();
+        beside.push(vec![("x", 0.1), ("y", 10.0)]);
+        assert_eq!(assign_ranked(&beside)[..3], want[..]);
+        // Fewer grow rafts than rafts: the nearest has it, the others go without.
+        let r = vec![vec![("a", 0.1)], vec![("a", 0.2)], vec![("a", 0.9)]];
+        assert_eq!(assign_ranked(&r), vec![Some("a"), None, None]);
         // A grow raft ranked below GUESS_RANKS is never guessed (uncut, the last raft
         // would get grow raft GUESS_RANKS, the only one nobody else wants).
         let long: Vec<(usize, f32)> = (0..=GUESS_RANKS).map(|i| (i, i as f32 + 1.0)).collect();

@@ -1070,6 +1070,9 @@ impl Matcher {
         ranking: Vec<(String, u8, f32)>,
         outcome: Outcome,
     ) -> Option<Cand> {
+        // JSON has no inf or NaN: one such entry would lose the stored ranking.
+        let ranking: Vec<(String, u8, f32)> =
+            ranking.into_iter().filter(|r| r.2.is_finite()).collect();
         let full: Vec<(Cand, f32)> = ranking
             .iter()
             .map(|(g, s, d)| ((g.clone(), *s), *d))
@@ -1171,7 +1174,9 @@ impl Matcher {
     /// rafts are unsure between the same grow rafts, the one-to-one assignment is right
     /// more often than each raft's own nearest (docs/results.md).
     fn guess(&mut self) {
-        self.guesses_stale = false;
+        if self.db_retry_at.is_some_and(|t| self.now < t) {
+            return; // still stale: tried again once the database takes writes
+        }
         let open: Vec<&Query> = self
             .queries
             .iter()
@@ -1200,9 +1205,15 @@ impl Matcher {
             })
             .collect();
         if let Err(e) = self.store.set_guesses(&rows) {
-            warn!("database: {e} (guesses not stored)");
+            // The old guesses may name grow rafts taken since: keep trying.
+            warn!("database: {e} (guesses not stored; tried again in 10 s)");
+            self.stats.database_error = Some(e.to_string());
+            self.db_retry_at = Some(self.now + Duration::from_secs(10));
             return;
         }
+        self.guesses_stale = false;
+        self.stats.database_error = None;
+        self.db_retry_at = None;
         if rows.len() as u64 != self.stats.guesses {
             info!(
                 guesses = rows.len(),

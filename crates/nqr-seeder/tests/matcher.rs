@@ -565,6 +565,7 @@ fn rafts_without_a_decision_are_guessed_one_grow_raft_each() {
             .collect();
         g
     };
+    let want = vec![("0001".to_string(), 0, 1), ("0002".to_string(), 1, 2)];
     {
         let (mut m, _) = open(&cfg, now);
         m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0), now);
@@ -588,15 +589,24 @@ fn rafts_without_a_decision_are_guessed_one_grow_raft_each() {
             .map(|d| d.ranking[0].1)
             .collect();
         assert_eq!(nearest, vec![0, 0], "each raft's own nearest is slot 0");
-        let want = vec![("0001".to_string(), 0, 1), ("0002".to_string(), 1, 2)];
         assert_eq!(guesses(&cfg), want);
         assert_eq!(m.stats.guesses, 2);
     }
-    // Restarted with a lower margin, the guesses are made again from the stored
-    // rankings; a grow raft that then matches raft 42 leaves raft 43 its own nearest.
+    // Restarted, the guesses are made again from the stored rankings at the first tick,
+    // before any raft is ranked again (that waits for settle_s).
+    Store::open(&cfg.database, MODEL)
+        .unwrap()
+        .set_guesses(&[])
+        .unwrap();
+    {
+        let (mut m, _) = open(&cfg, now);
+        m.handle(Event::Tick, now);
+        assert_eq!(guesses(&cfg), want);
+    }
+    // With a lower margin, a grow raft that then matches raft 42 leaves raft 43 its own
+    // nearest.
     cfg.seed_plant_margin = 0.2;
     let (mut m, _) = open(&cfg, now);
-    assert_eq!(guesses(&cfg).len(), 2);
     let at = T0 + 11 * DAY;
     m.handle(announce("G002", &[3], at), now);
     m.handle(growth_of("G002", 3, 42, at), now);
