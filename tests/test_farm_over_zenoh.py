@@ -46,6 +46,22 @@ def small_farm(tmp_path_factory):
     return Farm.open(d)
 
 
+def _max_matching(rows: list[list]) -> int:
+    """Size of a maximum matching of rows to the columns each lists (augmenting paths)."""
+    owner: dict = {}
+
+    def place(r: int, seen: set) -> bool:
+        for c in rows[r]:
+            if c not in seen:
+                seen.add(c)
+                if c not in owner or place(owner[c], seen):
+                    owner[c] = r
+                    return True
+        return False
+
+    return sum(place(r, set()) for r in range(len(rows)))
+
+
 def _wait(cond, timeout: float, what: str):
     t0 = time.time()
     while time.time() - t0 < timeout:
@@ -164,12 +180,20 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         db = sqlite3.connect(run.robot_dir(run.seeder) / "seeder.sqlite")
         assert db.execute("SELECT COUNT(*) FROM growth").fetchone()[0] >= 4  # growth series reach the database
         # Guesses only for rafts without a match, one grow raft each, none matched (decisions read first:
-        # the seeder rewrites its guesses after each decision).
+        # the seeder rewrites its guesses after each decision); and as many as the rankings allow: at
+        # least a maximum matching of the stored rankings (the 5 nearest each; the seeder's own lists
+        # are longer) over the grow rafts left. On this farm every grow raft is usually taken, so that
+        # bound is 0; crates/nqr-seeder/tests/matcher.rs makes the seeder guess.
         decided = run.decisions()
         guesses = db.execute("SELECT raft, grower, slot FROM guesses").fetchall()
         taken = {(d["grower"], d["slot"]) for d in decided if d["matched"]}
+        announced = set(db.execute("SELECT grower, slot FROM candidates").fetchall())
         assert {g[0] for g in guesses} <= {d["raft"] for d in decided if not d["matched"]}, guesses
         assert len({(g[1], g[2]) for g in guesses}) == len(guesses) and not {(g[1], g[2]) for g in guesses} & taken
+        open_ranked = [[(g, s) for g, s, _ in d["ranking"] if (g, s) not in taken and (g, s) in announced]
+                       for d in decided if not d["matched"]]  # fmt: skip
+        assert len(guesses) >= _max_matching(open_ranked), (guesses, open_ranked)
+        _wait(lambda: run.status().get("guesses") == len(guesses), 10, f"status to count {len(guesses)} guesses")
         db.close()
     finally:
         if listener is not None:
