@@ -14,8 +14,11 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import maximum_bipartite_matching
 
 from nqr_train import protocol
 from nqr_train.dataset import Farm
@@ -47,19 +50,12 @@ def small_farm(tmp_path_factory):
 
 
 def _max_matching(rows: list[list]) -> int:
-    """Size of a maximum matching of rows to the columns each lists (augmenting paths)."""
-    owner: dict = {}
-
-    def place(r: int, seen: set) -> bool:
-        for c in rows[r]:
-            if c not in seen:
-                seen.add(c)
-                if c not in owner or place(owner[c], seen):
-                    owner[c] = r
-                    return True
-        return False
-
-    return sum(place(r, set()) for r in range(len(rows)))
+    """Size of a maximum matching of rows to the columns each lists."""
+    cols = sorted({c for r in rows for c in r})
+    m = np.zeros((len(rows), max(len(cols), 1)), dtype=np.int8)
+    for i, r in enumerate(rows):
+        m[i, [cols.index(c) for c in r]] = 1
+    return int((maximum_bipartite_matching(csr_matrix(m), perm_type="column") >= 0).sum())
 
 
 def _wait(cond, timeout: float, what: str):

@@ -1,6 +1,6 @@
 //! Seeder side: the guesses for seeding rafts left without a decision
 //! (`ensemble::assign_ranked`), which the seeder recomputes on the tick after any
-//! change. Worst case for its Kuhn-Munkres: every undecided raft ranks 20 grow rafts of
+//! change. One Kuhn-Munkres over them all: every undecided raft ranks 20 grow rafts of
 //! a window that slides along the farm, so all of them chain into one group.
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
