@@ -11,7 +11,7 @@ import socket
 import sqlite3
 import subprocess
 import time
-from datetime import datetime
+from datetime import datetime, timedelta
 from pathlib import Path
 
 import numpy as np
@@ -179,7 +179,7 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         # the seeder rewrites its guesses after each decision); and as many as the rankings allow: at
         # least a maximum matching of the stored rankings (the 5 nearest each; the seeder's own lists
         # are longer) over the grow rafts left. On this farm every grow raft is usually taken, so that
-        # bound is 0; crates/nqr-seeder/tests/matcher.rs makes the seeder guess.
+        # bound is 0; test_a_seeder_that_decides_nothing_guesses_every_raft makes it bite.
         decided = run.decisions()
         guesses = db.execute("SELECT raft, grower, slot FROM guesses").fetchall()
         taken = {(d["grower"], d["slot"]) for d in decided if d["matched"]}
@@ -230,6 +230,48 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
     assert c["pass"] == 0 and c["floats"] == 16 and abs(sum(x * x for x in c["code"]) - 1) < 0.05
     d = kinds["decision"]
     assert d["raft"].startswith("S00/") and d["match"]["passes"] >= 1
+
+
+def test_a_seeder_that_decides_nothing_guesses_every_raft(small_farm, tmp_path):
+    """A seeder whose max_distance no grow raft meets says "no match" for every seeding raft,
+    and guesses for each it still keeps, over Zenoh's codes: one grow raft each, at least as
+    many as a maximum matching of its stored rankings allows, and mostly the right one."""
+    run = FarmRun(small_farm, tmp_path / "robots", _free_port(), profile=PROFILE, settle_s=2.0, growth=False,
+                  max_distance=0.01)  # fmt: skip
+    run.layout()
+    truth = {p["seeding"]: (p["grower"], int(p["slot"])) for p in small_farm.correspondence()["pairs"]}
+    # Retention (60 days back from the newest seeding image) forgets "no match" rafts
+    # seeded earlier: they keep their decision and get no guess.
+    seeded = {f"{c['robot']}/{Path(c['image']).stem}": datetime.fromisoformat(c["time"].replace("Z", "+00:00"))
+              for c in small_farm.meta["captures"] if c["robot"] in run.seeders}  # fmt: skip
+    kept = {r for r, t in seeded.items() if max(seeded.values()) - t <= timedelta(days=60)}
+    assert 8 <= len(kept & set(truth)) < len(seeded), (len(kept), len(seeded))
+    run.start()
+    try:
+        _wait(lambda: run.status(), 60, "the seeder to start")
+        run.feed_seeding()
+        run.feed_growing(0)
+        _wait(lambda: len([d for d in run.decisions() if d["raft"] in truth]) >= run.expected_queries(), 180,
+              "every raft tried")  # fmt: skip
+        time.sleep(3.0)  # settle: the last rankings in, guesses made again
+        assert run.status()["forgotten_seeding_rafts"] == len(seeded) - len(kept), run.status()
+        decided = run.decisions()
+        assert decided and not any(d["matched"] for d in decided), [d for d in decided if d["matched"]]
+        db = sqlite3.connect(run.robot_dir(run.seeder) / "seeder.sqlite")
+        guesses = db.execute("SELECT raft, grower, slot FROM guesses").fetchall()
+        announced = set(db.execute("SELECT grower, slot FROM candidates").fetchall())
+        db.close()
+        assert {g[0] for g in guesses} <= kept, guesses
+        assert len({g[0] for g in guesses}) == len(guesses) and len({(g[1], g[2]) for g in guesses}) == len(guesses)
+        rankings = [[(g, s) for g, s, _ in d["ranking"] if (g, s) in announced] for d in decided if d["raft"] in kept]
+        bound = _max_matching(rankings)
+        assert bound >= len(kept) // 2 and len(guesses) >= bound, (len(guesses), bound, len(kept))
+        right = sum(1 for r, g, s in guesses if truth.get(r) == (g, s))
+        assert right >= 0.8 * len(kept & set(truth)), (right, len(kept & set(truth)), guesses)
+        _wait(lambda: run.status().get("guesses") == len(guesses), 10, f"status to count {len(guesses)} guesses")
+    finally:
+        codes = run.stop_all()
+    assert all(c == 0 for c in codes.values()), codes
 
 
 def test_two_seeders_match_their_own_rafts_against_the_same_growers(tmp_path):

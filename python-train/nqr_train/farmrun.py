@@ -109,6 +109,8 @@ class FarmRun:
     models: Path = ROOT / "models"
     profile: str = "release"
     settle_s: float = 3.0
+    # The seeder's policy.max_distance: a best grow raft farther than this is "no match".
+    max_distance: float = 1.25
     growth: bool = True  # growers publish growth series (off when measuring matching bytes)
     # Robots authenticate with passwords and the router enforces each one's access
     # (`nqr-seeder credentials`; docs/deploy.md, "Credentials and access").
@@ -179,9 +181,8 @@ class FarmRun:
             f'models = "{self.models}"\ndatabase = "{d / "seeder.sqlite"}"\nstatus_file = "{d / "status.json"}"\n'
             f'format = "int8"\nthreads = 2\npoll_ms = 200\n'
             f"[policy]\nalpha = 0.2\npasses_16 = 10\npasses_128 = 10\ngermination_days = [3.0, 30.0]\n"
-            f"contention = 0.15\nmax_distance = 1.25\nsettle_s = {self.settle_s}\nrequest_timeout_ms = 3000\n"
-            + net
-            + self._password(name)
+            f"contention = 0.15\nmax_distance = {self.max_distance}\nsettle_s = {self.settle_s}\n"
+            "request_timeout_ms = 3000\n" + net + self._password(name)
         )
 
     @property
