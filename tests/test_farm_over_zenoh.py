@@ -269,6 +269,16 @@ def test_a_seeder_that_decides_nothing_guesses_every_raft(small_farm, tmp_path):
         right = sum(1 for r, g, s in guesses if truth.get(r) == (g, s))
         assert right >= 0.8 * len(kept & set(truth)), (right, len(kept & set(truth)), guesses)
         _wait(lambda: run.status().get("guesses") == len(guesses), 10, f"status to count {len(guesses)} guesses")
+        # The operator's view, read beside the running daemon, says the same.
+        view = json.loads(subprocess.run(
+            [binary("nqr-seeder", PROFILE), "rafts", "--config", run.robot_dir(run.seeder) / "seeder.toml", "--json"],
+            check=True, capture_output=True, text=True).stdout)  # fmt: skip
+        c = view["counts"]
+        assert (c["matched"], c["guess"], c["no_match"]) == (0, len(guesses), len(decided) - len(guesses)), c
+        assert {r["raft"]: (r["grower"], r["slot"]) for r in view["rafts"] if r["state"] == "guess"} == {
+            g[0]: (g[1], g[2]) for g in guesses
+        }
+        assert not [p for p in view["problems"] if "status" in p], view["problems"]
     finally:
         codes = run.stop_all()
     assert all(c == 0 for c in codes.values()), codes

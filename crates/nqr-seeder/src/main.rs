@@ -33,6 +33,26 @@ enum Command {
         )]
         config: PathBuf,
     },
+    /// The farm at a glance, from the seeder's database and status (safe beside the
+    /// running daemon): which grow raft each seeding raft became or is best guessed
+    /// to be, how sure, and what is wrong.
+    Rafts {
+        #[arg(
+            long,
+            env = "NQR_SEEDER_CONFIG",
+            default_value = "/etc/nqr/seeder.toml"
+        )]
+        config: PathBuf,
+        /// JSON instead of the table.
+        #[arg(long)]
+        json: bool,
+        /// Only the seeding rafts without a decision.
+        #[arg(long)]
+        undecided: bool,
+        /// Exit 1 when a problem is listed (for a monitoring check).
+        #[arg(long)]
+        check: bool,
+    },
     /// A Zenoh router: open on the given endpoints (tests and the demo), or as a
     /// configuration says (`credentials`' router.json5: authenticated, access-controlled).
     Router {
@@ -130,6 +150,27 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 nqr_seeder::daemon::run(cfg, stop).await
             })?;
             serde_json::to_string_pretty(&stats)?
+        }
+        Command::Rafts {
+            config,
+            json,
+            undecided,
+            check,
+        } => {
+            let mut report = nqr_seeder::rafts::read(&SeederConfig::load(&config)?)?;
+            if undecided {
+                report = report.undecided();
+            }
+            let text = if json {
+                serde_json::to_string_pretty(&report)?
+            } else {
+                report.text()
+            };
+            nqr_node::logging::print(text.trim_end())?;
+            if check && !report.problems.is_empty() {
+                anyhow::bail!("{} problem(s), listed above", report.problems.len());
+            }
+            return Ok(());
         }
         Command::Router { listen, config } => {
             nqr_node::logging::init();

@@ -130,6 +130,29 @@ impl Store {
         }
     }
 
+    /// Open an existing database to read only, beside a running daemon (WAL readers do
+    /// not block it): nothing is created or changed.
+    pub fn open_read_only(path: &Path) -> anyhow::Result<Self> {
+        if !path.exists() {
+            anyhow::bail!(
+                "{}: no database; has the seeder run with this configuration?",
+                path.display()
+            );
+        }
+        let db = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+            .and_then(|db| {
+                db.query_row("SELECT COUNT(*) FROM meta", [], |_| Ok(()))?;
+                Ok(db)
+            })
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "{}: {e} (not a seeder's database, or not readable by this user: run as root or as nqr)",
+                    path.display()
+                )
+            })?;
+        Ok(Self { db })
+    }
+
     pub fn add_seeding(&self, row: &SeedingRow) -> Sql<()> {
         let (cells, dim, data) = match &row.features {
             Some([a, b]) => {
@@ -178,6 +201,16 @@ impl Store {
                 features,
             })
         })?;
+        rows.collect()
+    }
+
+    /// (raft, seeded_ms, whether its features are kept) of every seeding raft, without
+    /// reading the features. Retention drops a matched raft's features.
+    pub fn seeding_summary(&self) -> Sql<Vec<(String, i64, bool)>> {
+        let mut st = self.db.prepare(
+            "SELECT raft, seeded_ms, features IS NOT NULL FROM seeding_rafts ORDER BY raft",
+        )?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?;
         rows.collect()
     }
 

@@ -1,0 +1,179 @@
+//! `nqr-seeder rafts`: the operator's view read from a seeder's database and status.
+
+use ndarray::Array2;
+use nqr_seeder::SeederConfig;
+use nqr_seeder::rafts::{self, State};
+use nqr_seeder::store::{DecisionRow, GuessRow, SeedingRow, Store};
+
+const DAY_MS: i64 = 86_400_000;
+
+fn config(dir: &std::path::Path) -> SeederConfig {
+    let text = include_str!("../../../deploy/seeder.toml");
+    let mut cfg: SeederConfig = nqr_node::config::parse_toml(text).unwrap();
+    cfg.database = dir.join("seeder.sqlite");
+    cfg.status_file = Some(dir.join("status.json"));
+    cfg.validate().unwrap();
+    cfg
+}
+
+fn seeding(store: &Store, raft: &str, seeded_ms: i64, aligned: bool) {
+    let f = Array2::<f32>::zeros((2, 3));
+    store
+        .add_seeding(&SeedingRow {
+            raft: raft.into(),
+            image: format!("/cam/{raft}.jpg"),
+            seeded_ms,
+            features: aligned.then(|| [f.clone(), f]),
+        })
+        .unwrap();
+}
+
+fn decision(store: &Store, raft: &str, matched: Option<(&str, u8)>, reason: &str) {
+    let d = DecisionRow {
+        raft: raft.into(),
+        matched: matched.map(|(g, s)| (g.to_string(), s, 0, false)),
+        distance: 0.4,
+        margin: 0.3,
+        passes: 2,
+        reason: reason.into(),
+        decided_ms: 0,
+        ranking: vec![("G001".into(), 4, 0.4)],
+    };
+    store.add_decision(&d, &format!("k/{raft}"), b"m").unwrap();
+}
+
+#[test]
+fn every_seeding_raft_is_shown_with_its_state_and_the_status_problems() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let t0 = 1_770_000_000_000;
+    {
+        let store = Store::open(&cfg.database, "m1").unwrap();
+        seeding(&store, "S00/a", t0, true);
+        seeding(&store, "S00/b", t0, true);
+        seeding(&store, "S00/c", t0, true);
+        seeding(&store, "S00/d", t0 + DAY_MS, true);
+        seeding(&store, "S00/e", t0, false);
+        decision(&store, "S00/a", Some(("G001", 4)), "");
+        decision(&store, "S00/b", None, "margin 0.05 below 0.2");
+        decision(
+            &store,
+            "S00/c",
+            None,
+            "no candidate answered in 10 pass(es)",
+        );
+        store
+            .set_guesses(&[GuessRow {
+                raft: "S00/b".into(),
+                grower: "G002".into(),
+                slot: 7,
+                distance: 0.6,
+                rank: 2,
+            }])
+            .unwrap();
+    }
+    std::fs::write(
+        cfg.status_file.as_ref().unwrap(),
+        r#"{"alignment": {"problem": "the models do not fit this farm's images"},
+            "bad_messages": 2, "dropped": {"model": 2}, "timeouts": 0}"#,
+    )
+    .unwrap();
+    let r = rafts::read(&cfg).unwrap();
+    let states: Vec<(&str, State)> = r.rafts.iter().map(|l| (l.raft.as_str(), l.state)).collect();
+    assert_eq!(
+        states,
+        [
+            ("S00/a", State::Matched),
+            ("S00/b", State::Guess),
+            ("S00/c", State::NoMatch),
+            ("S00/d", State::Waiting),
+            ("S00/e", State::NotAligned),
+        ]
+    );
+    let (a, b) = (&r.rafts[0], &r.rafts[1]);
+    assert_eq!(
+        (a.grower.as_deref(), a.slot, a.margin),
+        (Some("G001"), Some(4), Some(0.3))
+    );
+    assert_eq!(
+        (b.grower.as_deref(), b.slot, b.rank),
+        (Some("G002"), Some(7), Some(2))
+    );
+    assert!(
+        b.note.starts_with("2nd of the grow rafts left"),
+        "{}",
+        b.note
+    );
+    // Seeded a day after the others: its window opens 7 days after (deploy/seeder.toml).
+    assert!(
+        r.rafts[3].note.contains("2026-02-10 02:40 to 2026-02-17"),
+        "{}",
+        r.rafts[3].note
+    );
+    let c = &r.counts;
+    assert_eq!(
+        (
+            c.seeding_rafts,
+            c.matched,
+            c.guess,
+            c.no_match,
+            c.waiting,
+            c.not_aligned
+        ),
+        (5, 1, 1, 1, 1, 1)
+    );
+    assert_eq!(r.problems.len(), 2, "{:?}", r.problems);
+    assert!(
+        r.problems[0].contains("do not fit") && r.problems[1].contains("model: 2"),
+        "{:?}",
+        r.problems
+    );
+    let text = r.text();
+    assert!(
+        text.contains("G002/7?")
+            && text.contains("not aligned")
+            && text.contains("problems:\n  - alignment"),
+        "{text}"
+    );
+    assert_eq!(rafts::read(&cfg).unwrap().undecided().rafts.len(), 4);
+
+    // A status the daemon stopped rewriting says so; a missing one too.
+    let old = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+    std::fs::File::options()
+        .write(true)
+        .open(cfg.status_file.as_ref().unwrap())
+        .unwrap()
+        .set_modified(old)
+        .unwrap();
+    let p = rafts::read(&cfg).unwrap().problems;
+    assert!(p.iter().any(|p| p.contains("written 60 min ago")), "{p:?}");
+    std::fs::remove_file(cfg.status_file.as_ref().unwrap()).unwrap();
+    let p = rafts::read(&cfg).unwrap().problems;
+    assert!(
+        p.len() == 1 && p[0].contains("status.json") && p[0].contains("running"),
+        "{p:?}"
+    );
+}
+
+#[test]
+fn a_missing_or_foreign_database_is_named_and_never_created() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    let e = rafts::read(&cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("seeder.sqlite") && e.contains("no database"),
+        "{e}"
+    );
+    assert!(!cfg.database.exists());
+    cfg.database = dir.path().join("not-a-db.sqlite");
+    std::fs::write(
+        &cfg.database,
+        b"this is not SQLite, it is a text file of some length",
+    )
+    .unwrap();
+    let e = rafts::read(&cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("not-a-db.sqlite") && e.contains("not a seeder's database"),
+        "{e}"
+    );
+}
