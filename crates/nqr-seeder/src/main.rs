@@ -49,6 +49,9 @@ enum Command {
         /// Only the seeding rafts without a decision.
         #[arg(long)]
         undecided: bool,
+        /// One grower's bench instead: which seeding raft each of its grow rafts came from.
+        #[arg(long)]
+        grower: Option<String>,
         /// Exit 1 when a problem is listed (for a monitoring check).
         #[arg(long)]
         check: bool,
@@ -155,16 +158,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             config,
             json,
             undecided,
+            grower,
             check,
         } => {
             let mut report = nqr_seeder::rafts::read(&SeederConfig::load(&config)?)?;
             if undecided {
                 report = report.undecided();
             }
-            let text = if json {
-                serde_json::to_string_pretty(&report)?
-            } else {
-                report.text()
+            let text = match (json, &grower) {
+                (true, Some(g)) => serde_json::to_string_pretty(&report.clone().only_grower(g))?,
+                (true, None) => serde_json::to_string_pretty(&report)?,
+                (false, Some(g)) => report.bench_text(g),
+                (false, None) => report.text(),
             };
             nqr_node::logging::print(text.trim_end())?;
             if check && !report.problems.is_empty() {

@@ -58,6 +58,20 @@ pub struct RaftLine {
     pub note: String,
 }
 
+/// A grow raft this seeder heard of, with the seeding raft it came from as far as
+/// this seeder knows (decided, or its best guess).
+#[derive(Debug, Clone, Serialize)]
+pub struct GrowLine {
+    pub grower: String,
+    pub slot: u8,
+    /// Its first capture's time.
+    pub first_seen_ms: i64,
+    pub raft: Option<String>,
+    /// `matched` or `guess`; None: no seeding raft of this seeder.
+    pub state: Option<State>,
+    pub margin: Option<f32>,
+}
+
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Counts {
     pub seeding_rafts: usize,
@@ -79,6 +93,8 @@ pub struct Report {
     /// What an operator should look at; empty when nothing is wrong.
     pub problems: Vec<String>,
     pub rafts: Vec<RaftLine>,
+    /// Every grow raft heard of, by grower and slot.
+    pub grow_rafts: Vec<GrowLine>,
 }
 
 /// Read the report of the seeder `cfg` describes. Errors name the file and what is wrong.
@@ -90,6 +106,7 @@ pub fn read(cfg: &SeederConfig) -> anyhow::Result<Report> {
     let decisions = store.decisions().map_err(err)?;
     let guesses = store.guesses().map_err(err)?;
     let rafts = lines(cfg, &seeding, &decisions, &guesses);
+    let grow_rafts = grow_lines(&store.candidates().map_err(err)?, &rafts);
     let mut counts = Counts {
         seeding_rafts: rafts.len(),
         ..Counts::default()
@@ -115,7 +132,29 @@ pub fn read(cfg: &SeederConfig) -> anyhow::Result<Report> {
         counts,
         problems,
         rafts,
+        grow_rafts,
     })
+}
+
+fn grow_lines(candidates: &[crate::store::CandidateRow], rafts: &[RaftLine]) -> Vec<GrowLine> {
+    let from: HashMap<(&str, u8), &RaftLine> = rafts
+        .iter()
+        .filter_map(|r| Some(((r.grower.as_deref()?, r.slot?), r)))
+        .collect();
+    candidates
+        .iter()
+        .map(|c| {
+            let r = from.get(&(c.grower.as_str(), c.slot));
+            GrowLine {
+                grower: c.grower.clone(),
+                slot: c.slot,
+                first_seen_ms: c.captured_ms,
+                raft: r.map(|r| r.raft.clone()),
+                state: r.map(|r| r.state),
+                margin: r.and_then(|r| r.margin),
+            }
+        })
+        .collect()
 }
 
 fn lines(
@@ -308,6 +347,61 @@ impl Report {
     pub fn undecided(mut self) -> Self {
         self.rafts.retain(|r| r.state != State::Matched);
         self
+    }
+
+    /// Only one grower's grow rafts and the seeding rafts decided or guessed onto them.
+    pub fn only_grower(mut self, grower: &str) -> Self {
+        self.grow_rafts.retain(|g| g.grower == grower);
+        self.rafts.retain(|r| r.grower.as_deref() == Some(grower));
+        self
+    }
+
+    /// One grower's bench: which seeding raft each of its grow rafts came from.
+    pub fn bench_text(&self, grower: &str) -> String {
+        let slots: Vec<&GrowLine> = self
+            .grow_rafts
+            .iter()
+            .filter(|g| g.grower == grower)
+            .collect();
+        if slots.is_empty() {
+            return format!(
+                "no grow raft of {grower} heard of by seeder {}",
+                self.seeder
+            );
+        }
+        let n = |s: State| slots.iter().filter(|g| g.state == Some(s)).count();
+        let mut out = format!(
+            "bench {grower} (seeder {}): {} grow rafts heard of, {} matched, {} with a best guess, \
+             {} from no seeding raft of this seeder\n\n{:<4} {:<16}  {:<14} {:<8} {:>6}\n",
+            self.seeder,
+            slots.len(),
+            n(State::Matched),
+            n(State::Guess),
+            slots.iter().filter(|g| g.state.is_none()).count(),
+            "slot",
+            "first seen (UTC)",
+            "seeding raft",
+            "state",
+            "margin"
+        );
+        for g in slots {
+            let raft = match (&g.raft, g.state) {
+                (Some(r), Some(State::Guess)) => format!("{r}?"),
+                (Some(r), _) => r.clone(),
+                _ => "-".into(),
+            };
+            let line = format!(
+                "{:<4} {:<16}  {:<14} {:<8} {:>6}",
+                g.slot,
+                date(g.first_seen_ms),
+                raft,
+                g.state.map_or("-", State::word),
+                g.margin.map_or("-".into(), |m| format!("{m:.3}"))
+            );
+            out.push_str(line.trim_end());
+            out.push('\n');
+        }
+        out
     }
 
     /// The text an operator reads: a summary, the problems, a line per seeding raft.

@@ -3,7 +3,7 @@
 use ndarray::Array2;
 use nqr_seeder::SeederConfig;
 use nqr_seeder::rafts::{self, State};
-use nqr_seeder::store::{DecisionRow, GuessRow, SeedingRow, Store};
+use nqr_seeder::store::{CandidateRow, DecisionRow, GuessRow, SeedingRow, Store};
 
 const DAY_MS: i64 = 86_400_000;
 
@@ -71,6 +71,16 @@ fn every_seeding_raft_is_shown_with_its_state_and_the_status_problems() {
                 rank: 2,
             }])
             .unwrap();
+        for (g, slot) in [("G001", 4), ("G002", 7), ("G003", 1)] {
+            let c = CandidateRow {
+                grower: g.into(),
+                slot,
+                capture: 0,
+                captured_ms: t0 + 10 * DAY_MS,
+                score: 0.9,
+            };
+            store.add_candidate(&c).unwrap();
+        }
     }
     std::fs::write(
         cfg.status_file.as_ref().unwrap(),
@@ -136,6 +146,29 @@ fn every_seeding_raft_is_shown_with_its_state_and_the_status_problems() {
         "{text}"
     );
     assert_eq!(rafts::read(&cfg).unwrap().undecided().rafts.len(), 4);
+    // The benches: which seeding raft each grow raft came from, as far as this seeder knows.
+    let grow: Vec<_> = r
+        .grow_rafts
+        .iter()
+        .map(|g| (g.grower.as_str(), g.slot, g.raft.as_deref(), g.state))
+        .collect();
+    assert_eq!(
+        grow,
+        [
+            ("G001", 4, Some("S00/a"), Some(State::Matched)),
+            ("G002", 7, Some("S00/b"), Some(State::Guess)),
+            ("G003", 1, None, None),
+        ]
+    );
+    let bench = r.bench_text("G002");
+    assert!(
+        bench.contains("1 grow rafts heard of, 0 matched, 1 with a best guess")
+            && bench.contains("S00/b?"),
+        "{bench}"
+    );
+    assert!(r.bench_text("G009").contains("no grow raft of G009"));
+    let only = r.clone().only_grower("G001");
+    assert_eq!((only.rafts.len(), only.grow_rafts.len()), (1, 1));
 
     // A status the daemon stopped rewriting says so; a missing one too.
     let old = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
