@@ -111,7 +111,7 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
         _publish(port, "nqr/v1/announce/G999", b"\x00garbage")
         _publish(port, "nqr/v1/announce/G998", b"NQR\x01\x01\x00\x00\x00\x07nqr-9.9\x04G998\x00\x00\x00\x00" + bytes(9))
         # A well-formed announcement naming G998, put under G997's key: someone pretending.
-        model = json.loads((Path(run.models) / "manifest.json").read_text())["model_version"]
+        model = protocol.model_id(json.loads((Path(run.models) / "manifest.json").read_text()))
         _publish(
             port,
             "nqr/v1/announce/G997",
@@ -211,7 +211,7 @@ def test_daemons_match_the_farm_and_survive_restarts(small_farm, tmp_path):
     assert all(c == 0 for c in codes.values()), codes  # SIGTERM: clean stops
 
     # What the Python client heard decodes per docs/protocol.md.
-    model = json.loads((Path(run.models) / "manifest.json").read_text())["model_version"]
+    model = protocol.model_id(json.loads((Path(run.models) / "manifest.json").read_text()))
     kinds = {}
     for b in seen:
         try:
@@ -456,7 +456,7 @@ def test_a_restarted_grower_sends_nothing_again_and_keeps_its_capture_numbers(tm
         os.replace(camera / ".late.part", camera / "late.jpg")
         _wait(lambda: len(codes) >= 3, 60, "the late capture's codes")
         assert sorted(c["codes"][0]["capture"] for c in codes) == [0, 1, 2], codes
-        model = json.loads((Path(run.models) / "manifest.json").read_text())["model_version"]
+        model = protocol.model_id(json.loads((Path(run.models) / "manifest.json").read_text()))
         slots = [c["slot"] for c in codes[-1]["codes"]]
         ask = protocol.encode_request(model, "S00", g, [(s, 2, 1, 16) for s in slots] + [(s, 0, 3, 128) for s in slots])
 

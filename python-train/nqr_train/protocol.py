@@ -7,14 +7,26 @@ Python tools that listen to a farm.
 
 from __future__ import annotations
 
+import hashlib
 import struct
 
 KINDS = {1: "announce", 2: "codes", 3: "request", 4: "decision", 5: "growth"}
 FORMATS = {0: ("f32", 4), 1: ("f16", 2), 2: ("int8", 1)}
 
 
+# The networks whose weights make the codes (docs/protocol.md, "Model identity").
+CODE_FILES = [f"matching_{side}_{net}.onnx" for side in "SG" for net in ("patches", "ens16", "ens128")]
+
+
 class WireError(ValueError):
     pass
+
+
+def model_id(manifest: dict) -> str:
+    """The model identity robots stamp on their messages, from a manifest.json's contents."""
+    sha = {m["file"]: m["sha256"] for m in manifest["models"]}
+    h = hashlib.sha256("".join(sha[f] + "\n" for f in CODE_FILES).encode()).hexdigest()
+    return f"{manifest['model_version']}+{h[:12]}"
 
 
 class _Reader:

@@ -162,8 +162,9 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
         Side::Growing.letter(),
         1,
     )?));
+    let model = manifest.model_id()?;
     let state = Arc::new(Mutex::new(State {
-        model: manifest.model_version.clone(),
+        model: model.clone(),
         captures: BTreeMap::new(),
         alignment: cfg.alignment.health(),
         stats: Stats {
@@ -206,7 +207,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     write_status(&cfg, &state);
     info!(
         bench,
-        model = manifest.model_version,
+        model,
         camera_dir = %cfg.camera_dir.display(),
         "grower started"
     );
@@ -313,7 +314,7 @@ pub async fn run(cfg: GrowerConfig, shutdown: impl Future<Output = ()>) -> anyho
     let mut poll = tokio::time::interval(Duration::from_millis(cfg.poll_ms));
     let mut heartbeat = tokio::time::interval(Duration::from_secs(cfg.announce_every_s.max(1)));
     heartbeat.tick().await;
-    let mut journal = Journal::open(cfg.state_file.as_deref(), &cfg.camera_dir);
+    let mut journal = Journal::open(cfg.state_file.as_deref(), &cfg.camera_dir, &model);
     let mut next = journal.next_capture();
     loop {
         tokio::select! {
@@ -586,6 +587,7 @@ impl Worker {
                 file: String::new(),
                 captured_ms,
                 rafts: records,
+                model: None, // the journal's
             },
             features,
             forgotten,

@@ -98,7 +98,7 @@ pub fn encode(
         )?);
     }
     Ok(Report {
-        model: manifest.model_version.clone(),
+        model: manifest.model_id()?,
         threads: cfg.threads,
         arch: std::env::consts::ARCH,
         images: out,

@@ -7,6 +7,9 @@
 //! background model, no raft or vertex network) and reads the cell features of its last
 //! `keep_captures` captures, which answer requests for further passes, from
 //! `<state_file>.features/<capture>`. A file not named by number keeps its number.
+//! Every line names the models (`Manifest::model_id`) that made it: a state of other
+//! models is kept aside and every capture encoded and published anew, since its
+//! features and codes are not these models'.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
@@ -36,11 +39,15 @@ pub struct Entry {
     pub captured_ms: i64,
     #[serde(default)]
     pub rafts: Vec<RaftRecord>,
+    /// The models that encoded it (the journal fills it in; None from older builds).
+    #[serde(default)]
+    pub model: Option<String>,
 }
 
 #[derive(Debug, Default)]
 pub struct Journal {
     path: Option<PathBuf>,
+    model: String,
     published: HashMap<String, Entry>,
     /// The highest capture number ever published, also of files since deleted: a
     /// number is never given twice.
@@ -49,23 +56,22 @@ pub struct Journal {
 
 impl Journal {
     /// Read `path` (a missing file is an empty journal), keeping only the files still in
-    /// `camera_dir`, and rewrite it so; `None`: a grower that keeps no state.
-    pub fn open(path: Option<&Path>, camera_dir: &Path) -> Self {
+    /// `camera_dir`, and rewrite it so; `None`: a grower that keeps no state. A state
+    /// written with other models than `model` is moved aside, features too, and the
+    /// journal starts empty.
+    pub fn open(path: Option<&Path>, camera_dir: &Path, model: &str) -> Self {
         let Some(path) = path else {
-            return Self::default();
+            return Self {
+                model: model.to_string(),
+                ..Self::default()
+            };
         };
-        let mut published = HashMap::new();
-        let mut high: Option<u32> = None;
+        let mut entries = vec![];
         match std::fs::read_to_string(path) {
             Ok(text) => {
                 for line in text.lines().filter(|l| !l.is_empty()) {
                     match serde_json::from_str::<Entry>(line) {
-                        Ok(e) => {
-                            high = high.max(Some(e.capture));
-                            if !e.file.is_empty() && camera_dir.join(&e.file).is_file() {
-                                published.insert(e.file.clone(), e);
-                            }
-                        }
+                        Ok(e) => entries.push(e),
                         // A line cut by a crash mid-write, or not ours.
                         Err(err) => {
                             warn!(file = %path.display(), line, "grower state: line skipped ({err})")
@@ -78,14 +84,68 @@ impl Journal {
                 warn!(file = %path.display(), "grower state unreadable ({e}): starting afresh")
             }
         }
-        let j = Self {
+        let mut j = Self {
             path: Some(path.to_path_buf()),
-            published,
-            high,
+            model: model.to_string(),
+            published: HashMap::new(),
+            high: None,
         };
+        if let Some(other) = entries.iter().find(|e| e.model.as_deref() != Some(model)) {
+            let other = other.model.clone().unwrap_or_else(|| "unknown".into());
+            j.move_aside(&other);
+            entries.clear();
+        }
+        for e in entries {
+            j.high = j.high.max(Some(e.capture));
+            if !e.file.is_empty() && camera_dir.join(&e.file).is_file() {
+                j.published.insert(e.file.clone(), e);
+            }
+        }
         j.rewrite();
         j.forget_features_except(&j.published.values().map(|e| e.capture).collect());
         j
+    }
+
+    /// Rename the state file and its features to `<name>.models-<other>` (never over an
+    /// earlier one), so that a state of other models is kept, not used.
+    fn move_aside(&self, other: &str) {
+        let safe: String = other
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || ".-".contains(c) {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        let (Some(path), Some(features)) = (&self.path, self.features_dir()) else {
+            return;
+        };
+        let with = |p: &Path, i: u32| {
+            let mut n = p.as_os_str().to_os_string();
+            n.push(format!(".models-{safe}"));
+            if i > 0 {
+                n.push(format!(".{i}"));
+            }
+            PathBuf::from(n)
+        };
+        let i = (0..)
+            .find(|&i| !with(path, i).exists() && !with(&features, i).exists())
+            .expect("a free name");
+        for p in [path, &features] {
+            if p.exists()
+                && let Err(e) = std::fs::rename(p, with(p, i))
+            {
+                warn!(file = %p.display(), "cannot move the grower state aside: {e}");
+            }
+        }
+        warn!(
+            file = %path.display(),
+            kept = %with(path, i).display(),
+            "grower state of models {other}, these are {}: kept aside; every capture is encoded and published anew",
+            self.model
+        );
     }
 
     fn rewrite(&self) {
@@ -98,7 +158,11 @@ impl Journal {
             text.push('\n');
         }
         if let Some(h) = self.high {
-            text += &serde_json::to_string(&mark(h)).expect("entry as JSON");
+            let m = Entry {
+                model: Some(self.model.clone()),
+                ..mark(h)
+            };
+            text += &serde_json::to_string(&m).expect("entry as JSON");
             text.push('\n');
         }
         let tmp = path.with_extension("tmp");
@@ -118,7 +182,8 @@ impl Journal {
     }
 
     /// A capture went out: remember it (appended, so a crash loses at most this line).
-    pub fn record(&mut self, entry: Entry) {
+    pub fn record(&mut self, mut entry: Entry) {
+        entry.model = Some(self.model.clone());
         self.high = self.high.max(Some(entry.capture));
         let line = serde_json::to_string(&entry).expect("entry as JSON") + "\n";
         self.published.insert(entry.file.clone(), entry);
@@ -205,6 +270,7 @@ fn mark(capture: u32) -> Entry {
         file: String::new(),
         captured_ms: 0,
         rafts: vec![],
+        model: None,
     }
 }
 
@@ -244,6 +310,8 @@ fn features_from_bytes(mut b: &[u8]) -> Option<BTreeMap<u8, Array2<f32>>> {
 mod tests {
     use super::*;
 
+    const M: &str = "nqr-0.2+0123456789ab";
+
     fn entry(capture: u32, file: &str) -> Entry {
         Entry {
             capture,
@@ -255,6 +323,7 @@ mod tests {
                 centre: [10.0, 20.0],
                 homography: Some([1.0, 0.0, 5.0, 0.0, 1.0, 6.0, 0.0, 0.0, 1.0]),
             }],
+            model: Some(M.into()),
         }
     }
 
@@ -267,13 +336,13 @@ mod tests {
             std::fs::write(cam.join(f), b"x").unwrap();
         }
         let state = dir.path().join("state");
-        let mut j = Journal::open(Some(&state), &cam);
+        let mut j = Journal::open(Some(&state), &cam, M);
         assert_eq!(j.next_capture(), 0);
         j.record(entry(0, "0000.jpg"));
         j.record(entry(1, "late.jpg"));
         j.record(entry(2, "gone.jpg"));
         std::fs::remove_file(cam.join("gone.jpg")).unwrap();
-        let j = Journal::open(Some(&state), &cam);
+        let j = Journal::open(Some(&state), &cam, M);
         assert_eq!(j.entry("late.jpg"), Some(&entry(1, "late.jpg")));
         assert_eq!(j.entry("gone.jpg"), None);
         assert_eq!(
@@ -284,10 +353,53 @@ mod tests {
         // A line cut by a crash is skipped, the others stay.
         let good = serde_json::to_string(&entry(7, "late.jpg")).unwrap();
         std::fs::write(&state, format!("{good}\n{{\"capture\":8,\"fi")).unwrap();
-        let j = Journal::open(Some(&state), &cam);
+        let j = Journal::open(Some(&state), &cam, M);
         assert_eq!(j.entry("late.jpg").map(|e| e.capture), Some(7));
         assert_eq!(j.next_capture(), 8);
-        assert_eq!(Journal::open(None, &cam).next_capture(), 0);
+        assert_eq!(Journal::open(None, &cam, M).next_capture(), 0);
+    }
+
+    #[test]
+    fn a_state_of_other_models_is_kept_aside_and_not_used() {
+        let dir = tempfile::tempdir().unwrap();
+        let cam = dir.path().join("camera");
+        std::fs::create_dir(&cam).unwrap();
+        std::fs::write(cam.join("0000.jpg"), b"x").unwrap();
+        let state = dir.path().join("state");
+        let f: BTreeMap<u8, Array2<f32>> = [(0, Array2::from_elem((2, 4), 1.0))].into();
+        let mut j = Journal::open(Some(&state), &cam, M);
+        j.record(entry(0, "0000.jpg"));
+        j.save_features(0, &f);
+        // The same models: kept. Others: moved aside, nothing published or kept.
+        assert!(
+            Journal::open(Some(&state), &cam, M)
+                .entry("0000.jpg")
+                .is_some()
+        );
+        let j = Journal::open(Some(&state), &cam, "nqr-0.2+ffffffffffff");
+        assert_eq!((j.entry("0000.jpg"), j.next_capture()), (None, 0));
+        assert!(j.load_features(0).is_empty());
+        let aside = dir
+            .path()
+            .join(format!("state.models-{M}").replace('+', "_"));
+        assert!(
+            std::fs::read_to_string(&aside)
+                .unwrap()
+                .contains("0000.jpg")
+        );
+        assert!(
+            dir.path()
+                .join(format!("state.features.models-{M}").replace('+', "_"))
+                .join("0")
+                .is_file()
+        );
+        // A state from a build that named no models is not trusted either; an earlier
+        // one kept aside is not overwritten.
+        std::fs::write(&state, "{\"capture\":4,\"file\":\"0000.jpg\"}\n").unwrap();
+        let j = Journal::open(Some(&state), &cam, M);
+        assert_eq!(j.entry("0000.jpg"), None);
+        assert!(dir.path().join("state.models-unknown").is_file());
+        assert!(aside.is_file());
     }
 
     #[test]
@@ -295,7 +407,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let cam = dir.path().join("camera");
         std::fs::create_dir(&cam).unwrap();
-        let j = Journal::open(Some(&dir.path().join("state")), &cam);
+        let j = Journal::open(Some(&dir.path().join("state")), &cam, M);
         let f: BTreeMap<u8, Array2<f32>> = [
             (
                 0,

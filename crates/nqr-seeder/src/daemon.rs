@@ -177,8 +177,8 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
     let manifest = Manifest::load(&cfg.models)?;
     let grid = manifest.grid_for(cfg.grid)?;
     let mut encoding = Encoding::open(&cfg, rt, &manifest)?;
-    let model = manifest.model_version.clone();
-    let store = Store::open(&cfg.database, &model)?;
+    let model = manifest.model_id()?;
+    let store = Store::open_moving_aside(&cfg.database, &model)?;
     let (matcher, taken) = Matcher::open(cfg.clone(), store, model.clone(), grid, Instant::now())?;
     let mut watch = DirWatch::new(&cfg.camera_dir);
     for image in &taken {

@@ -364,7 +364,7 @@ pub fn analyse_seeder(
     let mut detector = SeedDetector::open(rt, &manifest, cfg.threads)?;
     let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
     let mut lens = camera::Lens::new(&cal)?;
-    let store = crate::store::Store::open(&cfg.database, &manifest.model_version)?;
+    let store = crate::store::Store::open(&cfg.database, &manifest.model_id()?)?;
     let images: HashMap<String, String> = store
         .seeding()?
         .into_iter()

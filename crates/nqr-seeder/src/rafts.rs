@@ -87,6 +87,8 @@ pub struct Report {
     pub seeder: String,
     pub matching: String,
     pub database: String,
+    /// The model set the database was made with (docs/protocol.md, "Model identity").
+    pub models: Option<String>,
     /// Seconds since the daemon last wrote its status (None: no status file).
     pub status_age_s: Option<f64>,
     pub counts: Counts,
@@ -105,6 +107,7 @@ pub fn read(cfg: &SeederConfig) -> anyhow::Result<Report> {
     let seeding = store.seeding_summary().map_err(err)?;
     let decisions = store.decisions().map_err(err)?;
     let guesses = store.guesses().map_err(err)?;
+    let models = store.model().map_err(err)?;
     let rafts = lines(cfg, &seeding, &decisions, &guesses);
     let grow_rafts = grow_lines(&store.candidates().map_err(err)?, &rafts);
     let mut counts = Counts {
@@ -128,6 +131,7 @@ pub fn read(cfg: &SeederConfig) -> anyhow::Result<Report> {
             .and_then(|v| v.as_str().map(str::to_string))
             .unwrap_or_default(),
         database: db.display().to_string(),
+        models,
         status_age_s,
         counts,
         problems,
@@ -408,10 +412,11 @@ impl Report {
     pub fn text(&self) -> String {
         let c = &self.counts;
         let mut out = format!(
-            "seeder {} (matching: {}), {}\n{} seeding rafts: {} matched, {} with a best guess, \
+            "seeder {} (matching: {}; models {}), {}\n{} seeding rafts: {} matched, {} with a best guess, \
              {} no match, {} waiting for grow rafts, {} not aligned\n",
             self.seeder,
             self.matching,
+            self.models.as_deref().unwrap_or("not recorded"),
             self.database,
             c.seeding_rafts,
             c.matched,

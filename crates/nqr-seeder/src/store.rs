@@ -130,6 +130,68 @@ impl Store {
         }
     }
 
+    /// The daemon's open: a database made with other models (codes of other networks,
+    /// which must not be compared with these) is renamed aside, to
+    /// `<file>.models-<its models>`, and a new one started; the log says where it went.
+    pub fn open_moving_aside(path: &Path, model: &str) -> anyhow::Result<Self> {
+        let old = Self::model_of(path)?;
+        if let Some(old) = old.filter(|o| o != model) {
+            let safe: String = old
+                .chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || ".-".contains(c) {
+                        c
+                    } else {
+                        '_'
+                    }
+                })
+                .collect();
+            // Never over an earlier one (models A, then B, then A again).
+            let aside = (0..)
+                .map(|i| {
+                    let mut a = path.as_os_str().to_os_string();
+                    a.push(format!(".models-{safe}"));
+                    if i > 0 {
+                        a.push(format!(".{i}"));
+                    }
+                    std::path::PathBuf::from(a)
+                })
+                .find(|a| !a.exists())
+                .expect("a free name");
+            std::fs::rename(path, &aside).map_err(|e| {
+                anyhow::anyhow!("{}: made with models {old}, these are {model}, and it cannot be moved aside: {e}", path.display())
+            })?;
+            tracing::error!(
+                database = %path.display(),
+                kept = %aside.display(),
+                "the database was made with models {old}, these are {model}: kept aside, starting afresh"
+            );
+        }
+        Self::open(path, model)
+    }
+
+    /// The models a database was made with (None: no database, or none recorded yet).
+    /// Its last connection closed, SQLite has folded the WAL into the file.
+    fn model_of(path: &Path) -> anyhow::Result<Option<String>> {
+        if !path.exists() {
+            return Ok(None);
+        }
+        let db = Connection::open(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        // No meta table: a file that is not (yet) ours; Store::open says what is wrong.
+        Ok(Self { db }.model().unwrap_or(None))
+    }
+
+    /// The model identity the database was made with.
+    pub fn model(&self) -> Sql<Option<String>> {
+        self.db
+            .query_row(
+                "SELECT value FROM meta WHERE key = 'model_version'",
+                [],
+                |r| r.get(0),
+            )
+            .optional()
+    }
+
     /// Open an existing database to read only, beside a running daemon (WAL readers do
     /// not block it): nothing is created or changed.
     pub fn open_read_only(path: &Path) -> anyhow::Result<Self> {
@@ -492,6 +554,65 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_database_of_other_models_is_kept_aside_never_overwritten() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.sqlite");
+        let seeded = |s: &Store, raft: &str| {
+            s.add_seeding(&SeedingRow {
+                raft: raft.into(),
+                image: format!("{raft}.jpg"),
+                seeded_ms: 1,
+                features: None,
+            })
+            .unwrap()
+        };
+        seeded(
+            &Store::open_moving_aside(&path, "nqr-0.2+aaa").unwrap(),
+            "a",
+        );
+        // The same models: the same database.
+        assert_eq!(
+            Store::open_moving_aside(&path, "nqr-0.2+aaa")
+                .unwrap()
+                .seeding()
+                .unwrap()
+                .len(),
+            1
+        );
+        // Other models: a new one, the old kept under its models' name.
+        let s = Store::open_moving_aside(&path, "nqr-0.2+bbb").unwrap();
+        assert!(s.seeding().unwrap().is_empty());
+        seeded(&s, "b");
+        drop(s);
+        let aside = |name: &str| {
+            Store::open(&dir.path().join(name), "x")
+                .err()
+                .map(|e| e.to_string())
+        };
+        assert!(
+            aside("s.sqlite.models-nqr-0.2_aaa")
+                .unwrap()
+                .contains("made with models nqr-0.2+aaa")
+        );
+        // Back to the first models: the second set's database goes aside too, and the
+        // first one kept aside is not overwritten by anything.
+        Store::open_moving_aside(&path, "nqr-0.2+aaa").unwrap();
+        assert!(
+            aside("s.sqlite.models-nqr-0.2_bbb")
+                .unwrap()
+                .contains("nqr-0.2+bbb")
+        );
+        Store::open_moving_aside(&path, "nqr-0.2+ccc").unwrap();
+        assert!(dir.path().join("s.sqlite.models-nqr-0.2_aaa.1").exists());
+        let first = Store::open(
+            &dir.path().join("s.sqlite.models-nqr-0.2_aaa"),
+            "nqr-0.2+aaa",
+        )
+        .unwrap();
+        assert_eq!(first.seeding().unwrap()[0].raft, "a");
+    }
 
     #[test]
     fn what_is_stored_comes_back_after_reopening() {

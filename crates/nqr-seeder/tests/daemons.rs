@@ -98,7 +98,8 @@ async fn match_on_loopback(
     let models = repo().join("models");
     let model = nqr_vision::models::Manifest::load(&models)
         .unwrap()
-        .model_version;
+        .model_id()
+        .unwrap();
     let port = free_port();
     let b = &meta["bench"];
     let grower: nqr_grower::GrowerConfig = nqr_node::config::parse_toml(&format!(

@@ -120,6 +120,7 @@ fn every_seeding_raft_is_shown_with_its_state_and_the_status_problems() {
         "{}",
         r.rafts[3].note
     );
+    assert_eq!(r.models.as_deref(), Some("m1"));
     let c = &r.counts;
     assert_eq!(
         (

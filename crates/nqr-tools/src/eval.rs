@@ -47,6 +47,7 @@ pub struct EvalReport {
     pub data: PathBuf,
     /// Per code format (`f32`, `f16`, ...), the tables with its codes.
     pub formats: BTreeMap<String, FormatScore>,
+    /// The model set's identity (`Manifest::model_id`): which matching networks scored.
     pub model_version: String,
     pub models: PathBuf,
     pub one_vs_one: Option<f64>,
@@ -639,7 +640,7 @@ pub fn eval(data: &Path, models: &Path, cover: PlantCover) -> anyhow::Result<Eva
     Ok(EvalReport {
         data: data.to_path_buf(),
         models: models.to_path_buf(),
-        model_version: manifest.model_version.clone(),
+        model_version: manifest.model_id()?,
         queries: queries.len(),
         candidates: growing.len(),
         aligned_queries: queries.iter().filter(|(_, r)| r.is_some()).count(),

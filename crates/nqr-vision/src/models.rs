@@ -19,6 +19,17 @@ use nqr_core::{Error, Result};
 /// The model version this code was written against (`model_version` in the manifest).
 pub const MODEL_VERSION: &str = "nqr-0.2";
 
+/// The networks whose weights make the codes: two model sets that differ in any of
+/// them must never compare codes (docs/protocol.md, "Model identity").
+pub const CODE_FILES: [&str; 6] = [
+    "matching_S_patches.onnx",
+    "matching_S_ens16.onnx",
+    "matching_S_ens128.onnx",
+    "matching_G_patches.onnx",
+    "matching_G_ens16.onnx",
+    "matching_G_ens128.onnx",
+];
+
 #[derive(Debug, Clone, Deserialize)]
 pub struct ModelEntry {
     pub file: String,
@@ -68,6 +79,26 @@ impl Manifest {
         }
         m.dir = dir.to_path_buf();
         Ok(m)
+    }
+
+    /// What robots stamp on every message, the seeder's database and the grower's state:
+    /// the model version and the codes' networks, `nqr-0.2+<12 hex>`, the hex the first
+    /// of sha256 over the [`CODE_FILES`]' sha256s, each followed by a newline. Sets of
+    /// other matching networks (an adapted set beside the one it was adapted from) get
+    /// other identities, so their codes are refused, never mixed.
+    pub fn model_id(&self) -> Result<String> {
+        let mut h = Sha256::new();
+        for f in CODE_FILES {
+            h.update(self.entry(f)?.sha256.as_bytes());
+            h.update(b"\n");
+        }
+        let hex: String = h
+            .finalize()
+            .iter()
+            .take(6)
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        Ok(format!("{}+{hex}", self.model_version))
     }
 
     /// The raft grid the models were trained for (the patch models' metadata).

@@ -152,6 +152,30 @@ fn models_reproduce_the_python_test_vectors_and_bad_files_are_refused() {
 }
 
 #[test]
+fn the_model_id_changes_with_the_networks_that_make_the_codes_only() {
+    let m = Manifest::load(&models_dir()).unwrap();
+    let id = m.model_id().unwrap();
+    assert!(
+        id.starts_with("nqr-0.2+") && id.len() == "nqr-0.2+".len() + 12,
+        "{id}"
+    );
+    let set = |m: &mut Manifest, file: &str| {
+        m.models.iter_mut().find(|e| e.file == file).unwrap().sha256 = "0".repeat(64);
+    };
+    let mut other = m.clone();
+    set(&mut other, "box.onnx");
+    assert_eq!(
+        other.model_id().unwrap(),
+        id,
+        "the box network makes no code"
+    );
+    set(&mut other, "matching_G_ens16.onnx");
+    assert_ne!(other.model_id().unwrap(), id);
+    other.models.retain(|e| e.file != "matching_S_patches.onnx");
+    assert!(other.model_id().is_err());
+}
+
+#[test]
 fn a_farm_of_another_grid_is_refused_by_the_models_it_does_not_fit() {
     let manifest = Manifest::load(&models_dir()).unwrap();
     let served = manifest.grid().unwrap();
