@@ -225,3 +225,19 @@ def test_adapt_pairs_from_seed_plant_are_right_where_seed_plant_matching_is(farm
     assert "fused" in last and rep["conf"]["pairs_from"] == "seed-plant"
     with pytest.raises(SystemExit):  # argparse: not a choice
         main(args[:-3] + ["--pairs-from", "plants", "--quiet"])
+
+
+def test_the_shipped_wild_set_adapts_from_its_own_checkpoints(farm_without_truth, tmp_path):
+    wild = MODELS.parent / "models-wild"
+    data, _, _ = farm_without_truth
+    out = tmp_path / "adapted"
+    args = ["adapt", "--data", str(data), "--base", str(wild / "checkpoints"), "--models", str(wild),
+            "--out", str(out), "--labels", "4", "--seed-labels", "1", "--align-steps", "2", "--rounds", "1",
+            "--match-steps", "2", "--germination-days", "0", "30", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    rep = json.loads((out / "adapt.json").read_text())
+    # The wild networks find and fit this farm's rafts before and after two steps.
+    assert rep["alignment_guard"]["fitted"]["base/base/base"]["seeding"] > 0
+    assert rep["matching"]["rounds"][0]["pairs"] > 0
+    update = json.loads((out / "manifest.json").read_text())["updates"][-1]
+    assert update["adapted"]["on"] == str(data) and update["adapted"]["hand_matched_pairs"] == 0

@@ -47,12 +47,25 @@ fn relative(got: &ArrayD<f32>, want: &ArrayD<f32>) -> f32 {
 }
 
 #[test]
-fn models_reproduce_the_python_test_vectors_and_bad_files_are_refused() {
-    let dir = models_dir();
+fn the_wild_set_reproduces_its_test_vectors_too() {
     let rt = runtime::init(Some(&library())).expect("ONNX Runtime loads (run scripts/setup)");
-    let manifest = Manifest::load(&dir).expect("models/manifest.json");
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models-wild");
+    reproduces_test_vectors(rt, &dir);
+    let (wild, paper) = (
+        Manifest::load(&dir).unwrap(),
+        Manifest::load(&models_dir()).unwrap(),
+    );
+    assert_ne!(wild.model_id().unwrap(), paper.model_id().unwrap());
+    for e in &wild.models {
+        wild.verified_path(&e.file).unwrap();
+    }
+}
 
-    let mut kp = npz(&dir, "keypoints.npz");
+/// Every model of the set in `dir` gives its Python test vectors' outputs.
+fn reproduces_test_vectors(rt: &'static runtime::Runtime, dir: &Path) {
+    let manifest = Manifest::load(dir).expect("manifest.json");
+
+    let mut kp = npz(dir, "keypoints.npz");
     for kind in ["box", "vertex_S", "vertex_G", "seeds"] {
         let file = format!("{kind}.onnx");
         let mut m = Model::open(rt, &manifest, &file, "image", "heatmaps", 1).unwrap();
@@ -74,7 +87,7 @@ fn models_reproduce_the_python_test_vectors_and_bad_files_are_refused() {
     let rel = relative(&y, &array(&mut kp, "plants_plant"));
     assert!(rel < 1e-4, "plants.onnx: {rel:e}");
 
-    let mut mv = npz(&dir, "matching.npz");
+    let mut mv = npz(dir, "matching.npz");
     let loc: ndarray::Array1<i64> = mv.by_name("pass0_locations.npy").unwrap();
     let rust_loc: Vec<i64> = locations::pass_locations(0, 96, 22, locations::PROTOCOL_SEED)
         .unwrap()
@@ -117,7 +130,14 @@ fn models_reproduce_the_python_test_vectors_and_bad_files_are_refused() {
             );
         }
     }
+}
 
+#[test]
+fn models_reproduce_the_python_test_vectors_and_bad_files_are_refused() {
+    let dir = models_dir();
+    let rt = runtime::init(Some(&library())).expect("ONNX Runtime loads (run scripts/setup)");
+    reproduces_test_vectors(rt, &dir);
+    let manifest = Manifest::load(&dir).expect("models/manifest.json");
     // A damaged copy is refused by name before ONNX Runtime sees it.
     let tmp = tempfile::tempdir().unwrap();
     std::fs::copy(dir.join("manifest.json"), tmp.path().join("manifest.json")).unwrap();
