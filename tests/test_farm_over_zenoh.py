@@ -284,6 +284,35 @@ def test_a_seeder_that_decides_nothing_guesses_every_raft(small_farm, tmp_path):
     assert all(c == 0 for c in codes.values()), codes
 
 
+def test_a_grower_of_another_model_set_is_refused_and_said(small_farm, tmp_path):
+    """A grower left on another model set (the wild set, beside a seeder on models/): its
+    messages are dropped and counted, none of its rafts joins the seeder's, and the
+    operator's view says why."""
+    run = FarmRun(small_farm, tmp_path / "robots", _free_port(), profile=PROFILE, settle_s=2.0, growth=False)
+    run.layout()
+    g = run.growers[0]
+    toml = run.robot_dir(g) / "grower.toml"
+    wild = Path(run.models).parent / "models-wild"
+    toml.write_text(toml.read_text().replace(f'models = "{run.models}"', f'models = "{wild}"'))
+    run.start()
+    try:
+        _wait(lambda: run.status(), 60, "the seeder to start")
+        run.feed_growing(0)
+        _wait(lambda: run.status().get("dropped", {}).get("model_version", 0) >= 1, 90, "the wild grower's drops")
+        db = sqlite3.connect(run.robot_dir(run.seeder) / "seeder.sqlite")
+        heard = {r[0] for r in db.execute("SELECT grower FROM candidates").fetchall()}
+        db.close()
+        assert g not in heard and heard, heard  # the other growers, on models/, are heard
+        view = json.loads(subprocess.run(
+            [binary("nqr-seeder", PROFILE), "rafts", "--config", run.robot_dir(run.seeder) / "seeder.toml", "--json"],
+            check=True, capture_output=True, text=True).stdout)  # fmt: skip
+        assert any("model_version" in p for p in view["problems"]), view["problems"]
+    finally:
+        codes = run.stop_all()
+    assert all(c == 0 for c in codes.values()), codes
+    assert "model version" in (tmp_path / "robots" / "logs" / f"{run.seeder}.log").read_text()
+
+
 def test_two_seeders_match_their_own_rafts_against_the_same_growers(tmp_path):
     d = tmp_path / "farm"
     farm.generate(config.preset("paper", growers=3, seeders=2, seed=78, captures=1), d, workers=1, progress=False)
