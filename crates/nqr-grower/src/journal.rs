@@ -106,43 +106,23 @@ impl Journal {
         j
     }
 
-    /// Rename the state file and its features to `<name>.models-<other>` (never over an
-    /// earlier one), so that a state of other models is kept, not used.
+    /// Rename the state file and its features aside (`nqr_node::aside`), so that a
+    /// state of other models is kept, not used.
     fn move_aside(&self, other: &str) {
-        let safe: String = other
-            .chars()
-            .map(|c| {
-                if c.is_ascii_alphanumeric() || ".-".contains(c) {
-                    c
-                } else {
-                    '_'
-                }
-            })
-            .collect();
         let (Some(path), Some(features)) = (&self.path, self.features_dir()) else {
             return;
         };
-        let with = |p: &Path, i: u32| {
-            let mut n = p.as_os_str().to_os_string();
-            n.push(format!(".models-{safe}"));
-            if i > 0 {
-                n.push(format!(".{i}"));
-            }
-            PathBuf::from(n)
-        };
-        let i = (0..)
-            .find(|&i| !with(path, i).exists() && !with(&features, i).exists())
-            .expect("a free name");
-        for p in [path, &features] {
+        let names = nqr_node::aside::free_names(&[path, &features], other);
+        for (p, to) in [path, &features].into_iter().zip(&names) {
             if p.exists()
-                && let Err(e) = std::fs::rename(p, with(p, i))
+                && let Err(e) = std::fs::rename(p, to)
             {
                 warn!(file = %p.display(), "cannot move the grower state aside: {e}");
             }
         }
         warn!(
             file = %path.display(),
-            kept = %with(path, i).display(),
+            kept = %names[0].display(),
             "grower state of models {other}, these are {}: kept aside; every capture is encoded and published anew",
             self.model
         );

@@ -136,28 +136,7 @@ impl Store {
     pub fn open_moving_aside(path: &Path, model: &str) -> anyhow::Result<Self> {
         let old = Self::model_of(path)?;
         if let Some(old) = old.filter(|o| o != model) {
-            let safe: String = old
-                .chars()
-                .map(|c| {
-                    if c.is_ascii_alphanumeric() || ".-".contains(c) {
-                        c
-                    } else {
-                        '_'
-                    }
-                })
-                .collect();
-            // Never over an earlier one (models A, then B, then A again).
-            let aside = (0..)
-                .map(|i| {
-                    let mut a = path.as_os_str().to_os_string();
-                    a.push(format!(".models-{safe}"));
-                    if i > 0 {
-                        a.push(format!(".{i}"));
-                    }
-                    std::path::PathBuf::from(a)
-                })
-                .find(|a| !a.exists())
-                .expect("a free name");
+            let aside = nqr_node::aside::free_names(&[path], &old).remove(0);
             std::fs::rename(path, &aside).map_err(|e| {
                 anyhow::anyhow!("{}: made with models {old}, these are {model}, and it cannot be moved aside: {e}", path.display())
             })?;
