@@ -307,10 +307,16 @@ def test_a_grower_of_another_model_set_is_refused_and_said(small_farm, tmp_path)
             [binary("nqr-seeder", PROFILE), "rafts", "--config", run.robot_dir(run.seeder) / "seeder.toml", "--json"],
             check=True, capture_output=True, text=True).stdout)  # fmt: skip
         assert any("model_version" in p for p in view["problems"]), view["problems"]
+        # A grower's own view: healthy while it runs, a problem (exit 1 with --check) once stopped.
+        other = run.robot_dir(run.growers[1]) / "grower.toml"
+        health = [binary("nqr-grower", PROFILE), "status", "--config", other, "--check"]
+        _wait(lambda: subprocess.run(health, capture_output=True).returncode == 0, 30, "a healthy grower")
     finally:
         codes = run.stop_all()
     assert all(c == 0 for c in codes.values()), codes
     assert "model version" in (tmp_path / "robots" / "logs" / f"{run.seeder}.log").read_text()
+    gone = subprocess.run(health, capture_output=True, text=True)
+    assert gone.returncode == 1 and "not running" in gone.stdout, gone
 
 
 def test_two_seeders_match_their_own_rafts_against_the_same_growers(tmp_path):

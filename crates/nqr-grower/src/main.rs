@@ -75,6 +75,15 @@ enum Command {
         #[command(flatten)]
         config: ConfigArgs,
     },
+    /// The grower's health at a glance, from its status file: what it did, and the
+    /// problems to look at.
+    Status {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Exit 1 when a problem is listed (for a monitoring check).
+        #[arg(long)]
+        check: bool,
+    },
 }
 
 fn main() -> ExitCode {
@@ -110,6 +119,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let report = nqr_grower::encode::encode(&cfg, &images, passes, repeat)?;
             nqr_node::logging::print(&serde_json::to_string_pretty(&report)?)?;
+            Ok(())
+        }
+        Command::Status { config, check } => {
+            let health = nqr_grower::status::read(&config.load()?)?;
+            nqr_node::logging::print(&health.text())?;
+            if check && !health.problems.is_empty() {
+                anyhow::bail!("{} problem(s), listed above", health.problems.len());
+            }
             Ok(())
         }
         Command::Run { config } => {
