@@ -104,12 +104,17 @@ pub fn read(cfg: &SeederConfig) -> anyhow::Result<Report> {
     let db = &cfg.database;
     let store = Store::open_read_only(db)?;
     let err = |e: rusqlite::Error| anyhow::anyhow!("{}: {e}", db.display());
-    let seeding = store.seeding_summary().map_err(err)?;
-    let decisions = store.decisions().map_err(err)?;
-    let guesses = store.guesses().map_err(err)?;
-    let models = store.model().map_err(err)?;
+    let (seeding, decisions, guesses, models, candidates) = store.snapshot(|s| {
+        Ok((
+            s.seeding_summary().map_err(err)?,
+            s.decisions().map_err(err)?,
+            s.guesses().map_err(err)?,
+            s.model().map_err(err)?,
+            s.candidates().map_err(err)?,
+        ))
+    })?;
     let rafts = lines(cfg, &seeding, &decisions, &guesses);
-    let grow_rafts = grow_lines(&store.candidates().map_err(err)?, &rafts);
+    let grow_rafts = grow_lines(&candidates, &rafts);
     let mut counts = Counts {
         seeding_rafts: rafts.len(),
         ..Counts::default()

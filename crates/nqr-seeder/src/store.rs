@@ -245,6 +245,15 @@ impl Store {
         rows.collect()
     }
 
+    /// Run `f`'s reads on one snapshot of the database (a read transaction: in WAL mode
+    /// the daemon's writes meanwhile are not seen), so that they agree with each other.
+    pub fn snapshot<T>(&self, f: impl FnOnce(&Self) -> anyhow::Result<T>) -> anyhow::Result<T> {
+        self.db.execute_batch("BEGIN DEFERRED")?;
+        let out = f(self);
+        let _ = self.db.execute_batch("COMMIT");
+        out
+    }
+
     /// (raft, seeded_ms, whether its features are kept) of every seeding raft, without
     /// reading the features. Retention drops a matched raft's features.
     pub fn seeding_summary(&self) -> Sql<Vec<(String, i64, bool)>> {
