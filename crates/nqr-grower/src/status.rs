@@ -80,16 +80,11 @@ fn health(bench: &str, path: &Path, st: &Value, running: Option<bool>) -> Health
 
 impl Health {
     pub fn text(&self) -> String {
-        let mut out = self.summary.clone() + "\n";
-        if self.problems.is_empty() {
-            out += "problems: none";
-        } else {
-            out += "problems:";
-            for p in &self.problems {
-                out += &format!("\n  - {p}");
-            }
-        }
-        out
+        format!(
+            "{}\n{}",
+            self.summary,
+            nqr_node::logging::problems_text(&self.problems)
+        )
     }
 }
 

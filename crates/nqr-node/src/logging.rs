@@ -53,6 +53,18 @@ pub fn write_status<T: serde::Serialize>(path: &std::path::Path, status: &T) {
     }
 }
 
+/// The problems a status view lists for its operator: "problems: none", or one per line.
+pub fn problems_text(problems: &[String]) -> String {
+    if problems.is_empty() {
+        return "problems: none".into();
+    }
+    let mut out = "problems:".to_string();
+    for p in problems {
+        out += &format!("\n  - {p}");
+    }
+    out
+}
+
 /// Print a command's result on standard output. A reader that went away (`| head`)
 /// ends the output quietly instead of panicking as `println!` does.
 pub fn print(text: &str) -> std::io::Result<()> {

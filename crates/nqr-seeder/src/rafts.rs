@@ -323,7 +323,7 @@ fn status_problems(cfg: &SeederConfig) -> (Option<f64>, Vec<String>) {
             })
             .unwrap_or_default();
         problems.push(format!(
-            "{} messages dropped ({why}); \"model\" means a robot runs other models (docs/protocol.md)",
+            "{} messages dropped ({why}); \"model_version\" means a robot runs another model set (docs/protocol.md)",
             n("bad_messages")
         ));
     }
@@ -430,14 +430,8 @@ impl Report {
             c.waiting,
             c.not_aligned
         );
-        if self.problems.is_empty() {
-            out.push_str("problems: none\n");
-        } else {
-            out.push_str("problems:\n");
-            for p in &self.problems {
-                out.push_str(&format!("  - {p}\n"));
-            }
-        }
+        out.push_str(&nqr_node::logging::problems_text(&self.problems));
+        out.push('\n');
         if self.rafts.is_empty() {
             return out;
         }
