@@ -254,7 +254,8 @@ def test_a_seeder_that_decides_nothing_guesses_every_raft(small_farm, tmp_path):
         _wait(lambda: len([d for d in run.decisions() if d["raft"] in truth]) >= run.expected_queries(), 180,
               "every raft tried")  # fmt: skip
         time.sleep(3.0)  # settle: the last rankings in, guesses made again
-        assert run.status()["forgotten_seeding_rafts"] == len(seeded) - len(kept), run.status()
+        forgotten = len(seeded) - len(kept)
+        _wait(lambda: run.status()["forgotten_seeding_rafts"] == forgotten, 10, f"{forgotten} rafts forgotten")
         decided = run.decisions()
         assert decided and not any(d["matched"] for d in decided), [d for d in decided if d["matched"]]
         db = sqlite3.connect(run.robot_dir(run.seeder) / "seeder.sqlite")

@@ -505,13 +505,8 @@ impl Matcher {
             return;
         }
         self.pruned_at_ms = self.clock_ms;
-        let cutoff = self
-            .clock_ms
-            .saturating_sub((self.cfg.retention.days * DAY_MS) as i64);
-        let before = self.queries.len();
-        self.queries
-            .retain(|q| !(q.decided && q.round.is_none() && q.seeded_ms < cutoff));
-        let dropped = before - self.queries.len();
+        let cutoff = self.retention_cutoff_ms();
+        self.forget_old_seeding_rafts();
         let old: Vec<Cand> = self
             .candidates
             .iter()
@@ -532,16 +527,37 @@ impl Matcher {
         if let Err(e) = self.store.prune(cutoff) {
             warn!("database: {e}");
         }
-        if !old.is_empty() || dropped > 0 {
-            info!(
-                grow_rafts = old.len(),
-                seeding_rafts = dropped,
-                "retention: forgotten"
-            );
+        if !old.is_empty() {
+            info!(grow_rafts = old.len(), "retention: forgotten");
         }
-        self.guesses_stale |= !old.is_empty() || dropped > 0;
+        self.guesses_stale |= !old.is_empty();
         self.stats.forgotten_grow_rafts += old.len() as u64;
+    }
+
+    /// Retention keeps what came `retention.days` before the newest seeding time, or later.
+    fn retention_cutoff_ms(&self) -> i64 {
+        self.clock_ms
+            .saturating_sub((self.cfg.retention.days * DAY_MS) as i64)
+    }
+
+    /// Forget the "no match" seeding rafts seeded before retention's cutoff. Cheap (memory
+    /// only), so it runs after every decision step too: a raft decided "no match" after the
+    /// last full pass is forgotten at once, not whenever the next seeding image comes.
+    fn forget_old_seeding_rafts(&mut self) -> usize {
+        if self.clock_ms == i64::MIN {
+            return 0;
+        }
+        let cutoff = self.retention_cutoff_ms();
+        let before = self.queries.len();
+        self.queries
+            .retain(|q| !(q.decided && q.round.is_none() && q.seeded_ms < cutoff));
+        let dropped = before - self.queries.len();
+        if dropped > 0 {
+            info!(seeding_rafts = dropped, "retention: forgotten");
+        }
+        self.guesses_stale |= dropped > 0;
         self.stats.forgotten_seeding_rafts += dropped as u64;
+        dropped
     }
 
     fn refresh_counts(&mut self) {
@@ -812,6 +828,7 @@ impl Matcher {
             }
             self.queries
                 .retain(|q| !q.decided || q.tried_with.is_some());
+            self.forget_old_seeding_rafts();
             return vec![];
         }
         let cfg = self.cfg.policy.core();
@@ -934,6 +951,7 @@ impl Matcher {
         // A matched seeding raft needs nothing more in memory (the database has it).
         self.queries
             .retain(|q| !q.decided || q.tried_with.is_some());
+        self.forget_old_seeding_rafts();
         let now = self.now;
         let timeout = Duration::from_millis(self.cfg.policy.request_timeout_ms);
         self.in_flight

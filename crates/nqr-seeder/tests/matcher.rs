@@ -243,6 +243,31 @@ fn retention_forgets_old_unmatched_grow_rafts_with_their_codes_and_growth() {
 }
 
 #[test]
+fn a_seeding_raft_decided_no_match_after_retentions_cutoff_is_forgotten_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    cfg.policy.max_distance = Some(1e-6); // no grow raft is near enough: "no match"
+    let mut now = Instant::now();
+    let (mut m, _) = open(&cfg, now);
+    m.handle(seeding(&cfg, "0001.jpg", 42, T0), now);
+    // Seeded 100 days on: raft 42 is past retention's cutoff, but still open, so kept.
+    m.handle(seeding(&cfg, "0002.jpg", 43, T0 + 100 * DAY), now);
+    assert_eq!(m.stats.forgotten_seeding_rafts, 0);
+    let ids = [(0, 7)];
+    m.handle(announce("G001", &[0], T0 + 10 * DAY), now);
+    m.handle(codes("G001", &ids, 0, Dim::F16), now);
+    let d = run_until_decided(&mut m, &cfg, &mut now, "G001", &ids);
+    assert!(
+        d.iter()
+            .any(|d| d.raft == "S00/0001" && d.matched.is_none()),
+        "{d:?}"
+    );
+    // Forgotten with its decision, not whenever the next seeding image comes.
+    assert_eq!(m.stats.forgotten_seeding_rafts, 1);
+    assert_eq!(m.stats.open, 1, "raft 43 waits for its own window");
+}
+
+#[test]
 fn hostile_payloads_are_dropped_and_counted_by_reason() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(dir.path());
