@@ -83,11 +83,18 @@ def labelled_view(farm: Farm, n: int, seed: int, out: Path, seed_labels: int = 0
     no truth), the seeds kept on the first `seed_labels` seeding images only: what a farm
     that labelled n images, and the seeds of some, has. Returns the counts used."""
     rng = np.random.default_rng(seed)
-    seeding, growing = farm.seeding_labels(), [lab for lab in farm.growing_labels() if lab["capture"] == 0]
+    seeding, benches = farm.seeding_labels(), farm.growing_labels()
+    # Benches at their first capture first (a simulated farm labels every capture); a farm
+    # that labelled later captures too has those count when the first are too few.
+    growing = [lab for lab in benches if lab["capture"] == 0]
+    later = [lab for lab in benches if lab["capture"] != 0]
     k_s = min(n // 2, len(seeding))
-    k_g = min(n - k_s, len(growing))
+    k_g = min(n - k_s, len(growing) + len(later))
     pick_s = [seeding[i] for i in sorted(rng.choice(len(seeding), k_s, replace=False))]
-    pick_g = [growing[i] for i in sorted(rng.choice(len(growing), k_g, replace=False))]
+    if k_g <= len(growing):
+        pick_g = [growing[i] for i in sorted(rng.choice(len(growing), k_g, replace=False))]
+    else:
+        pick_g = growing + [later[i] for i in sorted(rng.choice(len(later), k_g - len(growing), replace=False))]
     pick_s = [lab if i < seed_labels else {**lab, "seeds": []} for i, lab in enumerate(pick_s)]  # [] = not labelled
     out.mkdir(parents=True, exist_ok=True)
     for name in ("farm.json", "cameras", "seeding", "growing"):

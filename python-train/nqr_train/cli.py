@@ -96,6 +96,34 @@ def _adapt(args: argparse.Namespace) -> int:
     return 0
 
 
+def _label(args: argparse.Namespace) -> int:
+    from . import label
+    from .dataset import Farm
+    from .evaluate import Models
+
+    farm = Farm.open(args.data)
+    models = Models(args.models) if args.models else None
+    if models is not None:
+        models.check_serves(farm)
+    lab = label.Labeller(farm, label.border_of(models, farm, args.border), models)
+    try:
+        server = label.serve(lab, args.host, args.port)
+    except OSError as e:
+        print(f"nqr-train label: cannot listen on {args.host}:{args.port}: {e}", file=sys.stderr)
+        return 1
+    host, port = server.server_address[:2]
+    done = lab.labelled()
+    print(f"labelling {farm.root}: {len(lab.images)} images, {len(done)} labelled; open http://{host}:{port}/ "
+          "(Ctrl-C to stop)", flush=True)  # fmt: skip
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0
+
+
 def _any_farm(args: argparse.Namespace) -> int:
     from . import adapt, anyfarm
 
@@ -294,6 +322,19 @@ def parser() -> argparse.ArgumentParser:
     )
     ad.add_argument("--quiet", action="store_true", help="no progress bars")
     ad.set_defaults(func=_adapt)
+
+    lb = sub.add_parser("label", help="label a farm's images in a browser: four clicks a raft")
+    lb.add_argument("--data", type=Path, required=True, help="the farm (docs/dataset.md)")
+    lb.add_argument("--models", type=Path, default=None, help="a model set to propose the rafts it finds")
+    lb.add_argument(
+        "--border",
+        type=float,
+        default=None,
+        help="foam border in cells (default: farm.json's, else the model set's, else 0.375)",
+    )
+    lb.add_argument("--host", default="127.0.0.1", help="address to listen on (default: this machine only)")
+    lb.add_argument("--port", type=int, default=8765, help="port (0: any free one)")
+    lb.set_defaults(func=_label)
 
     af = sub.add_parser("any-farm", help="zero-shot and adapted figures on held-out farms (docs/results.md)")
     af.add_argument("--models", type=Path, nargs="*", default=[], help="model sets scored zero-shot")

@@ -241,3 +241,24 @@ def test_the_shipped_wild_set_adapts_from_its_own_checkpoints(farm_without_truth
     assert rep["matching"]["rounds"][0]["pairs"] > 0
     update = json.loads((out / "manifest.json").read_text())["updates"][-1]
     assert update["adapted"]["on"] == str(data) and update["adapted"]["hand_matched_pairs"] == 0
+
+
+def test_labelled_benches_of_later_captures_count_when_the_first_are_too_few(small_farm, tmp_path):
+    """A farm that labelled some benches at a later capture, not the first: adaptation
+    fine-tunes on those too instead of seeing no bench label."""
+    import os
+
+    from nqr_train.adapt import labelled_view
+    from nqr_train.dataset import Farm
+
+    src = tmp_path / "farm"
+    src.mkdir()
+    for name in ("farm.json", "cameras", "seeding", "growing"):
+        os.symlink(small_farm / name, src / name)
+    (src / "labels").mkdir()
+    shutil.copy(small_farm / "labels" / "seeding.jsonl", src / "labels")
+    later = [lab for lab in Farm.open(small_farm).growing_labels() if lab["capture"] == 1][:3]
+    (src / "labels" / "growing.jsonl").write_text("".join(json.dumps(x) + "\n" for x in later))
+    got = labelled_view(Farm.open(src), 10, 0, tmp_path / "view")
+    assert (got["seeding_images"], got["bench_images"]) == (5, 3), got
+    assert [lab["image"] for lab in Farm.open(tmp_path / "view").growing_labels()] == [x["image"] for x in later]
