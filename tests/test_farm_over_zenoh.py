@@ -12,6 +12,7 @@ import sqlite3
 import subprocess
 import time
 from datetime import datetime, timedelta
+from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,37 @@ def _max_matching(rows: list[list]) -> int:
     for i, r in enumerate(rows):
         m[i, [cols.index(c) for c in r]] = 1
     return int((maximum_bipartite_matching(csr_matrix(m), perm_type="column") >= 0).sum())
+
+
+def _guess_cells(page: str) -> list[tuple[str, str]]:
+    """(grower, text) of every bench cell of the seeder's page that holds a best guess."""
+
+    class Cells(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.grower, self.cell, self.out = None, None, []
+
+        def handle_starttag(self, tag, attrs):
+            a = dict(attrs)
+            if tag == "th":
+                self.grower = ""
+            if tag == "td" and a.get("class") == "guess" and a.get("title") is not None:
+                self.cell = ""
+
+        def handle_data(self, data):
+            if self.cell is not None:
+                self.cell += data
+            elif self.grower == "":
+                self.grower = data
+
+        def handle_endtag(self, tag):
+            if tag == "td" and self.cell is not None:
+                self.out.append((self.grower, self.cell))
+                self.cell = None
+
+    p = Cells()
+    p.feed(page)
+    return p.out
 
 
 def _wait(cond, timeout: float, what: str):
@@ -280,6 +312,13 @@ def test_a_seeder_that_decides_nothing_guesses_every_raft(small_farm, tmp_path):
             g[0]: (g[1], g[2]) for g in guesses
         }
         assert not [p for p in view["problems"] if "status" in p], view["problems"]
+        # The web page says the same: one amber cell per guess, on its grower's row.
+        page_file = run.robot_dir(run.seeder) / "page.html"
+        subprocess.run([binary("nqr-seeder", PROFILE), "rafts", "--config", run.robot_dir(run.seeder) / "seeder.toml",
+                        "--html", page_file], check=True, capture_output=True)  # fmt: skip
+        cells = _guess_cells(page_file.read_text())
+        assert sorted(cells) == sorted((g[1], f"{g[0]}?") for g in guesses), (cells, guesses)
+        assert (run.robot_dir(run.seeder) / "seeder.html").exists(), "the daemon writes its page_file too"
     finally:
         codes = run.stop_all()
     assert all(c == 0 for c in codes.values()), codes

@@ -60,7 +60,7 @@ def test_unit_config_and_assets_agree(side):
     # The password the configuration names is the credential the unit loads.
     (cred,) = unit["LoadCredential"]
     assert cred.split(":", 1)[0] == cfg["network"]["password_file"], (cred, cfg["network"])
-    for key in ("database", "status_file"):
+    for key in ("database", "status_file", "page_file"):
         if key in cfg:
             assert str(Path(cfg[key]).parent) in dirs, cfg[key]
 

@@ -179,7 +179,7 @@ class FarmRun:
         (d / "seeder.toml").write_text(
             f'seeder = "{name}"\ncamera_dir = "{d / "camera"}"\ncalibration = "{d / "camera.json"}"\n'
             f'models = "{self.models}"\ndatabase = "{d / "seeder.sqlite"}"\nstatus_file = "{d / "status.json"}"\n'
-            f'format = "int8"\nthreads = 2\npoll_ms = 200\n'
+            f'page_file = "{d / "seeder.html"}"\nformat = "int8"\nthreads = 2\npoll_ms = 200\n'
             f"[policy]\nalpha = 0.2\npasses_16 = 10\npasses_128 = 10\ngermination_days = [3.0, 30.0]\n"
             f"contention = 0.15\nmax_distance = {self.max_distance}\nsettle_s = {self.settle_s}\n"
             "request_timeout_ms = 3000\n" + net + self._password(name)

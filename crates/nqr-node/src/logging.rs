@@ -46,11 +46,16 @@ pub fn terminated() -> impl std::future::Future<Output = ()> {
 /// Replace a daemon's status file with `status` as JSON (written aside, then renamed, so
 /// a reader never sees half a file); a failure is logged, never fatal.
 pub fn write_status<T: serde::Serialize>(path: &std::path::Path, status: &T) {
-    let tmp = path.with_extension("tmp");
     let text = serde_json::to_string_pretty(status).unwrap_or_default();
-    if let Err(e) = std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, path)) {
+    if let Err(e) = replace_file(path, &text) {
         tracing::warn!(file = %path.display(), "cannot write the status file: {e}");
     }
+}
+
+/// Replace a file a reader may be reading: written aside (`<path>.tmp`), then renamed.
+pub fn replace_file(path: &std::path::Path, text: &str) -> std::io::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, path))
 }
 
 /// The problems a status view lists for its operator: "problems: none", or one per line.

@@ -37,6 +37,10 @@ pub struct SeederConfig {
     /// Where to write a JSON summary of the daemon's state every second (optional).
     #[serde(default)]
     pub status_file: Option<PathBuf>,
+    /// Where to write the farm at a glance as a web page (`nqr-seeder rafts --html`),
+    /// every minute (optional).
+    #[serde(default)]
+    pub page_file: Option<PathBuf>,
     #[serde(default)]
     pub policy: PolicyConfig,
     /// What the seeder matches by: "codes" or "seed-plant" (docs/deploy.md,

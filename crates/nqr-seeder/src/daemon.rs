@@ -276,6 +276,8 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
     let mut poll = tokio::time::interval(Duration::from_millis(cfg.poll_ms));
     let mut catchup = tokio::time::interval(Duration::from_secs(30));
     catchup.tick().await;
+    let mut page = tokio::time::interval(Duration::from_secs(60));
+    let page_busy = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     loop {
         tokio::select! {
             _ = &mut shutdown => break,
@@ -312,6 +314,7 @@ pub async fn run(cfg: SeederConfig, shutdown: impl Future<Output = ()>) -> anyho
                 let _ = events.send(Event::Tick).await;
             }
             _ = catchup.tick() => catch_up(&session, &events),
+            _ = page.tick(), if cfg.page_file.is_some() => write_page(&cfg, &page_busy),
         }
     }
     info!("seeder stopping");
@@ -404,5 +407,33 @@ fn ask_growth(
             Ok(replies) => forward(replies, &tx).await,
             Err(e) => warn!("asking {selector}: {e}"),
         }
+    });
+}
+
+/// Rewrite the operator's page off the event loop, from the database and status file as
+/// `nqr-seeder rafts --html` reads them; one at a time, a failure logged, never fatal.
+fn write_page(cfg: &SeederConfig, busy: &std::sync::Arc<std::sync::atomic::AtomicBool>) {
+    use std::sync::atomic::Ordering;
+    let Some(path) = cfg.page_file.clone() else {
+        return;
+    };
+    if busy.swap(true, Ordering::AcqRel) {
+        return;
+    }
+    let (cfg, busy) = (cfg.clone(), busy.clone());
+    tokio::task::spawn_blocking(move || {
+        let now = jiff::Timestamp::now()
+            .strftime("%Y-%m-%d %H:%M:%S")
+            .to_string();
+        let written = crate::rafts::read(&cfg).and_then(|r| {
+            Ok(nqr_node::logging::replace_file(
+                &path,
+                &crate::page::html(&r, &now),
+            )?)
+        });
+        if let Err(e) = written {
+            warn!(file = %path.display(), "cannot write the page: {e}");
+        }
+        busy.store(false, Ordering::Release);
     });
 }

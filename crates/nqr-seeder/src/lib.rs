@@ -11,6 +11,7 @@ pub mod credentials;
 pub mod daemon;
 pub mod growth;
 pub mod matcher;
+pub mod page;
 pub mod rafts;
 pub mod store;
 

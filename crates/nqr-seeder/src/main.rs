@@ -55,6 +55,10 @@ enum Command {
         /// Exit 1 when a problem is listed (for a monitoring check).
         #[arg(long)]
         check: bool,
+        /// Write the view as a web page to this file instead (replaced whole, so a
+        /// browser or web server never reads half of it).
+        #[arg(long, value_name = "FILE")]
+        html: Option<PathBuf>,
     },
     /// A Zenoh router: open on the given endpoints (tests and the demo), or as a
     /// configuration says (`credentials`' router.json5: authenticated, access-controlled).
@@ -160,10 +164,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             undecided,
             grower,
             check,
+            html,
         } => {
             let mut report = nqr_seeder::rafts::read(&SeederConfig::load(&config)?)?;
             if undecided {
                 report = report.undecided();
+            }
+            if let Some(path) = &html {
+                if let Some(g) = &grower {
+                    report = report.only_grower(g);
+                }
+                let now = jiff::Timestamp::now().strftime("%Y-%m-%d %H:%M:%S");
+                let page = nqr_seeder::page::html(&report, &now.to_string());
+                nqr_node::logging::replace_file(path, &page)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                nqr_node::logging::print(&format!(
+                    "wrote {}: {} seeding rafts, {} problem(s)",
+                    path.display(),
+                    report.rafts.len(),
+                    report.problems.len()
+                ))?;
+                if check && !report.problems.is_empty() {
+                    anyhow::bail!("{} problem(s), listed on the page", report.problems.len());
+                }
+                return Ok(());
             }
             let text = match (json, &grower) {
                 (true, Some(g)) => serde_json::to_string_pretty(&report.clone().only_grower(g))?,

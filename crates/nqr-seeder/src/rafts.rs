@@ -30,7 +30,7 @@ pub enum State {
 }
 
 impl State {
-    fn word(self) -> &'static str {
+    pub(crate) fn word(self) -> &'static str {
         match self {
             State::Matched => "matched",
             State::Guess => "guess",
@@ -251,7 +251,7 @@ fn ordinal(n: u32) -> String {
 }
 
 /// UTC, to the minute.
-fn date(ms: i64) -> String {
+pub(crate) fn date(ms: i64) -> String {
     jiff::Timestamp::from_millisecond(ms)
         .map(|t| t.strftime("%Y-%m-%d %H:%M").to_string())
         .unwrap_or_else(|_| format!("{ms} ms"))

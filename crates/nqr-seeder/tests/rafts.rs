@@ -42,10 +42,8 @@ fn decision(store: &Store, raft: &str, matched: Option<(&str, u8)>, reason: &str
     store.add_decision(&d, &format!("k/{raft}"), b"m").unwrap();
 }
 
-#[test]
-fn every_seeding_raft_is_shown_with_its_state_and_the_status_problems() {
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = config(dir.path());
+/// Five seeding rafts, one in each state, three grow rafts, and a status with two problems.
+fn five_rafts(cfg: &SeederConfig) {
     let t0 = 1_770_000_000_000;
     {
         let store = Store::open(&cfg.database, "m1").unwrap();
@@ -88,6 +86,13 @@ fn every_seeding_raft_is_shown_with_its_state_and_the_status_problems() {
             "bad_messages": 2, "dropped": {"model": 2}, "timeouts": 0}"#,
     )
     .unwrap();
+}
+
+#[test]
+fn every_seeding_raft_is_shown_with_its_state_and_the_status_problems() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    five_rafts(&cfg);
     let r = rafts::read(&cfg).unwrap();
     let states: Vec<(&str, State)> = r.rafts.iter().map(|l| (l.raft.as_str(), l.state)).collect();
     assert_eq!(
@@ -210,4 +215,44 @@ fn a_missing_or_foreign_database_is_named_and_never_created() {
         e.contains("not-a-db.sqlite") && e.contains("not a seeder's database"),
         "{e}"
     );
+}
+
+#[test]
+fn the_page_shows_each_bench_slot_coloured_by_state_and_escapes_what_it_did_not_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    five_rafts(&cfg);
+    {
+        // A name no robot would have (names are checked on the wire): still never markup.
+        let store = Store::open(&cfg.database, "m1").unwrap();
+        seeding(&store, "S00/<i>x</i>", 1_770_000_000_000, true);
+    }
+    let r = rafts::read(&cfg).unwrap();
+    let page = nqr_seeder::page::html(&r, "2026-12-23 12:00:00");
+    let row = |grower: &str| -> String {
+        let at = page.find(&format!("<tr><th>{grower}</th>")).unwrap();
+        page[at..at + page[at..].find("</tr>").unwrap()].to_string()
+    };
+    // Slots 0..7 (the highest heard of, 7, sets the columns); each grower's own filled.
+    let cells = |row: &str| row.matches("<td").count();
+    assert_eq!((cells(&row("G001")), cells(&row("G003"))), (8, 8));
+    let g1 = row("G001");
+    assert_eq!(g1.matches("<td class=\"empty\"></td>").count(), 7, "{g1}");
+    assert!(
+        g1.contains("<td class=\"matched\" title=\"margin 0.300\">S00/a</td>"),
+        "{g1}"
+    );
+    assert!(row("G002").contains("<td class=\"guess\" title=\"\">S00/b?</td>"));
+    assert!(row("G003").contains("<td class=\"other\" title=\"\">-</td>"));
+    assert!(
+        page.contains("<div class=\"problems bad\"><b>2 problem(s)</b>")
+            && page.contains("farm&#39;s images"),
+        "{page}"
+    );
+    assert!(page.contains("6 seeding rafts"), "{page}");
+    assert!(
+        page.contains("S00/&lt;i&gt;x&lt;/i&gt;") && !page.contains("<i>x"),
+        "{page}"
+    );
+    assert!(page.contains("written 2026-12-23 12:00:00 UTC"));
 }
