@@ -96,6 +96,24 @@ def _adapt(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dims(text: str) -> tuple[int, int]:
+    """'8x12' -> (8, 12)."""
+    try:
+        a, b = text.lower().split("x")
+        return int(a), int(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected ROWSxCOLS, e.g. 8x12") from None
+
+
+def _import(args: argparse.Namespace) -> int:
+    from . import import_farm
+
+    rep = import_farm.main(args.seeding, args.growing, args.cameras, args.grid, args.bench, args.out, args.copy)
+    print(json.dumps(rep, indent=2))
+    print(f"next: nqr-tools dataset-info --data {args.out}, then nqr-train label --data {args.out}", file=sys.stderr)
+    return 0
+
+
 def _label(args: argparse.Namespace) -> int:
     from . import label
     from .dataset import Farm
@@ -322,6 +340,16 @@ def parser() -> argparse.ArgumentParser:
     )
     ad.add_argument("--quiet", action="store_true", help="no progress bars")
     ad.set_defaults(func=_adapt)
+
+    im = sub.add_parser("import", help="a farm's own camera folders as a dataset (farm.json, cameras, images)")
+    im.add_argument("--seeding", type=Path, required=True, help="one folder per seeder, named after it, of its images")
+    im.add_argument("--growing", type=Path, required=True, help="one folder per grower, named after it, of its images")
+    im.add_argument("--cameras", type=Path, required=True, help="<robot>.json calibrations (docs/dataset.md)")
+    im.add_argument("--grid", type=_dims, required=True, help="cells of a raft, ROWSxCOLS (e.g. 8x12)")
+    im.add_argument("--bench", type=_dims, required=True, help="raft slots of a bench, ROWSxCOLS (e.g. 2x5)")
+    im.add_argument("--out", type=Path, required=True, help="the dataset directory to write (must not exist)")
+    im.add_argument("--copy", action="store_true", help="copy the images instead of linking them")
+    im.set_defaults(func=_import)
 
     lb = sub.add_parser("label", help="label a farm's images in a browser: four clicks a raft")
     lb.add_argument("--data", type=Path, required=True, help="the farm (docs/dataset.md)")
