@@ -9,14 +9,17 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from nqr_train import label
 from nqr_train.dataset import Farm
+from nqr_train.evaluate import Models
 
-ELEMENT = "element-6066-11e4-a52e-4f735466cecf"  # the W3C key of an element reference
+ELEMENT = "element-6066-11e4-a52e-4f735466cecf"
+MODELS = Path(__file__).resolve().parents[2] / "models"  # the W3C key of an element reference
 CHROMIUM, DRIVER = shutil.which("chromium"), shutil.which("chromedriver")
 
 
@@ -101,14 +104,14 @@ class Browser:
             self.proc.wait(10)
 
 
-@pytest.fixture()
-def page(small_farm, tmp_path):
+@pytest.fixture(params=[None], ids=["no models"])
+def page(request, small_farm, tmp_path):
     if not (CHROMIUM and DRIVER):
         pytest.fail("chromium and chromedriver are not installed: run scripts/setup")
     from test_label import _unlabelled_copy
 
     farm = Farm.open(_unlabelled_copy(small_farm, tmp_path / "farm"))
-    lab = label.Labeller(farm, 0.375)
+    lab = label.Labeller(farm, 0.375, request.param and Models(request.param))
     srv = label.serve(lab, "127.0.0.1", 0)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
     b = Browser()
@@ -164,3 +167,18 @@ def test_clicks_on_the_page_become_the_farm_s_labels(small_farm, page):
     b.wait("return document.getElementById('msg').textContent.includes('raft 0')", "the refusal")
     assert "convex" in b.script("return document.getElementById('msg').textContent")
     assert not (lab.farm.root / "labels" / "seeding.jsonl").exists()
+
+
+@pytest.mark.parametrize("page", [MODELS], ids=["committed models"], indirect=True)
+def test_an_unlabelled_image_opens_with_the_model_set_s_proposals(small_farm, page):
+    lab, url, b = page
+    b.do("POST", "/url", {"url": url})
+    first = lab.suggested()[0]
+    b.wait(f"return document.getElementById('name').textContent === {json.dumps(first)}", "the first image to open")
+    b.wait("return document.getElementById('msg').textContent.includes('proposed')", "the proposals", timeout=60)
+    n = len(next(x for x in [*Farm.open(small_farm).seeding_labels(), *Farm.open(small_farm).growing_labels()]
+                 if x["image"] == first).get("rafts", [None]))  # fmt: skip
+    assert b.script("return document.querySelectorAll('#raftlist .raft').length") == n
+    b.click("#save")
+    b.wait("return document.getElementById('msg').textContent.startsWith('saved')", "the save")
+    assert first in lab.labelled()
