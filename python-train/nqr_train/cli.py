@@ -114,6 +114,13 @@ def _import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _package(args: argparse.Namespace) -> int:
+    from . import package_models
+
+    print(json.dumps(package_models.main(args.models, args.name, args.version, args.out, args.maintainer), indent=2))
+    return 0
+
+
 def _label(args: argparse.Namespace) -> int:
     from . import label
     from .dataset import Farm
@@ -350,6 +357,14 @@ def parser() -> argparse.ArgumentParser:
     im.add_argument("--out", type=Path, required=True, help="the dataset directory to write (must not exist)")
     im.add_argument("--copy", action="store_true", help="copy the images instead of linking them")
     im.set_defaults(func=_import)
+
+    pk = sub.add_parser("package", help="a model set as a .deb for every robot (/usr/share/nqr/models-NAME)")
+    pk.add_argument("--models", type=Path, required=True, help="the model set (manifest.json)")
+    pk.add_argument("--name", required=True, help="the set's name: the package is nqr-models-NAME")
+    pk.add_argument("--version", required=True, help="the package version, e.g. 1 or 2026.12.1")
+    pk.add_argument("--out", type=Path, default=Path("."), help="directory for the .deb")
+    pk.add_argument("--maintainer", default="N-QR developers <nqr@example.invalid>", help="the package's Maintainer")
+    pk.set_defaults(func=_package)
 
     lb = sub.add_parser("label", help="label a farm's images in a browser: four clicks a raft")
     lb.add_argument("--data", type=Path, required=True, help="the farm (docs/dataset.md)")
