@@ -94,6 +94,9 @@ struct Round {
     dim: Dim,
     awaiting: BTreeSet<usize>,
     deadline: Instant,
+    /// Matching by both: every code is in, and the round waits for the growth (the
+    /// plants) of its grow rafts that is still to come.
+    codes_in: bool,
 }
 
 impl Round {
@@ -727,6 +730,13 @@ impl Matcher {
                 if let Err(e) = self.store.add_growth(&g) {
                     warn!("database: {e}");
                 }
+                let key = (g.grower.clone(), g.capture);
+                if let Some(w) = self.growth_wanted.get_mut(&key) {
+                    w.slots.retain(|&s| s != g.slot);
+                    if w.slots.is_empty() {
+                        self.growth_wanted.remove(&key);
+                    }
+                }
             }
             Ok(Message::Decision(_) | Message::Request(_)) => {}
             Err(e) => self.drop_message(e.reason(), &e),
@@ -745,10 +755,24 @@ impl Matcher {
                 return;
             }
         }
+        // Growth may come before its announcement (or before a restart): not wanted then.
+        let have = self
+            .store
+            .growth_slots(&a.grower, a.capture)
+            .unwrap_or_default();
+        let slots: Vec<u8> = a
+            .rafts
+            .iter()
+            .map(|r| r.slot)
+            .filter(|s| !have.contains(s))
+            .collect();
+        if slots.is_empty() {
+            return;
+        }
         self.growth_wanted.insert(
             key,
             GrowthWant {
-                slots: a.rafts.iter().map(|r| r.slot).collect(),
+                slots,
                 next_ask: self.now + GROWTH_GRACE,
                 asked: 0,
             },
@@ -789,6 +813,25 @@ impl Matcher {
             self.growth_wanted.remove(&k);
         }
         due.into_iter().collect()
+    }
+
+    /// Whether growth of a grow raft of query `qi`'s round, at the capture it is matched
+    /// by, is announced, not in yet, and not given up on: matching by both waits for it
+    /// rather than decide without the seeds' evidence (a raft with no seeds found has
+    /// none to wait for).
+    fn growth_pending(&self, qi: usize) -> bool {
+        let q = &self.queries[qi];
+        let (Some(round), Some(_)) = (&q.round, &q.seeds) else {
+            return false;
+        };
+        round.cands.iter().any(|k| {
+            !self.claimed.contains(k)
+                && self.candidates.get(k).is_some_and(|c| {
+                    self.growth_wanted
+                        .get(&(k.0.clone(), c.capture))
+                        .is_some_and(|w| w.asked <= GROWTH_ASKS && w.slots.contains(&k.1))
+                })
+        })
     }
 
     fn in_window(&self, q: &Query, c: &CandidateRow) -> bool {
@@ -834,6 +877,7 @@ impl Matcher {
         let cfg = self.cfg.policy.core();
         let mut needs: HashMap<String, BTreeSet<CodeId>> = HashMap::new();
         let mut done: Vec<(usize, Action)> = vec![];
+        let mut grown = vec![]; // rounds whose awaited growth is in
         for qi in 0..self.queries.len() {
             if self.queries[qi].decided {
                 let q = &self.queries[qi];
@@ -868,11 +912,18 @@ impl Matcher {
                     dim: Dim::F16,
                     awaiting: BTreeSet::new(),
                     deadline: self.now,
+                    codes_in: false,
                 });
                 if let Some(a) = self.apply(qi, first) {
                     done.push((qi, a));
                     continue;
                 }
+            }
+            if self.queries[qi].round.as_ref().is_some_and(|r| r.codes_in) {
+                if !self.growth_pending(qi) {
+                    grown.push(qi);
+                }
+                continue;
             }
             // Feed codes that are here; time out the pass; collect what is missing.
             while let Some(action) = self.feed(qi) {
@@ -912,7 +963,10 @@ impl Matcher {
             }
         }
         let fused = self.cfg.matching == Matching::Fused;
-        let mut ready = vec![];
+        let mut ready: Vec<_> = grown
+            .into_iter()
+            .filter_map(|qi| self.codes_ranked(qi))
+            .collect();
         loop {
             while let Some((qi, action)) = done.pop() {
                 // A decision for a grow raft that a round finished earlier in this tick took:
@@ -932,7 +986,14 @@ impl Matcher {
                     continue;
                 }
                 if fused && matches!(action, Action::Decide(_)) {
-                    // The codes are in: decided below with the seeds, all ready rounds at once.
+                    // The codes are in: decided below with the seeds, all ready rounds at
+                    // once, or on a later tick once the plants they wait for are in.
+                    if self.growth_pending(qi) {
+                        if let Some(r) = self.queries[qi].round.as_mut() {
+                            r.codes_in = true;
+                        }
+                        continue;
+                    }
                     ready.extend(self.codes_ranked(qi));
                 } else if let Some(taken) = self.finish(qi, action) {
                     done.extend(self.exclude_taken(&taken));

@@ -120,8 +120,25 @@ fn run_until_decided(
     grower: &str,
     ids: &[(u8, u32)],
 ) -> Vec<protocol::Decision> {
+    let d = run_ticks(m, cfg, now, grower, ids, 200, true);
+    assert!(!d.is_empty(), "no decision after 100 s");
+    d
+}
+
+/// `ticks` ticks of half a second (fewer with `stop`: until the matcher publishes),
+/// answering its requests from `ids`; the decisions published.
+fn run_ticks(
+    m: &mut Matcher,
+    cfg: &SeederConfig,
+    now: &mut Instant,
+    grower: &str,
+    ids: &[(u8, u32)],
+    ticks: usize,
+    stop: bool,
+) -> Vec<protocol::Decision> {
     let p = cfg.policy.core();
-    for _ in 0..200 {
+    let mut all = vec![];
+    for _ in 0..ticks {
         *now += Duration::from_millis(500);
         let mut published = vec![];
         for e in m.handle(Event::Tick, *now) {
@@ -148,11 +165,13 @@ fn run_until_decided(
                 Effect::AskGrowth(..) | Effect::EncodeCodes(..) => {}
             }
         }
-        if !published.is_empty() {
-            return published;
+        let any = !published.is_empty();
+        all.extend(published);
+        if stop && any {
+            break;
         }
     }
-    panic!("no decision after 100 s");
+    all
 }
 
 #[test]
@@ -240,6 +259,35 @@ fn retention_forgets_old_unmatched_grow_rafts_with_their_codes_and_growth() {
     assert_eq!(rows.len(), 3);
     assert!(rows.iter().all(|r| r.features.is_some()));
     assert_eq!(m.stats.forgotten_seeding_rafts, 0);
+}
+
+#[test]
+fn matching_by_both_waits_for_the_plants_of_its_grow_rafts_before_deciding() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    cfg.matching = nqr_seeder::config::Matching::Fused;
+    let mut now = Instant::now();
+    let (mut m, _) = open(&cfg, now);
+    m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0), now);
+    let at = T0 + 10 * DAY;
+    // Slots 1 and 2 carry raft 42's codes both; only slot 2 will have its plants.
+    let ids = [(0, 7), (1, 42), (2, 42), (3, 8)];
+    m.handle(announce("G001", &[0, 1, 2, 3], at), now);
+    m.handle(codes("G001", &ids, 0, Dim::F16), now);
+    // Every code asked and in, well past settling; the announced growth is not: no decision
+    // by codes alone, which would take slot 1 (the tie) or say "no match".
+    let early = run_ticks(&mut m, &cfg, &mut now, "G001", &ids, 60, false);
+    assert!(early.is_empty(), "{early:?}");
+    assert!(m.stats.requests_sent > 0, "the codes' passes were asked");
+    for (slot, plants) in [(0, 7), (1, 9), (2, 42), (3, 8)] {
+        m.handle(growth_of("G001", slot, plants, at), now);
+    }
+    let d = run_until_decided(&mut m, &cfg, &mut now, "G001", &ids);
+    let x = d[0]
+        .matched
+        .as_ref()
+        .expect("matched once the plants are in");
+    assert_eq!((x.grower.as_str(), x.slot), ("G001", 2), "{x:?}");
 }
 
 #[test]
