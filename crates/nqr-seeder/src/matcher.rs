@@ -737,6 +737,9 @@ impl Matcher {
                         self.growth_wanted.remove(&key);
                     }
                 }
+                if self.cfg.matching == Matching::Fused {
+                    self.retry_for_plants(&(g.grower.clone(), g.slot), g.capture);
+                }
             }
             Ok(Message::Decision(_) | Message::Request(_)) => {}
             Err(e) => self.drop_message(e.reason(), &e),
@@ -813,6 +816,35 @@ impl Matcher {
             self.growth_wanted.remove(&k);
         }
         due.into_iter().collect()
+    }
+
+    /// Matching by both: plants of grow raft `k` came (late, or after a restart). A
+    /// "no match" raft with seeds that may still match it is tried again, with the codes
+    /// it has and these plants.
+    fn retry_for_plants(&mut self, k: &Cand, capture: u32) {
+        let Some(c) = self.candidates.get(k) else {
+            return;
+        };
+        if c.capture != capture || self.claimed.contains(k) {
+            return;
+        }
+        let retry: Vec<usize> = (0..self.queries.len())
+            .filter(|&i| {
+                let q = &self.queries[i];
+                q.decided
+                    && q.round.is_none()
+                    && q.tried_with.is_some()
+                    && q.seeds.is_some()
+                    && self.in_window(q, c)
+            })
+            .collect();
+        for &i in &retry {
+            // Differs from any count of grow rafts: the raft is tried again once settled.
+            self.queries[i].tried_with = Some(usize::MAX);
+        }
+        if !retry.is_empty() {
+            self.last_change = self.now;
+        }
     }
 
     /// Whether growth of a grow raft of query `qi`'s round, at the capture it is matched

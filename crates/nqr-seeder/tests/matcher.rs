@@ -291,6 +291,34 @@ fn matching_by_both_waits_for_the_plants_of_its_grow_rafts_before_deciding() {
 }
 
 #[test]
+fn matching_by_both_tries_a_no_match_again_when_plants_come_late() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(dir.path());
+    cfg.matching = nqr_seeder::config::Matching::Fused;
+    let mut now = Instant::now();
+    let (mut m, _) = open(&cfg, now);
+    m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0), now);
+    let at = T0 + 10 * DAY;
+    let ids = [(0, 7), (1, 42), (2, 42), (3, 8)];
+    m.handle(announce("G001", &[0, 1, 2, 3], at), now);
+    m.handle(codes("G001", &ids, 0, Dim::F16), now);
+    // The growth never comes; given up on, the codes alone cannot tell slots 1 and 2 apart.
+    let d = run_ticks(&mut m, &cfg, &mut now, "G001", &ids, 1000, true);
+    assert!(d.len() == 1 && d[0].matched.is_none(), "{d:?}");
+    assert!(m.stats.growth_missing > 0);
+    // It comes after all: the raft is tried again and the seeds decide.
+    for (slot, plants) in [(0, 7), (1, 9), (2, 42), (3, 8)] {
+        m.handle(growth_of("G001", slot, plants, at), now);
+    }
+    let d = run_until_decided(&mut m, &cfg, &mut now, "G001", &ids);
+    let x = d[0]
+        .matched
+        .as_ref()
+        .expect("matched once the plants are in");
+    assert_eq!((x.grower.as_str(), x.slot), ("G001", 2), "{x:?}");
+}
+
+#[test]
 fn a_seeding_raft_decided_no_match_after_retentions_cutoff_is_forgotten_at_once() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = config(dir.path());
