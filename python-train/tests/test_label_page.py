@@ -182,3 +182,24 @@ def test_an_unlabelled_image_opens_with_the_model_set_s_proposals(small_farm, pa
     b.click("#save")
     b.wait("return document.getElementById('msg').textContent.startsWith('saved')", "the save")
     assert first in lab.labelled()
+
+
+def test_a_damaged_image_is_named_on_the_page(small_farm, page):
+    lab, url, b = page
+    first = lab.suggested()[0]
+    assert first.startswith("seeding/"), first
+    # The copy links whole folders to the shared test farm: link file by file instead.
+    seeding = lab.farm.root / "seeding"
+    src = seeding.resolve()
+    seeding.unlink()
+    for robot in src.iterdir():
+        (seeding / robot.name).mkdir(parents=True)
+        for f in robot.iterdir():
+            (seeding / robot.name / f.name).symlink_to(f)
+    target = lab.farm.root / first
+    data = target.read_bytes()
+    target.unlink()
+    target.write_bytes(data[:200])  # cut short
+    b.do("POST", "/url", {"url": url})
+    b.wait("return document.getElementById('msg').textContent.includes('cannot read')", "the damaged image named")
+    assert first in b.script("return document.getElementById('msg').textContent")
