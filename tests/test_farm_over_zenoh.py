@@ -311,7 +311,7 @@ def test_a_seeder_that_decides_nothing_guesses_every_raft(small_farm, tmp_path):
         assert {r["raft"]: (r["grower"], r["slot"]) for r in view["rafts"] if r["state"] == "guess"} == {
             g[0]: (g[1], g[2]) for g in guesses
         }
-        assert not [p for p in view["problems"] if "status" in p], view["problems"]
+        assert not [p for p in view["problems"] if "status.json" in p], view["problems"]
         # The web page says the same: one amber cell per guess, on its grower's row.
         page_file = run.robot_dir(run.seeder) / "page.html"
         subprocess.run([binary("nqr-seeder", PROFILE), "rafts", "--config", run.robot_dir(run.seeder) / "seeder.toml",

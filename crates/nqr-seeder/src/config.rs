@@ -60,6 +60,10 @@ pub struct SeederConfig {
     /// When the seeder says its models do not fit the seeding images.
     #[serde(default)]
     pub alignment: AlignmentAlarm,
+    /// A grower whose newest capture is this many hours older than the newest any
+    /// grower announced is reported as quiet (down, camera stopped, or cut off).
+    #[serde(default = "default_quiet_grower_hours")]
+    pub quiet_grower_hours: f64,
     #[serde(default)]
     pub retention: Retention,
     #[serde(default)]
@@ -80,6 +84,10 @@ pub enum Matching {
     /// Codes under the transmission policy and seeds against plants, summed on the
     /// query's own scale (`nqr_core::seedplant::rank_fused`); the models need `seeds.onnx`.
     Fused,
+}
+
+fn default_quiet_grower_hours() -> f64 {
+    48.0
 }
 
 fn default_fused_margin() -> f32 {
@@ -208,6 +216,15 @@ impl SeederConfig {
                 message,
             })
         };
+        if !(self.quiet_grower_hours.is_finite() && self.quiet_grower_hours > 0.0) {
+            return bad(
+                "quiet_grower_hours",
+                format!(
+                    "{}: must be a number of hours above 0",
+                    self.quiet_grower_hours
+                ),
+            );
+        }
         if p.alpha.is_nan() {
             return bad(
                 "policy.alpha",
@@ -352,6 +369,16 @@ mod tests {
         assert!(e.contains("retention.days"), "{e}");
         cfg.retention.days = f64::NAN;
         assert!(cfg.validate().is_err());
+    }
+
+    #[test]
+    fn a_quiet_grower_threshold_that_is_no_time_is_rejected_naming_the_key() {
+        for h in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let mut cfg = example();
+            cfg.quiet_grower_hours = h;
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains("quiet_grower_hours"), "{h}: {e}");
+        }
     }
 
     #[test]

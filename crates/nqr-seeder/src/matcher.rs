@@ -37,6 +37,8 @@ const GROWTH_GRACE: Duration = Duration::from_secs(10);
 const GROWTH_ASKS: u8 = 3;
 /// Captures awaiting growth, at most (beyond, the ones given up on are forgotten first).
 const MAX_GROWTH_WANTED: usize = 100_000;
+/// Growers whose newest capture the status keeps (a farm has hundreds).
+const MAX_GROWERS_HEARD: usize = 10_000;
 /// The nearest grow rafts a decision's record keeps.
 const RECORD_RANKS: usize = 5;
 
@@ -82,6 +84,10 @@ pub struct Stats {
     pub fused_weights: Option<nqr_core::seedplant::Weights>,
     /// Seeding rafts without a decision that have a best guess (the `guesses` table).
     pub guesses: u64,
+    /// Each grower heard of: the time of the newest capture it announced (after a
+    /// restart, of the newest its grow rafts in the database were first seen at, until
+    /// it announces again). At most `MAX_GROWERS_HEARD`, the longest quiet dropped first.
+    pub last_capture_ms: std::collections::BTreeMap<String, i64>,
 }
 
 /// A grow raft: a grower's slot, at its earliest capture heard of.
@@ -416,6 +422,7 @@ impl Matcher {
             });
         }
         for c in self.store.candidates()? {
+            self.heard(&c.grower, c.captured_ms);
             self.candidates.insert((c.grower.clone(), c.slot), c);
         }
         for (g, id, code) in self.store.codes()? {
@@ -671,6 +678,7 @@ impl Matcher {
         };
         match msg {
             Ok(Message::Announce(a)) => {
+                self.heard(&a.grower, a.captured_ms);
                 for r in &a.rafts {
                     let c = CandidateRow {
                         grower: a.grower.clone(),
@@ -744,6 +752,22 @@ impl Matcher {
             Ok(Message::Decision(_) | Message::Request(_)) => {}
             Err(e) => self.drop_message(e.reason(), &e),
         }
+    }
+
+    /// A grower announced a capture taken at `captured_ms`: the status keeps its newest.
+    fn heard(&mut self, grower: &str, captured_ms: i64) {
+        let seen = &mut self.stats.last_capture_ms;
+        if let Some(t) = seen.get_mut(grower) {
+            *t = (*t).max(captured_ms);
+            return;
+        }
+        if seen.len() >= MAX_GROWERS_HEARD {
+            let quietest = seen.iter().min_by_key(|(_, t)| **t).map(|(g, _)| g.clone());
+            if let Some(g) = quietest {
+                seen.remove(&g);
+            }
+        }
+        seen.insert(grower.to_string(), captured_ms);
     }
 
     /// Note a capture whose growth should be in the database soon.

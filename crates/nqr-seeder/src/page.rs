@@ -8,7 +8,7 @@
 use std::collections::BTreeMap;
 use std::fmt::Write;
 
-use crate::rafts::{GrowLine, RaftLine, Report, State};
+use crate::rafts::{GrowLine, GrowerLine, RaftLine, Report, State};
 
 /// Escape text for HTML element content and quoted attributes. Written here: five
 /// replacements do not need a crate.
@@ -44,7 +44,7 @@ table{border-collapse:collapse;margin:6px 0 18px}td,th{border:1px solid #bbb;pad
 .bad{background:#fdd;border:1px solid #c00}.ok{background:#dfd;border:1px solid #080}\
 .matched{background:#bfe5bf}.guess{background:#ffe08a}.nomatch{background:#ddd}\
 .waiting{background:#e4ecff}.notaligned{background:#f6b8b8}.other{background:#fff;color:#777}\
-.empty{background:#fafafa}.legend span{padding:2px 8px;margin-right:6px;border:1px solid #bbb}";
+.empty{background:#fafafa}.quiet{background:#f6b8b8}.legend span{padding:2px 8px;margin-right:6px;border:1px solid #bbb}";
 
 /// The page for `report`, written at `now` (UTC, shown on it).
 pub fn html(report: &Report, now: &str) -> String {
@@ -92,14 +92,17 @@ pub fn html(report: &Report, now: &str) -> String {
         c.not_aligned,
         n = c.seeding_rafts,
     );
-    benches(&mut o, &report.grow_rafts);
+    benches(&mut o, &report.grow_rafts, &report.growers);
     rafts(&mut o, &report.rafts);
     o.push_str("</body></html>\n");
     o
 }
 
-/// One row per grower, one cell per slot: the seeding raft each grow raft came from.
-fn benches(o: &mut String, grow: &[GrowLine]) {
+/// One row per grower, one cell per slot: the seeding raft each grow raft came from;
+/// beside the name, its newest capture (red when quiet).
+fn benches(o: &mut String, grow: &[GrowLine], growers: &[GrowerLine]) {
+    let seen: BTreeMap<&str, &GrowerLine> =
+        growers.iter().map(|g| (g.grower.as_str(), g)).collect();
     let mut by: BTreeMap<&str, BTreeMap<u8, &GrowLine>> = BTreeMap::new();
     for g in grow {
         by.entry(g.grower.as_str()).or_default().insert(g.slot, g);
@@ -109,13 +112,22 @@ fn benches(o: &mut String, grow: &[GrowLine]) {
         o.push_str("<p>No grow raft heard of yet.</p>\n");
         return;
     };
-    o.push_str("<table class=\"benches\"><tr><th>grower</th>");
+    o.push_str("<table class=\"benches\"><tr><th>grower</th><th>newest capture (UTC)</th>");
     for s in 0..slots {
         let _ = write!(o, "<th>slot {s}</th>");
     }
     o.push_str("</tr>\n");
     for (grower, row) in &by {
-        let _ = write!(o, "<tr><th>{}</th>", esc(grower));
+        let (cls, last) = seen.get(grower).map_or(("", "-".to_string()), |g| {
+            let cls = if g.quiet { " class=\"quiet\"" } else { "" };
+            (cls, crate::rafts::date(g.last_capture_ms))
+        });
+        let _ = write!(
+            o,
+            "<tr><th>{}</th><td{cls}>{}</td>",
+            esc(grower),
+            esc(&last)
+        );
         for s in 0..slots {
             let Some(g) = u8::try_from(s).ok().and_then(|s| row.get(&s)) else {
                 o.push_str("<td class=\"empty\"></td>");

@@ -72,6 +72,15 @@ pub struct GrowLine {
     pub margin: Option<f32>,
 }
 
+/// A grower the seeder heard of, from its status: when its newest capture was taken.
+#[derive(Debug, Clone, Serialize)]
+pub struct GrowerLine {
+    pub grower: String,
+    pub last_capture_ms: i64,
+    /// `quiet_grower_hours` or more behind the newest capture of any grower.
+    pub quiet: bool,
+}
+
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Counts {
     pub seeding_rafts: usize,
@@ -97,6 +106,8 @@ pub struct Report {
     pub rafts: Vec<RaftLine>,
     /// Every grow raft heard of, by grower and slot.
     pub grow_rafts: Vec<GrowLine>,
+    /// Every grower heard of (from the status file), by name.
+    pub growers: Vec<GrowerLine>,
 }
 
 /// Read the report of the seeder `cfg` describes. Errors name the file and what is wrong.
@@ -128,7 +139,7 @@ pub fn read(cfg: &SeederConfig) -> anyhow::Result<Report> {
             State::NotAligned => &mut counts.not_aligned,
         } += 1;
     }
-    let (status_age_s, problems) = status_problems(cfg);
+    let (status_age_s, problems, growers) = status_problems(cfg);
     Ok(Report {
         seeder: cfg.seeder.clone(),
         matching: serde_json::to_value(cfg.matching)
@@ -142,6 +153,7 @@ pub fn read(cfg: &SeederConfig) -> anyhow::Result<Report> {
         problems,
         rafts,
         grow_rafts,
+        growers,
     })
 }
 
@@ -257,11 +269,11 @@ pub(crate) fn date(ms: i64) -> String {
         .unwrap_or_else(|_| format!("{ms} ms"))
 }
 
-/// The status file's age and what in it needs the operator.
-fn status_problems(cfg: &SeederConfig) -> (Option<f64>, Vec<String>) {
+/// The status file's age, what in it needs the operator, and the growers heard of.
+fn status_problems(cfg: &SeederConfig) -> (Option<f64>, Vec<String>, Vec<GrowerLine>) {
     let mut problems = Vec::new();
     let Some(path) = &cfg.status_file else {
-        return (None, problems);
+        return (None, problems, vec![]);
     };
     let read = std::fs::metadata(path)
         .and_then(|m| m.modified())
@@ -276,7 +288,7 @@ fn status_problems(cfg: &SeederConfig) -> (Option<f64>, Vec<String>) {
                 "{}: {e}; is nqr-seeder running with this configuration?",
                 path.display()
             ));
-            return (None, problems);
+            return (None, problems, vec![]);
         }
     };
     let age = SystemTime::now()
@@ -293,7 +305,7 @@ fn status_problems(cfg: &SeederConfig) -> (Option<f64>, Vec<String>) {
         Ok(v) => v,
         Err(e) => {
             problems.push(format!("{}: not a status file: {e}", path.display()));
-            return (Some(age), problems);
+            return (Some(age), problems, vec![]);
         }
     };
     let n = |k: &str| st.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
@@ -339,7 +351,64 @@ fn status_problems(cfg: &SeederConfig) -> (Option<f64>, Vec<String>) {
             n("growth_missing")
         ));
     }
-    (Some(age), problems)
+    let growers = quiet_growers(cfg, &st, &mut problems);
+    (Some(age), problems, growers)
+}
+
+/// The growers of the status's `last_capture_ms`, each quiet when its newest capture is
+/// `quiet_grower_hours` behind the newest of any grower (the farm's clock, not this
+/// desktop's: a farm's captures may be stamped by the robots' clocks); a problem names them.
+fn quiet_growers(
+    cfg: &SeederConfig,
+    st: &serde_json::Value,
+    problems: &mut Vec<String>,
+) -> Vec<GrowerLine> {
+    let heard: Vec<(String, i64)> = st
+        .get("last_capture_ms")
+        .and_then(|v| v.as_object())
+        .map(|m| {
+            m.iter()
+                .filter_map(|(g, t)| Some((g.clone(), t.as_i64()?)))
+                .collect()
+        })
+        .unwrap_or_default();
+    let Some(newest) = heard.iter().map(|h| h.1).max() else {
+        return vec![];
+    };
+    let limit = (cfg.quiet_grower_hours * 3_600_000.0) as i64;
+    let lines: Vec<GrowerLine> = heard
+        .into_iter()
+        .map(|(grower, t)| GrowerLine {
+            quiet: newest.saturating_sub(t) >= limit,
+            grower,
+            last_capture_ms: t,
+        })
+        .collect();
+    let mut quiet: Vec<&GrowerLine> = lines.iter().filter(|g| g.quiet).collect();
+    if !quiet.is_empty() {
+        quiet.sort_by_key(|g| g.last_capture_ms);
+        let named: Vec<String> = quiet
+            .iter()
+            .take(10)
+            .map(|g| format!("{} (last {})", g.grower, date(g.last_capture_ms)))
+            .collect();
+        let more = quiet.len().saturating_sub(10);
+        problems.push(format!(
+            "{} of {} growers quiet, no capture in the {} h before the newest ({}): {}{} \
+             (down, camera stopped, or cut off: run nqr-grower status on it)",
+            quiet.len(),
+            lines.len(),
+            cfg.quiet_grower_hours,
+            date(newest),
+            named.join(", "),
+            if more > 0 {
+                format!(" and {more} more")
+            } else {
+                String::new()
+            }
+        ));
+    }
+    lines
 }
 
 fn span(s: f64) -> String {

@@ -319,6 +319,36 @@ fn matching_by_both_tries_a_no_match_again_when_plants_come_late() {
 }
 
 #[test]
+fn the_status_keeps_each_growers_newest_capture_and_a_restart_starts_from_the_database() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let now = Instant::now();
+    {
+        let (mut m, _) = open(&cfg, now);
+        m.handle(announce("G001", &[0], T0 + 10 * DAY), now);
+        m.handle(announce("G001", &[0], T0 + 11 * DAY), now);
+        m.handle(announce("G001", &[0], T0 + 9 * DAY), now); // late, older: not newer
+        m.handle(announce("G002", &[], T0 + 5 * DAY), now); // an empty bench is heard too
+        let seen: Vec<(&str, i64)> = m
+            .stats
+            .last_capture_ms
+            .iter()
+            .map(|(g, t)| (g.as_str(), *t))
+            .collect();
+        assert_eq!(seen, [("G001", T0 + 11 * DAY), ("G002", T0 + 5 * DAY)]);
+    }
+    // Restarted: what the database knows, the capture its grow raft was first seen at.
+    let (m, _) = open(&cfg, now);
+    let seen: Vec<(&str, i64)> = m
+        .stats
+        .last_capture_ms
+        .iter()
+        .map(|(g, t)| (g.as_str(), *t))
+        .collect();
+    assert_eq!(seen, [("G001", T0 + 10 * DAY)]);
+}
+
+#[test]
 fn a_seeding_raft_decided_no_match_after_retentions_cutoff_is_forgotten_at_once() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = config(dir.path());

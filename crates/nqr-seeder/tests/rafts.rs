@@ -227,15 +227,42 @@ fn the_page_shows_each_bench_slot_coloured_by_state_and_escapes_what_it_did_not_
         let store = Store::open(&cfg.database, "m1").unwrap();
         seeding(&store, "S00/<i>x</i>", 1_770_000_000_000, true);
     }
+    // G001's newest capture is 5 days behind G003's (quiet at 48 h), G002's 12 h.
+    let t = 1_770_000_000_000 + 10 * DAY_MS;
+    std::fs::write(
+        cfg.status_file.as_ref().unwrap(),
+        format!(
+            r#"{{"alignment": {{"problem": "the models do not fit this farm's images"}},
+            "bad_messages": 2, "dropped": {{"model": 2}},
+            "last_capture_ms": {{"G001": {t}, "G002": {}, "G003": {}}}}}"#,
+            t + 4 * DAY_MS + DAY_MS / 2,
+            t + 5 * DAY_MS
+        ),
+    )
+    .unwrap();
     let r = rafts::read(&cfg).unwrap();
+    assert_eq!(r.problems.len(), 3, "{:?}", r.problems);
+    assert!(
+        r.problems[2].starts_with("1 of 3 growers quiet, no capture in the 48 h before the newest")
+            && r.problems[2].contains("G001 (last 2026-02-12")
+            && !r.problems[2].contains("G002"),
+        "{:?}",
+        r.problems
+    );
     let page = nqr_seeder::page::html(&r, "2026-12-23 12:00:00");
     let row = |grower: &str| -> String {
         let at = page.find(&format!("<tr><th>{grower}</th>")).unwrap();
         page[at..at + page[at..].find("</tr>").unwrap()].to_string()
     };
-    // Slots 0..7 (the highest heard of, 7, sets the columns); each grower's own filled.
+    // Its newest capture, then slots 0..7 (the highest heard of, 7, sets the columns).
     let cells = |row: &str| row.matches("<td").count();
-    assert_eq!((cells(&row("G001")), cells(&row("G003"))), (8, 8));
+    assert_eq!((cells(&row("G001")), cells(&row("G003"))), (9, 9));
+    assert!(
+        row("G001").contains("<td class=\"quiet\">2026-02-12"),
+        "{}",
+        row("G001")
+    );
+    assert!(row("G002").contains("<td>2026-02-16"), "{}", row("G002"));
     let g1 = row("G001");
     assert_eq!(g1.matches("<td class=\"empty\"></td>").count(), 7, "{g1}");
     assert!(
@@ -245,7 +272,7 @@ fn the_page_shows_each_bench_slot_coloured_by_state_and_escapes_what_it_did_not_
     assert!(row("G002").contains("<td class=\"guess\" title=\"\">S00/b?</td>"));
     assert!(row("G003").contains("<td class=\"other\" title=\"\">-</td>"));
     assert!(
-        page.contains("<div class=\"problems bad\"><b>2 problem(s)</b>")
+        page.contains("<div class=\"problems bad\"><b>3 problem(s)</b>")
             && page.contains("farm&#39;s images"),
         "{page}"
     );
