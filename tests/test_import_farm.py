@@ -34,6 +34,11 @@ def camera_folders(tmp_path_factory):
         t = datetime.fromisoformat(c["time"].replace("Z", "+00:00")).timestamp()
         os.utime(dst, (t, t))
     shutil.copytree(src / "cameras", cams / "calibrations")
+    # What a camera folder also holds and the daemons do not take: not captures either.
+    robot = next(iter((cams / "growing").iterdir()))
+    (robot / ".preview.jpg").write_bytes(b"x")
+    (robot / "0099.jpg.part").write_bytes(b"x")
+    (robot / "notes.txt").write_text("x")
     return src, cams, meta
 
 

@@ -40,7 +40,9 @@ def _robots(parent: Path, role: str) -> dict[str, list[Path]]:
     for d in sorted(p for p in parent.iterdir() if p.is_dir()):
         if not ROBOT_NAME.match(d.name):
             raise DatasetError(f"{d}: {d.name!r} is not a robot name (1-32 of A-Z a-z 0-9 _ -)")
-        images = [p for p in d.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+        # As the daemons' camera watch: hidden files are not captures.
+        images = [p for p in d.iterdir()
+                  if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]  # fmt: skip
         if not images:
             raise DatasetError(f"{d}: no .jpg, .jpeg or .png image")
         out[d.name] = sorted(images, key=lambda p: (p.stat().st_mtime_ns, p.name))
