@@ -130,7 +130,7 @@ def _label(args: argparse.Namespace) -> int:
     models = Models(args.models) if args.models else None
     if models is not None:
         models.check_serves(farm)
-    lab = label.Labeller(farm, label.border_of(models, farm, args.border), models)
+    lab = label.Labeller(farm, label.border_of(models, args.border), models)
     try:
         server = label.serve(lab, args.host, args.port)
     except OSError as e:
@@ -373,7 +373,7 @@ def parser() -> argparse.ArgumentParser:
         "--border",
         type=float,
         default=None,
-        help="foam border in cells (default: farm.json's, else the model set's, else 0.375)",
+        help="foam border in cells (default: the model set's, else 0.375)",
     )
     lb.add_argument("--host", default="127.0.0.1", help="address to listen on (default: this machine only)")
     lb.add_argument("--port", type=int, default=8765, help="port (0: any free one)")

@@ -364,12 +364,11 @@ def serve(lab: Labeller, host: str, port: int) -> ThreadingHTTPServer:
     return ThreadingHTTPServer((host, port), handler(lab))
 
 
-def border_of(models, farm: Farm, given: float | None) -> float:
-    """The foam border in cells: given, else the farm's (farm.json `border`), else the model set's."""
+def border_of(models, given: float | None) -> float:
+    """The foam border in cells: given, else the model set's (what its box network was
+    trained to find), else the simulator's 0.375."""
     if given is not None:
         b = given
-    elif "border" in farm.meta:
-        b = float(farm.meta["border"])
     elif models is not None:
         b = float(models.conf("box")["border"])
     else:

@@ -15,7 +15,7 @@ models = Models(Path(sys.argv[1]))
 out = {"models": sys.argv[1]}
 for root in sys.argv[2:]:
     farm = Farm.open(root)
-    lab = label.Labeller(farm, label.border_of(models, farm, None), models)
+    lab = label.Labeller(farm, label.border_of(models, None), models)
     rows, cols = farm.rows, farm.cols
     best: list[float] = []  # per labelled raft: its nearest proposal's worst vertex error (inf: none)
     proposed = 0
