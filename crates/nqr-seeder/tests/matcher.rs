@@ -261,28 +261,28 @@ fn retention_forgets_old_unmatched_grow_rafts_with_their_codes_and_growth() {
     assert_eq!(m.stats.forgotten_seeding_rafts, 0);
 }
 
-#[test]
-fn matching_by_both_waits_for_the_plants_of_its_grow_rafts_before_deciding() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut cfg = config(dir.path());
+/// Matching by both, one seeding raft with seeds (raft 42) and four grow rafts whose
+/// codes are in: slots 1 and 2 carry raft 42's codes both; only slot 2 will have its
+/// plants (`TWIN_PLANTS`). By codes alone the tie goes to slot 1, or "no match".
+const TWINS: [(u8, u32); 4] = [(0, 7), (1, 42), (2, 42), (3, 8)];
+const TWIN_PLANTS: [(u8, u32); 4] = [(0, 7), (1, 9), (2, 42), (3, 8)];
+
+fn fused_twins(dir: &std::path::Path, now: Instant) -> (SeederConfig, Matcher) {
+    let mut cfg = config(dir);
     cfg.matching = nqr_seeder::config::Matching::Fused;
-    let mut now = Instant::now();
     let (mut m, _) = open(&cfg, now);
     m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0), now);
-    let at = T0 + 10 * DAY;
-    // Slots 1 and 2 carry raft 42's codes both; only slot 2 will have its plants.
-    let ids = [(0, 7), (1, 42), (2, 42), (3, 8)];
-    m.handle(announce("G001", &[0, 1, 2, 3], at), now);
-    m.handle(codes("G001", &ids, 0, Dim::F16), now);
-    // Every code asked and in, well past settling; the announced growth is not: no decision
-    // by codes alone, which would take slot 1 (the tie) or say "no match".
-    let early = run_ticks(&mut m, &cfg, &mut now, "G001", &ids, 60, false);
-    assert!(early.is_empty(), "{early:?}");
-    assert!(m.stats.requests_sent > 0, "the codes' passes were asked");
-    for (slot, plants) in [(0, 7), (1, 9), (2, 42), (3, 8)] {
-        m.handle(growth_of("G001", slot, plants, at), now);
+    m.handle(announce("G001", &[0, 1, 2, 3], T0 + 10 * DAY), now);
+    m.handle(codes("G001", &TWINS, 0, Dim::F16), now);
+    (cfg, m)
+}
+
+/// The plants come; the seeds' grow raft, slot 2, is decided.
+fn plants_decide_the_twins(m: &mut Matcher, cfg: &SeederConfig, now: &mut Instant) {
+    for (slot, plants) in TWIN_PLANTS {
+        m.handle(growth_of("G001", slot, plants, T0 + 10 * DAY), *now);
     }
-    let d = run_until_decided(&mut m, &cfg, &mut now, "G001", &ids);
+    let d = run_until_decided(m, cfg, now, "G001", &TWINS);
     let x = d[0]
         .matched
         .as_ref()
@@ -291,31 +291,29 @@ fn matching_by_both_waits_for_the_plants_of_its_grow_rafts_before_deciding() {
 }
 
 #[test]
+fn matching_by_both_waits_for_the_plants_of_its_grow_rafts_before_deciding() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut now = Instant::now();
+    let (cfg, mut m) = fused_twins(dir.path(), now);
+    // Every code asked and in, well past settling; the announced growth is not: no
+    // decision by codes alone.
+    let early = run_ticks(&mut m, &cfg, &mut now, "G001", &TWINS, 60, false);
+    assert!(early.is_empty(), "{early:?}");
+    assert!(m.stats.requests_sent > 0, "the codes' passes were asked");
+    plants_decide_the_twins(&mut m, &cfg, &mut now);
+}
+
+#[test]
 fn matching_by_both_tries_a_no_match_again_when_plants_come_late() {
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = config(dir.path());
-    cfg.matching = nqr_seeder::config::Matching::Fused;
     let mut now = Instant::now();
-    let (mut m, _) = open(&cfg, now);
-    m.handle(seeding_with_seeds(&cfg, "0001.jpg", 42, T0), now);
-    let at = T0 + 10 * DAY;
-    let ids = [(0, 7), (1, 42), (2, 42), (3, 8)];
-    m.handle(announce("G001", &[0, 1, 2, 3], at), now);
-    m.handle(codes("G001", &ids, 0, Dim::F16), now);
+    let (cfg, mut m) = fused_twins(dir.path(), now);
     // The growth never comes; given up on, the codes alone cannot tell slots 1 and 2 apart.
-    let d = run_ticks(&mut m, &cfg, &mut now, "G001", &ids, 1000, true);
+    let d = run_ticks(&mut m, &cfg, &mut now, "G001", &TWINS, 1000, true);
     assert!(d.len() == 1 && d[0].matched.is_none(), "{d:?}");
     assert!(m.stats.growth_missing > 0);
     // It comes after all: the raft is tried again and the seeds decide.
-    for (slot, plants) in [(0, 7), (1, 9), (2, 42), (3, 8)] {
-        m.handle(growth_of("G001", slot, plants, at), now);
-    }
-    let d = run_until_decided(&mut m, &cfg, &mut now, "G001", &ids);
-    let x = d[0]
-        .matched
-        .as_ref()
-        .expect("matched once the plants are in");
-    assert_eq!((x.grower.as_str(), x.slot), ("G001", 2), "{x:?}");
+    plants_decide_the_twins(&mut m, &cfg, &mut now);
 }
 
 #[test]
