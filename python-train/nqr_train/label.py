@@ -20,6 +20,7 @@ import math
 import os
 import threading
 from dataclasses import dataclass, field
+from datetime import datetime
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import parse_qs, unquote, urlparse
@@ -119,7 +120,15 @@ class Labeller:
         bench = self.farm.meta.get("bench", {})
         per_bench = int(bench.get("rows", 1)) * int(bench.get("cols", 1))
         seen: dict[str, int] = {}
-        for c in sorted(self.farm.meta["captures"], key=lambda c: (c["robot"], c["time"])):
+
+        def when(c: dict) -> datetime:  # ISO 8601 (docs/dataset.md); as strings, "00.5Z" < "00Z"
+            try:
+                return datetime.fromisoformat(c["time"].replace("Z", "+00:00"))
+            except (KeyError, AttributeError, ValueError):
+                raise DatasetError(f"{self.farm.root / 'farm.json'}: capture {c.get('image')}: "
+                                   f"time {c.get('time')!r} is not ISO 8601") from None  # fmt: skip
+
+        for c in sorted(self.farm.meta["captures"], key=lambda c: (c["robot"], when(c))):
             robot = roles.get(c["robot"])
             if robot is None:
                 raise DatasetError(f"{self.farm.root / 'farm.json'}: capture {c['image']} names no robot")
