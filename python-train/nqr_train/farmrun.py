@@ -165,6 +165,8 @@ class FarmRun:
                 f'models = "{self.models}"\nstatus_file = "{d / "status.json"}"\nstate_file = "{d / "state"}"\n'
                 f'format = "int8"\nthreads = 1\npoll_ms = 200\nannounce_every_s = 30\n'
                 f"publish_growth = {'true' if self.growth else 'false'}\n"
+                # Simulated captures carry the farm's dates, months before this clock.
+                "quiet_camera_hours = 1000000.0\n"
                 f"[bench_layout]\nrows = {bench['rows']}\ncols = {bench['cols']}\npitch_px = {pitch}\n"
                 + net
                 + self._password(g)

@@ -57,6 +57,10 @@ pub struct GrowerConfig {
     /// capture (unset: not written).
     #[serde(default)]
     pub status_file: Option<PathBuf>,
+    /// `nqr-grower status` reports the camera quiet when the newest capture is this many
+    /// hours old by this robot's clock.
+    #[serde(default = "default_quiet_camera_hours")]
+    pub quiet_camera_hours: f64,
     /// What the grower has published, kept across restarts (`journal`): a restart
     /// neither encodes nor publishes it again (growth is replayed from the kept
     /// homographies, requests answered from the kept features), and files not named by
@@ -152,6 +156,10 @@ pub struct Overrides {
     pub connect: Option<Vec<String>>,
 }
 
+fn default_quiet_camera_hours() -> f64 {
+    48.0
+}
+
 impl GrowerConfig {
     pub fn load(path: &Path, overrides: &Overrides) -> Result<Self> {
         let mut cfg: GrowerConfig = load_toml(path)?;
@@ -193,6 +201,15 @@ impl GrowerConfig {
             return Err(Error::ConfigValue {
                 key: "threads / poll_ms / keep_captures".into(),
                 message: "must be at least 1".into(),
+            });
+        }
+        if !(self.quiet_camera_hours.is_finite() && self.quiet_camera_hours > 0.0) {
+            return Err(Error::ConfigValue {
+                key: "quiet_camera_hours".into(),
+                message: format!(
+                    "{}: must be a number of hours above 0",
+                    self.quiet_camera_hours
+                ),
             });
         }
         self.alignment.validate()?;
@@ -245,6 +262,16 @@ mod tests {
         let bad = EXAMPLE.replace(r#"plant_cover = "network""#, r#"plant_cover = "green""#);
         let e = nqr_node::config::parse_toml::<GrowerConfig>(&bad).unwrap_err();
         assert!(e.to_string().contains("plant_cover"), "{e}");
+    }
+
+    #[test]
+    fn a_quiet_camera_threshold_that_is_no_time_is_refused_naming_the_key() {
+        for h in [0.0, -2.0, f64::NAN, f64::INFINITY] {
+            let mut cfg: GrowerConfig = nqr_node::config::parse_toml(EXAMPLE).unwrap();
+            cfg.quiet_camera_hours = h;
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains("quiet_camera_hours"), "{h}: {e}");
+        }
     }
 
     #[test]

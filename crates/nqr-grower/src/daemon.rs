@@ -62,6 +62,9 @@ pub struct Stats {
     pub alignment: AlignmentReport,
     /// Where growth's plant pixels come from (the `plant_cover` setting).
     pub plant_cover: PlantCover,
+    /// The newest capture taken in (its file's time), encoded or replayed: how long the
+    /// camera has been quiet (`nqr-grower status`).
+    pub last_capture_ms: Option<i64>,
 }
 
 struct Capture {
@@ -530,6 +533,7 @@ impl Worker {
         let mut guard = self.state.lock().expect("grower state");
         let s = &mut *guard;
         s.stats.captures += 1;
+        s.stats.last_capture_ms = s.stats.last_capture_ms.max(Some(captured_ms));
         s.stats.rafts_rejected += rejected;
         s.stats.growth_rejected += growth_rejected;
         s.stats.rafts_announced += infos.len() as u64;
@@ -642,6 +646,7 @@ impl Worker {
         };
         let mut s = self.state.lock().expect("grower state");
         s.stats.captures_replayed += 1;
+        s.stats.last_capture_ms = s.stats.last_capture_ms.max(Some(entry.captured_ms));
         Ok(s.keep(
             Capture {
                 announce,
