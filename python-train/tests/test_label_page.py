@@ -157,6 +157,8 @@ def test_clicks_on_the_page_become_the_farm_s_labels(small_farm, page):
         # A click lands on a whole CSS pixel: half a pixel off at most, the grid follows.
         assert _close_raft(r, by_slot[r["slot"]]) < 1.5, r["slot"]
     assert b.script("return document.querySelector(`#list div.done`).dataset.image") == bench["image"]
+    count = b.script("return document.getElementById('count').textContent")
+    assert count == "labelled: 0/25 seeding, 1/25 bench images", count
     # A refused save says why on the page, and writes nothing.
     seed = truth.seeding_labels()[0]["image"]
     b.click(f'#list div[data-image="{seed}"]')
