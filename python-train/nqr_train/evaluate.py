@@ -68,19 +68,31 @@ class Models:
         path = self.root / "manifest.json"
         if not path.exists():
             raise DatasetError(f"{path}: file not found (export models with `nqr-train export`)")
-        self.manifest = json.loads(path.read_text())
-        self.entries = {e["file"]: e for e in self.manifest["models"]}
+        try:
+            self.manifest = json.loads(path.read_text())
+            self.entries = {e["file"]: e for e in self.manifest["models"]}
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise DatasetError(f"{path}: not a model manifest ({e})") from None
         self.opts = ort.SessionOptions()
         self.opts.intra_op_num_threads = threads
         self._sessions: dict[str, ort.InferenceSession] = {}
 
+    def verified(self, file: str) -> Path:
+        """A file of the set, checked against its sha256 in manifest.json."""
+        if file not in self.entries:
+            raise DatasetError(f"{self.root / 'manifest.json'}: no model {file}")
+        if Path(file).is_absolute() or ".." in Path(file).parts:
+            raise DatasetError(f"{self.root / 'manifest.json'}: model file {file!r} lies outside the set")
+        p = self.root / file
+        if not p.is_file():
+            raise DatasetError(f"{p}: file not found (listed in manifest.json)")
+        if hashlib.sha256(p.read_bytes()).hexdigest() != self.entries[file]["sha256"]:
+            raise DatasetError(f"{p}: sha256 differs from manifest.json (a stale or damaged model)")
+        return p
+
     def session(self, file: str) -> ort.InferenceSession:
         if file not in self._sessions:
-            if file not in self.entries:
-                raise DatasetError(f"{self.root / 'manifest.json'}: no model {file}")
-            p = self.root / file
-            if hashlib.sha256(p.read_bytes()).hexdigest() != self.entries[file]["sha256"]:
-                raise DatasetError(f"{p}: sha256 differs from manifest.json (a stale or damaged model)")
+            p = self.verified(file)
             self._sessions[file] = ort.InferenceSession(str(p), self.opts, providers=["CPUExecutionProvider"])
         return self._sessions[file]
 

@@ -25,7 +25,6 @@ from .sim.config import DATASET_VERSION
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 ROBOT_NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # docs/dataset.md, "Names"
-DIST_LENGTHS = {4, 5, 8, 12, 14}
 
 
 def _iso(ts: float) -> str:
@@ -55,14 +54,13 @@ def _calibration(path: Path, image: Path) -> dict:
     """A robot's calibration, checked against one of its images."""
     if not path.exists():
         raise DatasetError(f"{path}: file not found (every robot needs its camera's calibration, docs/dataset.md)")
+    # K and dist are checked where the robots read them (`nqr-tools dataset-info`); here,
+    # what only the images can tell: that the calibration is for this camera's size.
     try:
         cal = json.loads(path.read_text())
         K, dist, w, h = cal["K"], cal["dist"], int(cal["width"]), int(cal["height"])
-        ok = len(K) == 3 and all(len(r) == 3 for r in K) and len(dist) in DIST_LENGTHS
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise DatasetError(f"{path}: not a camera calibration ({e})") from None
-    if not ok:
-        raise DatasetError(f"{path}: K must be 3 x 3 and dist 4, 5, 8, 12 or 14 numbers")
     img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise DatasetError(f"{image}: missing or not a readable image")

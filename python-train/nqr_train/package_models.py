@@ -32,23 +32,12 @@ MAINTAINER = "N-QR developers <nqr@example.invalid>"
 
 def files_of(models: Path) -> list[str]:
     """The files a robot needs of a model set, each checked against manifest.json."""
-    path = models / "manifest.json"
-    if not path.exists():
-        raise DatasetError(f"{path}: file not found (a model set from nqr-train export or adapt)")
-    try:
-        manifest = json.loads(path.read_text())
-        entries = {e["file"]: e["sha256"] for e in manifest["models"]}
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise DatasetError(f"{path}: not a model manifest ({e})") from None
-    for f, sha in sorted(entries.items()):
-        p = models / f
-        if Path(f).is_absolute() or ".." in Path(f).parts:
-            raise DatasetError(f"{path}: model file {f!r} lies outside the set")
-        if not p.is_file():
-            raise DatasetError(f"{p}: file not found (listed in manifest.json)")
-        if hashlib.sha256(p.read_bytes()).hexdigest() != sha:
-            raise DatasetError(f"{p}: sha256 differs from manifest.json (a stale or damaged model)")
-    return ["manifest.json", *sorted(entries)]
+    from .evaluate import Models
+
+    m = Models(models)
+    for f in sorted(m.entries):
+        m.verified(f)
+    return ["manifest.json", *sorted(m.entries)]
 
 
 def main(models: Path, name: str, version: str, out: Path, maintainer: str = MAINTAINER) -> dict:

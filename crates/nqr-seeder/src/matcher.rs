@@ -553,9 +553,9 @@ impl Matcher {
     /// Forget the "no match" seeding rafts seeded before retention's cutoff. Cheap (memory
     /// only), so it runs after every decision step too: a raft decided "no match" after the
     /// last full pass is forgotten at once, not whenever the next seeding image comes.
-    fn forget_old_seeding_rafts(&mut self) -> usize {
+    fn forget_old_seeding_rafts(&mut self) {
         if self.clock_ms == i64::MIN {
-            return 0;
+            return;
         }
         let cutoff = self.retention_cutoff_ms();
         let before = self.queries.len();
@@ -567,7 +567,6 @@ impl Matcher {
         }
         self.guesses_stale |= dropped > 0;
         self.stats.forgotten_seeding_rafts += dropped as u64;
-        dropped
     }
 
     fn refresh_counts(&mut self) {
@@ -737,6 +736,7 @@ impl Matcher {
                 self.stats.growth_received += 1;
                 if let Err(e) = self.store.add_growth(&g) {
                     warn!("database: {e}");
+                    return; // still wanted: asked for again
                 }
                 let key = (g.grower.clone(), g.capture);
                 if let Some(w) = self.growth_wanted.get_mut(&key) {
@@ -811,23 +811,12 @@ impl Matcher {
     fn growth_due(&mut self) -> Vec<(String, Vec<u32>)> {
         let now = self.now;
         let mut due: std::collections::BTreeMap<String, Vec<u32>> = Default::default();
-        let mut done = vec![];
+        // An entry's slots are those whose growth has not come (taken off as it is stored).
         for ((g, c), w) in self
             .growth_wanted
             .iter_mut()
             .filter(|(_, w)| w.asked <= GROWTH_ASKS && w.next_ask <= now)
         {
-            match self.store.growth_slots(g, *c) {
-                Ok(have) if w.slots.iter().all(|s| have.contains(s)) => {
-                    done.push((g.clone(), *c));
-                    continue;
-                }
-                Ok(_) => {}
-                Err(e) => {
-                    warn!("database: {e}");
-                    continue;
-                }
-            }
             w.asked += 1;
             if w.asked > GROWTH_ASKS {
                 self.stats.growth_missing += 1; // asked enough: kept only so it is not asked again
@@ -835,9 +824,6 @@ impl Matcher {
             }
             w.next_ask = now + GROWTH_GRACE * 3u32.pow(u32::from(w.asked));
             due.entry(g.clone()).or_default().push(*c);
-        }
-        for k in done {
-            self.growth_wanted.remove(&k);
         }
         due.into_iter().collect()
     }

@@ -133,11 +133,7 @@ fn benches(o: &mut String, grow: &[GrowLine], growers: &[GrowerLine]) {
                 o.push_str("<td class=\"empty\"></td>");
                 continue;
             };
-            let text = match (&g.raft, g.state) {
-                (Some(r), Some(State::Guess)) => format!("{r}?"),
-                (Some(r), _) => r.clone(),
-                _ => "-".into(),
-            };
+            let text = g.seeding_raft();
             let title = g.margin.map_or(String::new(), |m| format!("margin {m:.3}"));
             let _ = write!(
                 o,
@@ -162,11 +158,7 @@ fn rafts(o: &mut String, rafts: &[RaftLine]) {
          <th>grow raft</th><th>margin</th><th>passes</th><th>note</th></tr>\n",
     );
     for r in rafts {
-        let grow = match (&r.grower, r.slot) {
-            (Some(g), Some(s)) if r.state == State::Guess => format!("{g}/{s}?"),
-            (Some(g), Some(s)) => format!("{g}/{s}"),
-            _ => "-".into(),
-        };
+        let grow = r.grow_raft();
         let _ = writeln!(
             o,
             "<tr class=\"{cls}\"><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",

@@ -58,6 +58,17 @@ pub struct RaftLine {
     pub note: String,
 }
 
+impl RaftLine {
+    /// Its grow raft as the views write it: `G007/4`, a guess `G007/4?`, none `-`.
+    pub fn grow_raft(&self) -> String {
+        match (&self.grower, self.slot) {
+            (Some(g), Some(s)) if self.state == State::Guess => format!("{g}/{s}?"),
+            (Some(g), Some(s)) => format!("{g}/{s}"),
+            _ => "-".into(),
+        }
+    }
+}
+
 /// A grow raft this seeder heard of, with the seeding raft it came from as far as
 /// this seeder knows (decided, or its best guess).
 #[derive(Debug, Clone, Serialize)]
@@ -79,6 +90,17 @@ pub struct GrowerLine {
     pub last_capture_ms: i64,
     /// `quiet_grower_hours` or more behind the newest capture of any grower.
     pub quiet: bool,
+}
+
+impl GrowLine {
+    /// The seeding raft it came from as the views write it: a guess ends in `?`, none `-`.
+    pub fn seeding_raft(&self) -> String {
+        match (&self.raft, self.state) {
+            (Some(r), Some(State::Guess)) => format!("{r}?"),
+            (Some(r), _) => r.clone(),
+            _ => "-".into(),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -463,11 +485,7 @@ impl Report {
             "margin"
         );
         for g in slots {
-            let raft = match (&g.raft, g.state) {
-                (Some(r), Some(State::Guess)) => format!("{r}?"),
-                (Some(r), _) => r.clone(),
-                _ => "-".into(),
-            };
+            let raft = g.seeding_raft();
             let line = format!(
                 "{:<4} {:<16}  {:<14} {:<8} {:>6}",
                 g.slot,
@@ -509,11 +527,7 @@ impl Report {
             "seeding raft", "seeded (UTC)", "state", "grow raft", "margin", "passes"
         ));
         for r in &self.rafts {
-            let grow = match (&r.grower, r.slot) {
-                (Some(g), Some(s)) if r.state == State::Guess => format!("{g}/{s}?"),
-                (Some(g), Some(s)) => format!("{g}/{s}"),
-                _ => "-".into(),
-            };
+            let grow = r.grow_raft();
             let margin = r.margin.map_or("-".into(), |m| format!("{m:.3}"));
             let passes = r.passes.map_or("-".into(), |p| p.to_string());
             out.push_str(
