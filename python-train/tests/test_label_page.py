@@ -87,6 +87,11 @@ class Browser:
         mouse = {"type": "pointer", "id": "mouse", "parameters": {"pointerType": "mouse"}, "actions": acts}
         self.do("POST", "/actions", {"actions": [mouse]})
 
+    def keys(self, *keys: str):
+        """Key presses to the focused element (the page), each down then up."""
+        acts = [a for k in keys for a in ({"type": "keyDown", "value": k}, {"type": "keyUp", "value": k})]
+        self.do("POST", "/actions", {"actions": [{"type": "key", "id": "keyboard", "actions": acts}]})
+
     def wait(self, js: str, what: str, timeout: float = 20):
         t0 = time.time()
         while time.time() - t0 < timeout:
@@ -205,3 +210,52 @@ def test_a_damaged_image_is_named_on_the_page(small_farm, page):
     b.do("POST", "/url", {"url": url})
     b.wait("return document.getElementById('msg').textContent.includes('cannot read')", "the damaged image named")
     assert first in b.script("return document.getElementById('msg').textContent")
+
+
+ESCAPE = "\ue00c"  # WebDriver's code for the Escape key
+
+
+def test_undo_keys_and_unsaved_work_on_the_page(small_farm, page):
+    from test_label import _close_raft
+
+    lab, url, b = page
+    truth = Farm.open(small_farm)
+    b.do("POST", "/url", {"url": url})
+    seed = lab.suggested()[0]
+    assert seed.startswith("seeding/"), seed
+    b.wait(f"return document.getElementById('name').textContent === {json.dumps(seed)}", "the first image to open")
+    b.wait("const c = document.getElementById('canvas'); return c.width > 0", "the image to load")
+    raft = next(s for s in truth.seeding_labels() if s["image"] == seed)
+    corners = [tuple(np.asarray(p) + 0.5) for p in label.outer_corners(raft["vertices"], truth.rows, truth.cols)]
+    n_rafts = "return document.querySelectorAll('#raftlist .raft').length"
+    name = "return document.getElementById('name').textContent"
+    msg = "return document.getElementById('msg').textContent"
+    b.click_at("#canvas", [*corners, (20, 20)])  # the raft, then a stray click starts a second
+    b.wait(n_rafts + " === 2", "the stray click's raft")
+    b.keys("z")  # undo takes the stray click back, raft and all
+    b.wait(n_rafts + " === 1", "the undo")
+    b.click_at("#canvas", [(20, 20)])
+    b.wait(n_rafts + " === 2", "the second stray click")
+    b.keys(ESCAPE)  # drops the raft being clicked, not the finished one
+    b.wait(n_rafts + " === 1", "Escape")
+    assert "4/4" in b.script("return document.querySelector('#raftlist .raft').textContent")
+    # Leaving unsaved work only warns the first time.
+    b.keys("n")
+    b.wait(msg + ".includes('unsaved changes')", "the unsaved warning")
+    assert b.script(name) == seed
+    assert not (lab.farm.root / "labels" / "seeding.jsonl").exists()
+    b.keys("s")
+    b.wait(msg + ".startsWith('saved 1')", "the save by key")
+    (saved,) = Farm.open(lab.farm.root).seeding_labels()
+    assert saved["image"] == seed and _close_raft(saved, raft) < 1.5
+    b.keys("n")  # saved: leaves at once
+    b.wait(name + f" !== {json.dumps(seed)}", "the next image")
+    # And a second try to leave unsaved work goes: the clicks are dropped, nothing written.
+    other = b.script(name)
+    b.click_at("#canvas", [(20, 20)])
+    b.keys("n")
+    b.wait(msg + ".includes('unsaved changes')", "the warning on the next image")
+    b.keys("n")
+    b.wait(name + f" !== {json.dumps(other)}", "leaving on the second try")
+    assert [s["image"] for s in Farm.open(lab.farm.root).seeding_labels()] == [seed]
+    assert other not in lab.labelled()
