@@ -573,6 +573,10 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
     for f in more:
         if (f.rows, f.cols) != (farm.rows, farm.cols):
             raise DatasetError(f"{f.root}: a {f.rows} x {f.cols} grid, not {data}'s {farm.rows} x {farm.cols}")
+    have = len(farm.seeding_labels()) + len(farm.growing_labels())
+    if conf.labels > 0 and have == 0:
+        raise DatasetError(f"--labels {conf.labels}: {data} has no labelled images (labels/*.jsonl); label some "
+                           f"with `nqr-train label --data {data}`, or adapt with --labels 0")  # fmt: skip
     needed = (ALIGNMENT if conf.labels > 0 else ()) + (("seeds",) if conf.seed_labels > 0 else ())
     for kind in needed + (("matching",) if conf.rounds > 0 else ()):
         if not (base / f"{kind}.pt").exists():
@@ -601,6 +605,10 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
     if conf.labels > 0:
         view = out / "labelled-view"
         report["labels"] = labelled_view(farm, conf.labels, conf.seed, view, conf.seed_labels)
+        if report["labels"]["images"] < conf.labels:
+            got = report["labels"]
+            print(f"nqr-train adapt: --labels {conf.labels}, but {data} has {got['seeding_images']} seeding and "
+                  f"{got['bench_images']} bench images to give: adapting on those", file=sys.stderr)  # fmt: skip
         report["alignment"] = finetune_alignment(base, view, ckpt, conf, progress)
         tuned = tuple(k for k in ALIGNMENT if report["alignment"][k]["fine_tuned"])
         if tuned and conf.guard:

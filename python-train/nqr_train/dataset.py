@@ -31,8 +31,9 @@ def _read_json(path: Path):
 
 
 def _read_jsonl(path: Path) -> list[dict]:
+    """Label lines. A farm's own images come unlabelled: no label file is no label."""
     if not path.exists():
-        raise DatasetError(f"{path}: file not found")
+        return []
     out = []
     for n, line in enumerate(path.read_text().splitlines(), 1):
         if line.strip():
@@ -81,7 +82,8 @@ class Farm:
             raise DatasetError(f"{path}: missing or not a readable image")
         return img
 
-    # Labels and truth: training and scoring only.
+    # Labels and truth: training and scoring only. A farm's own images come unlabelled:
+    # no label file is no label.
     def seeding_labels(self) -> list[dict]:
         return _read_jsonl(self.root / "labels" / "seeding.jsonl")
 

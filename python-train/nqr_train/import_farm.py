@@ -5,8 +5,8 @@ calibration. This writes the dataset around them: `farm.json` (grid, bench, robo
 every capture with its time), `cameras/`, and `seeding/<robot>/`, `growing/<robot>/`
 linking (or, with `copy`, copying) the images. A capture's time is its file's
 modification time, as the daemons take it (`nqr_node::watch`), so the dataset
-orders captures the way the robots did. The label files are written empty:
-`nqr-train label` fills them.
+orders captures the way the robots did. Nothing is labelled: `nqr-train label`
+writes `labels/`.
 """
 
 from __future__ import annotations
@@ -108,9 +108,6 @@ def main(seeding: Path, growing: Path, cameras: Path, grid: tuple[int, int], ben
     meta = {"format": "nqr-farm", "version": DATASET_VERSION, "grid": {"rows": rows, "cols": cols},
             "bench": {"rows": bench[0], "cols": bench[1]}, "robots": robots, "captures": captures}  # fmt: skip
     (tmp / "farm.json").write_text(json.dumps(meta, indent=1))
-    (tmp / "labels").mkdir()
-    for name in ("seeding.jsonl", "growing.jsonl"):  # nothing labelled yet: `nqr-train label` adds lines
-        (tmp / "labels" / name).write_text("")
     os.replace(tmp, out)
     return {"farm": str(out), "seeders": len(seeders), "growers": len(growers),
             "seeding_images": sum(len(v) for v in seeders.values()),

@@ -117,6 +117,17 @@ def test_adapt_with_labels_needs_the_alignment_checkpoints(farm_without_truth, t
     assert "no box.pt" in capsys.readouterr().err
 
 
+def test_adapt_with_labels_on_a_farm_with_none_says_to_label_some(farm_without_truth, tmp_path, capsys):
+    _, blind, base = farm_without_truth
+    out = tmp_path / "x"
+    args = ["adapt", "--data", str(blind), "--base", str(base), "--models", str(MODELS), "--out", str(out),
+            "--labels", "4", "--quiet"]  # fmt: skip
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "no labelled images" in err and f"nqr-train label --data {blind}" in err, err
+    assert not out.exists()
+
+
 def test_any_farm_scores_zero_shot_and_refuses_to_score_on_the_adaptation_farm(farm_without_truth, tmp_path, capsys):
     data, _, base = farm_without_truth
     out = tmp_path / "any"

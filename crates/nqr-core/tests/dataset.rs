@@ -59,6 +59,23 @@ fn a_well_formed_farm_is_summarized() {
 }
 
 #[test]
+fn a_farm_with_no_labels_yet_is_read_as_unlabelled() {
+    let dir = tempfile::tempdir().unwrap();
+    write_farm(dir.path(), DATASET_VERSION);
+    fs::remove_dir_all(dir.path().join("labels")).unwrap();
+    let s = Farm::open(dir.path()).unwrap().summary().unwrap();
+    assert_eq!((s.seeding_images, s.bench_images), (1, 1));
+    assert_eq!(
+        (
+            s.labelled_seeding_images,
+            s.labelled_bench_images,
+            s.labelled_seeds
+        ),
+        (0, 0, 0)
+    );
+}
+
+#[test]
 fn another_dataset_version_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     write_farm(dir.path(), DATASET_VERSION + 1);
