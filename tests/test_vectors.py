@@ -17,6 +17,7 @@ from nqr_train.align import (
     group_corners,
     largest_raft,
     raft_from_label_vertices,
+    raw_maps,
 )
 from nqr_train.evaluate import replay_policy
 from nqr_train.vectors import VECTORS
@@ -172,3 +173,17 @@ def test_soil_contrast_marks_the_plant_pixels_of_the_vectors():
         img = np.frombuffer(bytes.fromhex(c["bgr_hex"]), np.uint8).reshape(rows * px, cols * px, 3)
         got = seedplant.mask_shares(seedplant.soil_contrast_mask(img, px), rows, cols)
         np.testing.assert_allclose(got, c["shares"], atol=1e-6, err_msg=str(n))
+
+
+def test_both_lens_models_undistort_and_warp_as_the_vectors_say():
+    cases = _cases("lens")
+    assert len(cases) >= 20 and {c["calibration"]["model"] for c in cases} == {"opencv-pinhole", "opencv-fisheye"}
+    for n, c in enumerate(cases):
+        lens = Lens.from_calibration(c["calibration"])
+        assert np.abs(lens.P - np.array(c["P"])).max() < 1e-9, n
+        und = lens.undistort_points(np.array(c["raw"]))
+        assert np.abs(und - np.array(c["undistorted"])).max() < 1e-6, n
+        assert np.abs(lens.distort_points(und) - np.array(c["raw"])).max() < 1e-2, n  # 30 iterations
+        mx, my = raw_maps(lens, np.array(c["H"]), (300, 200))
+        got = [[mx[y, x], my[y, x]] for x, y in c["out"]]
+        assert np.abs(np.array(got) - np.array(c["maps"])).max() < 1e-3, n

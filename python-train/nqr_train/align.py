@@ -21,8 +21,10 @@ This is the reference implementation that `nqr_core` (Rust) reproduces.
    the lens model straight into the *raw* image (one interpolation, no separate
    undistortion pass), `cell_px` pixels per cell.
 
-All homographies live in undistorted pixel coordinates (the pinhole image), where
-a flat raft is exactly one homography.
+All homographies live in undistorted pixel coordinates (the pinhole image of camera
+matrix P), where a flat raft is exactly one homography. P is K for OpenCV's pinhole
+model; for its fisheye model, K with the focal lengths scaled until the raw image's
+full width and height fit (a fisheye sees more than a pinhole image of K holds).
 """
 
 from __future__ import annotations
@@ -41,38 +43,67 @@ CRIT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)
 # ---- camera -----------------------------------------------------------------------------------------------
 
 
+FISHEYE = "opencv-fisheye"  # the other lens model a calibration may name (docs/dataset.md)
+
+
 @dataclass
 class Lens:
     K: np.ndarray
     dist: np.ndarray
     width: int
     height: int
+    fisheye: bool = False
+    P: np.ndarray = field(default=None, repr=False)  # the undistorted image's camera matrix
     _maps: tuple | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        self.P = self.K.copy()
+        if self.fisheye:
+            self.P[:2, :2] *= self._fisheye_scale()
 
     @classmethod
     def from_calibration(cls, cal: dict) -> Lens:
-        return cls(
-            np.array(cal["K"], np.float64), np.array(cal["dist"], np.float64), int(cal["width"]), int(cal["height"])
-        )
+        return cls(np.array(cal["K"], np.float64), np.array(cal["dist"], np.float64), int(cal["width"]),
+                   int(cal["height"]), cal.get("model") == FISHEYE)  # fmt: skip
+
+    def _fisheye_scale(self) -> float:
+        """How much smaller than K's the undistorted image's focal lengths are, so that the
+        midpoints of the raw image's four edges stay inside it (at most 1; as nqr_vision)."""
+        c = self.K[:2, 2]
+        mids = np.array([[0, c[1]], [self.width - 1, c[1]], [c[0], 0], [c[0], self.height - 1]], np.float64)
+        und = self.undistort_points(mids)  # with P = K still
+        dm, du = np.linalg.norm(mids - c, axis=1), np.linalg.norm(und - c, axis=1)
+        if not np.all(np.isfinite(du) & (du <= 1e5)):
+            raise ValueError("the fisheye calibration does not see its own image edges in front of the camera")
+        return float(min(1.0, *(dm[du > 1] / du[du > 1])))
 
     def undistort_points(self, pts: np.ndarray) -> np.ndarray:
-        """Raw image pixels [N x 2] -> undistorted (pinhole) pixels with the same K."""
+        """Raw image pixels [N x 2] -> undistorted (pinhole) pixels of camera matrix P."""
         p = np.asarray(pts, np.float64).reshape(-1, 1, 2)
-        return cv2.undistortPoints(p, self.K, self.dist, None, None, self.K, CRIT).reshape(-1, 2)
+        if self.fisheye:
+            return cv2.fisheye.undistortPoints(p, self.K, self.dist, None, None, self.P, CRIT).reshape(-1, 2)
+        return cv2.undistortPoints(p, self.K, self.dist, None, None, self.P, CRIT).reshape(-1, 2)
 
     def distort_points(self, pts: np.ndarray) -> np.ndarray:
         """Undistorted pixels [N x 2] -> raw image pixels (OpenCV's forward lens model)."""
         p = np.asarray(pts, np.float64).reshape(-1, 2)
-        n = (p - self.K[:2, 2]) / np.diag(self.K)[:2]
+        n = np.concatenate([p, np.ones((len(p), 1))], 1) @ np.linalg.inv(self.P).T
+        n = n[:, :2] / n[:, 2:]
+        if self.fisheye:
+            skew = self.K[0, 1] / self.K[0, 0]
+            return cv2.fisheye.distortPoints(n.reshape(-1, 1, 2), self.K, self.dist, alpha=skew).reshape(-1, 2)
         obj = np.concatenate([n, np.ones((len(n), 1))], 1)
         out, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), self.K, self.dist)
         return out.reshape(-1, 2)
 
+    def maps(self, new_camera: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """x and y maps (float32) of the lens for an output of camera matrix `new_camera`."""
+        init = cv2.fisheye.initUndistortRectifyMap if self.fisheye else cv2.initUndistortRectifyMap
+        return init(self.K, self.dist, None, new_camera, tuple(size), cv2.CV_32FC1)
+
     def undistort(self, img: np.ndarray) -> np.ndarray:
         if self._maps is None:
-            self._maps = cv2.initUndistortRectifyMap(
-                self.K, self.dist, None, self.K, (self.width, self.height), cv2.CV_32FC1
-            )
+            self._maps = self.maps(self.P, (self.width, self.height))
         return cv2.remap(img, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
@@ -89,9 +120,8 @@ def warp_from_raw(img: np.ndarray, lens: Lens, H_dst_to_undist: np.ndarray, size
 
 def raw_maps(lens: Lens, H_dst_to_undist: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Raw-image x and y maps (float32) of lens(H @ p): OpenCV's undistortion maps with
-    H^-1 K as the new camera take p to K^-1 H p and apply the lens (as nqr_core's Lens::raw_maps)."""
-    new_k = np.linalg.inv(np.asarray(H_dst_to_undist, np.float64)) @ lens.K
-    return cv2.initUndistortRectifyMap(lens.K, lens.dist, None, new_k, tuple(size), cv2.CV_32FC1)
+    H^-1 P as the new camera take p to P^-1 H p and apply the lens (as nqr_vision's Lens::raw_maps)."""
+    return lens.maps(np.linalg.inv(np.asarray(H_dst_to_undist, np.float64)) @ lens.P, size)
 
 
 # ---- raft geometry ----------------------------------------------------------------------------------------

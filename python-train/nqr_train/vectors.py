@@ -24,6 +24,7 @@ from .align import (
     group_corners,
     largest_raft,
     raft_from_label_vertices,
+    raw_maps,
 )
 from .evaluate import replay_policy
 
@@ -218,6 +219,40 @@ def _calibration(rng: np.random.Generator) -> dict:
             "K": [[f, 0.0, float(rng.uniform(600, 680))], [0.0, f * float(rng.uniform(0.995, 1.005)),
                   float(rng.uniform(330, 390))], [0.0, 0.0, 1.0]],
             "dist": [k1, k2, p1, p2, 0.0]}  # fmt: skip
+
+
+def lens_cases(n: int = 24, seed: int = 11) -> list[dict]:
+    """Both lens models: raw pixels over the image, where Python undistorts them, the
+    undistorted image's camera matrix P, and the raw positions a warp's maps give for a
+    homography (`raw_maps`), at a few output pixels."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    for k in range(n):
+        w, h = (1280, 720) if k % 3 else (960, 960)
+        if k % 2 == 0:
+            cal = _calibration(rng)
+        else:  # fisheye: the image corners 60-80 degrees off the axis
+            f = float(np.hypot(w, h) / 2 / np.deg2rad(rng.uniform(60, 80)))
+            cal = {"model": "opencv-fisheye", "width": w, "height": h,
+                   "K": [[f, 0.0, w / 2 - 0.5 + float(rng.normal(0, 4))],
+                         [0.0, f * float(rng.uniform(0.995, 1.005)), h / 2 - 0.5 + float(rng.normal(0, 4))],
+                         [0.0, 0.0, 1.0]],
+                   "dist": [float(rng.uniform(-0.04, 0.04)), float(rng.uniform(-0.01, 0.01)), 0.0, 0.0]}  # fmt: skip
+        w, h = cal["width"], cal["height"]
+        lens = Lens.from_calibration(cal)
+        # OpenCV's iterative pinhole undistortion stops short near the corners of a strong
+        # k1, k2 lens (versions then disagree by pixels): the pinhole cases stay inside.
+        m = 0.0 if k % 2 else 0.1
+        raw = np.stack([rng.uniform(m * w, (1 - m) * (w - 1), 12), rng.uniform(m * h, (1 - m) * (h - 1), 12)], 1)
+        raw = np.round(raw, 3)
+        # A raft-sized warp about the image centre, in perspective.
+        H = np.array([[0.7, 0.1, w * 0.3], [-0.05, 0.65, h * 0.3], [2e-5, -3e-5, 1.0]])
+        out = [(0, 0), (299, 0), (0, 199), (299, 199), (150, 100)]
+        mx, my = raw_maps(lens, H, (300, 200))
+        cases.append({"calibration": cal, "raw": raw.tolist(), "undistorted": lens.undistort_points(raw).tolist(),
+                      "P": lens.P.tolist(), "H": H.tolist(), "out": out,
+                      "maps": [[float(mx[y, x]), float(my[y, x])] for x, y in out]})  # fmt: skip
+    return cases
 
 
 def _short(a: np.ndarray, decimals: int) -> list:
@@ -484,6 +519,7 @@ VECTORS = {
     "largest_raft": largest_raft_cases,
     "bench_guesses": bench_guesses_cases,
     "fit_grid": fit_grid_cases,
+    "lens": lens_cases,
     "seed_points": seed_points_cases,
     "policy": policy_cases,
     "seedplant": seedplant_cases,

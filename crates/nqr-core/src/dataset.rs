@@ -54,7 +54,13 @@ pub struct Capture {
     pub time: String,
 }
 
-/// OpenCV pinhole calibration of one robot's camera.
+/// The lens models a calibration may name: OpenCV's pinhole model with its
+/// distortion (`cv::calibrateCamera`) and its fisheye model (`cv::fisheye::calibrate`,
+/// for lenses too wide for the pinhole model's polynomial).
+pub const PINHOLE: &str = "opencv-pinhole";
+pub const FISHEYE: &str = "opencv-fisheye";
+
+/// OpenCV calibration of one robot's camera (docs/dataset.md).
 #[derive(Debug, Clone, Deserialize, Serialize)]
 pub struct CameraCalibration {
     pub model: String,
@@ -76,14 +82,20 @@ impl CameraCalibration {
     /// Reject calibrations OpenCV cannot use; `path` names the file in the error.
     pub fn validate(&self, path: &Path) -> Result<()> {
         let bad = |m: String| Err(Error::dataset(path, m));
-        if self.model != "opencv-pinhole" {
+        if self.model != PINHOLE && self.model != FISHEYE {
             return bad(format!(
-                "camera model {:?} is not supported (expected \"opencv-pinhole\")",
+                "camera model {:?} is not supported (expected {PINHOLE:?} or {FISHEYE:?})",
                 self.model
             ));
         }
         if self.width == 0 || self.height == 0 {
             return bad("image size must be positive".into());
+        }
+        if self.model == FISHEYE && self.dist.len() != 4 {
+            return bad(format!(
+                "dist has {} coefficients (OpenCV's fisheye model takes k1, k2, k3, k4)",
+                self.dist.len()
+            ));
         }
         if !matches!(self.dist.len(), 4 | 5 | 8 | 12 | 14) {
             return bad(format!(

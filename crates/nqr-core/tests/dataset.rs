@@ -138,6 +138,24 @@ fn unusable_calibration_is_refused() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("G000.json") && e.contains("fisheye"), "{e}");
+    // OpenCV's fisheye model reads, with its four coefficients and no others.
+    let fisheye = |dist: &str| {
+        fs::write(
+            dir.path().join("cameras/G000.json"),
+            format!(
+                r#"{{"model": "opencv-fisheye", "width": 640, "height": 480,
+                "K": [[300,0,320],[0,300,240],[0,0,1]], "dist": {dist}}}"#
+            ),
+        )
+        .unwrap();
+        Farm::open(dir.path()).unwrap().camera("G000")
+    };
+    assert_eq!(fisheye("[0.01, 0, 0, 0]").unwrap().dist.len(), 4);
+    let e = fisheye("[0.01, 0, 0, 0, 0]").unwrap_err().to_string();
+    assert!(
+        e.contains("G000.json") && e.contains("k1, k2, k3, k4"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -1,28 +1,39 @@
-//! The camera (docs/dataset.md): OpenCV's pinhole model with lens distortion, and
-//! sampling a raw image through a homography and the lens in one interpolation.
+//! The camera (docs/dataset.md): OpenCV's pinhole model with lens distortion, or its
+//! fisheye model, and sampling a raw image through a homography and the lens in one
+//! interpolation.
 //!
 //! Every homography of the pipeline lives in undistorted pixel coordinates (the
-//! pinhole image, same K), where a flat raft is exactly one homography. Python's
-//! reference is `python-train/nqr_train/align.py` (`Lens`, `warp_from_raw`).
+//! pinhole image of camera matrix P), where a flat raft is exactly one homography. P is
+//! K for the pinhole model. A fisheye lens sees more than a pinhole image of the same
+//! K and size holds, so there P is K with its focal lengths scaled until the raw image's
+//! full width and height fit. Python's reference is `python-train/nqr_train/align.py`
+//! (`Lens`, `warp_from_raw`).
 
 use nalgebra::{Matrix3, Point2, Vector3};
 use opencv::core::{self, Mat, Point2d, Point3d, Scalar, Size, TermCriteria, Vector};
 use opencv::prelude::*;
 use opencv::{calib3d, imgcodecs, imgproc};
 
-use nqr_core::dataset::CameraCalibration;
+use nqr_core::dataset::{CameraCalibration, FISHEYE};
 use nqr_core::{Error, Result};
 
 fn cv(e: opencv::Error) -> Error {
     Error::Geometry(format!("OpenCV: {e}"))
 }
 
+fn criteria() -> Result<TermCriteria> {
+    TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 1e-9).map_err(cv)
+}
+
 /// A robot's camera: intrinsics and distortion, with the undistortion maps cached.
 pub struct Lens {
     k: Mat,
     dist: Mat,
-    k_mat: Matrix3<f64>,
-    k_inv: Matrix3<f64>,
+    fisheye: bool,
+    /// The undistorted image's camera matrix (module comment).
+    p: Mat,
+    p_mat: Matrix3<f64>,
+    p_inv: Matrix3<f64>,
     pub width: i32,
     pub height: i32,
     maps: Option<(Mat, Mat)>,
@@ -36,18 +47,62 @@ impl Lens {
             .try_clone()
             .map_err(cv)?;
         let km = Matrix3::from_row_slice(&cal.k.concat());
-        let k_inv = km
-            .try_inverse()
-            .ok_or_else(|| Error::Geometry("camera matrix K is singular".into()))?;
-        Ok(Self {
+        let fisheye = cal.model == FISHEYE;
+        let mut lens = Self {
+            p: k.try_clone().map_err(cv)?,
             k,
             dist,
-            k_mat: km,
-            k_inv,
+            fisheye,
+            p_mat: km,
+            p_inv: Matrix3::identity(),
             width: cal.width as i32,
             height: cal.height as i32,
             maps: None,
-        })
+        };
+        if fisheye {
+            let s = lens.fisheye_scale(&km)?;
+            let mut pm = km;
+            for c in 0..3 {
+                pm[(0, c)] = if c == 2 { km[(0, 2)] } else { km[(0, c)] * s };
+                pm[(1, c)] = if c == 2 { km[(1, 2)] } else { km[(1, c)] * s };
+            }
+            let rows: Vec<[f64; 3]> = pm.row_iter().map(|r| [r[0], r[1], r[2]]).collect();
+            lens.p = Mat::from_slice_2d(&rows).map_err(cv)?;
+            lens.p_mat = pm;
+        }
+        lens.p_inv = lens
+            .p_mat
+            .try_inverse()
+            .ok_or_else(|| Error::Geometry("camera matrix K is singular".into()))?;
+        Ok(lens)
+    }
+
+    /// How much smaller than K's the undistorted image's focal lengths are, so that the
+    /// midpoints of the raw image's four edges stay inside it (at most 1).
+    fn fisheye_scale(&self, km: &Matrix3<f64>) -> Result<f64> {
+        let (w, h) = (f64::from(self.width - 1), f64::from(self.height - 1));
+        let c = Point2::new(km[(0, 2)], km[(1, 2)]);
+        let mids = [
+            Point2::new(0.0, c.y),
+            Point2::new(w, c.y),
+            Point2::new(c.x, 0.0),
+            Point2::new(c.x, h),
+        ];
+        let und = self.undistort_points(&mids)?; // with P = K still
+        let mut s = 1.0f64;
+        for (m, u) in mids.iter().zip(&und) {
+            let (dm, du) = ((m - c).norm(), (u - c).norm());
+            if !du.is_finite() || du > 1e5 {
+                return Err(Error::Geometry(format!(
+                    "the fisheye calibration does not see its own image edge at ({:.0}, {:.0}) in front of the camera",
+                    m.x, m.y
+                )));
+            }
+            if du > 1.0 {
+                s = s.min(dm / du);
+            }
+        }
+        Ok(s)
     }
 
     /// Raw image pixels -> undistorted pixels (iterative, to 1e-9).
@@ -57,17 +112,28 @@ impl Lens {
         }
         let src: Vector<Point2d> = pts.iter().map(|p| Point2d::new(p.x, p.y)).collect();
         let mut dst = Vector::<Point2d>::new();
-        let crit = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 1e-9)
-            .map_err(cv)?;
-        calib3d::undistort_points_iter(
-            &src,
-            &mut dst,
-            &self.k,
-            &self.dist,
-            &core::no_array(),
-            &self.k,
-            crit,
-        )
+        let none = core::no_array();
+        if self.fisheye {
+            calib3d::fisheye_undistort_points(
+                &src,
+                &mut dst,
+                &self.k,
+                &self.dist,
+                &none,
+                &self.p,
+                criteria()?,
+            )
+        } else {
+            calib3d::undistort_points_iter(
+                &src,
+                &mut dst,
+                &self.k,
+                &self.dist,
+                &none,
+                &self.p,
+                criteria()?,
+            )
+        }
         .map_err(cv)?;
         Ok(dst.iter().map(|p| Point2::new(p.x, p.y)).collect())
     }
@@ -77,36 +143,64 @@ impl Lens {
         if pts.is_empty() {
             return Ok(vec![]);
         }
-        let obj: Vector<Point3d> = pts
+        let rays: Vec<Vector3<f64>> = pts
             .iter()
             .map(|p| {
-                let n = self.k_inv * Vector3::new(p.x, p.y, 1.0);
-                Point3d::new(n.x / n.z, n.y / n.z, 1.0)
+                let n = self.p_inv * Vector3::new(p.x, p.y, 1.0);
+                n / n.z
             })
             .collect();
-        let zero = Mat::from_slice(&[0.0f64; 3]).map_err(cv)?;
         let mut out = Vector::<Point2d>::new();
-        calib3d::project_points_def(&obj, &zero, &zero, &self.k, &self.dist, &mut out)
-            .map_err(cv)?;
+        if self.fisheye {
+            let n: Vector<Point2d> = rays.iter().map(|r| Point2d::new(r.x, r.y)).collect();
+            let k = self.k.at_2d::<f64>(0, 0).map_err(cv)?;
+            let skew = self.k.at_2d::<f64>(0, 1).map_err(cv)? / k;
+            calib3d::fisheye_distort_points(&n, &mut out, &self.k, &self.dist, skew).map_err(cv)?;
+        } else {
+            let obj: Vector<Point3d> = rays.iter().map(|r| Point3d::new(r.x, r.y, 1.0)).collect();
+            let zero = Mat::from_slice(&[0.0f64; 3]).map_err(cv)?;
+            calib3d::project_points_def(&obj, &zero, &zero, &self.k, &self.dist, &mut out)
+                .map_err(cv)?;
+        }
         Ok(out.iter().map(|p| Point2::new(p.x, p.y)).collect())
     }
 
-    /// The undistorted (pinhole) image, same size and K.
-    pub fn undistort(&mut self, img: &Mat) -> Result<Mat> {
-        if self.maps.is_none() {
-            let (mut m1, mut m2) = (Mat::default(), Mat::default());
-            calib3d::init_undistort_rectify_map(
+    /// x and y maps (CV_32FC1) of the lens for a `size` output whose camera matrix is
+    /// `new_camera`: OpenCV's undistortion maps of the calibration's model.
+    fn maps(&self, new_camera: &Mat, size: Size) -> Result<(Mat, Mat)> {
+        let (mut m1, mut m2) = (Mat::default(), Mat::default());
+        let none = core::no_array();
+        if self.fisheye {
+            calib3d::fisheye_init_undistort_rectify_map(
                 &self.k,
                 &self.dist,
-                &core::no_array(),
-                &self.k,
-                Size::new(self.width, self.height),
+                &none,
+                new_camera,
+                size,
                 core::CV_32FC1,
                 &mut m1,
                 &mut m2,
             )
-            .map_err(cv)?;
-            self.maps = Some((m1, m2));
+        } else {
+            calib3d::init_undistort_rectify_map(
+                &self.k,
+                &self.dist,
+                &none,
+                new_camera,
+                size,
+                core::CV_32FC1,
+                &mut m1,
+                &mut m2,
+            )
+        }
+        .map_err(cv)?;
+        Ok((m1, m2))
+    }
+
+    /// The undistorted (pinhole) image, same size, camera matrix P.
+    pub fn undistort(&mut self, img: &Mat) -> Result<Mat> {
+        if self.maps.is_none() {
+            self.maps = Some(self.maps(&self.p, Size::new(self.width, self.height))?);
         }
         let (m1, m2) = self.maps.as_ref().expect("maps set above");
         let mut out = Mat::default();
@@ -125,28 +219,16 @@ impl Lens {
 
     /// Raw-image positions (x map, y map, CV_32FC1) of lens(H p) for every pixel p of a
     /// `width` x `height` output. OpenCV's undistortion maps do this when their "new
-    /// camera" is H⁻¹K: they take p to K⁻¹H p and apply the lens, vectorized, instead of
+    /// camera" is H⁻¹P: they take p to P⁻¹H p and apply the lens, vectorized, instead of
     /// projecting every pixel as a 3-D point (most of a warp's time before).
     pub fn raw_maps(&self, h: &Matrix3<f64>, width: i32, height: i32) -> Result<(Mat, Mat)> {
         let hinv = h
             .try_inverse()
             .ok_or_else(|| Error::Geometry("the warp's homography is singular".into()))?;
-        let ar = hinv * self.k_mat;
+        let ar = hinv * self.p_mat;
         let rows: Vec<[f64; 3]> = ar.row_iter().map(|r| [r[0], r[1], r[2]]).collect();
         let ar = Mat::from_slice_2d(&rows).map_err(cv)?;
-        let (mut mx, mut my) = (Mat::default(), Mat::default());
-        calib3d::init_undistort_rectify_map(
-            &self.k,
-            &self.dist,
-            &core::no_array(),
-            &ar,
-            Size::new(width, height),
-            core::CV_32FC1,
-            &mut mx,
-            &mut my,
-        )
-        .map_err(cv)?;
-        Ok((mx, my))
+        self.maps(&ar, Size::new(width, height))
     }
 
     /// Sample the raw image at lens(H p) for every pixel p of a `width` x `height` output.
@@ -235,6 +317,53 @@ mod tests {
         Lens::new(&cal).unwrap()
     }
 
+    /// A wide lens: 1280 px across at f = 560 is about 130 degrees (equidistant, with
+    /// some more barrel), the corners 74 degrees off the axis.
+    fn fisheye() -> Lens {
+        let cal = CameraCalibration {
+            model: FISHEYE.into(),
+            width: 1280,
+            height: 720,
+            k: [[560.0, 0.0, 641.0], [0.0, 561.0, 358.0], [0.0, 0.0, 1.0]],
+            dist: vec![-0.02, 0.004, -0.001, 0.0],
+        };
+        Lens::new(&cal).unwrap()
+    }
+
+    #[test]
+    fn a_fisheye_s_undistorted_image_holds_its_whole_width_and_height() {
+        let l = fisheye();
+        // Scaled down from K (a pinhole image of K would lose the edges), and no further
+        // than the edges need.
+        let s = l.p_mat[(0, 0)] / 560.0;
+        assert!(s < 0.9, "{s}");
+        let mids = [
+            Point2::new(0.0, 358.0),
+            Point2::new(1279.0, 358.0),
+            Point2::new(641.0, 0.0),
+            Point2::new(641.0, 719.0),
+        ];
+        let und = l.undistort_points(&mids).unwrap();
+        let inside = |p: &Point2<f64>| p.x > -0.5 && p.x < 1279.5 && p.y > -0.5 && p.y < 719.5;
+        assert!(und.iter().all(inside), "{und:?}");
+        let edge = und
+            .iter()
+            .map(|p| (p.x.min(1279.0 - p.x)).min(p.y.min(719.0 - p.y)))
+            .fold(f64::INFINITY, f64::min);
+        assert!(edge < 1.0, "{edge}"); // one edge is where the scale stopped
+        let back = l.distort_points(&und).unwrap();
+        for (a, b) in mids.iter().zip(&back) {
+            assert!((a - b).norm() < 1e-3, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn a_pinhole_s_undistorted_image_keeps_k() {
+        let l = lens();
+        let k = Matrix3::new(720.0, 0.0, 639.5, 0.0, 721.0, 359.5, 0.0, 0.0, 1.0);
+        assert_eq!(l.p_mat, k);
+    }
+
     #[test]
     fn unreadable_images_are_named() {
         let dir = tempfile::tempdir().unwrap();
@@ -250,23 +379,29 @@ mod tests {
 
     #[test]
     fn distortion_round_trips() {
-        let l = lens();
-        let raw = vec![
-            Point2::new(12.0, 30.0),
-            Point2::new(640.0, 360.0),
-            Point2::new(1200.5, 700.25),
-        ];
-        let back = l
-            .distort_points(&l.undistort_points(&raw).unwrap())
-            .unwrap();
-        for (a, b) in raw.iter().zip(&back) {
-            assert!((a - b).norm() < 1e-3, "{a} vs {b}");
+        for l in [lens(), fisheye()] {
+            let raw = vec![
+                Point2::new(12.0, 30.0),
+                Point2::new(640.0, 360.0),
+                Point2::new(1200.5, 700.25),
+            ];
+            let back = l
+                .distort_points(&l.undistort_points(&raw).unwrap())
+                .unwrap();
+            for (a, b) in raw.iter().zip(&back) {
+                assert!((a - b).norm() < 1e-3, "fisheye {}: {a} vs {b}", l.fisheye);
+            }
         }
     }
 
     #[test]
     fn warp_maps_are_the_lens_of_the_homography() {
-        let l = lens();
+        for l in [lens(), fisheye()] {
+            maps_follow_the_lens(&l);
+        }
+    }
+
+    fn maps_follow_the_lens(l: &Lens) {
         let h = Matrix3::new(2.1, 0.3, 150.0, -0.2, 1.9, 80.0, 1e-4, -2e-4, 1.0);
         let (w, ht) = (320, 200);
         let (mx, my) = l.raw_maps(&h, w, ht).unwrap();

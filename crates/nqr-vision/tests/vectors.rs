@@ -12,7 +12,7 @@ use nqr_core::grid;
 use nqr_vision::align::{self, Peak, bench_guesses, group_corners, largest_raft};
 use nqr_vision::camera::Lens;
 use nqr_vision::seeds;
-use opencv::prelude::MatTraitConst;
+use opencv::prelude::*;
 use serde_json::Value;
 
 fn vectors(name: &str) -> Vec<Value> {
@@ -194,6 +194,49 @@ fn labelled_grids_fit_the_same_homography_as_in_python() {
             "case {n}: fitted vertices {e} px (fit alone), {e_lens} px (with the lens) from Python's"
         );
     }
+}
+
+#[test]
+fn both_lens_models_undistort_and_warp_as_in_python() {
+    let cases = vectors("lens");
+    assert!(cases.len() >= 20);
+    let mut models = std::collections::BTreeSet::new();
+    for (n, c) in cases.iter().enumerate() {
+        let cal: CameraCalibration = serde_json::from_value(c["calibration"].clone()).unwrap();
+        models.insert(cal.model.clone());
+        let lens = Lens::new(&cal).unwrap();
+        let raw = points(&c["raw"]);
+        let und = lens.undistort_points(&raw).unwrap();
+        let e = worst(&und, &points(&c["undistorted"]));
+        assert!(
+            e < 1e-6,
+            "case {n} ({}): undistorted {e} px from Python's",
+            cal.model
+        );
+        let back = worst(&lens.distort_points(&und).unwrap(), &raw);
+        assert!(back < 1e-2, "case {n}: round trip {back} px"); // 30 iterations
+        let h = rows(&c["H"]);
+        let h = nalgebra::Matrix3::from_fn(|i, j| f(&h[i][j]));
+        let (mx, my) = lens.raw_maps(&h, 300, 200).unwrap();
+        let (sx, sy) = (
+            mx.data_typed::<f32>().unwrap(),
+            my.data_typed::<f32>().unwrap(),
+        );
+        let got: Vec<Point2<f64>> = rows(&c["out"])
+            .iter()
+            .map(|o| {
+                let i = (o[1].as_u64().unwrap() * 300 + o[0].as_u64().unwrap()) as usize;
+                Point2::new(f64::from(sx[i]), f64::from(sy[i]))
+            })
+            .collect();
+        let e = worst(&got, &points(&c["maps"]));
+        assert!(
+            e < 1e-3,
+            "case {n} ({}): warp maps {e} px from Python's",
+            cal.model
+        );
+    }
+    assert_eq!(models.len(), 2, "{models:?}");
 }
 
 #[test]
