@@ -5,6 +5,7 @@ import hashlib
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from nqr_train.dataset import Farm
@@ -156,3 +157,37 @@ def test_a_farm_renders_the_same_after_another_farm_in_the_same_process():
     farm.render_seeding(a, farm.plan(a), farm.plan(a).shots[0], None)
     after = farm.render_seeding(b, farm.plan(b), shot, None)["bgr"]
     assert np.array_equal(fresh, after)
+
+
+def test_fisheye_growers_are_seen_through_their_own_lens_model(tmp_path):
+    from nqr_train import align
+
+    cfg = config.preset("paper", growers=4, seed=41, captures=1, grow_fisheye=0.5)
+    fish = [farm.grower_camera(cfg, g).fisheye for g in range(4)]
+    assert any(fish) and not all(fish), fish  # half of them, on a stream of their own:
+    plain = config.preset("paper", growers=4, seed=41, captures=1)
+    for g in range(4):  # the pinhole growers are the cameras the farm had without fisheyes
+        a, b = farm.grower_camera(cfg, g), farm.grower_camera(plain, g)
+        assert fish[g] or (np.array_equal(a.K, b.K) and np.array_equal(a.dist, b.dist)), g
+    farm.generate(cfg, tmp_path / "f", workers=1, progress=False)
+    f = Farm.open(tmp_path / "f")
+    grid = np.array([[j, i] for i in range(f.rows + 1) for j in range(f.cols + 1)], np.float64)
+
+    def residual(lens, vertices) -> float:
+        u = lens.undistort_points(np.array(vertices))
+        H, _ = cv2.findHomography(grid, u, 0)
+        return float(np.abs(cv2.perspectiveTransform(grid[None], H)[0] - u).max())
+
+    seen = {True: [], False: []}
+    for lab in f.growing_labels():
+        cal = f.camera(lab["robot"])
+        assert cal["model"] == ("opencv-fisheye" if fish[int(lab["robot"][1:])] else "opencv-pinhole")
+        lens = align.Lens.from_calibration(cal)
+        as_pinhole = align.Lens.from_calibration({**cal, "model": "opencv-pinhole"})
+        for r in lab["rafts"]:
+            seen[lens.fisheye].append((residual(lens, r["vertices"]), residual(as_pinhole, r["vertices"])))
+    fe, pin = np.array(seen[True]), np.array(seen[False])
+    # A flat raft is one homography once its own lens model is undone (labels are
+    # rounded to 1e-3 px); a fisheye read as a pinhole lens is not.
+    assert len(fe) and len(pin) and fe[:, 0].max() < 0.02 and pin[:, 0].max() < 0.02, (fe[:, 0].max(), pin[:, 0].max())
+    assert np.median(fe[:, 1]) > 1.0, np.median(fe[:, 1])

@@ -1,10 +1,12 @@
-"""Pinhole cameras with OpenCV lens distortion looking at a plane (conveyor or bench).
+"""Cameras with OpenCV lens distortion looking at a plane (conveyor or bench): the
+pinhole model, or the fisheye model for wide lenses close to the bench.
 
 The plane is z = 0 in world coordinates, lengths in cell widths, y pointing down the
 image. A camera is fixed per robot, so the remap from its image to a plane canvas is
 computed once and reused for every capture. Labels are projected with
-`cv2.projectPoints`, the exact model that `cv2.undistort` inverts, so a pipeline that
-undistorts with the published calibration sees a true pinhole image.
+`cv2.projectPoints` (`cv2.fisheye.projectPoints`), the exact model that OpenCV's
+undistortion inverts, so a pipeline that undistorts with the published calibration
+sees a true pinhole image.
 """
 
 from __future__ import annotations
@@ -20,14 +22,15 @@ class Camera:
     width: int
     height: int
     K: np.ndarray  # 3x3 intrinsics
-    dist: np.ndarray  # k1, k2, p1, p2, k3 (OpenCV order)
+    dist: np.ndarray  # k1, k2, p1, p2, k3 (OpenCV order); fisheye: k1, k2, k3, k4
     rvec: np.ndarray  # world -> camera rotation (Rodrigues)
     tvec: np.ndarray  # world -> camera translation
+    fisheye: bool = False
 
     def calibration(self) -> dict:
         """What a robot knows about its camera: intrinsics and distortion (docs/dataset.md)."""
         return {
-            "model": "opencv-pinhole",
+            "model": "opencv-fisheye" if self.fisheye else "opencv-pinhole",
             "width": self.width,
             "height": self.height,
             "K": self.K.tolist(),
@@ -37,6 +40,9 @@ class Camera:
     def project(self, pts_xy: np.ndarray) -> np.ndarray:
         """Plane points [N x 2] -> distorted image pixels [N x 2]."""
         pts = np.concatenate([pts_xy, np.zeros((len(pts_xy), 1))], axis=1).astype(np.float64)
+        if self.fisheye:
+            img, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), self.rvec, self.tvec, self.K, self.dist)
+            return img.reshape(-1, 2)
         img, _ = cv2.projectPoints(pts, self.rvec, self.tvec, self.K, self.dist)
         return img.reshape(-1, 2)
 
@@ -45,7 +51,10 @@ class Camera:
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
         pix = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
-        norm = cv2.undistortPoints(pix, self.K, self.dist, None, None, None, crit).reshape(-1, 2)
+        if self.fisheye:
+            norm = cv2.fisheye.undistortPoints(pix, self.K, self.dist, None, None, None, crit).reshape(-1, 2)
+        else:
+            norm = cv2.undistortPoints(pix, self.K, self.dist, None, None, None, crit).reshape(-1, 2)
         rays = np.concatenate([norm, np.ones((len(norm), 1))], axis=1)
         R, _ = cv2.Rodrigues(self.rvec)
         t = self.tvec.reshape(3)
@@ -64,8 +73,13 @@ def make_camera(
     k1_range: tuple[float, float],
     tilt_deg: float,
     height_cells: float = 30.0,
+    fisheye: bool = False,
 ) -> Camera:
-    """A camera centred over the plane origin, `ppc` pixels per cell at the image centre."""
+    """A camera centred over the plane origin, `ppc` pixels per cell at the image centre.
+
+    A fisheye camera sees at least the stretch of the plane that pinhole camera would,
+    from closer: its half width 50-62 degrees off the axis (100-124 degrees across), so
+    it has more pixels per cell at the centre and fewer at the edges."""
     w, h = size
     f = ppc * height_cells
     cx = w / 2 - 0.5 + rng.normal(0, w * 0.01)
@@ -80,7 +94,18 @@ def make_camera(
     rvec = np.array([rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), rng.normal(0, 0.005)])
     # The plane origin lies on the optical axis, `height_cells` in front of the camera.
     tvec = np.array([0.0, 0.0, height_cells])
-    return Camera(w, h, K, dist, rvec, tvec)
+    if not fisheye:
+        return Camera(w, h, K, dist, rvec, tvec)
+    # Drawn after everything a pinhole camera draws, which stays as it was.
+    half = np.deg2rad(rng.uniform(50, 62))
+    f_fish = w / 2 / half
+    # As close as it can be while it still sees the plane's half width and half height
+    # the pinhole camera sees (θ = r / f for an equidistant lens).
+    tvec = np.array([0.0, 0.0, max(r / f * height_cells / np.tan(r / f_fish) for r in (w / 2, h / 2))])
+    K = K.copy()
+    K[:2, :2] *= f_fish / f
+    dist = np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.005, 0.005), 0.0, 0.0])
+    return Camera(w, h, K, dist, rvec, tvec, fisheye=True)
 
 
 @dataclass

@@ -133,6 +133,7 @@ class FarmConfig:
     grow_image: tuple[int, int] = (1280, 720)
     grow_ppc: float = 24.0
     grow_k1: tuple[float, float] = (-0.15, -0.06)
+    grow_fisheye: float = 0.0  # share of grower cameras with a fisheye lens, 100-124 degrees across, closer
     grow_tilt_deg: float = 5.0
     grow_tint: tuple[float, float, float] = (1.25, 0.78, 1.18)  # magenta LED white balance
     vignetting: float = 0.35

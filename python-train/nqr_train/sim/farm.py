@@ -30,7 +30,7 @@ EPOCH = dt.datetime(2026, 1, 5, tzinfo=dt.UTC)
 SLOT_PITCH = (9.0, 13.0)  # classic bench slot spacing in cells (rafts lie turned 90° on the bench)
 
 # Random streams (first key after the farm seed).
-_PLAN, _RAFT, _SEEDER, _GROWER, _SEED_SHOT, _GROW_SHOT, _PLACEMENT = 0, 1, 2, 3, 4, 5, 6
+_PLAN, _RAFT, _SEEDER, _GROWER, _SEED_SHOT, _GROW_SHOT, _PLACEMENT, _FISHEYE = 0, 1, 2, 3, 4, 5, 6, 7
 
 
 @dataclass
@@ -288,7 +288,9 @@ def seeder_camera(cfg: FarmConfig, s: int) -> Camera:
 def grower_camera(cfg: FarmConfig, g: int) -> Camera:
     rng = np.random.default_rng([cfg.robots, _GROWER, g])
     sc = grower_scene(cfg, g)
-    return make_camera(rng, sc.image, sc.ppc, sc.k1, sc.tilt_deg)
+    # On a stream of its own, drawn only when asked for: every other farm stays as it was.
+    fisheye = cfg.grow_fisheye > 0 and np.random.default_rng([cfg.robots, _FISHEYE, g]).random() < cfg.grow_fisheye
+    return make_camera(rng, sc.image, sc.ppc, sc.k1, sc.tilt_deg, fisheye=fisheye)
 
 
 def slot_centre(cfg: FarmConfig, slot: int) -> np.ndarray:
@@ -312,7 +314,8 @@ def _composer(key, cam: Camera, background) -> _Composer:
     """Per-process cache: seeders' cameras are kept, growers' one at a time. The key holds
     the camera itself: robot numbers repeat across farms, and a forked worker inherits its
     parent's cache (a stale camera drew images that disagreed with their labels)."""
-    key = (*key, cam.width, cam.height, *(a.tobytes() for a in (cam.K, cam.dist, cam.rvec, cam.tvec)), background)
+    key = (*key, cam.width, cam.height, *(a.tobytes() for a in (cam.K, cam.dist, cam.rvec, cam.tvec)), cam.fisheye,
+           background)  # fmt: skip
     if key not in _COMPOSERS:
         if key[0] == "G":
             for k in [k for k in _COMPOSERS if k[0] == "G"]:
