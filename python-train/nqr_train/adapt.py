@@ -83,7 +83,7 @@ def labelled_view(farm: Farm, n: int, seed: int, out: Path, seed_labels: int = 0
     no truth), the seeds kept on the first `seed_labels` seeding images only: what a farm
     that labelled n images, and the seeds of some, has. Returns the counts used."""
     rng = np.random.default_rng(seed)
-    seeding, benches = farm.seeding_labels(), farm.growing_labels()
+    seeding, benches = farm.seeding_labels(missing_ok=True), farm.growing_labels(missing_ok=True)
     # Benches at their first capture first (a simulated farm labels every capture); a farm
     # that labelled later captures too has those count when the first are too few.
     growing = [lab for lab in benches if lab["capture"] == 0]
@@ -573,7 +573,7 @@ def main(data: Path, base: Path, models: Path, out: Path, conf: AdaptConf, progr
     for f in more:
         if (f.rows, f.cols) != (farm.rows, farm.cols):
             raise DatasetError(f"{f.root}: a {f.rows} x {f.cols} grid, not {data}'s {farm.rows} x {farm.cols}")
-    have = len(farm.seeding_labels()) + len(farm.growing_labels())
+    have = len(farm.seeding_labels(missing_ok=True)) + len(farm.growing_labels(missing_ok=True))
     if conf.labels > 0 and have == 0:
         raise DatasetError(f"--labels {conf.labels}: {data} has no labelled images (labels/*.jsonl); label some "
                            f"with `nqr-train label --data {data}`, or adapt with --labels 0")  # fmt: skip

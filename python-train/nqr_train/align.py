@@ -43,7 +43,7 @@ CRIT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)
 # ---- camera -----------------------------------------------------------------------------------------------
 
 
-FISHEYE = "opencv-fisheye"  # the other lens model a calibration may name (docs/dataset.md)
+PINHOLE, FISHEYE = "opencv-pinhole", "opencv-fisheye"  # the lens models a calibration may name (docs/dataset.md)
 
 
 @dataclass
@@ -63,8 +63,11 @@ class Lens:
 
     @classmethod
     def from_calibration(cls, cal: dict) -> Lens:
+        if cal.get("model") not in (PINHOLE, FISHEYE):
+            raise ValueError(f"camera model {cal.get('model')!r} is not supported "
+                             f"(expected {PINHOLE!r} or {FISHEYE!r})")  # fmt: skip
         return cls(np.array(cal["K"], np.float64), np.array(cal["dist"], np.float64), int(cal["width"]),
-                   int(cal["height"]), cal.get("model") == FISHEYE)  # fmt: skip
+                   int(cal["height"]), cal["model"] == FISHEYE)  # fmt: skip
 
     def _fisheye_scale(self) -> float:
         """How much smaller than K's the undistorted image's focal lengths are, so that the
@@ -75,7 +78,7 @@ class Lens:
         dm, du = np.linalg.norm(mids - c, axis=1), np.linalg.norm(und - c, axis=1)
         if not np.all(np.isfinite(du) & (du <= 1e5)):
             raise ValueError("the fisheye calibration does not see its own image edges in front of the camera")
-        return float(min(1.0, *(dm[du > 1] / du[du > 1])))
+        return float(min([1.0, *(dm[du > 1] / du[du > 1])]))
 
     def undistort_points(self, pts: np.ndarray) -> np.ndarray:
         """Raw image pixels [N x 2] -> undistorted (pinhole) pixels of camera matrix P."""
@@ -89,9 +92,8 @@ class Lens:
         p = np.asarray(pts, np.float64).reshape(-1, 2)
         n = np.concatenate([p, np.ones((len(p), 1))], 1) @ np.linalg.inv(self.P).T
         n = n[:, :2] / n[:, 2:]
-        if self.fisheye:
-            skew = self.K[0, 1] / self.K[0, 0]
-            return cv2.fisheye.distortPoints(n.reshape(-1, 1, 2), self.K, self.dist, alpha=skew).reshape(-1, 2)
+        if self.fisheye:  # no skew: OpenCV's fisheye undistortion and maps ignore K's
+            return cv2.fisheye.distortPoints(n.reshape(-1, 1, 2), self.K, self.dist, alpha=0.0).reshape(-1, 2)
         obj = np.concatenate([n, np.ones((len(n), 1))], 1)
         out, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), self.K, self.dist)
         return out.reshape(-1, 2)

@@ -8,6 +8,7 @@ pipeline cannot reach the truth by accident.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,12 +31,17 @@ def _read_json(path: Path):
         raise DatasetError(f"{path}: invalid JSON ({e})") from None
 
 
-def _read_jsonl(path: Path) -> list[dict]:
-    """Label lines. A farm's own images come unlabelled: no label file is no label."""
-    if not path.exists():
-        return []
+def _read_jsonl(path: Path, missing_ok: bool = False) -> list[dict]:
+    if not os.path.lexists(path):  # a dangling link is read, and named as missing
+        if missing_ok:
+            return []
+        raise DatasetError(f"{path}: file not found")
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise DatasetError(f"{path}: {e.strerror or e}") from None
     out = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(text.splitlines(), 1):
         if line.strip():
             try:
                 out.append(json.loads(line))
@@ -82,13 +88,14 @@ class Farm:
             raise DatasetError(f"{path}: missing or not a readable image")
         return img
 
-    # Labels and truth: training and scoring only. A farm's own images come unlabelled:
-    # no label file is no label.
-    def seeding_labels(self) -> list[dict]:
-        return _read_jsonl(self.root / "labels" / "seeding.jsonl")
+    # Labels and truth: training and scoring only.
+    # Training and scoring need the label files (missing_ok=False); a farm's own images
+    # come without them until `nqr-train label` writes them (missing_ok=True: none yet).
+    def seeding_labels(self, missing_ok: bool = False) -> list[dict]:
+        return _read_jsonl(self.root / "labels" / "seeding.jsonl", missing_ok)
 
-    def growing_labels(self) -> list[dict]:
-        return _read_jsonl(self.root / "labels" / "growing.jsonl")
+    def growing_labels(self, missing_ok: bool = False) -> list[dict]:
+        return _read_jsonl(self.root / "labels" / "growing.jsonl", missing_ok)
 
     def correspondence(self) -> dict:
         return _read_json(self.root / "truth" / "correspondence.json")

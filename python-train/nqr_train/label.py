@@ -145,9 +145,7 @@ class Labeller:
         return self.farm.root / "labels" / ("seeding.jsonl" if side == "S" else "growing.jsonl")
 
     def _lines(self, side: str) -> list[dict]:
-        if not self._path(side).exists():
-            return []
-        return self.farm.seeding_labels() if side == "S" else self.farm.growing_labels()
+        return self.farm.seeding_labels(True) if side == "S" else self.farm.growing_labels(True)
 
     def labelled(self) -> dict[str, int]:
         """Image -> rafts labelled on it, for every labelled image."""

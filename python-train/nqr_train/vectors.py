@@ -234,7 +234,7 @@ def lens_cases(n: int = 24, seed: int = 11) -> list[dict]:
         else:  # fisheye: the image corners 60-80 degrees off the axis
             f = float(np.hypot(w, h) / 2 / np.deg2rad(rng.uniform(60, 80)))
             cal = {"model": "opencv-fisheye", "width": w, "height": h,
-                   "K": [[f, 0.0, w / 2 - 0.5 + float(rng.normal(0, 4))],
+                   "K": [[f, 0.0 if k % 4 == 1 else 0.3, w / 2 - 0.5 + float(rng.normal(0, 4))],  # some skew
                          [0.0, f * float(rng.uniform(0.995, 1.005)), h / 2 - 0.5 + float(rng.normal(0, 4))],
                          [0.0, 0.0, 1.0]],
                    "dist": [float(rng.uniform(-0.04, 0.04)), float(rng.uniform(-0.01, 0.01)), 0.0, 0.0]}  # fmt: skip

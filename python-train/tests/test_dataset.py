@@ -50,3 +50,28 @@ def test_corrupt_image_is_an_error_naming_the_file(small_farm, tmp_path):
     f.root = tmp_path
     with pytest.raises(DatasetError, match="bad.jpg"):
         f.image("bad.jpg")
+
+
+def test_label_files_are_needed_unless_an_unlabelled_farm_is_expected(small_farm, tmp_path):
+    from test_label import _unlabelled_copy
+
+    f = Farm.open(_unlabelled_copy(small_farm, tmp_path / "farm"))
+    with pytest.raises(DatasetError, match="seeding.jsonl: file not found"):
+        f.seeding_labels()  # training and scoring
+    assert f.seeding_labels(missing_ok=True) == [] and f.growing_labels(missing_ok=True) == []
+    (f.root / "labels").mkdir()
+    (f.root / "labels" / "growing.jsonl").symlink_to(tmp_path / "gone")
+    with pytest.raises(DatasetError, match="growing.jsonl"):  # a dangling link is not "none yet"
+        f.growing_labels(missing_ok=True)
+
+
+def test_a_calibration_names_a_lens_model_both_sides_read():
+    from nqr_train.align import Lens
+
+    cal = {"model": "opencv-pinhole", "width": 64, "height": 48, "K": [[50, 0, 31.5], [0, 50, 23.5], [0, 0, 1]],
+           "dist": [0.0] * 5}  # fmt: skip
+    assert not Lens.from_calibration(cal).fisheye
+    assert Lens.from_calibration({**cal, "model": "opencv-fisheye", "dist": [0.0] * 4}).fisheye
+    for model in ("fisheye", None):
+        with pytest.raises(ValueError, match="not supported"):
+            Lens.from_calibration({**cal, "model": model})

@@ -248,6 +248,12 @@ def test_undo_keys_and_unsaved_work_on_the_page(small_farm, page):
     b.wait(msg + ".startsWith('saved 1')", "the save by key")
     (saved,) = Farm.open(lab.farm.root).seeding_labels()
     assert saved["image"] == seed and _close_raft(saved, raft) < 1.5
+    b.click_at("#canvas", [(20, 20)])  # an edit after the warning and the save warns afresh
+    b.keys("n")
+    b.wait(msg + ".includes('unsaved changes')", "a fresh warning for a fresh edit")
+    assert b.script(name) == seed
+    b.keys("z")  # undone: nothing unsaved
+    b.wait(n_rafts + " === 1", "the undo")
     b.keys("n")  # saved: leaves at once
     b.wait(name + f" !== {json.dumps(seed)}", "the next image")
     # And a second try to leave unsaved work goes: the clicks are dropped, nothing written.

@@ -275,9 +275,23 @@ impl Farm {
         read_json(&self.root.join("truth/correspondence.json"))
     }
 
+    /// Whether `labels/NAME` is there (a link counts, dangling or not: reading it then
+    /// says what is wrong). Training and scoring need the label files; a farm's own
+    /// images come without them until `nqr-train label` writes them.
+    pub fn has_labels(&self, name: &str) -> bool {
+        fs::symlink_metadata(self.root.join("labels").join(name)).is_ok()
+    }
+
     pub fn summary(&self) -> Result<Summary> {
-        let seeding = self.seeding_labels()?;
-        let growing = self.growing_labels()?;
+        // An unlabelled farm is summarized as one: nothing labelled.
+        let seeding = match self.has_labels("seeding.jsonl") {
+            true => self.seeding_labels()?,
+            false => Vec::new(),
+        };
+        let growing = match self.has_labels("growing.jsonl") {
+            true => self.growing_labels()?,
+            false => Vec::new(),
+        };
         let by_role = |role| {
             self.meta
                 .captures
@@ -348,11 +362,7 @@ fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
     })
 }
 
-/// Label lines. A farm's own images come unlabelled: no label file is no label.
 fn read_jsonl<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
-    if !path.exists() {
-        return Ok(Vec::new());
-    }
     let text = fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     text.lines()
         .enumerate()

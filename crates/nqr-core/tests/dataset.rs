@@ -63,7 +63,11 @@ fn a_farm_with_no_labels_yet_is_read_as_unlabelled() {
     let dir = tempfile::tempdir().unwrap();
     write_farm(dir.path(), DATASET_VERSION);
     fs::remove_dir_all(dir.path().join("labels")).unwrap();
-    let s = Farm::open(dir.path()).unwrap().summary().unwrap();
+    let farm = Farm::open(dir.path()).unwrap();
+    // Training and scoring still need them, and say so.
+    let e = farm.seeding_labels().unwrap_err().to_string();
+    assert!(e.contains("labels/seeding.jsonl"), "{e}");
+    let s = farm.summary().unwrap();
     assert_eq!((s.seeding_images, s.bench_images), (1, 1));
     assert_eq!(
         (

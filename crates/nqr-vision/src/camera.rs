@@ -153,9 +153,8 @@ impl Lens {
         let mut out = Vector::<Point2d>::new();
         if self.fisheye {
             let n: Vector<Point2d> = rays.iter().map(|r| Point2d::new(r.x, r.y)).collect();
-            let k = self.k.at_2d::<f64>(0, 0).map_err(cv)?;
-            let skew = self.k.at_2d::<f64>(0, 1).map_err(cv)? / k;
-            calib3d::fisheye_distort_points(&n, &mut out, &self.k, &self.dist, skew).map_err(cv)?;
+            // No skew: OpenCV's fisheye undistortion and maps ignore K's, so this must too.
+            calib3d::fisheye_distort_points(&n, &mut out, &self.k, &self.dist, 0.0).map_err(cv)?;
         } else {
             let obj: Vector<Point3d> = rays.iter().map(|r| Point3d::new(r.x, r.y, 1.0)).collect();
             let zero = Mat::from_slice(&[0.0f64; 3]).map_err(cv)?;
