@@ -15,14 +15,18 @@ print("| farm (models) | grower lens | seeding / grow rafts aligned | codes top-
       "| seed-plant top-1 in the window | fused seeder top-1 | at margin 3: decided (right) "
       "| answers assigned one-to-one |")
 print("|---|---|---|---|---|---|---|---|")
-for farm, models in (("paper-3401", "models"), ("heldout-3410", "models-wild")):
-    for lens in ("pinhole", "fisheye"):
-        e = json.loads((d / f"eval-fisheye-{farm}-{lens}.json").read_text())
-        a = e["alignment"]
-        w = e["seed_plant"]["in_window"]
-        fs = w["fused_seeder"]
-        dec = fs["decisions"]
-        print(f"| {farm} ({models}) | {lens} | {pct(100 * a['seeding']['aligned_share'])} / "
-              f"{pct(100 * a['growing']['aligned_share'])} | {pct(e['top1'])} ({pct(e['one_vs_one'])}) | "
-              f"{pct(w['top1'])} | {pct(fs['top1'])} | {pct(dec['decided'])} ({pct(dec['right'])}) | "
-              f"{pct(dec['assigned_answer_top1'])} |")
+rows = [(farm, models, lens, f"eval-fisheye-{farm}-{lens}.json")
+        for farm, models in (("paper-3401", "models"), ("heldout-3410", "models-wild"))
+        for lens in ("pinhole", "fisheye")]  # fmt: skip
+rows.append(("heldout-3410", "models-wild, alignment adapted on 45 labels of fisheye farm 3411", "fisheye",
+             "eval-fisheye-heldout-3410-fisheye-adapted-50.json"))  # adapt.sh
+for farm, models, lens, name in rows:
+    e = json.loads((d / name).read_text())
+    a = e["alignment"]
+    w = e["seed_plant"]["in_window"]
+    fs = w["fused_seeder"]
+    dec = fs["decisions"]
+    print(f"| {farm} ({models}) | {lens} | {pct(100 * a['seeding']['aligned_share'])} / "
+          f"{pct(100 * a['growing']['aligned_share'])} | {pct(e['top1'])} ({pct(e['one_vs_one'])}) | "
+          f"{pct(w['top1'])} | {pct(fs['top1'])} | {pct(dec['decided'])} ({pct(dec['right'])}) | "
+          f"{pct(dec['assigned_answer_top1'])} |")
