@@ -115,6 +115,28 @@ impl CameraCalibration {
         {
             return bad("calibration holds a non-finite number".into());
         }
+        if self.model == FISHEYE {
+            // The undistorted image is a pinhole image: it holds only what lies less than
+            // 90 degrees off the axis, and it must hold the image's edges (camera.rs).
+            let d = &self.dist;
+            let theta_d = |t: f64| {
+                t * (1.0
+                    + d[0] * t.powi(2)
+                    + d[1] * t.powi(4)
+                    + d[2] * t.powi(6)
+                    + d[3] * t.powi(8))
+            };
+            let (w, h) = (f64::from(self.width) - 1.0, f64::from(self.height) - 1.0);
+            let edge =
+                ((k[0][2].max(w - k[0][2])) / k[0][0]).max((k[1][2].max(h - k[1][2])) / k[1][1]);
+            if edge >= theta_d(0.49 * std::f64::consts::PI) {
+                return bad(format!(
+                    "the fisheye lens sees its image's edge {:.0} degrees or more off the axis: the \
+                     pipeline undistorts to a pinhole image, which holds less than 90",
+                    0.49 * 180.0
+                ));
+            }
+        }
         Ok(())
     }
 }

@@ -160,6 +160,16 @@ fn unusable_calibration_is_refused() {
         e.contains("G000.json") && e.contains("k1, k2, k3, k4"),
         "{e}"
     );
+    // 640 px across at f = 150 is 2.1 rad to each side: the edges are behind the camera.
+    let wide = r#"{"model": "opencv-fisheye", "width": 640, "height": 480,
+        "K": [[150,0,320],[0,150,240],[0,0,1]], "dist": [0, 0, 0, 0]}"#;
+    fs::write(dir.path().join("cameras/G000.json"), wide).unwrap();
+    let e = Farm::open(dir.path())
+        .unwrap()
+        .camera("G000")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("G000.json") && e.contains("off the axis"), "{e}");
 }
 
 #[test]
