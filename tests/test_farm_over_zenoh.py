@@ -387,6 +387,38 @@ def test_two_seeders_match_their_own_rafts_against_the_same_growers(tmp_path):
     assert all(c == 0 for c in codes.values()), codes
 
 
+def _run_lens(tmp_path: Path, fisheye: float) -> dict:
+    d = tmp_path / f"farm-{fisheye}"
+    cfg = config.preset("paper", growers=3, seed=79, captures=1, grow_fisheye=fisheye)
+    farm.generate(cfg, d, workers=1, progress=False)
+    f = Farm.open(d)
+    models = {f.camera(g)["model"] for g in ("G000", "G001", "G002")}
+    assert models == {"opencv-fisheye" if fisheye else "opencv-pinhole"}, models
+    run = FarmRun(f, tmp_path / f"robots-{fisheye}", _free_port(), profile=PROFILE, settle_s=2.0, growth=False)
+    run.layout()
+    expected = run.expected_queries()
+    run.start()
+    try:
+        time.sleep(2.0)
+        run.feed_seeding()
+        run.feed_growing(0)
+        _wait(lambda: run.score()["decisions"] >= expected, 180, "the seeder to decide")
+        res = run.score()
+    finally:
+        codes = run.stop_all()
+    assert all(c == 0 for c in codes.values()), codes
+    assert res["decisions"] == expected, res
+    return res
+
+
+def test_growers_with_fisheye_cameras_match_as_their_pinhole_twins(tmp_path):
+    # The same farm, its growers' cameras pinhole or fisheye: the daemons read the
+    # fisheye calibrations, and the rafts and slots they decide are right as often
+    # (within one raft of 14; this farm's two hard rafts are hard through either lens).
+    pinhole, fisheye = _run_lens(tmp_path, 0.0), _run_lens(tmp_path, 1.0)
+    assert fisheye["top1"] >= pinhole["top1"] - 7.2 and fisheye["top1"] >= 70, (pinhole, fisheye)
+
+
 def test_growth_put_while_the_seeder_is_away_is_caught_up(tmp_path):
     """Growers capture while no seeder listens; a seeder that starts later asks each grower
     for the growth of the captures it announces and gets every message."""
