@@ -43,13 +43,25 @@ def _unlabelled_copy(farm: Path, to: Path) -> Path:
     return to
 
 
-def test_four_clicked_corners_give_every_vertex_and_the_outline_through_the_lens(small_farm):
-    farm = Farm.open(small_farm)
+@pytest.fixture(scope="module")
+def fisheye_farm(tmp_path_factory) -> Path:
+    from nqr_train.sim import config
+    from nqr_train.sim import farm as sim
+
+    out = tmp_path_factory.mktemp("fisheye")
+    sim.generate(config.preset("paper", growers=3, seed=42, captures=1, grow_fisheye=1.0), out, workers=1,
+                 progress=False)  # fmt: skip
+    return out
+
+
+@pytest.mark.parametrize("which", ["pinhole", "fisheye growers"])
+def test_four_clicked_corners_give_every_vertex_and_the_outline_through_the_lens(which, request):
+    farm = Farm.open(request.getfixturevalue("small_farm" if which == "pinhole" else "fisheye_farm"))
     lenses = align.lenses(farm)
     rows, cols = farm.rows, farm.cols
     rafts = [(lab["robot"], lab) for lab in farm.seeding_labels()]
     rafts += [(lab["robot"], r) for lab in farm.growing_labels() for r in lab["rafts"]]
-    assert len(rafts) > 40
+    assert len(rafts) > 25
     rng = np.random.default_rng(0)
     worst = 0.0
     for robot, r in rafts:
