@@ -20,6 +20,9 @@ rows = [(farm, models, lens, f"eval-fisheye-{farm}-{lens}.json")
         for lens in ("pinhole", "fisheye")]  # fmt: skip
 rows.append(("heldout-3410", "models-wild, alignment adapted on 45 labels of fisheye farm 3411", "fisheye",
              "eval-fisheye-heldout-3410-fisheye-adapted-50.json"))  # adapt.sh
+for lens in ("fisheye", "pinhole"):  # wild.sh
+    rows.append(("heldout-3410", "models-wild, alignment fine-tuned on 140 labels of wild farm 3420, half fisheye", lens,
+                 f"eval-fisheye-heldout-3410-{lens}-wild-fisheye-160.json"))
 for farm, models, lens, name in rows:
     e = json.loads((d / name).read_text())
     a = e["alignment"]
