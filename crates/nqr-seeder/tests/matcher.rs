@@ -327,23 +327,19 @@ fn the_status_keeps_each_growers_newest_capture_and_a_restart_starts_from_the_da
         m.handle(announce("G001", &[0], T0 + 11 * DAY), now);
         m.handle(announce("G001", &[0], T0 + 9 * DAY), now); // late, older: not newer
         m.handle(announce("G002", &[], T0 + 5 * DAY), now); // an empty bench is heard too
-        let seen: Vec<(&str, i64)> = m
-            .stats
-            .last_capture_ms
-            .iter()
-            .map(|(g, t)| (g.as_str(), *t))
-            .collect();
-        assert_eq!(seen, [("G001", T0 + 11 * DAY), ("G002", T0 + 5 * DAY)]);
+        assert_eq!(
+            last_captures(&m),
+            [("G001", T0 + 11 * DAY), ("G002", T0 + 5 * DAY)]
+        );
     }
     // Restarted: what the database knows, the capture its grow raft was first seen at.
     let (m, _) = open(&cfg, now);
-    let seen: Vec<(&str, i64)> = m
-        .stats
-        .last_capture_ms
-        .iter()
-        .map(|(g, t)| (g.as_str(), *t))
-        .collect();
-    assert_eq!(seen, [("G001", T0 + 10 * DAY)]);
+    assert_eq!(last_captures(&m), [("G001", T0 + 10 * DAY)]);
+}
+
+fn last_captures(m: &Matcher) -> Vec<(&str, i64)> {
+    let seen = &m.stats.last_capture_ms;
+    seen.iter().map(|(g, t)| (g.as_str(), *t)).collect()
 }
 
 #[test]

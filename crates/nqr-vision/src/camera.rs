@@ -21,6 +21,11 @@ fn cv(e: opencv::Error) -> Error {
     Error::Geometry(format!("OpenCV: {e}"))
 }
 
+fn to_mat(m: &Matrix3<f64>) -> Result<Mat> {
+    let rows: Vec<[f64; 3]> = m.row_iter().map(|r| [r[0], r[1], r[2]]).collect();
+    Mat::from_slice_2d(&rows).map_err(cv)
+}
+
 fn criteria() -> Result<TermCriteria> {
     TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 1e-9).map_err(cv)
 }
@@ -62,12 +67,8 @@ impl Lens {
         if fisheye {
             let s = lens.fisheye_scale(&km)?;
             let mut pm = km;
-            for c in 0..3 {
-                pm[(0, c)] = if c == 2 { km[(0, 2)] } else { km[(0, c)] * s };
-                pm[(1, c)] = if c == 2 { km[(1, 2)] } else { km[(1, c)] * s };
-            }
-            let rows: Vec<[f64; 3]> = pm.row_iter().map(|r| [r[0], r[1], r[2]]).collect();
-            lens.p = Mat::from_slice_2d(&rows).map_err(cv)?;
+            pm.fixed_view_mut::<2, 2>(0, 0).scale_mut(s); // the focal lengths (and skew)
+            lens.p = to_mat(&pm)?;
             lens.p_mat = pm;
         }
         lens.p_inv = lens
@@ -224,10 +225,7 @@ impl Lens {
         let hinv = h
             .try_inverse()
             .ok_or_else(|| Error::Geometry("the warp's homography is singular".into()))?;
-        let ar = hinv * self.p_mat;
-        let rows: Vec<[f64; 3]> = ar.row_iter().map(|r| [r[0], r[1], r[2]]).collect();
-        let ar = Mat::from_slice_2d(&rows).map_err(cv)?;
-        self.maps(&ar, Size::new(width, height))
+        self.maps(&to_mat(&(hinv * self.p_mat))?, Size::new(width, height))
     }
 
     /// Sample the raw image at lens(H p) for every pixel p of a `width` x `height` output.
