@@ -181,6 +181,7 @@ def test_both_lens_models_undistort_and_warp_as_the_vectors_say():
     for n, c in enumerate(cases):
         lens = Lens.from_calibration(c["calibration"])
         assert np.abs(lens.P - np.array(c["P"])).max() < 1e-9, n
+        assert list(lens.und_size) == c["size"], n
         und = lens.undistort_points(np.array(c["raw"]))
         assert np.abs(und - np.array(c["undistorted"])).max() < 1e-6, n
         assert np.abs(lens.distort_points(und) - np.array(c["raw"])).max() < 1e-2, n  # 30 iterations

@@ -23,8 +23,10 @@ This is the reference implementation that `nqr_core` (Rust) reproduces.
 
 All homographies live in undistorted pixel coordinates (the pinhole image of camera
 matrix P), where a flat raft is exactly one homography. P is K for OpenCV's pinhole
-model; for its fisheye model, K with the focal lengths scaled until the raw image's
-full width and height fit (a fisheye sees more than a pinhole image of K holds).
+model, and the undistorted image is the raw image's size. A fisheye sees more than a
+pinhole image of K and that size holds: its undistorted image keeps K's focal lengths
+and grows until the raw image's edge midpoints fit, up to FISHEYE_MAX_GROWTH times the
+raw width and height; a wider lens's focal lengths shrink instead (as nqr_vision).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ CRIT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)
 
 
 PINHOLE, FISHEYE = "opencv-pinhole", "opencv-fisheye"  # the lens models a calibration may name (docs/dataset.md)
+FISHEYE_MAX_GROWTH = 2.0  # a fisheye's undistorted image, at most this times the raw width and height
 
 
 @dataclass
@@ -54,12 +57,13 @@ class Lens:
     height: int
     fisheye: bool = False
     P: np.ndarray = field(default=None, repr=False)  # the undistorted image's camera matrix
+    und_size: tuple[int, int] = field(default=None, repr=False)  # its (width, height)
     _maps: tuple | None = field(default=None, repr=False)
 
     def __post_init__(self):
-        self.P = self.K.copy()
+        self.P, self.und_size = self.K.copy(), (self.width, self.height)
         if self.fisheye:
-            self.P[:2, :2] *= self._fisheye_scale()
+            self.P, self.und_size = self._fisheye_canvas()
 
     @classmethod
     def from_calibration(cls, cal: dict) -> Lens:
@@ -69,16 +73,23 @@ class Lens:
         return cls(np.array(cal["K"], np.float64), np.array(cal["dist"], np.float64), int(cal["width"]),
                    int(cal["height"]), cal["model"] == FISHEYE)  # fmt: skip
 
-    def _fisheye_scale(self) -> float:
-        """How much smaller than K's the undistorted image's focal lengths are, so that the
-        midpoints of the raw image's four edges stay inside it (at most 1; as nqr_vision)."""
+    def _fisheye_canvas(self) -> tuple[np.ndarray, tuple[int, int]]:
+        """A fisheye's undistorted image (module docstring): P and its size, as nqr_vision."""
         c = self.K[:2, 2]
-        mids = np.array([[0, c[1]], [self.width - 1, c[1]], [c[0], 0], [c[0], self.height - 1]], np.float64)
+        w, h = self.width - 1, self.height - 1
+        mids = np.array([[0, c[1]], [w, c[1]], [c[0], 0], [c[0], h]], np.float64)
         und = self.undistort_points(mids)  # with P = K still
-        dm, du = np.linalg.norm(mids - c, axis=1), np.linalg.norm(und - c, axis=1)
-        if not np.all(np.isfinite(du) & (du <= 1e5)):
+        if not np.all(np.isfinite(und).all(1) & (np.linalg.norm(und - c, axis=1) <= 1e5)):
             raise ValueError("the fisheye calibration does not see its own image edges in front of the camera")
-        return float(min([1.0, *(dm[du > 1] / du[du > 1])]))
+        # How far the image reaches from c at K's focal lengths, at least the raw image's extent.
+        left, right = max(c[0] - und[0, 0], c[0]), max(und[1, 0] - c[0], w - c[0])
+        top, bottom = max(c[1] - und[2, 1], c[1]), max(und[3, 1] - c[1], h - c[1])
+        s = min(1.0, FISHEYE_MAX_GROWTH * w / (left + right), FISHEYE_MAX_GROWTH * h / (top + bottom))
+        ox, oy = float(np.ceil(s * left)), float(np.ceil(s * top))
+        P = self.K.copy()
+        P[:2, :2] *= s  # the focal lengths (and skew)
+        P[0, 2], P[1, 2] = ox, oy
+        return P, (int(ox + np.ceil(s * right)) + 1, int(oy + np.ceil(s * bottom)) + 1)
 
     def undistort_points(self, pts: np.ndarray) -> np.ndarray:
         """Raw image pixels [N x 2] -> undistorted (pinhole) pixels of camera matrix P."""
@@ -105,7 +116,7 @@ class Lens:
 
     def undistort(self, img: np.ndarray) -> np.ndarray:
         if self._maps is None:
-            self._maps = self.maps(self.P, (self.width, self.height))
+            self._maps = self.maps(self.P, self.und_size)
         return cv2.remap(img, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 

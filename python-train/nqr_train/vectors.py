@@ -223,7 +223,7 @@ def _calibration(rng: np.random.Generator) -> dict:
 
 def lens_cases(n: int = 24, seed: int = 11) -> list[dict]:
     """Both lens models: raw pixels over the image, where Python undistorts them, the
-    undistorted image's camera matrix P, and the raw positions a warp's maps give for a
+    undistorted image's camera matrix P and size, and the raw positions a warp's maps give for a
     homography (`raw_maps`), at a few output pixels."""
     rng = np.random.default_rng(seed)
     cases = []
@@ -250,7 +250,7 @@ def lens_cases(n: int = 24, seed: int = 11) -> list[dict]:
         out = [(0, 0), (299, 0), (0, 199), (299, 199), (150, 100)]
         mx, my = raw_maps(lens, H, (300, 200))
         cases.append({"calibration": cal, "raw": raw.tolist(), "undistorted": lens.undistort_points(raw).tolist(),
-                      "P": lens.P.tolist(), "H": H.tolist(), "out": out,
+                      "P": lens.P.tolist(), "size": list(lens.und_size), "H": H.tolist(), "out": out,
                       "maps": [[float(mx[y, x]), float(my[y, x])] for x, y in out]})  # fmt: skip
     return cases
 

@@ -3,11 +3,14 @@
 //! interpolation.
 //!
 //! Every homography of the pipeline lives in undistorted pixel coordinates (the
-//! pinhole image of camera matrix P), where a flat raft is exactly one homography. P is
-//! K for the pinhole model. A fisheye lens sees more than a pinhole image of the same
-//! K and size holds, so there P is K with its focal lengths scaled until the raw image's
-//! full width and height fit. Python's reference is `python-train/nqr_train/align.py`
-//! (`Lens`, `warp_from_raw`).
+//! pinhole image of camera matrix P), where a flat raft is exactly one homography. For
+//! the pinhole model P is K and the undistorted image is the raw image's size. A
+//! fisheye lens sees more than a pinhole image of the same K and size holds, so its
+//! undistorted image keeps K's focal lengths (the raw image's resolution at its centre,
+//! where a raft seen straight on is smallest) and grows until the midpoints of the raw
+//! image's four edges fit, up to [`FISHEYE_MAX_GROWTH`]; a wider lens's focal lengths
+//! shrink instead. Python's reference is `python-train/nqr_train/align.py` (`Lens`,
+//! `warp_from_raw`).
 
 use nalgebra::{Matrix3, Point2, Vector3};
 use opencv::core::{self, Mat, Point2d, Point3d, Scalar, Size, TermCriteria, Vector};
@@ -30,6 +33,10 @@ fn criteria() -> Result<TermCriteria> {
     TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 1e-9).map_err(cv)
 }
 
+/// A fisheye's undistorted image is at most this many times the raw image's width and
+/// height (4x its pixels: the undistortion's and the box network's time).
+pub const FISHEYE_MAX_GROWTH: f64 = 2.0;
+
 /// A robot's camera: intrinsics and distortion, with the undistortion maps cached.
 pub struct Lens {
     k: Mat,
@@ -39,8 +46,12 @@ pub struct Lens {
     p: Mat,
     p_mat: Matrix3<f64>,
     p_inv: Matrix3<f64>,
+    /// The raw image's size.
     pub width: i32,
     pub height: i32,
+    /// The undistorted image's size (the raw image's for the pinhole model).
+    pub und_width: i32,
+    pub und_height: i32,
     maps: Option<(Mat, Mat)>,
 }
 
@@ -62,14 +73,15 @@ impl Lens {
             p_inv: Matrix3::identity(),
             width: cal.width as i32,
             height: cal.height as i32,
+            und_width: cal.width as i32,
+            und_height: cal.height as i32,
             maps: None,
         };
         if fisheye {
-            let s = lens.fisheye_scale(&km)?;
-            let mut pm = km;
-            pm.fixed_view_mut::<2, 2>(0, 0).scale_mut(s); // the focal lengths (and skew)
+            let (pm, w, h) = lens.fisheye_canvas(&km)?;
             lens.p = to_mat(&pm)?;
             lens.p_mat = pm;
+            (lens.und_width, lens.und_height) = (w, h);
         }
         lens.p_inv = lens
             .p_mat
@@ -78,9 +90,8 @@ impl Lens {
         Ok(lens)
     }
 
-    /// How much smaller than K's the undistorted image's focal lengths are, so that the
-    /// midpoints of the raw image's four edges stay inside it (at most 1).
-    fn fisheye_scale(&self, km: &Matrix3<f64>) -> Result<f64> {
+    /// A fisheye's undistorted image (module comment): its camera matrix and size.
+    fn fisheye_canvas(&self, km: &Matrix3<f64>) -> Result<(Matrix3<f64>, i32, i32)> {
         let (w, h) = (f64::from(self.width - 1), f64::from(self.height - 1));
         let c = Point2::new(km[(0, 2)], km[(1, 2)]);
         let mids = [
@@ -90,20 +101,27 @@ impl Lens {
             Point2::new(c.x, h),
         ];
         let und = self.undistort_points(&mids)?; // with P = K still
-        let mut s = 1.0f64;
         for (m, u) in mids.iter().zip(&und) {
-            let (dm, du) = ((m - c).norm(), (u - c).norm());
+            let du = (u - c).norm();
             if !du.is_finite() || du > 1e5 {
                 return Err(Error::Geometry(format!(
                     "the fisheye calibration does not see its own image edge at ({:.0}, {:.0}) in front of the camera",
                     m.x, m.y
                 )));
             }
-            if du > 1.0 {
-                s = s.min(dm / du);
-            }
         }
-        Ok(s)
+        // How far the image reaches from c at K's focal lengths, at least the raw image's extent.
+        let (left, right) = ((c.x - und[0].x).max(c.x), (und[1].x - c.x).max(w - c.x));
+        let (top, bottom) = ((c.y - und[2].y).max(c.y), (und[3].y - c.y).max(h - c.y));
+        let s = 1f64
+            .min(FISHEYE_MAX_GROWTH * w / (left + right))
+            .min(FISHEYE_MAX_GROWTH * h / (top + bottom));
+        let (ox, oy) = ((s * left).ceil(), (s * top).ceil());
+        let mut p = *km;
+        p.fixed_view_mut::<2, 2>(0, 0).scale_mut(s); // the focal lengths (and skew)
+        (p[(0, 2)], p[(1, 2)]) = (ox, oy);
+        let size = |o: f64, far: f64| (o + (s * far).ceil()) as i32 + 1;
+        Ok((p, size(ox, right), size(oy, bottom)))
     }
 
     /// Raw image pixels -> undistorted pixels (iterative, to 1e-9).
@@ -197,10 +215,11 @@ impl Lens {
         Ok((m1, m2))
     }
 
-    /// The undistorted (pinhole) image, same size, camera matrix P.
+    /// The undistorted (pinhole) image: camera matrix P, `und_width` x `und_height`.
     pub fn undistort(&mut self, img: &Mat) -> Result<Mat> {
         if self.maps.is_none() {
-            self.maps = Some(self.maps(&self.p, Size::new(self.width, self.height))?);
+            let size = Size::new(self.und_width, self.und_height);
+            self.maps = Some(self.maps(&self.p, size)?);
         }
         let (m1, m2) = self.maps.as_ref().expect("maps set above");
         let mut out = Mat::default();
@@ -314,26 +333,27 @@ mod tests {
         Lens::new(&cal).unwrap()
     }
 
-    /// A wide lens: 1280 px across at f = 560 is about 130 degrees (equidistant, with
-    /// some more barrel), the corners 74 degrees off the axis.
-    fn fisheye() -> Lens {
+    /// A fisheye of K = [f 0 641; 0 f+1 358] over 1280 x 720 with some more barrel.
+    fn fisheye_at(f: f64) -> Lens {
         let cal = CameraCalibration {
             model: FISHEYE.into(),
             width: 1280,
             height: 720,
-            k: [[560.0, 0.0, 641.0], [0.0, 561.0, 358.0], [0.0, 0.0, 1.0]],
+            k: [[f, 0.0, 641.0], [0.0, f + 1.0, 358.0], [0.0, 0.0, 1.0]],
             dist: vec![-0.02, 0.004, -0.001, 0.0],
         };
         Lens::new(&cal).unwrap()
     }
 
-    #[test]
-    fn a_fisheye_s_undistorted_image_holds_its_whole_width_and_height() {
-        let l = fisheye();
-        // Scaled down from K (a pinhole image of K would lose the edges), and no further
-        // than the edges need.
-        let s = l.p_mat[(0, 0)] / 560.0;
-        assert!(s < 0.9, "{s}");
+    /// A wide lens: 1280 px across at f = 560 is about 130 degrees, the corners 74
+    /// degrees off the axis.
+    fn fisheye() -> Lens {
+        fisheye_at(560.0)
+    }
+
+    /// Where the raw image's edge midpoints land, and how close the nearest comes to the
+    /// undistorted image's border (negative: outside).
+    fn edge_margin(l: &Lens) -> f64 {
         let mids = [
             Point2::new(0.0, 358.0),
             Point2::new(1279.0, 358.0),
@@ -341,17 +361,44 @@ mod tests {
             Point2::new(641.0, 719.0),
         ];
         let und = l.undistort_points(&mids).unwrap();
-        let inside = |p: &Point2<f64>| p.x > -0.5 && p.x < 1279.5 && p.y > -0.5 && p.y < 719.5;
-        assert!(und.iter().all(inside), "{und:?}");
-        let edge = und
-            .iter()
-            .map(|p| (p.x.min(1279.0 - p.x)).min(p.y.min(719.0 - p.y)))
-            .fold(f64::INFINITY, f64::min);
-        assert!(edge < 1.0, "{edge}"); // one edge is where the scale stopped
         let back = l.distort_points(&und).unwrap();
         for (a, b) in mids.iter().zip(&back) {
             assert!((a - b).norm() < 1e-3, "{a} vs {b}");
         }
+        let (w, h) = (f64::from(l.und_width - 1), f64::from(l.und_height - 1));
+        und.iter()
+            .map(|p| (p.x.min(w - p.x)).min(p.y.min(h - p.y)))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn a_fisheye_s_undistorted_image_keeps_k_s_focal_lengths_and_grows_to_hold_the_edges() {
+        // About 90 degrees across: K's focal lengths, a larger image, every edge inside.
+        let l = fisheye_at(800.0);
+        assert_eq!(
+            l.p_mat.fixed_view::<2, 2>(0, 0),
+            l_k(&l).fixed_view::<2, 2>(0, 0)
+        );
+        assert!(
+            l.und_width > 1280 + 200 && l.und_height > 720,
+            "{} x {}",
+            l.und_width,
+            l.und_height
+        );
+        let m = edge_margin(&l);
+        assert!((-0.5..1.5).contains(&m), "{m}"); // no larger than the edges need
+        // About 130 degrees: the image stops at twice the raw width, the focal lengths shrink.
+        let l = fisheye();
+        let s = l.p_mat[(0, 0)] / 560.0;
+        assert!(s < 1.0 && s > 0.8, "{s}");
+        assert!(l.und_width <= 2 * 1280 && l.und_height <= 2 * 720);
+        let m = edge_margin(&l);
+        assert!((-0.5..1.5).contains(&m), "{m}");
+    }
+
+    fn l_k(l: &Lens) -> Matrix3<f64> {
+        let v: Vec<f64> = l.k.data_typed::<f64>().unwrap().to_vec();
+        Matrix3::from_row_slice(&v)
     }
 
     #[test]
@@ -359,6 +406,7 @@ mod tests {
         let l = lens();
         let k = Matrix3::new(720.0, 0.0, 639.5, 0.0, 721.0, 359.5, 0.0, 0.0, 1.0);
         assert_eq!(l.p_mat, k);
+        assert_eq!((l.und_width, l.und_height), (1280, 720));
     }
 
     #[test]

@@ -205,6 +205,12 @@ fn both_lens_models_undistort_and_warp_as_in_python() {
         let cal: CameraCalibration = serde_json::from_value(c["calibration"].clone()).unwrap();
         models.insert(cal.model.clone());
         let lens = Lens::new(&cal).unwrap();
+        let size = (
+            c["size"][0].as_i64().unwrap(),
+            c["size"][1].as_i64().unwrap(),
+        );
+        let got = (i64::from(lens.und_width), i64::from(lens.und_height));
+        assert_eq!(got, size, "case {n}: the undistorted image's size");
         let raw = points(&c["raw"]);
         let und = lens.undistort_points(&raw).unwrap();
         let e = worst(&und, &points(&c["undistorted"]));
