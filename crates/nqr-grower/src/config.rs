@@ -77,17 +77,28 @@ pub struct GrowerConfig {
 }
 
 /// Where the bench's slots lie in the camera image: slot = row * cols + col, the
-/// slot nearest to a raft's centre.
+/// slot nearest to a raft's centre (raw image pixels).
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct BenchLayout {
     pub rows: u32,
     pub cols: u32,
-    /// Distance between neighbouring slot centres in image pixels (x, y).
+    /// Distance between neighbouring slot centres in image pixels (x, y): a regular
+    /// grid, which a straight-on pinhole camera sees.
+    #[serde(default = "default_pitch")]
     pub pitch_px: [f64; 2],
     /// Centre of the slot grid in image pixels; default: the image centre.
     #[serde(default)]
     pub centre_px: Option<[f64; 2]>,
+    /// Every slot's centre in image pixels, row-major (`nqr-grower layout` measures
+    /// them from a capture of a full bench); replaces the grid of `pitch_px` for
+    /// cameras that do not see the bench as one: a fisheye, a tilted mount.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub centres_px: Option<Vec<[f64; 2]>>,
+}
+
+fn default_pitch() -> [f64; 2] {
+    [216.0, 312.0]
 }
 
 impl Default for BenchLayout {
@@ -95,8 +106,9 @@ impl Default for BenchLayout {
         Self {
             rows: 2,
             cols: 5,
-            pitch_px: [216.0, 312.0],
+            pitch_px: default_pitch(),
             centre_px: None,
+            centres_px: None,
         }
     }
 }
@@ -113,6 +125,12 @@ pub fn raft_centre(fit: &nqr_vision::align::RaftFit) -> [f64; 2] {
 impl BenchLayout {
     /// The slot of a raft centred at `c` in a `width` x `height` image.
     pub fn slot(&self, c: [f64; 2], width: i32, height: i32) -> u8 {
+        if let Some(centres) = &self.centres_px {
+            let d = |p: &[f64; 2]| (p[0] - c[0]).hypot(p[1] - c[1]);
+            let nearest =
+                (0..centres.len()).min_by(|&a, &b| d(&centres[a]).total_cmp(&d(&centres[b])));
+            return nearest.unwrap_or(0).min(255) as u8;
+        }
         let centre = self
             .centre_px
             .unwrap_or([f64::from(width) / 2.0, f64::from(height) / 2.0]);
@@ -121,6 +139,41 @@ impl BenchLayout {
             x.round().clamp(0.0, f64::from(n) - 1.0) as u32
         };
         (pick(c[1], 1, self.rows) * self.cols + pick(c[0], 0, self.cols)).min(255) as u8
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |m: String| {
+            Err(Error::ConfigValue {
+                key: "bench_layout".into(),
+                message: m,
+            })
+        };
+        let slots = self.rows.saturating_mul(self.cols);
+        if self.rows == 0 || self.cols == 0 || slots > 256 {
+            return bad("rows and cols must be 1.. with at most 256 slots".into());
+        }
+        if !self.pitch_px.iter().all(|p| *p > 0.0) {
+            return bad("pitch_px must be positive".into());
+        }
+        if let Some(c) = &self.centres_px {
+            if c.len() != slots as usize {
+                return bad(format!(
+                    "centres_px has {} slot centres, rows x cols is {slots}",
+                    c.len()
+                ));
+            }
+            if !c.iter().flatten().all(|v| v.is_finite()) {
+                return bad("centres_px must be finite pixel positions".into());
+            }
+            for (i, a) in c.iter().enumerate() {
+                if let Some(j) = c[..i].iter().position(|b| b == a) {
+                    return bad(format!(
+                        "slots {j} and {i} of centres_px are the same point"
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// The slot of a fitted raft (the one nearest its [`raft_centre`]).
@@ -185,18 +238,7 @@ impl GrowerConfig {
     /// Checks that need nothing but the values; files are checked by [`Self::check_files`].
     pub fn validate(&self) -> Result<()> {
         check_robot_name("bench", &self.bench)?;
-        let l = &self.bench_layout;
-        if l.rows == 0
-            || l.cols == 0
-            || l.rows * l.cols > 256
-            || !l.pitch_px.iter().all(|p| *p > 0.0)
-        {
-            return Err(Error::ConfigValue {
-                key: "bench_layout".into(),
-                message: "rows and cols must be 1.. with at most 256 slots, pitch_px positive"
-                    .into(),
-            });
-        }
+        self.bench_layout.validate()?;
         if self.threads == 0 || self.poll_ms == 0 || self.keep_captures == 0 {
             return Err(Error::ConfigValue {
                 key: "threads / poll_ms / keep_captures".into(),
@@ -282,6 +324,40 @@ mod tests {
         assert_eq!(l.slot([1090.0, 197.0], 1280, 720), 4);
         assert_eq!(l.slot([196.0, 479.0], 1280, 720), 5);
         assert_eq!(l.slot([1300.0, 900.0], 1280, 720), 9);
+    }
+
+    #[test]
+    fn measured_slot_centres_replace_the_grid_and_are_checked() {
+        // A fisheye's bench: slot 4's raft lies nearer the grid's slot 3 than its own.
+        let mut l = BenchLayout {
+            centres_px: Some(vec![
+                [340.0, 250.0],
+                [490.0, 230.0],
+                [640.0, 222.0],
+                [790.0, 230.0],
+                [940.0, 250.0],
+                [340.0, 470.0],
+                [490.0, 490.0],
+                [640.0, 498.0],
+                [790.0, 490.0],
+                [940.0, 470.0],
+            ]),
+            ..BenchLayout::default()
+        };
+        assert_eq!(BenchLayout::default().slot([945.0, 245.0], 1280, 720), 3);
+        assert_eq!(l.slot([945.0, 245.0], 1280, 720), 4);
+        assert_eq!(l.slot([350.0, 480.0], 1280, 720), 5);
+        l.validate().unwrap();
+        let slots = l.centres_px.as_mut().unwrap();
+        slots[7] = slots[2];
+        let e = l.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("bench_layout") && e.contains("slots 2 and 7"),
+            "{e}"
+        );
+        l.centres_px.as_mut().unwrap().pop();
+        let e = l.validate().unwrap_err().to_string();
+        assert!(e.contains("9 slot centres") && e.contains("10"), "{e}");
     }
 
     #[test]

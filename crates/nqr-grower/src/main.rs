@@ -70,6 +70,17 @@ enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Measure the bench's slot centres from captures of a full bench by this robot's
+    /// camera, and print them as a `[bench_layout]` table for the configuration (rows
+    /// and cols from the configuration's). For lenses and mounts that do not see the
+    /// bench as a regular grid: a fisheye, a tilted camera.
+    Layout {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Captures of the bench with every slot holding a raft (several are averaged).
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+    },
     /// Run the daemon until SIGTERM or Ctrl-C.
     Run {
         #[command(flatten)]
@@ -119,6 +130,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let report = nqr_grower::encode::encode(&cfg, &images, passes, repeat)?;
             nqr_node::logging::print(&serde_json::to_string_pretty(&report)?)?;
+            Ok(())
+        }
+        Command::Layout { config, images } => {
+            let measured = nqr_grower::layout::measure(&config.load()?, &images)?;
+            nqr_node::logging::print(&measured.toml())?;
             Ok(())
         }
         Command::Status { config, check } => {

@@ -1,0 +1,59 @@
+"""`nqr-grower layout`: the bench's slot centres measured from a capture of a full bench, through
+the grower's own models and lens, put every labelled raft in its own slot, fisheye or not; a
+capture that is not of a full bench is refused naming the file (docs/deploy.md)."""
+
+import subprocess
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_farm_over_zenoh import _free_port
+
+from nqr_train.dataset import Farm
+from nqr_train.farmrun import PROFILE, FarmRun, binary
+from nqr_train.sim import config, farm
+
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "two-robots"
+
+
+def _layout(cfg: Path, *images: Path) -> subprocess.CompletedProcess:
+    cmd = [binary("nqr-grower", PROFILE), "layout", "--config", cfg, *images]
+    return subprocess.run([str(a) for a in cmd], capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("fisheye", [0.0, 1.0], ids=["pinhole", "fisheye"])
+def test_measured_slot_centres_put_every_raft_in_its_own_slot(tmp_path, fisheye):
+    d = tmp_path / "farm"
+    cfg = config.preset("paper", growers=2, seed=83, captures=1, slot_fill=1.0, grow_fisheye=fisheye)
+    farm.generate(cfg, d, workers=1, progress=False)
+    f = Farm.open(d)
+    run = FarmRun(f, tmp_path / "robots", _free_port(), profile=PROFILE, growth=False)
+    run.layout()
+    for lab in f.growing_labels():
+        g = lab["robot"]
+        assert len(lab["rafts"]) == 10, lab["image"]  # a full bench
+        out = _layout(run.robot_dir(g) / "grower.toml", f.root / lab["image"])
+        assert out.returncode == 0, out.stderr
+        layout = tomllib.loads(out.stdout)["bench_layout"]
+        centres = np.array(layout["centres_px"])
+        assert (layout["rows"], layout["cols"], centres.shape) == (2, 5, (10, 2)), out.stdout
+        for r in lab["rafts"]:
+            c = np.mean(r["vertices"], axis=0)
+            d_px = np.linalg.norm(centres - c, axis=1)
+            assert int(np.argmin(d_px)) == r["slot"], (g, r["slot"], centres.tolist())
+            assert d_px[r["slot"]] < 3.0, (g, r["slot"], d_px[r["slot"]])
+
+
+def test_a_capture_that_is_not_a_full_bench_is_refused_naming_it(tmp_path):
+    run_dir = tmp_path / "g"
+    run_dir.mkdir()
+    (run_dir / "grower.toml").write_text(
+        f'bench = "G000"\ncamera_dir = "{run_dir}"\ncalibration = "{FIXTURE / "G000.json"}"\n'
+        f'models = "{Path(__file__).resolve().parents[1] / "models"}"\n'
+        '[network]\nconnect = ["tcp/127.0.0.1:7447"]\n'  # never dialled: layout is offline
+    )
+    out = _layout(run_dir / "grower.toml", FIXTURE / "bench.jpg")  # 6 rafts on a bench of 10
+    assert out.returncode != 0
+    assert "bench.jpg" in out.stderr and "full bench" in out.stderr, out.stderr
+    assert "[bench_layout]" not in out.stdout
