@@ -1,6 +1,7 @@
 """`nqr-grower layout`: the bench's slot centres measured from a capture of a full bench, through
 the grower's own models and lens, put every labelled raft in its own slot, fisheye or not; a
-capture that is not of a full bench is refused naming the file (docs/deploy.md)."""
+capture that is not of a full bench is refused naming the file (docs/deploy.md). And the layouts
+FarmRun gives its growers: every labelled raft nearest its own slot, on every look."""
 
 import subprocess
 import tomllib
@@ -11,7 +12,7 @@ import pytest
 from test_farm_over_zenoh import _free_port
 
 from nqr_train.dataset import Farm
-from nqr_train.farmrun import PROFILE, FarmRun, binary
+from nqr_train.farmrun import PROFILE, FarmRun, bench_centres, binary
 from nqr_train.sim import config, farm
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "two-robots"
@@ -57,3 +58,39 @@ def test_a_capture_that_is_not_a_full_bench_is_refused_naming_it(tmp_path):
     assert out.returncode != 0
     assert "bench.jpg" in out.stderr and "full bench" in out.stderr, out.stderr
     assert "[bench_layout]" not in out.stdout
+
+
+def _nearest_own_slot(f: Farm, centres: dict) -> int:
+    """How many labelled rafts lie nearer another slot's centre than their own."""
+    wrong = 0
+    for lab in f.growing_labels():
+        c = np.array(centres[lab["robot"]])
+        for r in lab["rafts"]:
+            wrong += int(np.argmin(np.linalg.norm(c - np.mean(r["vertices"], axis=0), axis=1)) != r["slot"])
+    return wrong
+
+
+@pytest.mark.parametrize("preset", ["paper", "heldout"])
+def test_farm_runs_give_each_grower_the_slot_centres_its_camera_sees(tmp_path, preset):
+    # Styled farms draw each grower's image size, scale and bench layout: one pitch for
+    # the farm put about one raft in twelve of a held-out farm in another slot.
+    d = tmp_path / "farm"
+    cfg = config.preset(preset, growers=4, seed=89, captures=1, slot_fill=1.0, full_bench_share=1.0)
+    farm.generate(cfg, d, workers=1, progress=False)
+    f = Farm.open(d)
+    sim = bench_centres(f)
+    assert _nearest_own_slot(f, sim) == 0
+    # A farm the simulator did not draw: its labels say where the slots are.
+    (d / "truth" / "params.json").unlink()
+    labelled = bench_centres(f)
+    assert _nearest_own_slot(f, labelled) == 0
+    for g, c in sim.items():
+        assert np.abs(np.array(c) - np.array(labelled[g])).max() < 25.0, g  # a raft's jitter
+
+
+def test_a_farm_without_every_slot_labelled_says_which_grower_lacks_which(tmp_path):
+    d = tmp_path / "farm"
+    farm.generate(config.preset("easy", growers=2, seed=91, captures=1), d, workers=1, progress=False)
+    (d / "truth" / "params.json").unlink()
+    with pytest.raises(ValueError, match=r"grower G00[01]'s slots \[.*\] hold no labelled raft"):
+        bench_centres(Farm.open(d))

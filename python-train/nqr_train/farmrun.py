@@ -23,9 +23,12 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+import numpy as np
+
 from .dataset import Farm
 from .figures import mean, pct
-from .sim.farm import SLOT_PITCH
+from .sim import config as sim_config
+from .sim.farm import slot_centres_px
 
 ROOT = Path(__file__).resolve().parents[2]
 # The build the tests run: scripts/test builds the workspace once, in release.
@@ -43,6 +46,31 @@ def binary(name: str, profile: str = "release") -> Path:
 
 def _toml_list(v: list[str]) -> str:
     return "[" + ", ".join(json.dumps(x) for x in v) + "]"
+
+
+def bench_centres(farm: Farm) -> dict[str, list[list[float]]]:
+    """Every grower's slot centres in its raw image, row-major: what an installer measures
+    once per bench (`nqr-grower layout`). The simulator's cameras say it exactly; for a
+    farm it did not draw, the labelled rafts' centres, averaged per slot, where every slot
+    of the grower holds a labelled raft in some capture."""
+    growers = [r["name"] for r in farm.meta["robots"] if r["role"] == "grower"]
+    params = farm.root / "truth" / "params.json"
+    if params.exists():
+        cfg = sim_config.FarmConfig(**json.loads(params.read_text())["config"])
+        return {g: np.round(slot_centres_px(cfg, i), 2).tolist() for i, g in enumerate(growers)}
+    slots = farm.meta["bench"]["rows"] * farm.meta["bench"]["cols"]
+    seen: dict[str, dict[int, list]] = {g: {} for g in growers}
+    for lab in farm.growing_labels():
+        for r in lab["rafts"]:
+            seen[lab["robot"]].setdefault(r["slot"], []).append(np.mean(r["vertices"], axis=0))
+    out = {}
+    for g, by_slot in seen.items():
+        missing = sorted(set(range(slots)) - set(by_slot))
+        if missing:
+            raise ValueError(f"{farm.root}: grower {g}'s slots {missing} hold no labelled raft, so where they lie "
+                             "in its image is unknown (label a capture of its full bench)")  # fmt: skip
+        out[g] = [np.round(np.mean(by_slot[k], axis=0), 2).tolist() for k in range(slots)]
+    return out
 
 
 class Relay:
@@ -144,10 +172,7 @@ class FarmRun:
         if not self.seeders:
             self.seeders = [r["name"] for r in self.farm.meta["robots"] if r["role"] == "seeder"]
         bench = self.farm.meta["bench"]
-        # What an installer measures once per bench design; the simulator's configuration says it.
-        params = json.loads((self.farm.root / "truth" / "params.json").read_text())
-        ppc = float(params["config"]["grow_ppc"])
-        pitch = [SLOT_PITCH[0] * ppc, SLOT_PITCH[1] * ppc]
+        centres = bench_centres(self.farm)
         (self.work / "logs").mkdir(parents=True, exist_ok=True)
         if self.secure:
             self._credentials("init", "--listen", self.router_endpoint)
@@ -167,7 +192,7 @@ class FarmRun:
                 f"publish_growth = {'true' if self.growth else 'false'}\n"
                 # Simulated captures carry the farm's dates, months before this clock.
                 "quiet_camera_hours = 1000000.0\n"
-                f"[bench_layout]\nrows = {bench['rows']}\ncols = {bench['cols']}\npitch_px = {pitch}\n"
+                f"[bench_layout]\nrows = {bench['rows']}\ncols = {bench['cols']}\ncentres_px = {centres[g]}\n"
                 + net
                 + self._password(g)
             )
@@ -438,7 +463,12 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     p = argparse.ArgumentParser(prog="python -m nqr_train.farmrun", description=__doc__)
-    p.add_argument("--data", type=Path, required=True, help="a simulated farm")
+    p.add_argument(
+        "--data",
+        type=Path,
+        required=True,
+        help="a simulated farm, or any with its pairs (truth/correspondence.json) and every bench slot labelled",
+    )
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--port", type=int, default=17500)
     p.add_argument("--timeout", type=float, default=240)

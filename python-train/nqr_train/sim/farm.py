@@ -299,6 +299,12 @@ def slot_centre(cfg: FarmConfig, slot: int) -> np.ndarray:
     return np.array([(c - (cfg.bench_cols - 1) / 2) * px, (r - (cfg.bench_rows - 1) / 2) * py])
 
 
+def slot_centres_px(cfg: FarmConfig, g: int) -> np.ndarray:
+    """Every slot's centre in grower g's raw image [slots x 2], row-major: the grower's
+    `[bench_layout] centres_px` (what `nqr-grower layout` measures on a full bench)."""
+    return grower_camera(cfg, g).project(np.stack([slot_centre(cfg, s) for s in range(cfg.slots)]))
+
+
 def raft_look(cfg: FarmConfig, raft: int, wetness: float, month: int, growing: bool) -> rafts.Look:
     """Soil and foam colours of one view of a raft."""
     if not cfg.style:
