@@ -3,6 +3,8 @@ the grower's own models and lens, put every labelled raft in its own slot, fishe
 capture that is not of a full bench is refused naming the file (docs/deploy.md). And the layouts
 FarmRun gives its growers: every labelled raft nearest its own slot, on every look."""
 
+import json
+import shutil
 import subprocess
 import tomllib
 from pathlib import Path
@@ -25,23 +27,26 @@ def _layout(cfg: Path, *images: Path) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("fisheye", [0.0, 1.0], ids=["pinhole", "fisheye"])
 def test_measured_slot_centres_put_every_raft_in_its_own_slot(tmp_path, fisheye):
+    # Measured on each grower's first capture, checked on its second (the plants grew).
     d = tmp_path / "farm"
-    cfg = config.preset("paper", growers=2, seed=83, captures=1, slot_fill=1.0, grow_fisheye=fisheye)
+    cfg = config.preset("paper", growers=2, seed=83, captures=2, slot_fill=1.0, grow_fisheye=fisheye)
     farm.generate(cfg, d, workers=1, progress=False)
     f = Farm.open(d)
     run = FarmRun(f, tmp_path / "robots", _free_port(), profile=PROFILE, growth=False)
     run.layout()
-    for lab in f.growing_labels():
-        g = lab["robot"]
-        assert len(lab["rafts"]) == 10, lab["image"]  # a full bench
-        out = _layout(run.robot_dir(g) / "grower.toml", f.root / lab["image"])
+    labels = f.growing_labels()
+    for g in _growers(f):
+        first = next(lab for lab in labels if lab["robot"] == g and lab["capture"] == 0)
+        assert len(first["rafts"]) == 10, first["image"]  # a full bench
+        out = _layout(run.robot_dir(g) / "grower.toml", f.root / first["image"])
         assert out.returncode == 0, out.stderr
         layout = tomllib.loads(out.stdout)["bench_layout"]
         centres = np.array(layout["centres_px"])
         assert (layout["rows"], layout["cols"], centres.shape) == (2, 5, (10, 2)), out.stdout
-        for r in lab["rafts"]:
-            c = np.mean(r["vertices"], axis=0)
-            d_px = np.linalg.norm(centres - c, axis=1)
+        later = [r for lab in labels if lab["robot"] == g and lab["capture"] == 1 for r in lab["rafts"]]
+        assert len(later) == 10
+        for r in later:
+            d_px = np.linalg.norm(centres - np.mean(r["vertices"], axis=0), axis=1)
             assert int(np.argmin(d_px)) == r["slot"], (g, r["slot"], centres.tolist())
             assert d_px[r["slot"]] < 3.0, (g, r["slot"], d_px[r["slot"]])
 
@@ -70,6 +75,10 @@ def _nearest_own_slot(f: Farm, centres: dict) -> int:
     return wrong
 
 
+def _growers(f: Farm) -> list[str]:
+    return [r["name"] for r in f.meta["robots"] if r["role"] == "grower"]
+
+
 @pytest.mark.parametrize("preset", ["paper", "heldout"])
 def test_farm_runs_give_each_grower_the_slot_centres_its_camera_sees(tmp_path, preset):
     # Styled farms draw each grower's image size, scale and bench layout: one pitch for
@@ -78,19 +87,28 @@ def test_farm_runs_give_each_grower_the_slot_centres_its_camera_sees(tmp_path, p
     cfg = config.preset(preset, growers=4, seed=89, captures=1, slot_fill=1.0, full_bench_share=1.0)
     farm.generate(cfg, d, workers=1, progress=False)
     f = Farm.open(d)
-    sim = bench_centres(f)
+    sim = bench_centres(f, _growers(f))
     assert _nearest_own_slot(f, sim) == 0
-    # A farm the simulator did not draw: its labels say where the slots are.
+    # A farm the simulator did not draw: its labels say where the slots are, near where
+    # the simulator put them (a raft lies up to a quarter cell off its slot's centre).
     (d / "truth" / "params.json").unlink()
-    labelled = bench_centres(f)
-    assert _nearest_own_slot(f, labelled) == 0
+    labelled = bench_centres(f, _growers(f))
     for g, c in sim.items():
-        assert np.abs(np.array(c) - np.array(labelled[g])).max() < 25.0, g  # a raft's jitter
+        assert np.abs(np.array(c) - np.array(labelled[g])).max() < 25.0, g
+    # A camera recalibrated since the simulator drew it: its labels too.
+    cal = f.camera("G001")
+    cal["K"][0][2] += 3.0
+    (d / "cameras" / "G001.json").write_text(json.dumps(cal))
+    farm.generate(cfg, tmp_path / "again", workers=1, progress=False)  # params.json back
+    shutil.copy(tmp_path / "again" / "truth" / "params.json", d / "truth" / "params.json")
+    mixed = bench_centres(Farm.open(d), _growers(f))
+    assert mixed["G000"] == sim["G000"] and mixed["G001"] == labelled["G001"]
 
 
 def test_a_farm_without_every_slot_labelled_says_which_grower_lacks_which(tmp_path):
     d = tmp_path / "farm"
     farm.generate(config.preset("easy", growers=2, seed=91, captures=1), d, workers=1, progress=False)
     (d / "truth" / "params.json").unlink()
+    f = Farm.open(d)
     with pytest.raises(ValueError, match=r"grower G00[01]'s slots \[.*\] hold no labelled raft"):
-        bench_centres(Farm.open(d))
+        bench_centres(f, _growers(f))

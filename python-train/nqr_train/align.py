@@ -70,8 +70,10 @@ class Lens:
         if cal.get("model") not in (PINHOLE, FISHEYE):
             raise ValueError(f"camera model {cal.get('model')!r} is not supported "
                              f"(expected {PINHOLE!r} or {FISHEYE!r})")  # fmt: skip
-        return cls(np.array(cal["K"], np.float64), np.array(cal["dist"], np.float64), int(cal["width"]),
-                   int(cal["height"]), cal["model"] == FISHEYE)  # fmt: skip
+        K, w, h = np.array(cal["K"], np.float64), int(cal["width"]), int(cal["height"])
+        if not (0 <= K[0, 2] <= w - 1 and 0 <= K[1, 2] <= h - 1):
+            raise ValueError(f"K's principal point ({K[0, 2]}, {K[1, 2]}) lies outside the {w} x {h} image")
+        return cls(K, np.array(cal["dist"], np.float64), w, h, cal["model"] == FISHEYE)
 
     def _fisheye_canvas(self) -> tuple[np.ndarray, tuple[int, int]]:
         """A fisheye's undistorted image (module docstring): P and its size, as nqr_vision."""
@@ -89,7 +91,10 @@ class Lens:
         P = self.K.copy()
         P[:2, :2] *= s  # the focal lengths (and skew)
         P[0, 2], P[1, 2] = ox, oy
-        return P, (int(ox + np.ceil(s * right)) + 1, int(oy + np.ceil(s * bottom)) + 1)
+        # At most FISHEYE_MAX_GROWTH times the raw size (the ceilings could add a pixel).
+        size = [min(o + np.ceil(s * far) + 1, np.floor(FISHEYE_MAX_GROWTH * raw))
+                for o, far, raw in ((ox, right, self.width), (oy, bottom, self.height))]  # fmt: skip
+        return P, (int(size[0]), int(size[1]))
 
     def undistort_points(self, pts: np.ndarray) -> np.ndarray:
         """Raw image pixels [N x 2] -> undistorted (pinhole) pixels of camera matrix P."""

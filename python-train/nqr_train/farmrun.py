@@ -28,7 +28,7 @@ import numpy as np
 from .dataset import Farm
 from .figures import mean, pct
 from .sim import config as sim_config
-from .sim.farm import slot_centres_px
+from .sim.farm import grower_camera, grower_name, slot_centres_px
 
 ROOT = Path(__file__).resolve().parents[2]
 # The build the tests run: scripts/test builds the workspace once, in release.
@@ -48,22 +48,31 @@ def _toml_list(v: list[str]) -> str:
     return "[" + ", ".join(json.dumps(x) for x in v) + "]"
 
 
-def bench_centres(farm: Farm) -> dict[str, list[list[float]]]:
-    """Every grower's slot centres in its raw image, row-major: what an installer measures
-    once per bench (`nqr-grower layout`). The simulator's cameras say it exactly; for a
-    farm it did not draw, the labelled rafts' centres, averaged per slot, where every slot
+def bench_centres(farm: Farm, growers: list[str]) -> dict[str, list[list[float]]]:
+    """Each grower's slot centres in its raw image, row-major: what an installer measures
+    once per bench (`nqr-grower layout`). Where the simulator drew the grower's camera (the
+    farm's calibration is the one the current simulator makes), the slots' centres seen
+    through it; otherwise the labelled rafts' centres, averaged per slot, where every slot
     of the grower holds a labelled raft in some capture."""
-    growers = [r["name"] for r in farm.meta["robots"] if r["role"] == "grower"]
+    out, rest = {}, list(growers)
     params = farm.root / "truth" / "params.json"
     if params.exists():
-        cfg = sim_config.FarmConfig(**json.loads(params.read_text())["config"])
-        return {g: np.round(slot_centres_px(cfg, i), 2).tolist() for i, g in enumerate(growers)}
+        try:
+            cfg = sim_config.FarmConfig(**json.loads(params.read_text())["config"])
+        except TypeError:  # drawn by a simulator with other settings
+            cfg = None
+        for g in growers if cfg else []:
+            i = int(g[1:]) if g[:1] == "G" and g[1:].isdigit() else -1
+            if 0 <= i < cfg.growers and grower_name(i) == g and _same_camera(grower_camera(cfg, i), farm.camera(g)):
+                out[g] = np.round(slot_centres_px(cfg, i), 2).tolist()
+                rest.remove(g)
+    if not rest:
+        return out
     slots = farm.meta["bench"]["rows"] * farm.meta["bench"]["cols"]
-    seen: dict[str, dict[int, list]] = {g: {} for g in growers}
+    seen: dict[str, dict[int, list]] = {g: {} for g in rest}
     for lab in farm.growing_labels():
-        for r in lab["rafts"]:
+        for r in lab["rafts"] if lab["robot"] in seen else []:
             seen[lab["robot"]].setdefault(r["slot"], []).append(np.mean(r["vertices"], axis=0))
-    out = {}
     for g, by_slot in seen.items():
         missing = sorted(set(range(slots)) - set(by_slot))
         if missing:
@@ -71,6 +80,13 @@ def bench_centres(farm: Farm) -> dict[str, list[list[float]]]:
                              "in its image is unknown (label a capture of its full bench)")  # fmt: skip
         out[g] = [np.round(np.mean(by_slot[k], axis=0), 2).tolist() for k in range(slots)]
     return out
+
+
+def _same_camera(cam, calibration: dict) -> bool:
+    mine = cam.calibration()
+    return mine["model"] == calibration["model"] and all(
+        np.allclose(mine[k], calibration[k], rtol=0, atol=1e-9) for k in ("width", "height", "K", "dist")
+    )
 
 
 class Relay:
@@ -172,7 +188,7 @@ class FarmRun:
         if not self.seeders:
             self.seeders = [r["name"] for r in self.farm.meta["robots"] if r["role"] == "seeder"]
         bench = self.farm.meta["bench"]
-        centres = bench_centres(self.farm)
+        centres = bench_centres(self.farm, self.growers)
         (self.work / "logs").mkdir(parents=True, exist_ok=True)
         if self.secure:
             self._credentials("init", "--listen", self.router_endpoint)

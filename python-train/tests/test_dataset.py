@@ -75,3 +75,6 @@ def test_a_calibration_names_a_lens_model_both_sides_read():
     for model in ("fisheye", None):
         with pytest.raises(ValueError, match="not supported"):
             Lens.from_calibration({**cal, "model": model})
+    # A principal point outside the image is no camera's (nqr_core refuses it too).
+    with pytest.raises(ValueError, match="principal point"):
+        Lens.from_calibration({**cal, "K": [[50, 0, 70.0], [0, 50, 23.5], [0, 0, 1]]})

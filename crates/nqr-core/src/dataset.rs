@@ -79,6 +79,9 @@ impl CameraCalibration {
         Ok(cal)
     }
 
+    /// The widest and tallest camera image a calibration may describe.
+    pub const MAX_SIDE: u32 = 65_536;
+
     /// Reject calibrations OpenCV cannot use; `path` names the file in the error.
     pub fn validate(&self, path: &Path) -> Result<()> {
         let bad = |m: String| Err(Error::dataset(path, m));
@@ -88,8 +91,13 @@ impl CameraCalibration {
                 self.model
             ));
         }
-        if self.width == 0 || self.height == 0 {
-            return bad("image size must be positive".into());
+        if !(1..=Self::MAX_SIDE).contains(&self.width)
+            || !(1..=Self::MAX_SIDE).contains(&self.height)
+        {
+            return bad(format!(
+                "image size must be 1 to {} pixels a side",
+                Self::MAX_SIDE
+            ));
         }
         if self.model == FISHEYE && self.dist.len() != 4 {
             return bad(format!(
@@ -115,6 +123,13 @@ impl CameraCalibration {
         {
             return bad("calibration holds a non-finite number".into());
         }
+        let (w, h) = (f64::from(self.width) - 1.0, f64::from(self.height) - 1.0);
+        if !((0.0..=w).contains(&k[0][2]) && (0.0..=h).contains(&k[1][2])) {
+            return bad(format!(
+                "K's principal point ({}, {}) lies outside the {} x {} image",
+                k[0][2], k[1][2], self.width, self.height
+            ));
+        }
         if self.model == FISHEYE {
             // The undistorted image is a pinhole image: it holds only what lies less than
             // 90 degrees off the axis, and it must hold the image's edges (camera.rs).
@@ -126,7 +141,6 @@ impl CameraCalibration {
                     + d[2] * t.powi(6)
                     + d[3] * t.powi(8))
             };
-            let (w, h) = (f64::from(self.width) - 1.0, f64::from(self.height) - 1.0);
             let edge =
                 ((k[0][2].max(w - k[0][2])) / k[0][0]).max((k[1][2].max(h - k[1][2])) / k[1][1]);
             if edge >= theta_d(0.49 * std::f64::consts::PI) {

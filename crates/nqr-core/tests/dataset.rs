@@ -170,6 +170,27 @@ fn unusable_calibration_is_refused() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("G000.json") && e.contains("off the axis"), "{e}");
+    // A principal point outside the image, or an image larger than any camera's.
+    for (cal, says) in [
+        (
+            r#"{"model": "opencv-pinhole", "width": 640, "height": 480,
+            "K": [[300,0,700],[0,300,240],[0,0,1]], "dist": [0, 0, 0, 0, 0]}"#,
+            "principal point",
+        ),
+        (
+            r#"{"model": "opencv-fisheye", "width": 3000000000, "height": 480,
+            "K": [[300,0,320],[0,300,240],[0,0,1]], "dist": [0, 0, 0, 0]}"#,
+            "pixels a side",
+        ),
+    ] {
+        fs::write(dir.path().join("cameras/G000.json"), cal).unwrap();
+        let e = Farm::open(dir.path())
+            .unwrap()
+            .camera("G000")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("G000.json") && e.contains(says), "{e}");
+    }
 }
 
 #[test]

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use nqr_vision::camera::Lens;
 use nqr_vision::models::Manifest;
-use nqr_vision::pipeline::{Pipeline, Side};
+use nqr_vision::pipeline::{BENCH_RAFTS, Pipeline, Side};
 use nqr_vision::runtime;
 
 use crate::GrowerConfig;
@@ -135,6 +135,11 @@ pub fn measure(cfg: &GrowerConfig, images: &[PathBuf]) -> anyhow::Result<Measure
     let mut pipe = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
     let mut lens = Lens::new(&cal)?;
     let (rows, cols) = (cfg.bench_layout.rows, cfg.bench_layout.cols);
+    if (rows * cols) as usize > BENCH_RAFTS {
+        bail!(
+            "bench_layout is {rows} x {cols} slots, and the grower finds at most {BENCH_RAFTS} rafts in a capture"
+        );
+    }
     let mut per_image = vec![];
     for image in images {
         per_image.push(centres_of(&mut pipe, &mut lens, image, rows, cols)?);

@@ -120,8 +120,17 @@ impl Lens {
         let mut p = *km;
         p.fixed_view_mut::<2, 2>(0, 0).scale_mut(s); // the focal lengths (and skew)
         (p[(0, 2)], p[(1, 2)]) = (ox, oy);
-        let size = |o: f64, far: f64| (o + (s * far).ceil()) as i32 + 1;
-        Ok((p, size(ox, right), size(oy, bottom)))
+        // At most FISHEYE_MAX_GROWTH times the raw size (the ceilings could add a pixel).
+        let size = |o: f64, far: f64, raw: i32| {
+            (o + (s * far).ceil() + 1.0).min((FISHEYE_MAX_GROWTH * f64::from(raw)).floor()) as i32
+        };
+        let (uw, uh) = (size(ox, right, self.width), size(oy, bottom, self.height));
+        if uw.saturating_mul(uh) as usize > MAX_IMAGE_PIXELS {
+            return Err(Error::Geometry(format!(
+                "the fisheye's undistorted image would be {uw} x {uh} pixels, more than any camera image"
+            )));
+        }
+        Ok((p, uw, uh))
     }
 
     /// Raw image pixels -> undistorted pixels (iterative, to 1e-9).

@@ -21,6 +21,9 @@ use crate::runtime::Runtime;
 use nqr_core::policy::Dim;
 use nqr_core::{Error, RaftGrid, Result};
 
+/// The most rafts the pipeline finds in one bench image (the paper's benches hold 10).
+pub const BENCH_RAFTS: usize = 10;
+
 /// Which robot runs the pipeline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Side {
@@ -128,7 +131,7 @@ impl Pipeline {
         })
     }
 
-    /// Every raft of a raw image (at most 1 in a seeding image, 10 on a bench), encoded.
+    /// Every raft of a raw image (at most 1 in a seeding image, [`BENCH_RAFTS`] on a bench), encoded.
     /// The image must be 8-bit BGR at the size the lens was calibrated for.
     pub fn process(
         &mut self,
@@ -157,7 +160,7 @@ impl Pipeline {
         let (geo, vertex_model, most) = if seeding {
             (a.seeding_crop, &mut a.vertex_seeding, 1)
         } else {
-            (a.growing_crop, &mut a.vertex_growing, 10)
+            (a.growing_crop, &mut a.vertex_growing, BENCH_RAFTS)
         };
 
         let t = Instant::now();
