@@ -77,6 +77,16 @@ fn medians(t: &[StageTimes]) -> StageMs {
     }
 }
 
+/// The grower's pipeline, lens and model set, as its configuration names them.
+pub fn open(cfg: &GrowerConfig) -> anyhow::Result<(Pipeline, Lens, Manifest)> {
+    let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
+    let rt = runtime::init(cfg.onnxruntime.as_deref())?;
+    let manifest = Manifest::load(&cfg.models)?;
+    let grid = manifest.grid_for(cfg.grid)?;
+    let pipe = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
+    Ok((pipe, Lens::new(&cal)?, manifest))
+}
+
 /// Run the pipeline on each image: `passes` passes of codes per raft, and `repeat`
 /// timed runs after one warm-up (0: the single run that gave the codes is reported).
 pub fn encode(
@@ -85,12 +95,7 @@ pub fn encode(
     passes: u32,
     repeat: usize,
 ) -> anyhow::Result<Report> {
-    let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
-    let rt = runtime::init(cfg.onnxruntime.as_deref())?;
-    let manifest = Manifest::load(&cfg.models)?;
-    let grid = manifest.grid_for(cfg.grid)?;
-    let mut pipe = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
-    let mut lens = Lens::new(&cal)?;
+    let (mut pipe, mut lens, manifest) = open(cfg)?;
     let mut out = vec![];
     for image in images {
         out.push(encode_one(

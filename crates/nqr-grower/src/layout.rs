@@ -8,9 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use nqr_vision::camera::Lens;
-use nqr_vision::models::Manifest;
-use nqr_vision::pipeline::{BENCH_RAFTS, Pipeline, Side};
-use nqr_vision::runtime;
+use nqr_vision::pipeline::{BENCH_RAFTS, Pipeline};
 
 use crate::GrowerConfig;
 use crate::config::raft_centre;
@@ -128,18 +126,13 @@ pub fn combine(per_image: &[Vec<[f64; 2]>]) -> Result<(Vec<[f64; 2]>, f64), Stri
 /// Align each capture with the grower's models and lens, and measure the slot centres
 /// (rows and cols from the configuration's `bench_layout`).
 pub fn measure(cfg: &GrowerConfig, images: &[PathBuf]) -> anyhow::Result<Measured> {
-    let cal = nqr_core::dataset::CameraCalibration::load(&cfg.calibration)?;
-    let rt = runtime::init(cfg.onnxruntime.as_deref())?;
-    let manifest = Manifest::load(&cfg.models)?;
-    let grid = manifest.grid_for(cfg.grid)?;
-    let mut pipe = Pipeline::open(rt, &manifest, &grid, Side::Growing, cfg.threads)?;
-    let mut lens = Lens::new(&cal)?;
     let (rows, cols) = (cfg.bench_layout.rows, cfg.bench_layout.cols);
     if (rows * cols) as usize > BENCH_RAFTS {
         bail!(
             "bench_layout is {rows} x {cols} slots, and the grower finds at most {BENCH_RAFTS} rafts in a capture"
         );
     }
+    let (mut pipe, mut lens, _) = crate::encode::open(cfg)?;
     let mut per_image = vec![];
     for image in images {
         per_image.push(centres_of(&mut pipe, &mut lens, image, rows, cols)?);
