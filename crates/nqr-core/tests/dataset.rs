@@ -131,47 +131,37 @@ fn truncated_label_file_names_the_line() {
 fn unusable_calibration_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     write_farm(dir.path(), DATASET_VERSION);
-    fs::write(
-        dir.path().join("cameras/G000.json"),
+    // G000's calibration as `cal`: what opening it gives.
+    let open = |cal: &str| {
+        fs::write(dir.path().join("cameras/G000.json"), cal).unwrap();
+        Farm::open(dir.path()).unwrap().camera("G000")
+    };
+    let refused = |cal: &str| open(cal).unwrap_err().to_string();
+    let e = refused(
         r#"{"model": "fisheye", "width": 640, "height": 480, "K": [[1,0,0],[0,1,0],[0,0,1]], "dist": [0,0,0,0]}"#,
-    )
-    .unwrap();
-    let e = Farm::open(dir.path())
-        .unwrap()
-        .camera("G000")
-        .unwrap_err()
-        .to_string();
+    );
     assert!(e.contains("G000.json") && e.contains("fisheye"), "{e}");
     // OpenCV's fisheye model reads, with its four coefficients and no others.
     let fisheye = |dist: &str| {
-        fs::write(
-            dir.path().join("cameras/G000.json"),
-            format!(
-                r#"{{"model": "opencv-fisheye", "width": 640, "height": 480,
-                "K": [[300,0,320],[0,300,240],[0,0,1]], "dist": {dist}}}"#
-            ),
+        format!(
+            r#"{{"model": "opencv-fisheye", "width": 640, "height": 480,
+            "K": [[300,0,320],[0,300,240],[0,0,1]], "dist": {dist}}}"#
         )
-        .unwrap();
-        Farm::open(dir.path()).unwrap().camera("G000")
     };
-    assert_eq!(fisheye("[0.01, 0, 0, 0]").unwrap().dist.len(), 4);
-    let e = fisheye("[0.01, 0, 0, 0, 0]").unwrap_err().to_string();
+    assert_eq!(open(&fisheye("[0.01, 0, 0, 0]")).unwrap().dist.len(), 4);
+    let e = refused(&fisheye("[0.01, 0, 0, 0, 0]"));
     assert!(
         e.contains("G000.json") && e.contains("k1, k2, k3, k4"),
         "{e}"
     );
-    // 640 px across at f = 150 is 2.1 rad to each side: the edges are behind the camera.
-    let wide = r#"{"model": "opencv-fisheye", "width": 640, "height": 480,
-        "K": [[150,0,320],[0,150,240],[0,0,1]], "dist": [0, 0, 0, 0]}"#;
-    fs::write(dir.path().join("cameras/G000.json"), wide).unwrap();
-    let e = Farm::open(dir.path())
-        .unwrap()
-        .camera("G000")
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("G000.json") && e.contains("off the axis"), "{e}");
-    // A principal point outside the image, or an image larger than any camera's.
     for (cal, says) in [
+        // 640 px across at f = 150 is 2.1 rad to each side: the edges are behind the camera.
+        (
+            r#"{"model": "opencv-fisheye", "width": 640, "height": 480,
+            "K": [[150,0,320],[0,150,240],[0,0,1]], "dist": [0, 0, 0, 0]}"#,
+            "off the axis",
+        ),
+        // A principal point outside the image, or an image larger than any camera's.
         (
             r#"{"model": "opencv-pinhole", "width": 640, "height": 480,
             "K": [[300,0,700],[0,300,240],[0,0,1]], "dist": [0, 0, 0, 0, 0]}"#,
@@ -183,12 +173,7 @@ fn unusable_calibration_is_refused() {
             "pixels a side",
         ),
     ] {
-        fs::write(dir.path().join("cameras/G000.json"), cal).unwrap();
-        let e = Farm::open(dir.path())
-            .unwrap()
-            .camera("G000")
-            .unwrap_err()
-            .to_string();
+        let e = refused(cal);
         assert!(e.contains("G000.json") && e.contains(says), "{e}");
     }
 }

@@ -63,32 +63,31 @@ pub fn order(rows: u32, cols: u32, centres: &[[f64; 2]]) -> Result<Vec<[f64; 2]>
     }
     let mut by_y = centres.to_vec();
     by_y.sort_by(|a, b| a[1].total_cmp(&b[1]));
-    let mut out = vec![];
-    let mut spans = vec![];
-    for row in by_y.chunks(c) {
-        let mut row = row.to_vec();
-        row.sort_by(|a, b| a[0].total_cmp(&b[0]));
-        let ys = row.iter().map(|p| p[1]);
-        let (lo, hi) = ys
-            .clone()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), y| {
-                (l.min(y), h.max(y))
-            });
-        spans.push((lo, hi, ys.sum::<f64>() / c as f64));
-        out.extend(row);
-    }
-    for (a, b) in spans.iter().zip(spans.iter().skip(1)) {
-        let half = (b.2 - a.2) / 2.0;
-        if a.1 - a.0 >= half || b.1 - b.0 >= half {
+    // Each row's height span and mean height (sorted by y, a row's span is last - first).
+    let rows_y: Vec<(f64, f64)> = by_y
+        .chunks(c)
+        .map(|row| {
+            (
+                row[c - 1][1] - row[0][1],
+                row.iter().map(|p| p[1]).sum::<f64>() / c as f64,
+            )
+        })
+        .collect();
+    for (a, b) in rows_y.iter().zip(rows_y.iter().skip(1)) {
+        let half = (b.1 - a.1) / 2.0;
+        if a.0.max(b.0) >= half {
             return Err(format!(
                 "the bench's rows cannot be told apart by height (one spans {:.0} px, rows lie {:.0} px apart): \
                  is the camera turned, or rows and cols the wrong way round?",
-                (a.1 - a.0).max(b.1 - b.0),
+                a.0.max(b.0),
                 2.0 * half
             ));
         }
     }
-    Ok(out)
+    for row in by_y.chunks_mut(c) {
+        row.sort_by(|a, b| a[0].total_cmp(&b[0]));
+    }
+    Ok(by_y)
 }
 
 /// The mean of several captures' slot centres, and how far the farthest lay from it.
