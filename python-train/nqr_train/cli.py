@@ -43,6 +43,20 @@ def _sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _outside(args: argparse.Namespace) -> int:
+    from . import outside
+
+    try:
+        summary = outside.generate(
+            args.out, args.seed, args.growers, *args.grid, workers=args.workers, robots=args.robots
+        )
+    except (FileExistsError, ValueError) as e:
+        print(f"nqr-train outside: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def _baseline(args: argparse.Namespace) -> int:
     from . import baseline
 
@@ -272,6 +286,15 @@ def parser() -> argparse.ArgumentParser:
         help="override a FarmConfig field, e.g. --set moisture_persistence=0.5 (JSON values)",
     )  # fmt: skip
     s.set_defaults(func=_sim)
+
+    o = sub.add_parser("outside", help="a farm from a second renderer that shares no drawing code with `sim`")
+    o.add_argument("--growers", type=int, default=100, help="benches, each full (2 x 5 rafts)")
+    o.add_argument("--seed", type=int, default=0, help="the rafts and the schedule")
+    o.add_argument("--robots", type=int, default=None, help="the tray, crop and cameras (default: --seed)")
+    o.add_argument("--grid", type=_dims, default=(8, 12), help="cells of a raft, ROWSxCOLS")
+    o.add_argument("--workers", type=int, default=2)
+    o.add_argument("--out", type=Path, required=True)
+    o.set_defaults(func=_outside)
 
     b = sub.add_parser("baseline", help="classical ORB / SIFT / NCC matching on a farm")
     b.add_argument("--data", type=Path, required=True)
