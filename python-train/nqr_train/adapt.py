@@ -134,7 +134,9 @@ def finetune_alignment(base: Path, view: Path, out: Path, conf: AdaptConf, progr
             report[kind] = {"samples": 0, "fine_tuned": False}
             continue
         tconf = _tune_conf(c, conf, batch=8)
-        net, seconds = tk.train_net(net, tk.drawer(samples, tconf.batch, tconf.sigma, flips), tconf, f"adapt {kind}")
+        net, seconds = tk.train_net(
+            net, tk.drawer(samples, tconf.batch, tconf.sigma, flips), tconf, f"adapt {kind}", progress=progress
+        )
         torch.save({**ck, "state": net.state_dict()}, out / f"{kind}.pt")
         report[kind] = {"samples": n, "fine_tuned": True, "train_seconds": round(seconds, 1)}
     return report
@@ -153,7 +155,9 @@ def finetune_seeds(base: Path, view: Path, out: Path, conf: AdaptConf, progress:
     if not samples:
         return {"samples": 0, "fine_tuned": False}
     tconf = _tune_conf(c, conf, batch=16)
-    net, seconds = tk.train_net(net, tk.drawer(samples, tconf.batch, tconf.sigma, True, density), tconf, "adapt seeds")
+    net, seconds = tk.train_net(
+        net, tk.drawer(samples, tconf.batch, tconf.sigma, True, density), tconf, "adapt seeds", progress=progress
+    )
     torch.save({**ck, "state": net.state_dict()}, out / "seeds.pt")
     return {"samples": len(samples), "fine_tuned": True, "train_seconds": round(seconds, 1)}
 

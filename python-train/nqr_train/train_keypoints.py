@@ -158,7 +158,7 @@ def _photometric(x: torch.Tensor, rng: np.random.Generator, recolour: float = 0.
 
 
 def train_net(
-    net: KeypointNet, draw, conf: KeypointTrainConf, desc: str, log: Path | None = None
+    net: KeypointNet, draw, conf: KeypointTrainConf, desc: str, log: Path | None = None, progress: bool = True
 ) -> tuple[KeypointNet, float]:
     """Generic loop: `draw(rng)` returns one batch (uint8 images, targets)."""
     torch.manual_seed(conf.seed)
@@ -170,7 +170,7 @@ def train_net(
     history = []
     t0 = time.time()
     net.train()
-    bar = tqdm(range(conf.steps), desc=desc, mininterval=5)
+    bar = tqdm(range(conf.steps), desc=desc, mininterval=5, disable=not progress)
     for step in bar:
         x, t = draw(rng)
         out = net(_photometric(x, rng, conf.recolour, conf.invert))
