@@ -221,12 +221,18 @@ def _seed_plant(args: argparse.Namespace) -> int:
     res = seedplant.measure(args.data, args.models, tuple(args.sigma), progress=not args.quiet)
     print(f"{res['queries']} queries x {res['candidates']} candidates, rafts cut with their labelled grids")
     print("| seeds | plants | top-1 % | top-5 % |\n|---|---|---|---|")
-    for k, v in res.items():
-        if isinstance(v, dict) and "top1" in v:
-            s, p = k.split(", ")
-            print(f"| {s} | {p} | {v['top1']} | {v['top5']} |")
+    sides = [k for k in res if ", " in k and k.split(", ")[0] in ("detected seeds", "true seeds")]
+    for k in sides:
+        s, p = k.split(", ")
+        v = res[k]
+        print(
+            f"| {s} | {p} | " + ("n/a | n/a (no truth on this farm) |" if v is None else f"{v['top1']} | {v['top5']} |")
+        )
     for sigma, table in res["sigmas"].items():
-        print(f"blur {sigma} sub-patches: " + "; ".join(f"{k} {v['top1']}" for k, v in table.items()))
+        print(
+            f"blur {sigma} sub-patches: "
+            + "; ".join(f"{k} {'n/a' if v is None else v['top1']}" for k, v in table.items())
+        )
     print("the seeder's seed_plant_margin, per query alone: margin: decided % / right % of those")
     for k, v in res.items():
         if isinstance(v, dict) and "margins" in v:

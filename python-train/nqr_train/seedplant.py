@@ -189,7 +189,8 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
     """Seed-plant top-1 on `data`'s rafts cut with their labelled grids (so alignment is
     not charged), with the models' detectors on both sides, with soil contrast for the
     plants (the growers' `plant_cover = "soil-contrast"`), and with the farm's truth in
-    place of either detector (truth/seeds.npz, truth/growth.npz): which side fails."""
+    place of either detector (truth/seeds.npz, else seeds labelled on every seeding raft;
+    truth/growth.npz): which side fails. A side without truth scores null."""
     import onnxruntime as ort
     from tqdm import tqdm
 
@@ -230,14 +231,24 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
             # Plant where p > 1/2 (the grower also ORs excess green), at the output's stride.
             plant_maps.append(mask_shares(logit > 0, rows, cols))
             gids.append(f"{lab['robot']}/{r['slot']}")
-    t_seeds = np.load(Path(data) / "truth" / "seeds.npz", allow_pickle=True)
-    t_growth = np.load(Path(data) / "truth" / "growth.npz", allow_pickle=True)
-    raft_of = {str(s): i for i, s in enumerate(t_seeds["seeding_raft"])}
-    uv = np.stack([t_seeds["u"], t_seeds["v"]], 1)
-    true_seed = [seed_map(uv[t_seeds["raft"] == raft_of[s]], rows, cols) for s in sids]
-    cover = t_growth["coverage"].astype(np.float64)[:, 0]  # [G x rows x cols x 5 x 5], first capture
-    g_of = {str(g): i for i, g in enumerate(t_growth["grow_raft"])}
-    true_plant = [cover[g_of[g]].transpose(0, 2, 1, 3).reshape(rows * SUB, cols * SUB) for g in gids]
+    # The truth in place of a detector: the simulator's truth/ files, else the seeds labelled
+    # on every seeding raft (labels/seeding.jsonl), as a farm or another renderer may have them.
+    seeds_npz, growth_npz = Path(data) / "truth" / "seeds.npz", Path(data) / "truth" / "growth.npz"
+    true_seed = true_plant = None
+    if seeds_npz.exists():
+        t_seeds = np.load(seeds_npz, allow_pickle=True)
+        raft_of = {str(s): i for i, s in enumerate(t_seeds["seeding_raft"])}
+        uv = np.stack([t_seeds["u"], t_seeds["v"]], 1)
+        true_seed = [seed_map(uv[t_seeds["raft"] == raft_of[s]], rows, cols) for s in sids]
+    else:
+        labelled = {lab["raft"]: lab["seeds"] for lab in farm.seeding_labels()}
+        if all(labelled[s] for s in sids):
+            true_seed = [seed_map(np.array(labelled[s], np.float64)[:, 2:4], rows, cols) for s in sids]
+    if growth_npz.exists():
+        t_growth = np.load(growth_npz, allow_pickle=True)
+        cover = t_growth["coverage"].astype(np.float64)[:, 0]  # [G x rows x cols x 5 x 5], first capture
+        g_of = {str(g): i for i, g in enumerate(t_growth["grow_raft"])}
+        true_plant = [cover[g_of[g]].transpose(0, 2, 1, 3).reshape(rows * SUB, cols * SUB) for g in gids]
     gi = {g: i for i, g in enumerate(gids)}
     q = np.array([i for i, s in enumerate(sids) if truth[s] in gi])
     t = np.array([gi[truth[sids[i]]] for i in q])
@@ -251,11 +262,15 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
     for sigma in sorted({SIGMA, *sigmas}):
         out = res if sigma == SIGMA else res["sigmas"].setdefault(str(sigma), {})
         for name, (S, G) in sides.items():
+            if S is None or G is None:  # no truth for that side on this farm
+                out[name] = None
+                continue
             d = distances([pattern(m, sigma) for m in S], [pattern(m, sigma) for m in G])
             r = _ranks(d, q, t)
             out[name] = {"top1": round(100 * float((r == 0).mean()), 1), "top5": round(100 * float((r < 5).mean()), 1)}
             if sigma == SIGMA:
                 out[name]["margins"] = margins(d, q, t)
     res["seeds_per_raft"] = {"detected": round(float(np.mean([m.sum() for m in seed_maps])), 1),
-                             "true": round(float(np.mean([m.sum() for m in true_seed])), 1)}  # fmt: skip
+                             "true": None if true_seed is None else
+                             round(float(np.mean([m.sum() for m in true_seed])), 1)}  # fmt: skip
     return res

@@ -109,3 +109,16 @@ def test_the_same_seed_draws_the_same_farm(tmp_path):
     with pytest.raises(FileExistsError, match="not empty"):
         outside.generate(a, seed=11, growers=1, workers=1)
     assert json.loads((a / "summary.json").read_text())["renderer"] == "outside"
+
+
+def test_which_side_fails_reads_the_labelled_seeds_where_there_is_no_truth_file(outside_farm):
+    # No truth/seeds.npz or growth.npz here: the labelled seeds stand in for true seeds,
+    # and the rows that would need true plant cover say they have nothing to score.
+    from nqr_train import seedplant
+
+    models = Path(__file__).resolve().parents[2] / "models-wild"
+    res = seedplant.measure(outside_farm, models, progress=False)
+    assert res["queries"] > 10
+    assert res["true seeds, soil-contrast plants"]["top1"] >= 30.0, res  # chance: 1 in 20
+    assert res["detected seeds, true plants"] is None and res["true seeds, true plants"] is None
+    assert res["seeds_per_raft"]["true"] > 50
