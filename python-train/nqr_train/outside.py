@@ -183,6 +183,10 @@ def _soil(rng: np.random.Generator, tray: Tray, shape: tuple[int, int], moisture
     return img * (1 - 0.3 * np.clip(moisture, 0, 1))[..., None]
 
 
+def _pt(p) -> tuple[int, int]:
+    return round(float(p[0])), round(float(p[1]))
+
+
 def _to_px(tray: Tray, uv: np.ndarray) -> np.ndarray:
     return tray.raft_mm(uv) * TEX_PX_PER_MM - 0.5
 
@@ -209,26 +213,27 @@ def _leaf(img: np.ndarray, alpha: np.ndarray, base: np.ndarray, ang: float, leng
     across = np.stack([-np.sin(ang), np.cos(ang)])
     left = base + np.outer(t * length, along) + np.outer(half, across)
     right = base + np.outer(t * length, along) - np.outer(half, across)
-    poly = np.concatenate([left, right[::-1]]).astype(np.int32)
+    poly = np.concatenate([left, right[::-1]]).round().astype(np.int32)
     cv2.fillPoly(img, [poly], tuple(float(c) for c in colour))
     cv2.fillPoly(alpha, [poly], 1.0)
-    tip = (base + along * length * 0.8).astype(np.int32)
-    cv2.line(img, tuple(int(x) for x in base), tuple(int(x) for x in tip), tuple(float(c * 0.8) for c in colour), 1)
+    tip = (base + along * length * 0.8).round().astype(np.int32)
+    cv2.line(img, _pt(base), _pt(tip), tuple(float(c * 0.8) for c in colour), 1)
 
 
 PLANT_LEVELS = (4.0, 10.0, 18.0)  # mm above the soil: leaves are drawn on the nearest of these
 
 
-def raft_layers(seed: int, tray: Tray, raft: Raft, view: str, age: float, rng: np.random.Generator) -> list:
+def raft_layers(tray: Tray, raft: Raft, view: str, age: float, light: np.ndarray, rng: np.random.Generator) -> list:
     """The raft's layers, lowest first: (height above the soil in mm, BGR, alpha) in raft
-    texture pixels (TEX_PX_PER_MM, origin at the outline's corner)."""
+    texture pixels (TEX_PX_PER_MM, origin at the outline's corner). `light`: the farm's
+    shadow offset per mm of height (`Tray.light`, world) turned into this raft's frame."""
     wmm, hmm = tray.size_mm
     shape = (int(round(hmm * TEX_PX_PER_MM)), int(round(wmm * TEX_PX_PER_MM)))
     moisture = 0.5 + 0.5 * _noise(rng, shape, 4)
     soil = _soil(rng, tray, shape, moisture)
     for u, v, r in raft.specks[raft.speck_kept | (view == "seed")]:
         p = _to_px(tray, np.array([u, v]))
-        cv2.circle(soil, (int(p[0]), int(p[1])), max(1, int(r * TEX_PX_PER_MM)), (0.92, 0.93, 0.95), -1)
+        cv2.circle(soil, _pt(p), max(1, round(r * TEX_PX_PER_MM)), (0.92, 0.93, 0.95), -1)
     walls = _walls(tray, shape)
     plants = [(np.zeros(shape + (3,), np.float32), np.zeros(shape, np.float32)) for _ in PLANT_LEVELS]
     leaf_colour, leaf_mm, seed_colour = CROPS[tray.crop]
@@ -236,7 +241,7 @@ def raft_layers(seed: int, tray: Tray, raft: Raft, view: str, age: float, rng: n
         for (u, v), a in zip(raft.seeds, rng.uniform(0, math.pi, len(raft.seeds)), strict=True):
             p = _to_px(tray, np.array([u, v]))
             ax = (max(1, int(0.8 * TEX_PX_PER_MM)), max(1, int(0.5 * TEX_PX_PER_MM)))
-            cv2.ellipse(soil, (int(p[0]), int(p[1])), ax, math.degrees(a), 0, 360, seed_colour, -1)
+            cv2.ellipse(soil, _pt(p), ax, math.degrees(a), 0, 360, seed_colour, -1)
     else:
         grown = np.clip((age - 3) / 9, 0, 1.4)
         for i in np.flatnonzero(raft.germinated):
@@ -257,7 +262,7 @@ def raft_layers(seed: int, tray: Tray, raft: Raft, view: str, age: float, rng: n
     # Shadows: of the walls and the leaves, cast along the light onto the soil.
     shade = np.ones(shape, np.float32)
     for z, mask in [(tray.height, walls)] + [(z, a) for z, (_, a) in zip(PLANT_LEVELS, plants, strict=True)]:
-        dx, dy = tray.light * z * TEX_PX_PER_MM
+        dx, dy = light * z * TEX_PX_PER_MM
         moved = cv2.warpAffine(mask, np.float32([[1, 0, dx], [0, 1, dy]]), (shape[1], shape[0]))
         shade *= 1 - 0.45 * moved
     shade *= 1 - 0.3 * cv2.GaussianBlur(walls, (0, 0), tray.pitch * 0.12 * TEX_PX_PER_MM)  # the cells' corners
@@ -267,7 +272,7 @@ def raft_layers(seed: int, tray: Tray, raft: Raft, view: str, age: float, rng: n
     for u, v, r, d in raft.stains:
         stain = np.zeros(shape, np.float32)
         p = _to_px(tray, np.array([u, v]))
-        cv2.circle(stain, (int(p[0]), int(p[1])), int(r * TEX_PX_PER_MM), d, -1)
+        cv2.circle(stain, _pt(p), round(r * TEX_PX_PER_MM), d, -1)
         colour *= 1 - cv2.GaussianBlur(stain, (0, 0), 2.0)[..., None]
     layers = [(0.0, soil, np.ones(shape, np.float32))]
     slices = 5
@@ -480,7 +485,7 @@ def _seeder_camera(seed: int, s: int) -> Camera:
 
 
 def _grower_camera(seed: int, g: int) -> Camera:
-    return make_camera(np.random.default_rng([seed, 6, g]), GROW_IMAGE, 1.2, 950.0, 10.0, (-0.22, -0.1))
+    return make_camera(np.random.default_rng([seed, 6, g]), GROW_IMAGE, 1.2, 1000.0, 10.0, (-0.22, -0.1))
 
 
 def _slot_centre(tray: Tray, slot: int) -> np.ndarray:
@@ -498,7 +503,8 @@ def _seed_task(args) -> dict:
     cam = _seeder_camera(robots, seeder)
     fwd, inv = _raft_affine(tray, rng.normal(0, 8, 2), rng.normal(0, math.radians(2)))
     roi = _roi(tray, cam, fwd)
-    items = [(-z, img, a, inv, roi) for z, img, a in raft_layers(seed, tray, raft, "seed", 0.0, rng)]
+    light = fwd[:, :2].T @ tray.light  # world -> raft frame
+    items = [(-z, img, a, inv, roi) for z, img, a in raft_layers(tray, raft, "seed", 0.0, light, rng)]
     belt = np.ones((1200, 1600, 3), np.float32) * np.float32(0.18)
     belt[:, ::24] *= 0.6  # the belt's ribs
     items.append((6.0, belt, np.ones(belt.shape[:2], np.float32), np.array([[1.0, 0, 800], [0, 1.0, 600]]), None))
@@ -539,8 +545,12 @@ def _grow_task(args) -> dict:
         fwd, inv = _raft_affine(tray, _slot_centre(tray, slot) + rng.normal(0, 5, 2), angle)
         rafts.append(fwd)
         roi = _roi(tray, cam, fwd)
-        items += [(-z, img, a, inv, roi) for z, img, a in raft_layers(seed, tray, raft, "grow", day - seeded, rng)]
+        light = fwd[:, :2].T @ tray.light  # world -> raft frame
+        layers = raft_layers(tray, raft, "grow", day - seeded, light, rng)
+        items += [(-z, img, a, inv, roi) for z, img, a in layers]
         corners, vertices = _raft_labels(tray, cam, fwd)
+        if not all(0 <= x < cam.width and 0 <= y < cam.height for x, y in corners):
+            raise ValueError(f"grower G{g:03d}: raft in slot {slot} reaches beyond the image")
         labels.append({"slot": int(slot), "rotated_180": bool(turned), "corners": corners, "vertices": vertices})
     items.append(_bench_texture(tray, rng, rafts))
     rays = cam.rays()

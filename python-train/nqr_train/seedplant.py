@@ -241,7 +241,8 @@ def measure(data, models, sigmas: tuple[float, ...] = (SIGMA,), progress: bool =
         uv = np.stack([t_seeds["u"], t_seeds["v"]], 1)
         true_seed = [seed_map(uv[t_seeds["raft"] == raft_of[s]], rows, cols) for s in sids]
     else:
-        labelled = {lab["raft"]: lab["seeds"] for lab in farm.seeding_labels()}
+        # Every query's raft needs its seeds labelled; one without leaves that side unscored.
+        labelled = {lab["raft"]: lab.get("seeds") or [] for lab in farm.seeding_labels()}
         if all(labelled[s] for s in sids):
             true_seed = [seed_map(np.array(labelled[s], np.float64)[:, 2:4], rows, cols) for s in sids]
     if growth_npz.exists():

@@ -25,7 +25,9 @@ def test_it_imports_nothing_of_the_simulator():
     # does not share.
     tree = ast.parse(Path(outside.__file__).read_text())
     names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
-    names += [f"{'.' * n.level}{n.module or ''}" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    for n in ast.walk(tree):
+        if isinstance(n, ast.ImportFrom):
+            names += [f"{'.' * n.level}{n.module or ''}.{a.name}" for a in n.names]
     assert not [n for n in names if "sim" in n.split(".")], names
 
 
@@ -40,6 +42,19 @@ def test_the_farm_is_full_benches_with_an_open_set(outside_farm):
     assert len({p["seeding"] for p in pairs}) == len(pairs) == len({(p["grower"], p["slot"]) for p in pairs})
     assert {f"{p['grower']}/{p['slot']}" for p in pairs} | set(corr["grow_rafts_without_seeding_image"]) == grow_ids
     assert {p["seeding"] for p in pairs} | set(corr["seeding_rafts_never_placed"]) == seeding
+    assert not {p["seeding"] for p in pairs} & set(corr["seeding_rafts_never_placed"])
+    assert not {f"{p['grower']}/{p['slot']}" for p in pairs} & set(corr["grow_rafts_without_seeding_image"])
+    # A pair's turn is the bench label's, and the labels follow the raft: vertex 0 (the raft
+    # frame's origin) is top right of the raft's centre as the bench holds it, bottom left
+    # when it was put down turned.
+    turned = {(lab["robot"], r["slot"]): r["rotated_180"] for lab in grows for r in lab["rafts"]}
+    assert all(turned[(p["grower"], p["slot"])] == p["rotated_180"] for p in pairs)
+    assert len(set(turned.values())) == 2
+    for lab in grows:
+        for r in lab["rafts"]:
+            v = np.array(r["vertices"])
+            dx, dy = v[0] - v.mean(0)
+            assert (dx > 0 > dy) if not r["rotated_180"] else (dx < 0 < dy), (lab["image"], r["slot"])
     # Every grow raft was photographed 7-14 days after seeding, the seeder's window.
     seeded = {lab["raft"]: lab["time"] for lab in f.seeding_labels()}
     grown = {lab["robot"]: lab["time"] for lab in grows}
@@ -67,8 +82,9 @@ def _undistorted(f: Farm, robot: str, pts) -> np.ndarray:
 
 
 def test_labelled_grids_are_flat_squares_through_the_published_lens(outside_farm):
-    # The wall tops are a plane: with the calibration undone, one homography carries the
-    # grid (u, v) onto every labelled vertex. A render or label off the lens model is not.
+    # The wall tops are a plane: with the calibration the farm publishes undone, one
+    # homography carries the grid (u, v) onto every labelled vertex. Labels projected
+    # through another lens than the published one are not.
     f = Farm.open(outside_farm)
     grid = np.array([[c, r] for r in range(f.rows + 1) for c in range(f.cols + 1)], np.float64)
     rafts = [(lab["robot"], lab["vertices"]) for lab in f.seeding_labels()[:5]]
@@ -81,31 +97,35 @@ def test_labelled_grids_are_flat_squares_through_the_published_lens(outside_farm
 
 
 def test_the_labels_sit_on_the_walls_the_image_shows(outside_farm):
-    # Grid vertices are wall crossings: tray-coloured; cell centres are soil or leaves.
+    # Grid vertices are wall crossings, tray-coloured; cell centres are soil or leaves. On
+    # the seeding images and on every raft of the tilted grower cameras.
     f = Farm.open(outside_farm)
     tray = outside.make_tray(7, f.rows, f.cols)
-    lab = f.seeding_labels()[0]
-    img = f.image(lab["image"]).astype(np.float64) / 255
-    v = np.array(lab["vertices"]).reshape(f.rows + 1, f.cols + 1, 2)
-    inner = v[1:-1, 1:-1].reshape(-1, 2)
-    centres = ((v[:-1, :-1] + v[1:, 1:]) / 2).reshape(-1, 2)
+    rafts = [(lab["image"], lab["vertices"]) for lab in f.seeding_labels()[:3]]
+    rafts += [(lab["image"], r["vertices"]) for lab in f.growing_labels() for r in lab["rafts"]]
+    t = tray.colour / np.linalg.norm(tray.colour)
+    for image, vertices in rafts:
+        img = f.image(image).astype(np.float64) / 255
+        v = np.array(vertices).reshape(f.rows + 1, f.cols + 1, 2)
+        inner = v[1:-1, 1:-1].reshape(-1, 2)
+        centres = ((v[:-1, :-1] + v[1:, 1:]) / 2).reshape(-1, 2)
 
-    def hue_distance(pts):
-        px = img[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
-        px = px / np.linalg.norm(px, axis=1, keepdims=True)
-        t = tray.colour / np.linalg.norm(tray.colour)
-        return np.median(np.linalg.norm(px - t, axis=1))
+        def hue_distance(pts, img=img):
+            px = img[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
+            px = px / np.linalg.norm(px, axis=1, keepdims=True)
+            return np.median(np.linalg.norm(px - t, axis=1))
 
-    assert hue_distance(inner) < 0.5 * hue_distance(centres)
+        assert hue_distance(inner) < 0.5 * hue_distance(centres), image
 
 
-def test_the_same_seed_draws_the_same_farm(tmp_path):
+def test_the_same_seed_draws_the_same_farm_whatever_the_workers(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
-    for d in (a, b):
-        outside.generate(d, seed=11, growers=1, workers=1)
+    for d, workers in ((a, 1), (b, 2)):
+        outside.generate(d, seed=11, growers=1, workers=workers)
     for rel in ("farm.json", "labels/seeding.jsonl", "labels/growing.jsonl", "truth/correspondence.json"):
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
-    assert (a / "growing/G000/0000.jpg").read_bytes() == (b / "growing/G000/0000.jpg").read_bytes()
+    for rel in ("growing/G000/0000.jpg", "seeding/S00/000003.jpg", "seeding/S01/000000.jpg"):
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
     with pytest.raises(FileExistsError, match="not empty"):
         outside.generate(a, seed=11, growers=1, workers=1)
     assert json.loads((a / "summary.json").read_text())["renderer"] == "outside"
