@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .sim.config import DATASET_VERSION
+DATASET_VERSION = 1  # farm.json's "version" that this code reads and writes (docs/dataset.md)
 
 
 class DatasetError(Exception):

@@ -20,8 +20,7 @@ from pathlib import Path
 
 import cv2
 
-from .dataset import DatasetError
-from .sim.config import DATASET_VERSION
+from .dataset import DATASET_VERSION, DatasetError
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 ROBOT_NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # docs/dataset.md, "Names"

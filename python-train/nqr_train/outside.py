@@ -33,8 +33,8 @@ import cv2
 import numpy as np
 
 from . import parallel
+from .dataset import DATASET_VERSION
 
-FORMAT_VERSION = 1  # docs/dataset.md
 EPOCH = datetime(2026, 3, 2, 6, 0, tzinfo=UTC)
 SEEDERS = 2
 BENCH = (2, 5)
@@ -448,10 +448,6 @@ def _bench_texture(tray: Tray, rng: np.random.Generator, rafts: list) -> tuple:
 
 @dataclass
 class Plan:
-    seed: int
-    rows: int
-    cols: int
-    growers: int
     seed_day: np.ndarray  # per raft
     seeder_of: np.ndarray  # per raft; -1: no seeding image
     bench_of: np.ndarray  # per raft: grower, -1 never placed
@@ -460,7 +456,7 @@ class Plan:
     capture_day: np.ndarray  # per grower
 
 
-def plan(seed: int, growers: int, rows: int, cols: int) -> Plan:
+def plan(seed: int, growers: int) -> Plan:
     rng = np.random.default_rng([seed, 4])
     slots = BENCH[0] * BENCH[1]
     placed = growers * slots
@@ -476,8 +472,9 @@ def plan(seed: int, growers: int, rows: int, cols: int) -> Plan:
     seed_day[order[placed:]] = rng.uniform(-1, 21, n - placed)
     seeder_of = rng.integers(0, SEEDERS, n)
     seeder_of[rng.random(n) < UNSEEN_SHARE * (bench_of >= 0)] = -1
-    return Plan(seed, rows, cols, growers, seed_day, seeder_of, bench_of, slot_of, rng.random(n) < 0.5,
-                bench_day + 11 + rng.uniform(0, 1.5, growers))  # fmt: skip
+    return Plan(
+        seed_day, seeder_of, bench_of, slot_of, rng.random(n) < 0.5, bench_day + 11 + rng.uniform(0, 1.5, growers)
+    )
 
 
 def _seeder_camera(seed: int, s: int) -> Camera:
@@ -595,7 +592,7 @@ def generate(out: Path, seed: int, growers: int, rows: int = 8, cols: int = 12, 
         raise FileExistsError(f"{out}: not empty")
     for d in ("cameras", "labels", "truth"):
         (out / d).mkdir(parents=True, exist_ok=True)
-    p = plan(seed, growers, rows, cols)
+    p = plan(seed, growers)
     tasks, seeding_id = [], {}
     for s in range(SEEDERS):
         mine = [r for r in np.argsort(p.seed_day, kind="stable") if p.seeder_of[r] == s]
@@ -623,7 +620,7 @@ def generate(out: Path, seed: int, growers: int, rows: int = 8, cols: int = 12, 
     captures = [
         {"image": lab["image"], "robot": lab["robot"], "time": lab["time"]} for lab in seed_labels + grow_labels
     ]
-    farm = {"format": "nqr-farm", "version": FORMAT_VERSION, "grid": {"rows": rows, "cols": cols},
+    farm = {"format": "nqr-farm", "version": DATASET_VERSION, "grid": {"rows": rows, "cols": cols},
             "bench": {"rows": BENCH[0], "cols": BENCH[1]}, "robots": members, "captures": captures}  # fmt: skip
     (out / "farm.json").write_text(json.dumps(farm, indent=1) + "\n")
     for name, labels in (("seeding", seed_labels), ("growing", grow_labels)):

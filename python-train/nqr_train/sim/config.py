@@ -12,9 +12,6 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-# Format version of the dataset directory written by the simulator (docs/dataset.md).
-DATASET_VERSION = 1
-
 
 @dataclass(frozen=True)
 class PlantType:

@@ -21,10 +21,11 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import parallel
+from ..dataset import DATASET_VERSION
 from . import raft as rafts
 from . import style
 from .camera import Camera, make_camera, vignette
-from .config import DATASET_VERSION, PLANT_TYPES, FarmConfig
+from .config import PLANT_TYPES, FarmConfig
 
 EPOCH = dt.datetime(2026, 1, 5, tzinfo=dt.UTC)
 SLOT_PITCH = (9.0, 13.0)  # classic bench slot spacing in cells (rafts lie turned 90° on the bench)
